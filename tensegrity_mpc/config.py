@@ -1,0 +1,108 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Locate and read the package's ROS 2 parameter files without ROS.
+
+A parameter file maps node names (or the wildcard ``/**``) to ``ros__parameters``. The lockstep
+tools read them with :func:`load_params` so that they see exactly what the nodes see when
+started with ``--ros-args --params-file``.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import os
+from pathlib import Path
+import sys
+from typing import Any
+
+import yaml
+
+from tensegrity_mpc.model import ConfigError
+
+PACKAGE = 'tensegrity_mpc'
+
+
+def config_dir() -> Path:
+    """Return the directory holding the shipped config/*.yaml.
+
+    Order: the ament share directory (colcon / ROS install), the venv's share directory (pip
+    install), then the source checkout (editable install).
+    """
+    candidates = []
+    try:
+        from ament_index_python.packages import get_package_share_directory
+        candidates.append(Path(get_package_share_directory(PACKAGE)) / 'config')
+    except Exception:  # noqa: BLE001 - not a ROS install, or package not in the index
+        pass
+    candidates.append(Path(sys.prefix) / 'share' / PACKAGE / 'config')
+    candidates.append(Path(__file__).resolve().parent.parent / 'config')
+    for c in candidates:
+        if (c / 'mechanism.yaml').is_file():
+            return c
+    raise FileNotFoundError(f'no {PACKAGE} config directory among {[str(c) for c in candidates]}')
+
+
+def config_file(name: str) -> Path:
+    """Return the path of a shipped configuration file, e.g. ``config_file('mpc.yaml')``."""
+    return config_dir() / name
+
+
+def _deep_merge(dst: dict[str, Any], src: dict[str, Any]) -> dict[str, Any]:
+    for key, value in src.items():
+        if isinstance(value, dict) and isinstance(dst.get(key), dict):
+            _deep_merge(dst[key], value)
+        else:
+            dst[key] = value
+    return dst
+
+
+def load_params(node_name: str, files: list[str | os.PathLike[str]] | None = None,
+                ) -> dict[str, Any]:
+    """Return the nested parameters that ``node_name`` gets from the given parameter files.
+
+    Sections whose key matches the node name (``/**`` wildcards, an optional leading ``/``)
+    are merged in file order, later ones winning, as rcl does. Without files, the shipped
+    defaults (every config/*.yaml except hw.yaml) are used.
+    """
+    if files is None:
+        files = sorted(p for p in config_dir().glob('*.yaml') if p.name != 'hw.yaml')
+    merged: dict[str, Any] = {}
+    for f in files:
+        with open(f, encoding='utf-8') as fh:
+            try:
+                doc = yaml.safe_load(fh) or {}
+            except yaml.YAMLError as exc:
+                raise ConfigError(f'{f}: not valid YAML: {exc}') from None
+        if not isinstance(doc, dict):
+            raise ConfigError(f'{f}: expected a mapping of node names to ros__parameters')
+        for key, section in doc.items():
+            pattern = str(key).lstrip('/')
+            if fnmatch.fnmatchcase(node_name.lstrip('/'), pattern.replace('**', '*')):
+                params = (section or {}).get('ros__parameters')
+                if not isinstance(params, dict):
+                    raise ConfigError(f'{f}: section {key!r} has no ros__parameters mapping')
+                _deep_merge(merged, params)
+    return merged
+
+
+def flatten(params: dict[str, Any], prefix: str = '') -> dict[str, Any]:
+    """Flatten nested parameters to ROS dotted names: {'a': {'b': 1}} -> {'a.b': 1}."""
+    out: dict[str, Any] = {}
+    for key, value in params.items():
+        name = f'{prefix}{key}'
+        if isinstance(value, dict):
+            out.update(flatten(value, name + '.'))
+        else:
+            out[name] = value
+    return out
+
+
+def unflatten(params: dict[str, Any]) -> dict[str, Any]:
+    """Invert :func:`flatten`."""
+    out: dict[str, Any] = {}
+    for name, value in params.items():
+        node = out
+        *parents, leaf = name.split('.')
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    return out

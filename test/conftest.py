@@ -1,0 +1,16 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Process-wide test settings: one BLAS thread, loopback-only DDS in a domain of our own."""
+
+import os
+import random
+
+os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+# One domain per test run so parallel runs on this machine do not cross-talk; graph tests
+# that start several graphs pick further domains with ros_domain_id() below.
+os.environ.setdefault('ROS_DOMAIN_ID', str(random.SystemRandom().randint(20, 200)))
+os.environ.setdefault('MPLBACKEND', 'Agg')
+
+from tensegrity_mpc._threads import limit_blas_threads  # noqa: E402
+
+limit_blas_threads(1)
