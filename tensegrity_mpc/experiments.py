@@ -1,0 +1,194 @@
+# SPDX-License-Identifier: Apache-2.0
+"""The paper's experiments (section 4) as data: reference segments, phases and modes.
+
+An experiment is a list of reference segments (each what one ``trajectory_msgs/JointTrajectory``
+carries: joint names, times and points), a phase/mode schedule and the rig's initial state.
+The lockstep runner and the ``experiment`` node both play it, so the same protocol runs in
+simulation and on the rig.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+import math
+
+import numpy as np
+
+from tensegrity_mpc import model as M
+from tensegrity_mpc.runlog import PHASE_HOLD, PHASE_STIFFNESS, PHASE_TRACKING
+
+DEG = math.pi / 180.0
+# Nominal pretension |tau| (N) the rig starts at and the tracking references keep where the
+# cables allow; 8.6 N gives K_theta = 0.985 N m/rad at 70 deg, the start value of the paper's
+# stiffness experiment (Fig. 4).
+DEFAULT_PRETENSION = 8.6
+HOLD_AFTER_TRACKING = 3.0   # s of hold after each tracking trajectory (static error window)
+REFERENCE_PERIOD = 0.01     # s between reference points (linear interpolation error < 1e-4 rad)
+
+
+@dataclass(frozen=True)
+class Segment:
+    """One reference message: published at ``start`` (s since experiment start)."""
+
+    start: float
+    joint_names: tuple[str, ...]
+    times: np.ndarray        # (n,) s since ``start``
+    positions: np.ndarray    # (n, len(joint_names))
+    velocities: np.ndarray   # (n, len(joint_names))
+
+
+@dataclass(frozen=True)
+class Phase:
+    """A phase of the protocol with the controller mode it runs in."""
+
+    name: str
+    start: float
+    end: float
+    mode: str
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """A named closed-loop experiment."""
+
+    name: str
+    duration: float
+    theta0: float                 # initial angle (rad), the rig at rest in equilibrium
+    tau0: np.ndarray              # initial tensions (N)
+    segments: tuple[Segment, ...]
+    phases: tuple[Phase, ...]
+    description: str = ''
+    extra: dict = field(default_factory=dict)
+
+    def phase_at(self, t: float) -> Phase:
+        """Return the phase running at time t (the last one after the end)."""
+        for ph in self.phases:
+            if t < ph.end:
+                return ph
+        return self.phases[-1]
+
+    def mode_at(self, t: float) -> str:
+        """Return the controller mode scheduled at time t."""
+        return self.phase_at(t).mode
+
+    def segment_at(self, t: float) -> Segment:
+        """Return the reference segment in force at time t."""
+        current = self.segments[0]
+        for seg in self.segments:
+            if seg.start <= t + 1e-12:
+                current = seg
+        return current
+
+
+def quintic(t: np.ndarray, duration: float, start: float, end: float,
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Fifth-order polynomial from start to end over duration, rest to rest (pos, vel)."""
+    s = np.clip(np.asarray(t, dtype=float) / duration, 0.0, 1.0)
+    pos = start + (end - start) * (10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5)
+    vel = (end - start) / duration * (30 * s ** 2 - 60 * s ** 3 + 30 * s ** 4)
+    return pos, vel
+
+
+def pretension_lambda(p: M.MechanismParams, theta: float, limits: M.TensionLimits,
+                      pretension: float = DEFAULT_PRETENSION, margin: float = 0.5) -> float:
+    """Null-space coordinate that keeps |tau| near ``pretension`` inside the tension band.
+
+    The nominal value is clamped to the band shrunk by ``margin`` (in |tau|, N) at both ends,
+    or to its middle where the band is narrower than that (45 deg: tau1 in [9.66, 10] N), so
+    the reference never sits on a limit and stays continuous in theta.
+    """
+    b = M.lambda_bounds(p, theta, limits)
+    m = min(margin / p.L, 0.5 * (b.lam_max - b.lam_min))
+    return float(np.clip(pretension / p.L, b.lam_min + m, b.lam_max - m))
+
+
+def _tracking_segment(duration: float, total: float, th0: float, th1: float) -> Segment:
+    times = np.arange(0.0, total + 1e-9, REFERENCE_PERIOD)
+    pos, vel = quintic(times, duration, th0, th1)
+    return Segment(0.0, ('theta',), times, pos[:, None], vel[:, None])
+
+
+def tracking_experiment(name: str, duration: float, p: M.MechanismParams,
+                        limits: M.TensionLimits, pretension: float = DEFAULT_PRETENSION,
+                        start_deg: float = 90.0, end_deg: float = 45.0,
+                        mode: str | None = None) -> Experiment:
+    """Quintic trajectory start -> end over ``duration`` then a hold (paper's Fig. 3)."""
+    th0, th1 = start_deg * DEG, end_deg * DEG
+    total = duration + HOLD_AFTER_TRACKING
+    mode = mode or ('tracking' if duration >= 10.0 else 'tracking_fast')
+    tau0 = M.tensions_for_lambda(p, th0, pretension_lambda(p, th0, limits, pretension))
+    return Experiment(
+        name=name, duration=total, theta0=th0, tau0=tau0,
+        segments=(_tracking_segment(duration, total, th0, th1),),
+        phases=(Phase(PHASE_TRACKING, 0.0, duration, mode),
+                Phase(PHASE_HOLD, duration, total, mode)),
+        description=f'{start_deg:g} -> {end_deg:g} deg in {duration:g} s (quintic), '
+                    f'then {HOLD_AFTER_TRACKING:g} s hold',
+    )
+
+
+def stiffness_experiment(p: M.MechanismParams, limits: M.TensionLimits,
+                         pretension: float = DEFAULT_PRETENSION, track_time: float = 30.0,
+                         hold_time: float = 2.0, modulation_time: float = 10.0,
+                         theta_deg: float = 70.0) -> Experiment:
+    """90 -> 70 deg in 30 s, then stiffness modulation to lambda_max holding 70 deg (Fig. 4).
+
+    tau^i are the reference tensions at the end of tracking, tau^f those of lambda_max
+    (highest pretension the limits allow); the cables move linearly from rho^i to rho^f.
+    """
+    th0, thf = 90.0 * DEG, theta_deg * DEG
+    t_mod = track_time + hold_time
+    total = t_mod + modulation_time
+    tau0 = M.tensions_for_lambda(p, th0, pretension_lambda(p, th0, limits, pretension))
+    tau_i = M.tensions_for_lambda(p, thf, pretension_lambda(p, thf, limits, pretension))
+    tau_f = M.tensions_for_lambda(p, thf, M.lambda_bounds(p, thf, limits).lam_max)
+    rho_i, rho_f = M.rho_for_tensions(p, thf, tau_i), M.rho_for_tensions(p, thf, tau_f)
+    times = np.arange(0.0, modulation_time + 1e-9, REFERENCE_PERIOD)
+    s = (times / modulation_time)[:, None]
+    rho = rho_i + s * (rho_f - rho_i)
+    rho_dot = np.broadcast_to((rho_f - rho_i) / modulation_time, rho.shape)
+    mod_pos = np.column_stack([np.full(times.size, thf), rho])
+    mod_vel = np.column_stack([np.zeros(times.size), rho_dot])
+    track = _tracking_segment(track_time, t_mod, th0, thf)
+    modulation = Segment(t_mod, ('theta', 'cable_1', 'cable_2'), times, mod_pos, mod_vel)
+    return Experiment(
+        name='stiffness_70deg', duration=total, theta0=th0, tau0=tau0,
+        segments=(track, modulation),
+        phases=(Phase(PHASE_TRACKING, 0.0, track_time, 'tracking'),
+                Phase(PHASE_HOLD, track_time, t_mod, 'tracking'),
+                Phase(PHASE_STIFFNESS, t_mod, total, 'stiffness')),
+        description=f'90 -> {theta_deg:g} deg in {track_time:g} s, {hold_time:g} s hold, '
+                    f'{modulation_time:g} s stiffness modulation to lambda_max',
+        extra={'tau_i': tau_i.tolist(), 'tau_f': tau_f.tolist(),
+               'k_theta_i': M.angular_stiffness(p, thf, tau_i),
+               'k_theta_f': M.angular_stiffness(p, thf, tau_f)},
+    )
+
+
+EXPERIMENTS = ('track_30s', 'track_5s', 'track_1s', 'stiffness_70deg')
+GROUPS = {'paper': EXPERIMENTS}
+
+
+def expand(names: list[str] | tuple[str, ...]) -> list[str]:
+    """Expand group names (``paper``) and check every name; raises ValueError on unknowns."""
+    out: list[str] = []
+    for name in names:
+        if name in GROUPS:
+            out.extend(GROUPS[name])
+        elif name in EXPERIMENTS:
+            out.append(name)
+        else:
+            known = ', '.join(list(EXPERIMENTS) + list(GROUPS))
+            raise ValueError(f'unknown experiment {name!r}; known: {known}')
+    return out
+
+
+def get_experiment(name: str, p: M.MechanismParams, limits: M.TensionLimits,
+                   pretension: float = DEFAULT_PRETENSION) -> Experiment:
+    """Return the named experiment for the given mechanism and limits."""
+    if name.startswith('track_') and name.endswith('s') and name in EXPERIMENTS:
+        return tracking_experiment(name, float(name[6:-1]), p, limits, pretension)
+    if name == 'stiffness_70deg':
+        return stiffness_experiment(p, limits, pretension)
+    expand([name])  # raises with the list of known names
+    raise ValueError(f'{name!r} is a group, not an experiment')

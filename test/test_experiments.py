@@ -1,0 +1,70 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Experiment definitions: trajectories, tension references, phases."""
+
+import math
+
+import numpy as np
+import pytest
+
+from tensegrity_mpc import experiments as E
+from tensegrity_mpc import model as M
+
+P = M.MechanismParams()
+LIM = M.TensionLimits()
+DEG = math.pi / 180
+
+
+def test_quintic_is_rest_to_rest_and_its_velocity_is_the_derivative():
+    t = np.linspace(0, 5, 5001)
+    pos, vel = E.quintic(t, 5.0, 1.0, 0.5)
+    assert pos[0] == 1.0 and pos[-1] == pytest.approx(0.5)
+    assert vel[0] == 0.0 and vel[-1] == pytest.approx(0.0, abs=1e-12)
+    np.testing.assert_allclose(np.gradient(pos, t)[1:-1], vel[1:-1], atol=1e-5)
+    # peak speed of a quintic is 15/8 of the mean speed
+    assert np.abs(vel).max() == pytest.approx(15 / 8 * 0.5 / 5.0, rel=1e-6)
+
+
+@pytest.mark.parametrize('theta_deg', [45, 60, 70, 90, 120, 135])
+def test_pretension_reference_stays_strictly_inside_the_tension_band(theta_deg):
+    th = theta_deg * DEG
+    tau = M.tensions_for_lambda(P, th, E.pretension_lambda(P, th, LIM))
+    assert np.all(tau > LIM.tau_min) and np.all(tau < LIM.tau_max)
+    assert M.cable_torque(P, tau, th) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_pretension_is_nominal_where_the_band_allows_and_mid_band_at_45_degrees():
+    lam70 = E.pretension_lambda(P, 70 * DEG, LIM)
+    assert P.L * lam70 == pytest.approx(E.DEFAULT_PRETENSION)
+    b = M.lambda_bounds(P, 45 * DEG, LIM)
+    assert E.pretension_lambda(P, 45 * DEG, LIM) == pytest.approx(0.5 * (b.lam_min + b.lam_max))
+
+
+def test_stiffness_experiment_modulates_from_end_of_tracking_to_lambda_max():
+    exp = E.get_experiment('stiffness_70deg', P, LIM)
+    assert exp.extra['k_theta_i'] == pytest.approx(0.985, abs=2e-3)
+    assert exp.extra['k_theta_f'] == pytest.approx(0.895, abs=2e-3)
+    seg = exp.segment_at(exp.duration)
+    assert seg.joint_names == ('theta', 'cable_1', 'cable_2')
+    rho_end = seg.positions[-1, 1:]
+    tau_end = M.cable_tensions(P, rho_end, 70 * DEG)
+    assert max(tau_end) == pytest.approx(LIM.tau_max)
+    assert exp.mode_at(exp.duration - 1) == 'stiffness' and exp.mode_at(1.0) == 'tracking'
+
+
+@pytest.mark.parametrize('name', E.EXPERIMENTS)
+def test_phases_tile_the_experiment(name):
+    exp = E.get_experiment(name, P, LIM)
+    assert exp.phases[0].start == 0.0 and exp.phases[-1].end == pytest.approx(exp.duration)
+    for a, b in zip(exp.phases, exp.phases[1:], strict=False):
+        assert a.end == b.start
+
+
+def test_tracking_experiments_use_the_fast_preset_for_short_trajectories():
+    assert E.get_experiment('track_30s', P, LIM).mode_at(0) == 'tracking'
+    assert E.get_experiment('track_1s', P, LIM).mode_at(0) == 'tracking_fast'
+
+
+def test_unknown_experiment_names_list_the_known_ones():
+    with pytest.raises(ValueError, match='known: track_30s'):
+        E.expand(['track_2s'])
+    assert E.expand(['paper']) == list(E.EXPERIMENTS)
