@@ -106,3 +106,27 @@ def unflatten(params: dict[str, Any]) -> dict[str, Any]:
             node = node.setdefault(part, {})
         node[leaf] = value
     return out
+
+
+def mechanism_from_params(params: dict[str, Any]):
+    """Return ``(MechanismParams, TensionLimits, sample_time)`` from a node's parameters.
+
+    ``params`` is what :func:`load_params` returns (the ``/**`` section supplies these).
+    """
+    import math
+
+    from tensegrity_mpc.model import MechanismParams, TensionLimits
+    mech = params.get('mechanism')
+    if not isinstance(mech, dict):
+        raise ConfigError('missing mechanism section (mechanism.L, mechanism.k, ...)')
+    lim = params.get('limits') or {}
+    if not isinstance(lim, dict):
+        raise ConfigError('limits must be a mapping with tau_min and tau_max')
+    unknown = sorted(set(lim) - {'tau_min', 'tau_max'})
+    if unknown:
+        raise ConfigError(f'unknown limits parameter(s) {unknown}')
+    ts = params.get('sample_time', 0.007)
+    if isinstance(ts, bool) or not isinstance(ts, (int, float)) or not math.isfinite(ts) \
+            or ts <= 0:
+        raise ConfigError(f'sample_time must be a finite number > 0 (s), got {ts!r}')
+    return MechanismParams.from_dict(mech), TensionLimits(**lim), float(ts)

@@ -1,0 +1,173 @@
+# SPDX-License-Identifier: Apache-2.0
+"""``tensegrity-experiment``: run the paper's experiments closed loop and report.
+
+``--lockstep`` runs estimator, MPC, tension loop and plant in this process, deterministic for a
+seed and much faster than real time. Without it the experiment runs on the ROS 2 graph
+(separate processes over DDS, real time), exactly as on the rig but with the simulated plant.
+Both write the same outputs: ``metrics.json``, ``report.md``, figures and one ``.npz`` RunLog
+per experiment.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import os
+from pathlib import Path
+import sys
+import time
+
+from tensegrity_mpc._threads import limit_blas_threads
+
+
+def _parser() -> argparse.ArgumentParser:
+    from tensegrity_mpc.experiments import EXPERIMENTS, GROUPS
+    ap = argparse.ArgumentParser(
+        prog='tensegrity-experiment',
+        description='Run named experiments of the paper on the simulated rig and report.',
+        epilog=f'experiments: {", ".join(EXPERIMENTS)}; groups: {", ".join(GROUPS)}')
+    ap.add_argument('names', nargs='+', metavar='NAME', help='experiment or group name')
+    ap.add_argument('--lockstep', action='store_true',
+                    help='run the core in this process (deterministic, faster than real time) '
+                         'instead of on the ROS 2 graph')
+    ap.add_argument('--seed', type=int, default=0, help='plant seed (default 0)')
+    ap.add_argument('--plant-profile', choices=('realistic', 'ideal'), default='realistic')
+    ap.add_argument('--formulation', choices=('torque', 'velocity'), default=None,
+                    help='MPC formulation (default: as in config/mpc.yaml)')
+    ap.add_argument('--params-file', action='append', default=None, metavar='YAML',
+                    help='ROS 2 parameter file(s) replacing the shipped config (repeatable)')
+    ap.add_argument('--out', type=Path, default=None,
+                    help='output directory (default runs/<timestamp>, runs/latest -> it)')
+    ap.add_argument('--record', action='store_true',
+                    help='graph mode: record one rosbag per experiment under OUT/bags/')
+    ap.add_argument('--quiet', action='store_true', help='no progress output')
+    return ap
+
+
+def _out_dir(arg: Path | None) -> Path:
+    if arg is not None:
+        arg.mkdir(parents=True, exist_ok=True)
+        return arg
+    runs = Path('runs')
+    stamp = dt.datetime.now().strftime('%Y%m%d-%H%M%S')
+    out = runs / stamp
+    n = 1
+    while out.exists():
+        n += 1
+        out = runs / f'{stamp}-{n}'
+    out.mkdir(parents=True)
+    latest = runs / 'latest'
+    try:
+        if latest.is_symlink() or latest.exists():
+            latest.unlink()
+        latest.symlink_to(out.name)
+    except OSError:
+        pass
+    return out
+
+
+class _Progress:
+    """One status line on stderr, rewritten in place on a terminal."""
+
+    def __init__(self, quiet: bool) -> None:
+        self.quiet = quiet
+        self.tty = sys.stderr.isatty()
+        self._last = 0.0
+
+    def __call__(self, name: str, t: float, duration: float) -> None:
+        if self.quiet:
+            return
+        now = time.monotonic()
+        done = t >= duration - 1e-9
+        if not done and now - self._last < (0.2 if self.tty else 5.0):
+            return
+        self._last = now
+        line = f'  {name:<16} {t:6.1f} / {duration:5.1f} s'
+        if self.tty:
+            sys.stderr.write('\r' + line + ('\n' if done else ''))
+        else:
+            sys.stderr.write(line + '\n')
+        sys.stderr.flush()
+
+
+def table(metrics: dict) -> str:
+    """Return a compact text table of the metrics, with the paper's hardware numbers."""
+    from tensegrity_mpc.report import PAPER_K_THETA, PAPER_RMSE_DEG
+
+    def f(v, d=2):
+        return '-' if v is None else f'{v:.{d}f}'
+    lines = [f'source: {metrics["source"]} (not hardware), formulation: '
+             f'{metrics["formulation"]}',
+             f'{"experiment":<16} {"RMSE deg":>9} {"paper MPC":>9} {"static deg":>10} '
+             f'{"tau min..max N":>15} {"solve p99 ms":>12}']
+    for name, m in metrics['experiments'].items():
+        tau = f'{f(m.get("tension_min_n"))}..{f(m.get("tension_max_n"))}'
+        p99 = f(m.get('solve_ms_p99'), 3)
+        if 'k_theta_start' in m:
+            lines.append(f'{name:<16} K_theta {f(m["k_theta_start"], 3)} -> '
+                         f'{f(m["k_theta_end"], 3)} N m/rad (paper {PAPER_K_THETA[0]} -> '
+                         f'{PAPER_K_THETA[1]}), max dev {f(m.get("theta_max_dev_deg"), 3)} deg'
+                         f'  {tau:>15} {p99:>12}')
+        else:
+            paper = PAPER_RMSE_DEG.get(name, (None, None))[1]
+            lines.append(f'{name:<16} {f(m.get("rmse_deg")):>9} {f(paper):>9} '
+                         f'{f(m.get("static_err_deg"), 3):>10} {tau:>15} {p99:>12}')
+    return '\n'.join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the experiments named on the command line; return the exit code."""
+    limit_blas_threads()
+    args = _parser().parse_args(argv)
+    from tensegrity_mpc import metrics as metrics_mod
+    from tensegrity_mpc import report
+    from tensegrity_mpc.experiments import expand
+    try:
+        names = expand(args.names)
+    except ValueError as exc:
+        print(f'tensegrity-experiment: {exc}', file=sys.stderr)
+        return 2
+    out = _out_dir(args.out)
+    progress = _Progress(args.quiet)
+    mode = 'lockstep' if args.lockstep else 'graph'
+    if not args.quiet:
+        print(f'tensegrity-experiment: {", ".join(names)} ({mode}, plant '
+              f'{args.plant_profile}, seed {args.seed}) -> {out}', file=sys.stderr)
+    logs = {}
+    t0 = time.monotonic()
+    for name in names:
+        if args.lockstep:
+            from tensegrity_mpc.closed_loop import run_lockstep
+            log = run_lockstep(name, seed=args.seed, plant_profile=args.plant_profile,
+                               formulation=args.formulation, params_files=args.params_file,
+                               progress=progress)
+        else:
+            from tensegrity_mpc.graph_runner import run_graph_experiment
+            log = run_graph_experiment(name, out_dir=out, seed=args.seed,
+                                       plant_profile=args.plant_profile,
+                                       formulation=args.formulation,
+                                       params_files=args.params_file, record=args.record,
+                                       progress=progress)
+        log.meta['runner'] = mode
+        log.save_npz(str(out / f'{name}.npz'))
+        logs[name] = log
+    wall = time.monotonic() - t0
+    metrics = metrics_mod.summarise(logs)
+    metrics['runner'] = {'mode': mode, 'seed': args.seed, 'plant_profile': args.plant_profile,
+                         'wall_time_s': wall,
+                         'simulated_time_s': sum(len(lg) * lg.sample_time for lg in logs.values())}
+    metrics_mod.write_json(metrics, out / 'metrics.json')
+    report.write_report(metrics, logs, out)
+    print(table(metrics))
+    rtf = metrics['runner']['simulated_time_s'] / max(wall, 1e-9)
+    print(f'wrote {out}/metrics.json, report.md and figures '
+          f'({metrics["runner"]["simulated_time_s"]:.0f} s simulated in {wall:.1f} s, '
+          f'{rtf:.1f}x real time)')
+    if os.environ.get('TENSEGRITY_PRINT_METRICS'):
+        print(json.dumps(metrics, indent=2))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
