@@ -25,7 +25,6 @@ setup(
     maintainer_email='maintainers@tensegrity-mpc.invalid',
     description='MPC position and stiffness control of a planar tensegrity mechanism',
     license='Apache-2.0',
-    tests_require=['pytest'],
     entry_points={
         'console_scripts': [
             # ROS nodes (ros2 run tensegrity_mpc <name>)
