@@ -1,0 +1,561 @@
+# SPDX-License-Identifier: Apache-2.0
+"""What every node of the graph shares: msg <-> numpy conversions, QoS, parameters, diagnostics.
+
+The conversions are strict: a message with NaN/inf values, wrong lengths, unknown or missing
+joint names raises :class:`MessageError` (a ``ValueError``) with the reason, so that a node can
+drop it, count it and keep its last valid input. Nothing here holds control logic.
+
+QoS (see doc/ros.md for the reasoning):
+
+* ``SENSOR_QOS`` (``joint_states``, ``plant_sim/ground_truth``): best effort, keep last 1,
+  volatile. A measurement that arrives late is worth less than none; retransmitting it would
+  only delay the next one.
+* ``COMMAND_QOS`` (``tension_setpoint``, ``motor_velocity_command``, ``stiffness``,
+  ``external_torque``): reliable, keep last 1, volatile. A command must not vanish silently on
+  the wire, but only the newest one matters (ZOH on the receiving side).
+* ``LATCHED_QOS`` (``reference``, ``mpc_controller/mode``): reliable, transient local, keep
+  last 1, so that a late joiner gets the current reference / mode at once.
+* ``INFO_QOS`` (``mpc_controller/step_info``): reliable, keep last 10, for loggers.
+* ``DIAGNOSTICS_QOS`` (``/diagnostics``): the ROS default (reliable, keep last 10), like
+  diagnostic_updater.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass
+import math
+import os
+import sys
+import time
+from typing import Any, NamedTuple
+
+from builtin_interfaces.msg import Time as TimeMsg
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+import numpy as np
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+    SetParametersResult,
+)
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+from tensegrity_mpc.config import flatten, load_params, unflatten
+from tensegrity_mpc.model import ConfigError
+
+# --- names ----------------------------------------------------------------------------------
+
+JOINT_NAMES = ('theta', 'cable_1', 'cable_2')
+NAMESPACE = '/tensegrity'
+
+# Topic names relative to the node's namespace (remappable).
+TOPIC_JOINT_STATES = 'joint_states'
+TOPIC_GROUND_TRUTH = 'plant_sim/ground_truth'
+TOPIC_REFERENCE = 'reference'
+TOPIC_TENSION_SETPOINT = 'tension_setpoint'
+TOPIC_MOTOR_VELOCITY = 'motor_velocity_command'
+TOPIC_STIFFNESS = 'stiffness'
+TOPIC_EXTERNAL_TORQUE = 'external_torque'
+TOPIC_MODE = 'mpc_controller/mode'
+TOPIC_STEP_INFO = 'mpc_controller/step_info'
+TOPIC_DIAGNOSTICS = '/diagnostics'
+
+# Column layout of mpc_controller/step_info.
+STEP_INFO_FIELDS = ('stamp', 'step_ms', 'solve_ms', 'iterations', 'status')
+
+
+class MessageError(ValueError):
+    """A received message is malformed (NaN/inf, wrong length, unknown names, bad times)."""
+
+
+# --- QoS ------------------------------------------------------------------------------------
+
+SENSOR_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                        reliability=ReliabilityPolicy.BEST_EFFORT,
+                        durability=DurabilityPolicy.VOLATILE)
+COMMAND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
+LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+INFO_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                             reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.VOLATILE)
+# A logger that wants every sample it can get (experiment node): deeper queue, still best
+# effort so that it is compatible with the best-effort sensor publishers.
+SENSOR_LOG_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50,
+                            reliability=ReliabilityPolicy.BEST_EFFORT,
+                            durability=DurabilityPolicy.VOLATILE)
+COMMAND_LOG_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50,
+                             reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.VOLATILE)
+
+
+# --- time -----------------------------------------------------------------------------------
+
+def stamp_to_sec(stamp: TimeMsg) -> float:
+    """Return a builtin_interfaces/Time as seconds (float)."""
+    return float(stamp.sec) + 1e-9 * float(stamp.nanosec)
+
+
+def stamp_to_ns(stamp: TimeMsg) -> int:
+    """Return a builtin_interfaces/Time as integer nanoseconds."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def sec_to_stamp(t: float) -> TimeMsg:
+    """Return seconds (>= 0) as builtin_interfaces/Time."""
+    if not math.isfinite(t) or t < 0.0:
+        raise ValueError(f'stamp must be finite and >= 0 s, got {t!r}')
+    ns = int(round(t * 1e9))
+    return TimeMsg(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+
+def ns_to_stamp(ns: int) -> TimeMsg:
+    """Return integer nanoseconds (>= 0) as builtin_interfaces/Time."""
+    return TimeMsg(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+
+# --- joint states ---------------------------------------------------------------------------
+
+class JointSample(NamedTuple):
+    """One measurement as carried by ``joint_states`` (SI units)."""
+
+    t: float                 # sample time (s), from header.stamp
+    theta: float             # end-effector angle (rad)
+    rho: np.ndarray          # cable displacements (m) (2,)
+    theta_dot: float         # rad/s
+    rho_dot: np.ndarray      # m/s (2,)
+    tau: np.ndarray          # measured cable tensions (N) (2,)
+    ext_torque: float        # external torque on the end effector (N m), 0 if unknown
+
+
+def joint_state_msg(t: float, theta: float, rho: Sequence[float], theta_dot: float,
+                    rho_dot: Sequence[float], tau: Sequence[float],
+                    ext_torque: float = 0.0, frame_id: str = '') -> JointState:
+    """Build a ``joint_states`` message; ``t`` (s) becomes header.stamp."""
+    msg = JointState()
+    msg.header.stamp = sec_to_stamp(t)
+    msg.header.frame_id = frame_id
+    msg.name = list(JOINT_NAMES)
+    msg.position = [float(theta), float(rho[0]), float(rho[1])]
+    msg.velocity = [float(theta_dot), float(rho_dot[0]), float(rho_dot[1])]
+    msg.effort = [float(ext_torque), float(tau[0]), float(tau[1])]
+    return msg
+
+
+def state_to_joint_state(t: float, x: Sequence[float], tau: Sequence[float],
+                         ext_torque: float = 0.0) -> JointState:
+    """Build a JointState from a state x = [rho1, rho2, theta, rho1_dot, rho2_dot, theta_dot]."""
+    return joint_state_msg(t, x[2], (x[0], x[1]), x[5], (x[3], x[4]), tau, ext_torque)
+
+
+def joint_state_to_sample(msg: JointState) -> JointSample:
+    """Parse a ``joint_states`` message (names in any order); raise MessageError if malformed."""
+    names = list(msg.name)
+    if sorted(names) != sorted(JOINT_NAMES):
+        raise MessageError(f'joint names must be {list(JOINT_NAMES)} (any order), got {names}')
+    n = len(names)
+    arrays = {}
+    for field_name in ('position', 'velocity', 'effort'):
+        values = np.asarray(getattr(msg, field_name), dtype=float)
+        if values.shape != (n,):
+            raise MessageError(f'{field_name} has {values.size} values for {n} joint names')
+        if not np.all(np.isfinite(values)):
+            raise MessageError(f'{field_name} is not finite: {values.tolist()}')
+        arrays[field_name] = values
+    idx = [names.index(j) for j in JOINT_NAMES]
+    pos, vel, eff = (arrays[f][idx] for f in ('position', 'velocity', 'effort'))
+    return JointSample(t=stamp_to_sec(msg.header.stamp), theta=float(pos[0]), rho=pos[1:].copy(),
+                       theta_dot=float(vel[0]), rho_dot=vel[1:].copy(), tau=eff[1:].copy(),
+                       ext_torque=float(eff[0]))
+
+
+def sample_state(s: JointSample) -> np.ndarray:
+    """Return the sample as a state vector x (6,)."""
+    return np.array([s.rho[0], s.rho[1], s.theta, s.rho_dot[0], s.rho_dot[1], s.theta_dot])
+
+
+# --- arrays ---------------------------------------------------------------------------------
+
+def array_msg(values: Iterable[float], label: str = '') -> Float64MultiArray:
+    """Build a 1-D Float64MultiArray."""
+    data = [float(v) for v in values]
+    msg = Float64MultiArray()
+    msg.layout.dim = [MultiArrayDimension(label=label, size=len(data), stride=len(data))]
+    msg.data = data
+    return msg
+
+
+def array_from_msg(msg: Float64MultiArray, n: int, what: str = 'array') -> np.ndarray:
+    """Return the data of a Float64MultiArray as (n,); raise MessageError if malformed."""
+    data = np.asarray(msg.data, dtype=float)
+    if data.shape != (n,):
+        raise MessageError(f'{what} must have {n} values, got {data.size}')
+    if not np.all(np.isfinite(data)):
+        raise MessageError(f'{what} is not finite: {data.tolist()}')
+    return data
+
+
+def finite_scalar(value: float, what: str = 'value') -> float:
+    """Return ``value`` as float; raise MessageError if NaN/inf."""
+    v = float(value)
+    if not math.isfinite(v):
+        raise MessageError(f'{what} is not finite: {v!r}')
+    return v
+
+
+# --- reference trajectories -----------------------------------------------------------------
+
+@dataclass(frozen=True)
+class TrajectoryData:
+    """A reference trajectory as plain arrays (what JointTrajectory carries)."""
+
+    start: float             # header.stamp (s); 0 means 'from when it is received'
+    names: tuple[str, ...]   # subset of JOINT_NAMES
+    times: np.ndarray        # (n,) time_from_start (s), strictly increasing
+    positions: np.ndarray    # (n, len(names))
+    velocities: np.ndarray | None = None   # (n, len(names)) or None
+
+
+def trajectory_msg(times: Sequence[float], names: Sequence[str], positions: np.ndarray,
+                   velocities: np.ndarray | None = None, start: float = 0.0,
+                   ) -> JointTrajectory:
+    """Build a JointTrajectory; ``start`` (s) is header.stamp (0 = now on receipt)."""
+    positions = np.asarray(positions, dtype=float).reshape(len(times), len(names))
+    msg = JointTrajectory()
+    msg.header.stamp = sec_to_stamp(start)
+    msg.joint_names = list(names)
+    for i, t in enumerate(times):
+        pt = JointTrajectoryPoint()
+        pt.positions = positions[i].tolist()
+        if velocities is not None:
+            pt.velocities = np.asarray(velocities[i], dtype=float).tolist()
+        ns = int(round(float(t) * 1e9))
+        pt.time_from_start.sec = ns // 1_000_000_000
+        pt.time_from_start.nanosec = ns % 1_000_000_000
+        msg.points.append(pt)
+    return msg
+
+
+def trajectory_from_msg(msg: JointTrajectory) -> TrajectoryData:
+    """Parse a reference JointTrajectory; raise MessageError with the reason if unusable."""
+    names = tuple(msg.joint_names)
+    if not names:
+        raise MessageError('reference has no joint names')
+    unknown = [n for n in names if n not in JOINT_NAMES]
+    if unknown:
+        raise MessageError(f'reference has unknown joint name(s) {unknown}; '
+                           f'known: {list(JOINT_NAMES)}')
+    if len(set(names)) != len(names):
+        raise MessageError(f'reference repeats joint names: {list(names)}')
+    if not msg.points:
+        raise MessageError('reference has no points')
+    m = len(names)
+    times = np.array([stamp_to_sec(p.time_from_start) for p in msg.points])
+    if np.any(np.diff(times) <= 0.0):
+        raise MessageError('reference time_from_start must be strictly increasing')
+    pos = []
+    vel = []
+    has_vel = all(len(p.velocities) > 0 for p in msg.points)
+    for i, p in enumerate(msg.points):
+        if len(p.positions) != m:
+            raise MessageError(f'reference point {i} has {len(p.positions)} positions for '
+                               f'{m} joint names')
+        pos.append(list(p.positions))
+        if has_vel:
+            if len(p.velocities) != m:
+                raise MessageError(f'reference point {i} has {len(p.velocities)} velocities '
+                                   f'for {m} joint names')
+            vel.append(list(p.velocities))
+    positions = np.asarray(pos, dtype=float)
+    if not np.all(np.isfinite(positions)):
+        raise MessageError('reference positions are not finite')
+    velocities = np.asarray(vel, dtype=float) if has_vel else None
+    if velocities is not None and not np.all(np.isfinite(velocities)):
+        raise MessageError('reference velocities are not finite')
+    return TrajectoryData(start=stamp_to_sec(msg.header.stamp), names=names, times=times,
+                          positions=positions, velocities=velocities)
+
+
+# --- parameters -----------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """Schema entry of one parameter: description, unit and validation (descriptor)."""
+
+    description: str
+    read_only: bool = False
+    lo: float | None = None          # inclusive bounds, scalar parameters only
+    hi: float | None = None
+    step: float = 0.0
+    length: int | None = None        # required length of an array parameter
+    choices: tuple[str, ...] = ()    # allowed values of a string parameter
+
+
+def descriptor(name: str, value: Any, spec: ParamSpec) -> ParameterDescriptor:
+    """Return the ParameterDescriptor for a parameter with default ``value``."""
+    extra = []
+    if spec.length is not None:
+        extra.append(f'{spec.length} values')
+    if spec.choices:
+        extra.append('one of ' + ', '.join(spec.choices))
+    d = ParameterDescriptor(name=name, description=spec.description, read_only=spec.read_only,
+                            additional_constraints='; '.join(extra))
+    if spec.lo is not None and spec.hi is not None and not isinstance(value, (list, tuple)):
+        if isinstance(value, bool):
+            pass
+        elif isinstance(value, int):
+            d.integer_range = [IntegerRange(from_value=int(spec.lo), to_value=int(spec.hi),
+                                            step=int(spec.step))]
+        elif isinstance(value, float):
+            d.floating_point_range = [FloatingPointRange(from_value=float(spec.lo),
+                                                         to_value=float(spec.hi),
+                                                         step=float(spec.step))]
+    return d
+
+
+def _coerce_default(value: Any) -> Any:
+    """Make YAML values ROS parameter values (lists of int that should be float, etc.)."""
+    if isinstance(value, (list, tuple)):
+        if value and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+            if any(isinstance(v, float) for v in value):
+                return [float(v) for v in value]
+        return list(value)
+    return value
+
+
+def declare_from_defaults(node: Node, defaults: Mapping[str, Any],
+                          schema: Mapping[str, ParamSpec], default_spec: ParamSpec | None = None,
+                          ) -> dict[str, Any]:
+    """Declare every flattened default of ``defaults`` with its schema descriptor.
+
+    Names not in ``schema`` get ``default_spec`` (read-only by default: structure the node
+    reads once at start-up). Parameter overrides (``--params-file``) win over the defaults,
+    as with any ROS node; an integer override of a float parameter is accepted as float.
+    Return the nested values in effect.
+    """
+    default_spec = default_spec or ParamSpec('from the shipped configuration', read_only=True)
+    flat = flatten(dict(defaults))
+    overrides = getattr(node, '_parameter_overrides', {})
+    values = {}
+    for name, value in flat.items():
+        value = _coerce_default(value)
+        ov = overrides.get(name)
+        if ov is not None and isinstance(value, float) and ov.type_ == Parameter.Type.INTEGER:
+            overrides[name] = Parameter(name, Parameter.Type.DOUBLE, float(ov.value))
+        if (ov is not None and isinstance(value, list) and value
+                and isinstance(value[0], float) and ov.type_ == Parameter.Type.INTEGER_ARRAY):
+            overrides[name] = Parameter(name, Parameter.Type.DOUBLE_ARRAY,
+                                        [float(v) for v in ov.value])
+        spec = schema.get(name, default_spec)
+        p = node.declare_parameter(name, value, descriptor(name, value, spec))
+        values[name] = p.value
+    for name in schema:
+        if name not in flat:
+            raise KeyError(f'parameter {name!r} is in the schema but has no default in the '
+                           f'configuration files')
+    return unflatten({k: (list(v) if isinstance(v, (list, tuple, np.ndarray)) else v)
+                      for k, v in values.items()})
+
+
+def merge_defaults(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    """Return ``base`` (a node's own defaults) deep-merged with ``over`` (the config files)."""
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
+            out[k] = merge_defaults(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def node_defaults(node_name: str) -> dict[str, Any]:
+    """Return the shipped defaults of a node (config/*.yaml as ROS would read them)."""
+    return load_params(node_name)
+
+
+def check_vector(name: str, value: Any, length: int, positive: bool = False,
+                 nonnegative: bool = False) -> str | None:
+    """Return why ``value`` is not a valid ``length``-vector (None when valid)."""
+    try:
+        v = np.asarray(list(value), dtype=float)
+    except (TypeError, ValueError):
+        return f'{name} must be a list of {length} numbers, got {value!r}'
+    if v.shape != (length,):
+        return f'{name} must have {length} values, got {v.size}: {v.tolist()}'
+    if not np.all(np.isfinite(v)):
+        return f'{name} must be finite, got {v.tolist()}'
+    if positive and np.any(v <= 0.0):
+        return f'{name} must be > 0, got {v.tolist()}'
+    if nonnegative and np.any(v < 0.0):
+        return f'{name} must be >= 0, got {v.tolist()}'
+    return None
+
+
+def rejected(reason: str) -> SetParametersResult:
+    """Return a refusing SetParametersResult with ``reason``."""
+    return SetParametersResult(successful=False, reason=reason)
+
+
+def accepted() -> SetParametersResult:
+    """Return an accepting SetParametersResult."""
+    return SetParametersResult(successful=True)
+
+
+# --- diagnostics ----------------------------------------------------------------------------
+
+# Levels as ints (the message field is a byte).
+OK, WARN, ERROR, STALE = 0, 1, 2, 3
+LEVEL_NAMES = ('OK', 'WARN', 'ERROR', 'STALE')
+
+
+def diagnostic_status(name: str, hardware_id: str, level: int, message: str,
+                      values: Mapping[str, Any]) -> DiagnosticStatus:
+    """Build a DiagnosticStatus; ``values`` are formatted as key/value strings."""
+    st = DiagnosticStatus()
+    st.level = bytes([int(level)])
+    st.name = name
+    st.hardware_id = hardware_id
+    st.message = message
+    st.values = [KeyValue(key=str(k), value=_fmt(v)) for k, v in values.items()]
+    return st
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return f'{v:.6g}'
+    if isinstance(v, (list, tuple, np.ndarray)):
+        return '[' + ', '.join(_fmt(float(x)) for x in v) + ']'
+    return str(v)
+
+
+def diagnostic_array(node: Node, statuses: Sequence[DiagnosticStatus]) -> DiagnosticArray:
+    """Wrap statuses in a DiagnosticArray stamped with the node's clock."""
+    arr = DiagnosticArray()
+    arr.header.stamp = node.get_clock().now().to_msg()
+    arr.status = list(statuses)
+    return arr
+
+
+def status_level(st: DiagnosticStatus) -> int:
+    """Return the level of a DiagnosticStatus as int (bytes or int in message)."""
+    lv = st.level
+    return lv[0] if isinstance(lv, (bytes, bytearray)) else int(lv)
+
+
+class TimingStats:
+    """Running statistics of a per-step duration (last/max/mean, deadline misses)."""
+
+    def __init__(self, deadline: float) -> None:
+        self.deadline = deadline
+        self.last = 0.0
+        self.max = 0.0
+        self.total = 0.0
+        self.count = 0
+        self.misses = 0
+
+    def add(self, dt: float) -> None:
+        """Record one duration (s)."""
+        self.last = dt
+        self.max = max(self.max, dt)
+        self.total += dt
+        self.count += 1
+        if dt > self.deadline:
+            self.misses += 1
+
+    @property
+    def mean(self) -> float:
+        """Mean duration (s)."""
+        return self.total / self.count if self.count else 0.0
+
+
+class DropCounter:
+    """Count dropped inputs per reason; log a throttled warning naming the reason."""
+
+    def __init__(self, node: Node, period: float = 2.0) -> None:
+        self._node = node
+        self._period = period
+        self._last_log = -math.inf
+        self.count = 0
+        self.last_reason = ''
+
+    def drop(self, what: str, reason: str) -> None:
+        """Count one dropped input of kind ``what`` and why."""
+        self.count += 1
+        self.last_reason = f'{what}: {reason}'
+        now = time.monotonic()
+        if now - self._last_log >= self._period:
+            self._last_log = now
+            self._node.get_logger().warning(
+                f'dropped {what} ({reason}); {self.count} dropped so far')
+
+
+# --- process entry point --------------------------------------------------------------------
+
+EXECUTORS = ('single', 'events')
+
+
+def make_executor(kind: str):
+    """Return an executor: 'single' (SingleThreadedExecutor) or 'events' (EventsExecutor)."""
+    if kind == 'single':
+        return SingleThreadedExecutor()
+    if kind == 'events':
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor()
+    raise ValueError(f'unknown executor {kind!r}; known: {EXECUTORS}')
+
+
+def executor_kind() -> str:
+    """Return the executor selected by TENSEGRITY_EXECUTOR (default 'events', see doc/ros.md)."""
+    return os.environ.get('TENSEGRITY_EXECUTOR', DEFAULT_EXECUTOR)
+
+
+DEFAULT_EXECUTOR = 'single'
+
+
+def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> int:
+    """Init rclpy, build the node, spin until Ctrl-C/SIGTERM/shutdown, clean up; return 0.
+
+    The shape of ``demo_nodes_py`` talker's main. rclpy's own signal handlers turn SIGINT and
+    SIGTERM into a context shutdown, so bringup can stop its children with SIGTERM and they
+    still destroy their nodes. A node with a ``done`` future (the experiment) ends the spin
+    when it completes; its ``exit_code`` attribute becomes the return value. A ConfigError
+    while building the node is reported on one line and returns 2.
+    """
+    rclpy.init(args=args if args is not None else sys.argv)
+    node = None
+    executor = None
+    try:
+        node = factory()
+        executor = make_executor(executor_kind())
+        executor.add_node(node)
+        done = getattr(node, 'done', None)
+        if done is not None:
+            executor.spin_until_future_complete(done)
+        else:
+            executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ConfigError as exc:
+        print(f'configuration error: {exc}', file=sys.stderr)
+        return 2
+    finally:
+        if executor is not None:
+            executor.shutdown()
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return int(getattr(node, 'exit_code', 0))

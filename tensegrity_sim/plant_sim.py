@@ -1,0 +1,307 @@
+# SPDX-License-Identifier: Apache-2.0
+"""``plant_sim`` node: the simulated rig, and the clock of the loop.
+
+Every ``sample_time`` (7 ms, steady clock, so a system-clock jump cannot stall it) the node
+steps :class:`tensegrity_sim.plant.Plant` over the past period with the latest motor velocity
+command (zero-order hold), then samples it and publishes ``joint_states`` (and the simulator's
+``plant_sim/ground_truth``), stamped with the sample time ``t0 + k Ts``. This is the same order
+as the lockstep loop: the command computed from sample k acts over [t_k, t_k+1].
+
+Actuator-side safety, independent of the controller:
+
+* command watchdog: a command is held for at most ``watchdog_cycles`` periods; after that the
+  motors get zero velocity and diagnostics say ERROR until commands return;
+* velocity clamp: commands beyond ``max_motor_velocity`` are clamped (and counted);
+* malformed commands (wrong length, NaN/inf) are dropped and counted.
+
+It also measures the loop latency it sees: time from publishing sample k to receiving the
+first motor command after it (steady clock, one process), reported in diagnostics and logged
+at shutdown.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+import math
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray
+import numpy as np
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64, Float64MultiArray
+
+from tensegrity_mpc import model as M
+from tensegrity_mpc import ros_io as io
+from tensegrity_mpc._threads import limit_blas_threads
+from tensegrity_mpc.config import load_params
+
+NODE_NAME = 'plant_sim'
+
+# Node-level defaults (the plant model's own parameters come from the config files).
+NODE_DEFAULTS = {
+    'seed': 0,
+    'profile': 'realistic',
+    'initial_theta': math.pi / 2,
+    'initial_tau': [0.0, 0.0],        # [0, 0]: nominal pretension at initial_theta
+    'watchdog_cycles': 5,
+    'max_motor_velocity': 50.0,
+    'publish_ground_truth': True,
+    'catch_up_max': 5,
+}
+
+SCHEMA = {
+    'sample_time': io.ParamSpec('simulation and publishing period (s)', read_only=True,
+                                lo=1e-4, hi=1.0),
+    'seed': io.ParamSpec('seed of the plant noise and mismatch', read_only=True,
+                         lo=0, hi=2 ** 31 - 1),
+    'profile': io.ParamSpec('plant profile', read_only=True, choices=('realistic', 'ideal')),
+    'initial_theta': io.ParamSpec('initial angle, rig at rest in equilibrium (rad)',
+                                  read_only=True, lo=0.1, hi=3.0),
+    'initial_tau': io.ParamSpec('initial tensions (N); [0, 0] = nominal pretension',
+                                read_only=True, length=2),
+    'watchdog_cycles': io.ParamSpec('periods a command is held before the motors are stopped',
+                                    lo=1, hi=1000),
+    'max_motor_velocity': io.ParamSpec('motor velocity clamp (rad/s)', lo=0.0, hi=1000.0),
+    'publish_ground_truth': io.ParamSpec('publish plant_sim/ground_truth', read_only=True),
+    'catch_up_max': io.ParamSpec('at most this many missed periods are simulated after a '
+                                 'late tick (the rest are dropped and counted)',
+                                 lo=0, hi=100),
+}
+
+LATENCY_WINDOW = 20000
+
+
+def percentile_ms(values, q: float) -> float:
+    """Return the q-th percentile of durations (s) in ms (NaN when empty)."""
+    return float(np.percentile(np.asarray(values), q) * 1e3) if len(values) else math.nan
+
+
+class PlantSim(Node):
+    """Simulated rig: steps the Plant every period and publishes its sensors."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__(NODE_NAME, **kwargs)
+        defaults = io.merge_defaults(NODE_DEFAULTS, load_params(NODE_NAME))
+        params = io.declare_from_defaults(self, defaults, SCHEMA)
+        self._ts = float(params['sample_time'])
+        self._watchdog_cycles = int(params['watchdog_cycles'])
+        self._vmax = float(params['max_motor_velocity'])
+        self._catch_up_max = int(params['catch_up_max'])
+        self.add_on_set_parameters_callback(self._on_set)
+        self.add_post_set_parameters_callback(self._post_set)
+
+        self._plant = self._make_plant(params)
+
+        self._pub_js = self.create_publisher(JointState, io.TOPIC_JOINT_STATES, io.SENSOR_QOS)
+        self._pub_gt = (self.create_publisher(JointState, io.TOPIC_GROUND_TRUTH, io.SENSOR_QOS)
+                        if params['publish_ground_truth'] else None)
+        self._pub_diag = self.create_publisher(DiagnosticArray, io.TOPIC_DIAGNOSTICS,
+                                               io.DIAGNOSTICS_QOS)
+        self.create_subscription(Float64MultiArray, io.TOPIC_MOTOR_VELOCITY, self._on_command,
+                                 io.COMMAND_QOS)
+        self.create_subscription(Float64, io.TOPIC_EXTERNAL_TORQUE, self._on_torque,
+                                 io.COMMAND_QOS)
+
+        self._drops = io.DropCounter(self)
+        self._cmd = np.zeros(2)
+        self._cmd_fresh = False
+        self._have_cmd = False
+        self._cycles_without_cmd = 0
+        self._watchdog_tripped = False
+        self._watchdog_trips = 0
+        self._clamped = 0
+        self._ext_torque = 0.0
+        self._k = 0                    # samples published
+        self._late_ticks = 0
+        self._dropped_periods = 0
+        self._tick_stats = io.TimingStats(self._ts)
+        self._latency: deque[float] = deque(maxlen=LATENCY_WINDOW)
+        self._last_pub_steady: float | None = None
+        self._latency_pending = False
+
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        # Anchor: sample k is stamped t0 + k Ts (ROS time), due at s0 + k Ts (steady).
+        self._t0_ns = self.get_clock().now().nanoseconds
+        self._s0 = time.monotonic()
+        self._publish_sample()
+        self._timer = self.create_timer(self._ts, self._tick, clock=steady)
+        self.create_timer(1.0, self._publish_diagnostics, clock=steady)
+        self.get_logger().info(
+            f'plant_sim: Ts {self._ts * 1e3:.1f} ms, profile {params["profile"]}, seed '
+            f'{params["seed"]}, theta0 {math.degrees(params["initial_theta"]):.1f} deg, '
+            f'watchdog {self._watchdog_cycles} cycles, |cmd| <= {self._vmax} rad/s')
+
+    # --- set-up -----------------------------------------------------------------------------
+
+    def _make_plant(self, params: dict):
+        from tensegrity_sim.plant import Plant, PlantConfig
+        p = M.MechanismParams.from_dict(params['mechanism'])
+        limits = M.TensionLimits(**params['limits'])
+        cfg = PlantConfig.from_params(params, profile=params['profile'])
+        plant = Plant(p, cfg, seed=int(params['seed']))
+        theta0 = float(params['initial_theta'])
+        tau0 = np.asarray(params['initial_tau'], dtype=float)
+        if not np.any(tau0):
+            from tensegrity_mpc.experiments import pretension_lambda
+            tau0 = M.tensions_for_lambda(p, theta0, pretension_lambda(p, theta0, limits))
+        plant.reset_equilibrium(theta=theta0, tau=tau0)
+        return plant
+
+    def _on_set(self, parameters):
+        for prm in parameters:
+            if prm.name == 'watchdog_cycles' and int(prm.value) < 1:
+                return io.rejected(f'watchdog_cycles must be >= 1, got {prm.value!r}')
+            if prm.name == 'max_motor_velocity' and not (math.isfinite(prm.value)
+                                                         and prm.value >= 0.0):
+                return io.rejected(f'max_motor_velocity must be finite and >= 0, got '
+                                   f'{prm.value!r}')
+        return io.accepted()
+
+    def _post_set(self, parameters) -> None:
+        for prm in parameters:
+            if prm.name == 'watchdog_cycles':
+                self._watchdog_cycles = int(prm.value)
+            elif prm.name == 'max_motor_velocity':
+                self._vmax = float(prm.value)
+
+    # --- inputs -----------------------------------------------------------------------------
+
+    def _on_command(self, msg: Float64MultiArray) -> None:
+        try:
+            cmd = io.array_from_msg(msg, 2, 'motor_velocity_command')
+        except io.MessageError as exc:
+            self._drops.drop('motor_velocity_command', str(exc))
+            return
+        if self._latency_pending and self._last_pub_steady is not None:
+            self._latency.append(time.monotonic() - self._last_pub_steady)
+            self._latency_pending = False
+        clamped = np.clip(cmd, -self._vmax, self._vmax)
+        if np.any(clamped != cmd):
+            self._clamped += 1
+        self._cmd = clamped
+        self._cmd_fresh = True
+        self._have_cmd = True
+
+    def _on_torque(self, msg: Float64) -> None:
+        try:
+            self._ext_torque = io.finite_scalar(msg.data, 'external_torque')
+        except io.MessageError as exc:
+            self._drops.drop('external_torque', str(exc))
+            return
+        self._plant.set_external_torque(self._ext_torque)
+
+    # --- the loop ---------------------------------------------------------------------------
+
+    def _applied_command(self) -> np.ndarray:
+        """Return the command for the coming period (ZOH, watchdog)."""
+        if self._cmd_fresh:
+            self._cmd_fresh = False
+            self._cycles_without_cmd = 0
+            if self._watchdog_tripped:
+                self._watchdog_tripped = False
+                self.get_logger().info('motor commands are back; watchdog cleared')
+        else:
+            self._cycles_without_cmd += 1
+        if not self._have_cmd:
+            return np.zeros(2)
+        if self._cycles_without_cmd >= self._watchdog_cycles:
+            if not self._watchdog_tripped:
+                self._watchdog_tripped = True
+                self._watchdog_trips += 1
+                self.get_logger().error(
+                    f'no motor command for {self._cycles_without_cmd} periods '
+                    f'({self._cycles_without_cmd * self._ts * 1e3:.0f} ms): motors stopped')
+            return np.zeros(2)
+        return self._cmd
+
+    def _tick(self) -> None:
+        start = time.monotonic()
+        due = int((start - self._s0) / self._ts)      # periods elapsed since the anchor
+        behind = due - self._k
+        if behind > 1:
+            self._late_ticks += 1
+        n_steps = max(1, min(behind, 1 + self._catch_up_max))
+        self._dropped_periods += max(0, behind - n_steps)
+        for _ in range(n_steps):
+            cmd = self._applied_command()
+            self._plant.step(cmd)
+            self._k += 1
+        if behind > n_steps:
+            # Re-anchor so that stamps stay t0 + k Ts and the schedule follows real time.
+            self._s0 += (behind - n_steps) * self._ts
+            self._t0_ns += int(round((behind - n_steps) * self._ts * 1e9))
+        self._publish_sample()
+        self._tick_stats.add(time.monotonic() - start)
+
+    def _publish_sample(self) -> None:
+        stamp_ns = self._t0_ns + int(round(self._k * self._ts * 1e9))
+        t = stamp_ns * 1e-9
+        m = self._plant.measure()
+        msg = io.joint_state_msg(t, m.theta, m.rho, m.theta_dot, m.rho_dot, m.tau, 0.0)
+        msg.header.stamp = io.ns_to_stamp(stamp_ns)
+        self._pub_js.publish(msg)
+        self._last_pub_steady = time.monotonic()
+        self._latency_pending = True
+        if self._pub_gt is not None:
+            gt = io.state_to_joint_state(t, self._plant.true_state, self._plant.true_tensions,
+                                         self._ext_torque)
+            gt.header.stamp = msg.header.stamp
+            self._pub_gt.publish(gt)
+
+    # --- diagnostics ------------------------------------------------------------------------
+
+    def latency_summary(self) -> dict:
+        """Return sample -> command latency statistics (ms) seen by the plant."""
+        lat = list(self._latency)
+        return {'latency_n': len(lat), 'latency_median_ms': percentile_ms(lat, 50),
+                'latency_p99_ms': percentile_ms(lat, 99),
+                'latency_max_ms': max(lat) * 1e3 if lat else math.nan}
+
+    def _publish_diagnostics(self) -> None:
+        if self._watchdog_tripped:
+            level, text = io.ERROR, (f'command watchdog: no motor command for '
+                                     f'{self._cycles_without_cmd} periods, motors stopped')
+        elif not self._have_cmd:
+            level, text = io.WARN, 'waiting for motor commands (motors stopped)'
+        elif self._late_ticks or self._drops.count:
+            level, text = io.WARN, 'running; late ticks or dropped inputs'
+        else:
+            level, text = io.OK, 'running'
+        values = {
+            'samples': self._k, 'sample_time_ms': self._ts * 1e3,
+            'watchdog_tripped': self._watchdog_tripped, 'watchdog_trips': self._watchdog_trips,
+            'cycles_without_command': self._cycles_without_cmd,
+            'command': self._cmd.tolist(), 'clamped_commands': self._clamped,
+            'dropped_inputs': self._drops.count, 'last_drop': self._drops.last_reason,
+            'late_ticks': self._late_ticks, 'dropped_periods': self._dropped_periods,
+            'deadline_misses': self._tick_stats.misses,
+            'tick_ms_last': self._tick_stats.last * 1e3, 'tick_ms_max': self._tick_stats.max * 1e3,
+            'external_torque': self._ext_torque,
+        }
+        values.update(self.latency_summary())
+        st = io.diagnostic_status(f'{self.get_name()}: simulated rig', 'plant_sim', level, text,
+                                  values)
+        self._pub_diag.publish(io.diagnostic_array(self, [st]))
+
+    def destroy_node(self) -> None:
+        """Log the latency summary, then destroy the node."""
+        s = self.latency_summary()
+        if s['latency_n']:
+            self.get_logger().info(
+                f'sample -> motor command latency over {s["latency_n"]} samples: median '
+                f'{s["latency_median_ms"]:.3f} ms, p99 {s["latency_p99_ms"]:.3f} ms, max '
+                f'{s["latency_max_ms"]:.3f} ms; late ticks {self._late_ticks}, watchdog trips '
+                f'{self._watchdog_trips}')
+        super().destroy_node()
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the plant_sim node (``ros2 run tensegrity_mpc plant_sim``)."""
+    limit_blas_threads()
+    return io.run_node(PlantSim, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

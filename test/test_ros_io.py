@@ -1,0 +1,188 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Message <-> numpy conversions, QoS choices and parameter helpers of ros_io (no DDS)."""
+
+import math
+
+import numpy as np
+import pytest
+from rcl_interfaces.msg import ParameterType
+import rclpy
+from rclpy.context import Context
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from tensegrity_mpc import ros_io as io
+
+
+def test_joint_state_round_trip_keeps_every_field():
+    msg = io.joint_state_msg(12.345, 1.2, [0.001, -0.002], 0.3, [0.01, 0.02], [6.0, 7.0], 0.05)
+    s = io.joint_state_to_sample(msg)
+    assert list(msg.name) == list(io.JOINT_NAMES)
+    assert s.t == pytest.approx(12.345, abs=1e-9)
+    assert s.theta == 1.2 and s.theta_dot == 0.3 and s.ext_torque == 0.05
+    np.testing.assert_allclose(s.rho, [0.001, -0.002])
+    np.testing.assert_allclose(s.rho_dot, [0.01, 0.02])
+    np.testing.assert_allclose(s.tau, [6.0, 7.0])
+    np.testing.assert_allclose(io.sample_state(s), [0.001, -0.002, 1.2, 0.01, 0.02, 0.3])
+
+
+def test_joint_state_accepts_names_in_any_order():
+    msg = JointState()
+    msg.name = ['cable_2', 'theta', 'cable_1']
+    msg.position = [0.2, 1.0, 0.1]
+    msg.velocity = [2.0, 10.0, 1.0]
+    msg.effort = [7.0, 0.0, 6.0]
+    s = io.joint_state_to_sample(msg)
+    assert s.theta == 1.0 and s.theta_dot == 10.0
+    np.testing.assert_allclose(s.rho, [0.1, 0.2])
+    np.testing.assert_allclose(s.tau, [6.0, 7.0])
+
+
+def test_state_to_joint_state_uses_the_state_layout():
+    x = np.array([0.001, 0.002, 1.5, 0.01, 0.02, 0.7])
+    s = io.joint_state_to_sample(io.state_to_joint_state(1.0, x, [5.0, 6.0], 0.1))
+    np.testing.assert_allclose(io.sample_state(s), x)
+
+
+def _bad(**changes):
+    msg = io.joint_state_msg(1.0, 1.2, [0.0, 0.0], 0.0, [0.0, 0.0], [6.0, 6.0])
+    for k, v in changes.items():
+        setattr(msg, k, v)
+    return msg
+
+
+@pytest.mark.parametrize('msg, match', [
+    (_bad(position=[math.nan, 0.0, 0.0]), 'position is not finite'),
+    (_bad(velocity=[0.0, math.inf, 0.0]), 'velocity is not finite'),
+    (_bad(effort=[0.0, 1.0]), 'effort has 2 values'),
+    (_bad(name=['theta', 'cable_1', 'cable_3']), 'joint names'),
+    (_bad(name=['theta', 'cable_1']), 'joint names'),
+])
+def test_malformed_joint_states_are_refused_with_a_reason(msg, match):
+    with pytest.raises(io.MessageError, match=match):
+        io.joint_state_to_sample(msg)
+
+
+def test_arrays_round_trip_and_refuse_wrong_length_and_nan():
+    np.testing.assert_allclose(io.array_from_msg(io.array_msg([1.0, 2.0]), 2), [1.0, 2.0])
+    with pytest.raises(io.MessageError, match='must have 2 values, got 3'):
+        io.array_from_msg(io.array_msg([1.0, 2.0, 3.0]), 2, 'set-point')
+    m = Float64MultiArray()
+    m.data = [1.0, math.nan]
+    with pytest.raises(io.MessageError, match='not finite'):
+        io.array_from_msg(m, 2)
+
+
+def test_trajectory_round_trip():
+    times = np.array([0.0, 0.5, 1.0])
+    pos = np.array([[1.5, 0.0], [1.4, 0.001], [1.3, 0.002]])
+    vel = np.array([[0.0, 0.0], [-0.2, 0.002], [0.0, 0.0]])
+    msg = io.trajectory_msg(times, ['theta', 'cable_1'], pos, vel, start=3.25)
+    tr = io.trajectory_from_msg(msg)
+    assert tr.names == ('theta', 'cable_1') and tr.start == pytest.approx(3.25)
+    np.testing.assert_allclose(tr.times, times)
+    np.testing.assert_allclose(tr.positions, pos)
+    np.testing.assert_allclose(tr.velocities, vel)
+    tr = io.trajectory_from_msg(io.trajectory_msg(times, ['theta'], pos[:, :1]))
+    assert tr.velocities is None and tr.start == 0.0
+
+
+@pytest.mark.parametrize('names, times, pos, match', [
+    (['theta', 'elbow'], [0.0, 1.0], [[1.0, 0.0], [1.0, 0.0]], 'unknown joint name'),
+    (['theta'], [0.0, 1.0, 0.5], [[1.0], [1.0], [1.0]], 'strictly increasing'),
+    (['theta'], [0.0, 0.0], [[1.0], [1.0]], 'strictly increasing'),
+    (['theta'], [], np.zeros((0, 1)), 'no points'),
+    (['theta'], [0.0], [[math.nan]], 'not finite'),
+    ([], [0.0], np.zeros((1, 0)), 'no joint names'),
+])
+def test_bad_trajectories_are_refused_with_a_reason(names, times, pos, match):
+    msg = io.trajectory_msg(times, names, np.asarray(pos, dtype=float))
+    with pytest.raises(io.MessageError, match=match):
+        io.trajectory_from_msg(msg)
+
+
+def test_qos_profiles_are_the_documented_ones():
+    assert io.SENSOR_QOS.reliability == ReliabilityPolicy.BEST_EFFORT
+    assert io.SENSOR_QOS.depth == 1
+    assert io.COMMAND_QOS.reliability == ReliabilityPolicy.RELIABLE
+    assert io.COMMAND_QOS.depth == 1
+    assert io.LATCHED_QOS.durability == DurabilityPolicy.TRANSIENT_LOCAL
+    # Loggers must be able to connect to the best-effort sensor publishers.
+    assert io.SENSOR_LOG_QOS.reliability == ReliabilityPolicy.BEST_EFFORT
+
+
+@pytest.mark.parametrize('value, kw, ok', [
+    ([1.0] * 6, {}, True),
+    ([1.0] * 5, {}, False),
+    ([1.0, -1.0, 1, 1, 1, 1], {'nonnegative': True}, False),
+    ([1.0, 0.0, 1, 1, 1, 1], {'nonnegative': True}, True),
+    ([1.0, math.nan, 1, 1, 1, 1], {}, False),
+    ([0.0, 1.0], {'positive': True}, False),
+    ('abc', {}, False),
+])
+def test_check_vector(value, kw, ok):
+    n = 2 if len(value) == 2 else 6
+    reason = io.check_vector('q', value, n, **kw)
+    assert (reason is None) == ok
+    if not ok:
+        assert 'q' in reason
+
+
+def test_stamps():
+    st = io.sec_to_stamp(1.5)
+    assert (st.sec, st.nanosec) == (1, 500_000_000)
+    assert io.stamp_to_sec(st) == 1.5
+    assert io.stamp_to_ns(io.ns_to_stamp(123_456_789_012)) == 123_456_789_012
+    with pytest.raises(ValueError, match='finite'):
+        io.sec_to_stamp(math.nan)
+
+
+@pytest.fixture
+def node():
+    ctx = Context()
+    rclpy.init(context=ctx, args=['--ros-args', '-p', 'gain:=3', '-p', 'vec:=[1, 2]'])
+    n = Node('ros_io_test', context=ctx)
+    yield n
+    n.destroy_node()
+    rclpy.shutdown(context=ctx)
+
+
+def test_declare_from_defaults_builds_descriptors_and_accepts_int_overrides(node):
+    schema = {
+        'gain': io.ParamSpec('a gain (1/s)', lo=0.0, hi=10.0),
+        'mode': io.ParamSpec('mode', choices=('a', 'b')),
+        'vec': io.ParamSpec('vector', length=2),
+    }
+    values = io.declare_from_defaults(
+        node, {'gain': 1.0, 'mode': 'a', 'vec': [0.5, 0.5], 'nested': {'x': 2}}, schema)
+    assert values == {'gain': 3.0, 'mode': 'a', 'vec': [1.0, 2.0], 'nested': {'x': 2}}
+    assert node.get_parameter('gain').type_ == Parameter.Type.DOUBLE
+    d = node.describe_parameter('gain')
+    assert d.floating_point_range[0].to_value == 10.0 and not d.read_only
+    assert node.describe_parameter('nested.x').read_only
+    assert node.describe_parameter('vec').type == ParameterType.PARAMETER_DOUBLE_ARRAY
+    res = node.set_parameters([Parameter('gain', value=11.0)])[0]
+    assert not res.successful and 'gain' in res.reason
+
+
+def test_schema_entry_without_default_is_a_programming_error(node):
+    with pytest.raises(KeyError, match='missing'):
+        io.declare_from_defaults(node, {'a': 1.0}, {'missing': io.ParamSpec('x')})
+
+
+def test_diagnostic_status_formats_values():
+    st = io.diagnostic_status('n: x', 'sim', io.WARN, 'msg', {'a': 1.23456789, 'b': [1.0, 2.0],
+                                                            'c': 3})
+    assert io.status_level(st) == io.WARN
+    assert {kv.key: kv.value for kv in st.values} == {'a': '1.23457', 'b': '[1, 2]', 'c': '3'}
+
+
+def test_timing_stats_count_deadline_misses():
+    ts = io.TimingStats(0.007)
+    for dt in (0.001, 0.008, 0.002):
+        ts.add(dt)
+    assert ts.misses == 1 and ts.max == 0.008 and ts.last == 0.002
+    assert ts.mean == pytest.approx(0.011 / 3)
