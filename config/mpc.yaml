@@ -1,0 +1,60 @@
+# MPC controller and inner tension loop (ROS 2 parameter-file format; load_params() merges the
+# '/**' section of mechanism.yaml: mechanism.*, limits.*, sample_time).
+# Units: SI. Weights multiply squared errors in SI units (m, rad, m/s, rad/s) and squared
+# input increments (N m for the torque formulation, m/s for the velocity one).
+# See doc/mpc.md for how the presets were chosen.
+mpc_controller:
+  ros__parameters:
+    formulation: torque        # torque (paper) | velocity (issue 6); not switchable mid-run
+    horizon_p: 40              # prediction horizon Hp (steps of sample_time), paper: 40
+    horizon_u: 40              # control horizon Hu <= Hp, paper: 40
+    mode: tracking             # preset used at start
+    # How the torque output u_k becomes the inner loop's tension set-point tau^d:
+    #   predicted: the plan's predicted tension tension_lookahead steps ahead (eq. 11)
+    #   static:    tau^d = C / R, the static balance of eq. (9) that the torque limits assume
+    tension_conversion: predicted
+    tension_lookahead: 1
+    tension_constraints: false # torque formulation: also constrain predicted tensions
+    tension_margin: 0.0        # N, tightening of predicted-tension constraints
+    solver:
+      eps_abs: 1.0e-8          # on the scaled, normalised QP (see qp.py)
+      eps_rel: 0.0
+      max_iter: 200
+      warm_start: true         # from the shifted previous solution
+      update_preconditioner: false
+    # Torque formulation presets: Q over [rho1, rho2, theta, rho1_dot, rho2_dot, theta_dot],
+    # R over [dC1, dC2]. Start values: paper section 4.
+    presets:
+      tracking:
+        q_diag: [1.0e-3, 1.0e-3, 8.0e4, 1.0e-3, 1.0e-3, 50.0]
+        r_diag: [9.0e8, 9.0e8]
+      tracking_fast:
+        q_diag: [1.0e-3, 1.0e-3, 2.1e5, 1.0e-3, 1.0e-3, 8.0]
+        r_diag: [9.0e8, 9.0e8]
+      stiffness:
+        q_diag: [7.2e5, 7.2e5, 1.0, 1.0, 1.0, 1.0e-3]
+        r_diag: [7.0e7, 7.0e7]
+    velocity:
+      max_motor_velocity: 30.0       # rad/s (motor shaft)
+      max_motor_acceleration: 3000.0 # rad/s^2
+      # Velocity formulation presets: Q over [rho1, rho2, theta, theta_dot], R over
+      # [d rho1_dot, d rho2_dot] (m/s).
+      presets:
+        tracking:
+          q_diag: [1.0e-3, 1.0e-3, 8.0e4, 50.0]
+          r_diag: [1.0e3, 1.0e3]
+        tracking_fast:
+          q_diag: [1.0e-3, 1.0e-3, 2.1e5, 8.0]
+          r_diag: [1.0e3, 1.0e3]
+        stiffness:
+          q_diag: [7.2e5, 7.2e5, 1.0, 1.0e-3]
+          r_diag: [1.0e3, 1.0e3]
+
+tension_loop:
+  ros__parameters:
+    kp: 8.0                    # rad/s per N
+    ki: 80.0                   # rad/s per N s
+    feedforward: 1.0           # share of the set-point rate fed forward (0..1)
+    max_motor_velocity: 30.0   # rad/s
+    max_motor_acceleration: 3000.0  # rad/s^2
+    antiwindup_gain: 1.0       # back-calculation gain, x ki / kp

@@ -1,0 +1,632 @@
+# SPDX-License-Identifier: Apache-2.0
+"""The paper's linear MPC (section 3): condensed prediction (17), QP (18)-(19) on proxsuite.
+
+Every step linearises the mechanism at the current state (eq. 13-14, corrected signs),
+discretises it with a zero-order hold, condenses the prediction over Hp steps and solves
+
+    min_dU  dU' H dU + G' dU,   H = Theta' Q Theta + R,   G = -2 Theta' Q eps,
+    eps = T - Psi x - gamma u_{k-1} - D,
+
+(the sign of G as derived in NOTES.md) subject to the limits of the absolute inputs
+``u_{k+j} = u_{k-1} + sum_{i<=j} du_{k+i}`` (block lower-triangular in dU) and, where the
+formulation asks for them, the cable tension limits as linear constraints on the predicted
+states.
+
+What differs between the paper's torque-input MPC and the velocity-input one of issue 6 (state,
+model, input limits, state constraints, what the output means) lives in one
+:class:`Formulation` object; everything else is shared.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
+import enum
+import math
+import time
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from tensegrity_mpc import model as M
+from tensegrity_mpc.model import ConfigError
+from tensegrity_mpc.prediction import input_integrator, Predictor
+from tensegrity_mpc.qp import DenseQP, QPSettings, QPStatus
+
+FORMULATIONS = ('torque', 'velocity')
+TENSION_CONVERSIONS = ('predicted', 'static')
+
+
+# --- configuration ---------------------------------------------------------------------------
+
+class Weights(NamedTuple):
+    """Diagonals of Q (per predicted state) and R (per input increment)."""
+
+    q: tuple[float, ...]
+    r: tuple[float, ...]
+
+
+def _number(name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ConfigError(f'{name} must be a number, got {value!r}')
+    v = float(value)
+    if not math.isfinite(v):
+        raise ConfigError(f'{name} must be finite, got {value!r}')
+    return v
+
+
+def _positive(name: str, value: Any) -> float:
+    v = _number(name, value)
+    if v <= 0.0:
+        raise ConfigError(f'{name} must be > 0, got {value!r}')
+    return v
+
+
+def _integer(name: str, value: Any, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ConfigError(f'{name} must be an integer, got {value!r}')
+    if value < minimum:
+        raise ConfigError(f'{name} must be >= {minimum}, got {value!r}')
+    return int(value)
+
+
+def validate_weights(name: str, q_diag: Any, r_diag: Any, nx: int, nu: int) -> Weights:
+    """Check lengths and values of a weight pair; raises ConfigError naming ``name``."""
+    out = []
+    for what, values, n, strict in (('q_diag', q_diag, nx, False), ('r_diag', r_diag, nu, True)):
+        field_name = f'{name}.{what}'
+        try:
+            arr = [float(v) for v in values]
+        except (TypeError, ValueError):
+            raise ConfigError(f'{field_name} must be a list of {n} numbers, got {values!r}'
+                              ) from None
+        if len(arr) != n:
+            raise ConfigError(f'{field_name} must have {n} entries, got {len(arr)}: {arr}')
+        for i, v in enumerate(arr):
+            if not math.isfinite(v):
+                raise ConfigError(f'{field_name}[{i}] must be finite, got {v!r}')
+            if v < 0.0 or (strict and v == 0.0):
+                bound = '> 0 (H must stay positive definite)' if strict else '>= 0'
+                raise ConfigError(f'{field_name}[{i}] must be {bound}, got {v!r}')
+        out.append(tuple(arr))
+    return Weights(*out)
+
+
+@dataclass(frozen=True)
+class VelocityLimits:
+    """Motor limits of the velocity formulation (motor shaft, rad/s and rad/s^2)."""
+
+    max_motor_velocity: float = 30.0
+    max_motor_acceleration: float = 3000.0
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    """Validated MPC settings; build with :meth:`from_params`."""
+
+    sample_time: float = 0.007
+    formulation: str = 'torque'
+    horizon_p: int = 40
+    horizon_u: int = 40
+    mode: str = 'tracking'
+    presets: Mapping[str, Weights] = field(default_factory=dict)
+    tension_conversion: str = 'predicted'
+    tension_lookahead: int = 1
+    tension_constraints: bool = False
+    tension_margin: float = 0.0
+    velocity: VelocityLimits = VelocityLimits()
+    solver: QPSettings = QPSettings()
+
+    @property
+    def nx(self) -> int:
+        """State dimension of the formulation."""
+        return 6 if self.formulation == 'torque' else 4
+
+    @property
+    def nu(self) -> int:
+        """Input dimension."""
+        return M.NU
+
+    @classmethod
+    def from_params(cls, params: Mapping[str, Any]) -> MPCConfig:
+        """Build from ``load_params('mpc_controller')`` (nested dict); ConfigError on bad input.
+
+        The weight presets are read from ``presets.<mode>`` for the torque formulation and
+        from ``velocity.presets.<mode>`` for the velocity formulation.
+        """
+        pre = 'mpc_controller'
+        p = dict(params)
+        ts = _positive('sample_time', p.get('sample_time', cls.sample_time))
+        form = p.get('formulation', cls.formulation)
+        if form not in FORMULATIONS:
+            raise ConfigError(f'{pre}.formulation must be one of {list(FORMULATIONS)}, '
+                              f'got {form!r}')
+        hp = _integer(f'{pre}.horizon_p', p.get('horizon_p', cls.horizon_p), 1)
+        hu = _integer(f'{pre}.horizon_u', p.get('horizon_u', cls.horizon_u), 1)
+        if hu > hp:
+            raise ConfigError(f'{pre}.horizon_u ({hu}) must be <= {pre}.horizon_p ({hp})')
+        nx = 6 if form == 'torque' else 4
+        vel = dict(p.get('velocity') or {})
+        raw_presets = (vel.get('presets') if form == 'velocity' else p.get('presets')) or {}
+        where = f'{pre}.velocity.presets' if form == 'velocity' else f'{pre}.presets'
+        if not isinstance(raw_presets, Mapping) or not raw_presets:
+            raise ConfigError(f'{where} must map mode names to q_diag/r_diag, got '
+                              f'{raw_presets!r}')
+        presets = {}
+        for name, w in raw_presets.items():
+            if not isinstance(w, Mapping) or 'q_diag' not in w or 'r_diag' not in w:
+                raise ConfigError(f'{where}.{name} needs q_diag and r_diag')
+            presets[str(name)] = validate_weights(f'{where}.{name}', w['q_diag'], w['r_diag'],
+                                                  nx, M.NU)
+        mode = p.get('mode', cls.mode)
+        if mode not in presets:
+            raise ConfigError(f'{pre}.mode {mode!r} is not a preset; known: {sorted(presets)}')
+        conv = p.get('tension_conversion', cls.tension_conversion)
+        if conv not in TENSION_CONVERSIONS:
+            raise ConfigError(f'{pre}.tension_conversion must be one of '
+                              f'{list(TENSION_CONVERSIONS)}, got {conv!r}')
+        look = _integer(f'{pre}.tension_lookahead',
+                        p.get('tension_lookahead', cls.tension_lookahead), 1)
+        if look > hp:
+            raise ConfigError(f'{pre}.tension_lookahead ({look}) must be <= horizon_p ({hp})')
+        tc = p.get('tension_constraints', cls.tension_constraints)
+        if not isinstance(tc, bool):
+            raise ConfigError(f'{pre}.tension_constraints must be true or false, got {tc!r}')
+        margin = _number(f'{pre}.tension_margin', p.get('tension_margin', cls.tension_margin))
+        if margin < 0.0:
+            raise ConfigError(f'{pre}.tension_margin must be >= 0, got {margin!r}')
+        vl = VelocityLimits(
+            _positive(f'{pre}.velocity.max_motor_velocity',
+                      vel.get('max_motor_velocity', VelocityLimits.max_motor_velocity)),
+            _positive(f'{pre}.velocity.max_motor_acceleration',
+                      vel.get('max_motor_acceleration', VelocityLimits.max_motor_acceleration)))
+        s = dict(p.get('solver') or {})
+        d = QPSettings()
+        ws = s.get('warm_start', d.warm_start)
+        up = s.get('update_preconditioner', d.update_preconditioner)
+        for nm, v in (('warm_start', ws), ('update_preconditioner', up)):
+            if not isinstance(v, bool):
+                raise ConfigError(f'{pre}.solver.{nm} must be true or false, got {v!r}')
+        eps_rel = _number(f'{pre}.solver.eps_rel', s.get('eps_rel', d.eps_rel))
+        if eps_rel < 0.0:
+            raise ConfigError(f'{pre}.solver.eps_rel must be >= 0, got {eps_rel!r}')
+        solver = QPSettings(
+            eps_abs=_positive(f'{pre}.solver.eps_abs', s.get('eps_abs', d.eps_abs)),
+            eps_rel=eps_rel,
+            max_iter=_integer(f'{pre}.solver.max_iter', s.get('max_iter', d.max_iter), 1),
+            warm_start=ws, update_preconditioner=up)
+        return cls(sample_time=ts, formulation=form, horizon_p=hp, horizon_u=hu, mode=mode,
+                   presets=presets, tension_conversion=conv, tension_lookahead=look,
+                   tension_constraints=tc, tension_margin=margin, velocity=vl, solver=solver)
+
+
+# --- formulations ----------------------------------------------------------------------------
+
+def tension_map(p: M.MechanismParams, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Linearised eq. (11) about x0 on (rho1, rho2, theta): tau ~= K [rho; theta] + k0."""
+    f1, f2, f3, f4, _, _ = M.linearization_coefficients(p, x0)
+    K = np.array([[p.k, 0.0, -f1], [0.0, p.k, f2]])
+    return K, np.array([f3, f4])
+
+
+class Formulation(abc.ABC):
+    """Everything that differs between MPC formulations; the MPC itself is shared.
+
+    The formulation state ``xs`` is a function of the full state
+    ``x = [rho1, rho2, theta, rho1_dot, rho2_dot, theta_dot]``; its first three entries are
+    always (rho1, rho2, theta) so that tensions are ``K xs[:3] + k0``.
+    """
+
+    name: str
+    nx: int
+    nu: int = M.NU
+    #: indices of the formulation state in the full state
+    state_index: tuple[int, ...]
+    #: whether the tension limits become linear constraints on the predicted states
+    tension_constraints: bool
+
+    def __init__(self, p: M.MechanismParams, limits: M.TensionLimits, cfg: MPCConfig) -> None:
+        self.p, self.limits, self.cfg = p, limits, cfg
+        self.ts = cfg.sample_time
+        self._idx = np.array(self.state_index)
+
+    def state(self, x: np.ndarray) -> np.ndarray:
+        """Formulation state from the full state."""
+        return x[self._idx]
+
+    def reference(self, x_ref: np.ndarray) -> np.ndarray:
+        """Formulation states (Hp, nx) from desired full states (Hp, 6)."""
+        return x_ref[:, self._idx]
+
+    @abc.abstractmethod
+    def model(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Discrete affine model (A, B, d) linearised at the full state x."""
+
+    @abc.abstractmethod
+    def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Absolute input limits (u_min, u_max), each (nu,)."""
+
+    def rate_bound(self) -> np.ndarray | None:
+        """Limit of |du| per step (nu,), or None."""
+        return None
+
+    @abc.abstractmethod
+    def initial_input(self, x: np.ndarray) -> np.ndarray:
+        """u_{k-1} to assume at the first step (bumpless start from the state x)."""
+
+    def input_scale(self) -> np.ndarray:
+        """Typical size of du (nu,), to scale the QP variables."""
+        lo, hi = self.input_bounds()
+        return 0.01 * (hi - lo)
+
+
+class TorqueFormulation(Formulation):
+    """The paper's MPC: full state, input motor torques C (N m), limits C = R tau."""
+
+    name = 'torque'
+    nx = 6
+    state_index = (0, 1, 2, 3, 4, 5)
+
+    def __init__(self, p: M.MechanismParams, limits: M.TensionLimits, cfg: MPCConfig) -> None:
+        super().__init__(p, limits, cfg)
+        self.tension_constraints = cfg.tension_constraints
+
+    def model(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """ZOH discretisation of eq. (13)-(14) at x."""
+        return M.discretize(*M.linearize(self.p, x), self.ts)
+
+    def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Torque limits from the tension limits: at rest R C_i = R^2 tau_i (eq. 9)."""
+        R = self.p.R
+        return (np.full(self.nu, R * self.limits.tau_min),
+                np.full(self.nu, R * self.limits.tau_max))
+
+    def initial_input(self, x: np.ndarray) -> np.ndarray:
+        """Return the static torque that holds the present tensions."""
+        lo, hi = self.input_bounds()
+        tau = M.cable_tensions(self.p, x[:2], x[2])
+        return np.clip(self.p.R * tau + self.p.C_v * x[3:5] / self.p.R, lo, hi)
+
+
+class VelocityFormulation(Formulation):
+    """Issue 6: state (rho1, rho2, theta, theta_dot), input cable velocity rho_dot (m/s).
+
+    The motor dynamics leave the model (the drives' velocity loop replaces them), so the
+    tension limits, no longer implied by an input bound, become state constraints.
+    """
+
+    name = 'velocity'
+    nx = 4
+    state_index = (0, 1, 2, 5)
+    tension_constraints = True
+
+    def model(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """ZOH discretisation of rho_dot = u and the theta row of eq. (13)-(14) at x."""
+        A6, _, d6 = M.linearize(self.p, x)
+        A = np.zeros((4, 4))
+        A[2, 3] = 1.0
+        A[3, :3] = A6[5, :3]
+        B = np.zeros((4, 2))
+        B[0, 0] = B[1, 1] = 1.0
+        d = np.array([0.0, 0.0, 0.0, d6[5]])
+        return M.discretize(A, B, d, self.ts)
+
+    def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Cable velocity limits from the motor velocity limit."""
+        v = self.p.R * self.cfg.velocity.max_motor_velocity
+        return np.full(self.nu, -v), np.full(self.nu, v)
+
+    def rate_bound(self) -> np.ndarray:
+        """Cable velocity change per step from the motor acceleration limit."""
+        return np.full(self.nu, self.p.R * self.cfg.velocity.max_motor_acceleration * self.ts)
+
+    def initial_input(self, x: np.ndarray) -> np.ndarray:
+        """Return the measured cable velocities."""
+        lo, hi = self.input_bounds()
+        return np.clip(x[3:5], lo, hi)
+
+
+def make_formulation(p: M.MechanismParams, limits: M.TensionLimits,
+                     cfg: MPCConfig) -> Formulation:
+    """Return the formulation named by ``cfg.formulation``."""
+    return {'torque': TorqueFormulation, 'velocity': VelocityFormulation}[cfg.formulation](
+        p, limits, cfg)
+
+
+# --- the controller --------------------------------------------------------------------------
+
+class MPCStatus(enum.IntEnum):
+    """Step outcome; anything but OK means the output is a fallback."""
+
+    OK = 0
+    MAX_ITER = 1
+    INFEASIBLE = 2
+    NOT_FINITE = 3
+    SOLVER_ERROR = 4
+    BAD_INPUT = 5
+
+
+_FROM_QP = {QPStatus.MAX_ITER: MPCStatus.MAX_ITER,
+            QPStatus.PRIMAL_INFEASIBLE: MPCStatus.INFEASIBLE,
+            QPStatus.DUAL_INFEASIBLE: MPCStatus.INFEASIBLE,
+            QPStatus.NOT_FINITE: MPCStatus.NOT_FINITE,
+            QPStatus.ERROR: MPCStatus.SOLVER_ERROR}
+
+
+class Plan(NamedTuple):
+    """The optimal open-loop plan of one step (rows k..k+Hp-1 for inputs, k+1.. for states)."""
+
+    du: np.ndarray        # (Hu, nu) input increments
+    u: np.ndarray         # (Hp, nu) absolute inputs (held after Hu)
+    x: np.ndarray         # (Hp, nx) predicted formulation states x_{k+1..k+Hp}
+    tau: np.ndarray       # (Hp, 2) predicted tensions (linearised eq. 11) (N)
+
+
+class MPCResult(NamedTuple):
+    """Output of :meth:`MPC.step`."""
+
+    u: np.ndarray                   # input to apply now (N m, or m/s for 'velocity')
+    tension_setpoint: np.ndarray    # tau^d (N), always within the limits
+    motor_velocity: np.ndarray | None  # motor command (rad/s) of the velocity formulation
+    plan: Plan | None               # None when no plan exists (hold fallback)
+    status: MPCStatus
+    fallback: str                   # '' (none), 'shifted' or 'hold'
+    iterations: int
+    timings: dict[str, float]       # s: linearise, condense, qp, total
+
+
+class MPC:
+    """Linear time-varying MPC of the tensegrity mechanism (paper section 3).
+
+    Args:
+        p: the controller's mechanism model.
+        limits: cable tension limits.
+        cfg: validated configuration (see :meth:`MPCConfig.from_params`).
+
+    """
+
+    def __init__(self, p: M.MechanismParams, limits: M.TensionLimits, cfg: MPCConfig) -> None:
+        self.p, self.limits, self.cfg = p, limits, cfg
+        self.form = make_formulation(p, limits, cfg)
+        f = self.form
+        nx, nu, hp, hu = f.nx, f.nu, cfg.horizon_p, cfg.horizon_u
+        self.nx, self.nu, self.hp, self.hu = nx, nu, hp, hu
+        self._pred = Predictor(nx, nu, hp, hu)
+        self._u_lo, self._u_hi = f.input_bounds()
+        # Constraint rows: absolute inputs; optionally |du| per step; optionally tensions.
+        rows = [input_integrator(hu, nu)]
+        # (rows per step, rows) of each constraint group, to shift its multipliers.
+        self._blocks = [(nu, hu * nu)]
+        rate = f.rate_bound()
+        if rate is not None:
+            rows.append(np.eye(hu * nu))
+            self._blocks.append((nu, hu * nu))
+        self._rate = rate
+        self._n_fixed = sum(r.shape[0] for r in rows)
+        n_in = self._n_fixed + (hp * 2 if f.tension_constraints else 0)
+        if f.tension_constraints:
+            self._blocks.append((2, 2 * hp))
+        self._C = np.zeros((n_in, hu * nu))
+        self._C[:self._n_fixed] = np.vstack(rows)
+        self._l = np.empty(n_in)
+        self._u = np.empty(n_in)
+        self._qp = DenseQP(hu * nu, n_in, cfg.solver, np.tile(f.input_scale(), hu))
+        self._weights = cfg.presets[cfg.mode]
+        self._mode = cfg.mode
+        self._pending: tuple[str, Weights] | None = None
+        self._apply_weights(self._weights)
+        self._u_prev: np.ndarray | None = None
+        self._last_plan: Plan | None = None
+        self._plan_age = 0
+        self._last_du: np.ndarray | None = None
+        self._last_z: np.ndarray | None = None
+        self._last_tau_sp: np.ndarray | None = None
+        self.steps = 0
+
+    # --- weights and modes ---------------------------------------------------------------
+
+    @property
+    def mode(self) -> str:
+        """Name of the weights in use ('custom' after :meth:`request_weights`)."""
+        return self._mode
+
+    @property
+    def weights(self) -> Weights:
+        """Diagonals of Q and R in use (immutable)."""
+        return self._weights
+
+    @property
+    def pending(self) -> str | None:
+        """Name of the weights that will apply at the next step, if any."""
+        return None if self._pending is None else self._pending[0]
+
+    @property
+    def u_prev(self) -> np.ndarray | None:
+        """The last applied input u_{k-1}, None before the first step."""
+        return None if self._u_prev is None else self._u_prev.copy()
+
+    def request_mode(self, name: str) -> None:
+        """Switch to a preset at the start of the next step; ValueError if unknown."""
+        if name not in self.cfg.presets:
+            raise ValueError(f'unknown mode {name!r}; known: {sorted(self.cfg.presets)}')
+        self._pending = (name, self.cfg.presets[name])
+
+    def request_weights(self, q_diag: Any = None, r_diag: Any = None) -> None:
+        """Use custom weights from the next step; omitted ones keep their current value.
+
+        Raises ValueError (and changes nothing) if a value is of the wrong length, negative,
+        not finite, or an R entry is zero.
+        """
+        base = self._pending[1] if self._pending is not None else self._weights
+        q = base.q if q_diag is None else q_diag
+        r = base.r if r_diag is None else r_diag
+        w = validate_weights('weights', q, r, self.nx, self.nu)   # ConfigError is a ValueError
+        self._pending = ('custom', w)
+
+    def _apply_weights(self, w: Weights) -> None:
+        self._qv = np.tile(np.asarray(w.q), self.hp)
+        self._rv = np.tile(np.asarray(w.r), self.hu)
+
+    # --- the step ------------------------------------------------------------------------
+
+    def reset(self) -> None:
+        """Forget u_{k-1}, the previous plan and the warm start (weights are kept)."""
+        self._u_prev = None
+        self._last_plan = None
+        self._last_du = None
+        self._last_z = None
+        self._last_tau_sp = None
+        self._qp.reset()
+
+    def step(self, x: np.ndarray, x_ref: np.ndarray) -> MPCResult:
+        """One MPC step from the full state x (6,) to desired full states x_ref (Hp, 6)."""
+        t0 = time.perf_counter()
+        if self._pending is not None:
+            # Committed here, never half-way through a step.
+            self._mode, self._weights = self._pending
+            self._pending = None
+            self._apply_weights(self._weights)
+        x = np.asarray(x, dtype=float).reshape(-1)
+        x_ref = np.asarray(x_ref, dtype=float)
+        timings = {'linearise': 0.0, 'condense': 0.0, 'qp': 0.0, 'total': 0.0}
+        if (x.shape != (M.NX,) or x_ref.shape != (self.hp, M.NX)
+                or not np.all(np.isfinite(x)) or not np.all(np.isfinite(x_ref))):
+            return self._fallback(MPCStatus.BAD_INPUT, 0, timings, t0)
+        f = self.form
+        if self._u_prev is None:
+            self._u_prev = f.initial_input(x)
+        u_prev = self._u_prev
+        xs = f.state(x)
+
+        A, B, d = f.model(x)
+        t1 = time.perf_counter()
+        pr = self._pred.build(A, B, d)
+        T = f.reference(x_ref).reshape(-1)
+        free = pr.Psi @ xs + pr.gamma @ u_prev + pr.D      # prediction with dU = 0
+        eps = T - free
+        QTheta = pr.Theta * self._qv[:, None]
+        H = pr.Theta.T @ QTheta
+        H[np.diag_indices_from(H)] += self._rv
+        G = -2.0 * (QTheta.T @ eps)
+        hu, nu = self.hu, self.nu
+        n_u = hu * nu
+        self._l[:n_u] = np.tile(self._u_lo - u_prev, hu)
+        self._u[:n_u] = np.tile(self._u_hi - u_prev, hu)
+        row = n_u
+        if self._rate is not None:
+            self._l[row:row + n_u] = -np.tile(self._rate, hu)
+            self._u[row:row + n_u] = np.tile(self._rate, hu)
+            row += n_u
+        if f.tension_constraints:
+            K, k0 = tension_map(self.p, x)
+            # Tensions of all predicted states: blockdiag(K) (free + Theta dU) + k0.
+            Kt = np.zeros((2, self.nx))
+            Kt[:, :3] = K
+            tau_free = free.reshape(self.hp, self.nx) @ Kt.T + k0
+            self._C[row:] = (Kt @ pr.Theta.reshape(self.hp, self.nx, n_u)).reshape(-1, n_u)
+            m = self.cfg.tension_margin
+            self._l[row:] = (self.limits.tau_min + m - tau_free).reshape(-1)
+            self._u[row:] = (self.limits.tau_max - m - tau_free).reshape(-1)
+        t2 = time.perf_counter()
+        x0, z0 = self._warm_start()
+        # proxsuite minimises 1/2 x' H x + g' x: pass 2H for the paper's dU' H dU.
+        sol = self._qp.solve(2.0 * H, G, self._C, self._l, self._u, x0, z0)
+        t3 = time.perf_counter()
+        timings.update(linearise=t1 - t0, condense=t2 - t1, qp=t3 - t2)
+        if sol.status != QPStatus.SOLVED:
+            return self._fallback(_FROM_QP[sol.status], sol.iterations, timings, t0)
+        du = sol.x.reshape(hu, nu)
+        # Solver tolerance may leave inputs a hair outside; clipping keeps the plan feasible.
+        u_abs = np.clip(u_prev + np.cumsum(du, axis=0), self._u_lo, self._u_hi)
+        du = np.diff(np.vstack([u_prev, u_abs]), axis=0)
+        u_plan = np.vstack([u_abs, np.repeat(u_abs[-1:], self.hp - hu, axis=0)])
+        y = (free + pr.Theta @ du.reshape(-1)).reshape(self.hp, self.nx)
+        K, k0 = tension_map(self.p, x)
+        tau_plan = y[:, :3] @ K.T + k0
+        plan = Plan(du, u_plan, y, tau_plan)
+        self._last_du, self._last_z = du.reshape(-1), sol.z
+        self._last_plan, self._plan_age = plan, 0
+        self._u_prev = u_abs[0].copy()
+        self.steps += 1
+        tau_sp = self._tension_setpoint(plan, 0)
+        timings['total'] = time.perf_counter() - t0
+        return MPCResult(self._u_prev.copy(), tau_sp, self._motor_velocity(self._u_prev), plan,
+                         MPCStatus.OK, '', sol.iterations, timings)
+
+    def _warm_start(self) -> tuple[np.ndarray | None, np.ndarray | None]:
+        if self._last_du is None or not np.any(self._last_z):
+            # Nothing was binding: proxsuite's cold guess (the equality-constrained, here the
+            # unconstrained, optimum) is then most likely the answer and beats any shift.
+            return None, None
+        # The previous plan shifted by one step: du_{k+j} ~ du_{(k-1)+(j+1)}, last one zero.
+        x0 = np.concatenate([self._last_du[self.nu:], np.zeros(self.nu)])
+        z0 = np.empty_like(self._last_z)
+        start = 0
+        for width, size in self._blocks:
+            seg = self._last_z[start:start + size]
+            z0[start:start + size - width] = seg[width:]
+            z0[start + size - width:start + size] = 0.0
+            start += size
+        return x0, z0
+
+    def _tension_setpoint(self, plan: Plan, shift: int) -> np.ndarray:
+        lo, hi = self.limits.tau_min, self.limits.tau_max
+        j = min(shift + self.cfg.tension_lookahead - 1, self.hp - 1)
+        if self.form.name == 'torque' and self.cfg.tension_conversion == 'static':
+            tau = plan.u[min(shift, self.hp - 1)] / self.p.R
+        else:
+            tau = plan.tau[j]
+        tau = np.clip(tau, lo, hi)
+        self._last_tau_sp = tau
+        return tau.copy()
+
+    def _motor_velocity(self, u: np.ndarray) -> np.ndarray | None:
+        if self.form.name != 'velocity':
+            return None
+        return u / self.p.R
+
+    def _fallback(self, status: MPCStatus, iterations: int, timings: dict[str, float],
+                  t0: float) -> MPCResult:
+        # Never NaN: replay the previous plan while it lasts, else hold the last input.
+        self._last_du = None
+        self._last_z = None
+        plan = self._last_plan
+        if plan is not None and self._plan_age + 1 < self.hp:
+            self._plan_age += 1
+            j = self._plan_age
+            u = plan.u[j].copy()
+            self._u_prev = u.copy()
+            tau_sp = self._tension_setpoint(plan, j)
+            kind = 'shifted'
+        else:
+            self._last_plan = None
+            if self._u_prev is None:
+                # No state to start from either: the middle of the admissible range.
+                self._u_prev = 0.5 * (self._u_lo + self._u_hi)
+                if self.form.name == 'velocity':
+                    self._u_prev = np.zeros(self.nu)
+            u = self._u_prev.copy()
+            if self._last_tau_sp is not None:
+                tau_sp = self._last_tau_sp.copy()
+            elif self.form.name == 'torque':
+                tau_sp = np.clip(u / self.p.R, self.limits.tau_min, self.limits.tau_max)
+            else:
+                tau_sp = np.full(2, 0.5 * (self.limits.tau_min + self.limits.tau_max))
+            plan = None
+            kind = 'hold'
+            if self.form.name == 'velocity':
+                # Holding a velocity is not holding still.
+                u = np.zeros(self.nu)
+                self._u_prev = u.copy()
+        timings['total'] = time.perf_counter() - t0
+        return MPCResult(u, tau_sp, self._motor_velocity(u), plan, status, kind, iterations,
+                         timings)
+
+
+def with_mode(cfg: MPCConfig, mode: str) -> MPCConfig:
+    """Return a copy of cfg starting in another preset; ConfigError if unknown."""
+    if mode not in cfg.presets:
+        raise ConfigError(f'mpc_controller.mode {mode!r} is not a preset; known: '
+                          f'{sorted(cfg.presets)}')
+    return replace(cfg, mode=mode)

@@ -1,0 +1,85 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Condensed prediction of eq. (17) for a linear time-invariant model over the horizon.
+
+``Y = Psi x_k + gamma u_{k-1} + D + Theta dU`` with ``x+ = A x + B u + d``, input held
+after the control horizon Hu (``du_{k+j} = 0`` for j >= Hu).
+
+Everything is built from the matrix powers ``A^0..A^Hp``, obtained by repeated doubling
+(about log2(Hp) batched products), and cumulative sums; Theta is gathered from the cumulative
+sums by a precomputed index table. There is no Python loop over the horizon.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+
+class Prediction(NamedTuple):
+    """Matrices of eq. (17), row blocks k+1..k+Hp."""
+
+    Psi: np.ndarray     # (Hp nx, nx)
+    gamma: np.ndarray   # (Hp nx, nu)
+    D: np.ndarray       # (Hp nx,)
+    Theta: np.ndarray   # (Hp nx, Hu nu)
+
+
+def matrix_powers(A: np.ndarray, n: int) -> np.ndarray:
+    """Return ``A^0, A^1, ..., A^n`` stacked as (n + 1, nx, nx), by repeated doubling."""
+    nx = A.shape[0]
+    P = np.empty((n + 1, nx, nx))
+    P[0] = np.eye(nx)
+    if n == 0:
+        return P
+    P[1] = A
+    have = 2                      # P[0:have] are known
+    Ak = A @ A                    # A^have
+    while have <= n:
+        take = min(have, n + 1 - have)
+        np.matmul(P[:take], Ak, out=P[have:have + take])
+        have += take
+        if have <= n:
+            Ak = Ak @ Ak
+    return P
+
+
+class Predictor:
+    """Build Psi, gamma, D, Theta of eq. (17) for fixed dimensions and horizons.
+
+    Args:
+        nx, nu: state and input dimensions.
+        hp: prediction horizon (steps), >= 1.
+        hu: control horizon (steps), 1 <= hu <= hp.
+
+    """
+
+    def __init__(self, nx: int, nu: int, hp: int, hu: int) -> None:
+        if not 1 <= hu <= hp:
+            raise ValueError(f'need 1 <= Hu <= Hp, got Hp = {hp}, Hu = {hu}')
+        self.nx, self.nu, self.hp, self.hu = nx, nu, hp, hu
+        j = np.arange(hp)[:, None]
+        i = np.arange(hu)[None, :]
+        # Block (j, i) of Theta is S_{j-i+1} = sum_{l=0}^{j-i} A^l B for j >= i, else 0;
+        # index 0 of the padded table below is the zero block.
+        self._theta_index = np.where(j >= i, j - i + 1, 0)
+
+    def build(self, A: np.ndarray, B: np.ndarray, d: np.ndarray) -> Prediction:
+        """Return the condensed prediction for x+ = A x + B u + d."""
+        nx, nu, hp, hu = self.nx, self.nu, self.hp, self.hu
+        P = matrix_powers(A, hp)                        # A^0 .. A^Hp
+        # S[j] = sum_{l<=j} A^l [B d], j = 0..Hp-1: B and d share one batched product.
+        Bd = np.concatenate([B, d[:, None]], axis=1)
+        S = np.cumsum(P[:hp] @ Bd, axis=0)              # (Hp, nx, nu + 1)
+        Psi = P[1:].reshape(hp * nx, nx)
+        gamma = S[:, :, :nu].reshape(hp * nx, nu)
+        D = S[:, :, nu].reshape(hp * nx)
+        Spad = np.concatenate([np.zeros((1, nx, nu)), S[:, :, :nu]], axis=0)
+        Theta = Spad[self._theta_index]                 # (Hp, Hu, nx, nu)
+        Theta = Theta.transpose(0, 2, 1, 3).reshape(hp * nx, hu * nu)
+        return Prediction(Psi, gamma, D, Theta)
+
+
+def input_integrator(hu: int, nu: int) -> np.ndarray:
+    """Block lower-triangular ones: absolute inputs ``u_{k+j} = u_{k-1} + (this @ dU)_j``."""
+    return np.kron(np.tril(np.ones((hu, hu))), np.eye(nu))

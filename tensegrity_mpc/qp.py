@@ -1,0 +1,141 @@
+# SPDX-License-Identifier: Apache-2.0
+"""A reusable dense QP ``min 1/2 x' H x + g' x  s.t.  l <= C x <= u`` on proxsuite's ProxQP.
+
+The solver object is created once and updated every control step (``QP.update``), so its
+workspace and preconditioner are reused. Two things make the MPC's QP well posed for an
+absolute-tolerance solver whatever the weights' magnitudes (the paper's R is 9e8):
+variables are scaled by a fixed vector (``x = s * z``) and the cost is normalised by its
+largest diagonal entry, which changes neither the minimiser nor the feasible set.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import enum
+from typing import NamedTuple
+
+import numpy as np
+import proxsuite
+
+
+class QPStatus(enum.IntEnum):
+    """Outcome of one solve."""
+
+    SOLVED = 0
+    MAX_ITER = 1
+    PRIMAL_INFEASIBLE = 2
+    DUAL_INFEASIBLE = 3
+    NOT_FINITE = 4
+    ERROR = 5
+
+
+_PROXQP_STATUS = {
+    proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED: QPStatus.SOLVED,
+    proxsuite.proxqp.QPSolverOutput.PROXQP_MAX_ITER_REACHED: QPStatus.MAX_ITER,
+    proxsuite.proxqp.QPSolverOutput.PROXQP_PRIMAL_INFEASIBLE: QPStatus.PRIMAL_INFEASIBLE,
+    proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE:
+        QPStatus.PRIMAL_INFEASIBLE,
+    proxsuite.proxqp.QPSolverOutput.PROXQP_DUAL_INFEASIBLE: QPStatus.DUAL_INFEASIBLE,
+}
+
+
+@dataclass(frozen=True)
+class QPSettings:
+    """Solver settings (tolerances apply to the scaled, normalised problem)."""
+
+    eps_abs: float = 1e-8
+    eps_rel: float = 0.0
+    max_iter: int = 200
+    warm_start: bool = True
+    update_preconditioner: bool = False
+
+
+class QPSolution(NamedTuple):
+    """Result of one solve, in the caller's (unscaled) variables."""
+
+    x: np.ndarray           # primal solution
+    z: np.ndarray           # inequality multipliers of the caller's problem
+    status: QPStatus
+    iterations: int
+
+
+class DenseQP:
+    """Dense inequality-constrained QP with a persistent proxsuite solver.
+
+    Args:
+        n: number of variables.
+        n_in: number of two-sided inequality rows in C.
+        settings: tolerances, iteration cap, warm start.
+        x_scale: (n,) positive variable scales; good values make the solution O(1).
+
+    """
+
+    def __init__(self, n: int, n_in: int, settings: QPSettings | None = None,
+                 x_scale: np.ndarray | None = None) -> None:
+        self.n, self.n_in = int(n), int(n_in)
+        self.settings = settings or QPSettings()
+        s = np.ones(self.n) if x_scale is None else np.asarray(x_scale, dtype=float)
+        if s.shape != (self.n,) or not np.all(np.isfinite(s)) or np.any(s <= 0.0):
+            raise ValueError(f'x_scale must be ({self.n},) finite and > 0')
+        self._s = s
+        self._solver = self._new_solver()
+        self._initialised = False
+
+    def _new_solver(self) -> proxsuite.proxqp.dense.QP:
+        qp = proxsuite.proxqp.dense.QP(self.n, 0, self.n_in)
+        qp.settings.eps_abs = self.settings.eps_abs
+        qp.settings.eps_rel = self.settings.eps_rel
+        qp.settings.max_iter = self.settings.max_iter
+        qp.settings.verbose = False
+        return qp
+
+    def reset(self) -> None:
+        """Forget the previous problem (next solve re-initialises and cold-starts)."""
+        self._solver = self._new_solver()
+        self._initialised = False
+
+    def solve(self, H: np.ndarray, g: np.ndarray, C: np.ndarray, l: np.ndarray,  # noqa: E741
+              u: np.ndarray, x0: np.ndarray | None = None, z0: np.ndarray | None = None,
+              ) -> QPSolution:
+        """Solve; ``x0``/``z0`` warm-start the primal/dual variables when given.
+
+        Raises nothing for solver trouble: the status says what happened and x may then be
+        unusable (check ``status`` first).
+        """
+        s = self._s
+        Hs = H * np.outer(s, s)
+        c = float(np.max(np.abs(np.diag(Hs))))
+        if not np.isfinite(c) or c <= 0.0:
+            c = 1.0
+        Hs /= c
+        gs = (g * s) / c
+        Cs = C * s
+        qp = self._solver
+        try:
+            if not self._initialised:
+                qp.init(Hs, gs, None, None, Cs, l, u)
+                self._initialised = True
+            else:
+                qp.update(H=Hs, g=gs, C=Cs, l=l, u=u,
+                          update_preconditioner=self.settings.update_preconditioner)
+            IG = proxsuite.proxqp.InitialGuess
+            if self.settings.warm_start and x0 is not None:
+                qp.settings.initial_guess = IG.WARM_START
+                zs = None if z0 is None else np.asarray(z0, dtype=float) / c
+                qp.solve(np.asarray(x0, dtype=float) / s, None, zs)
+            else:
+                qp.settings.initial_guess = IG.EQUALITY_CONSTRAINED_INITIAL_GUESS
+                qp.solve()
+        except (RuntimeError, ValueError):
+            self.reset()
+            return QPSolution(np.full(self.n, np.nan), np.zeros(self.n_in), QPStatus.ERROR, 0)
+        res = qp.results
+        status = _PROXQP_STATUS.get(res.info.status, QPStatus.ERROR)
+        x = res.x * s
+        z = res.z * c
+        if status == QPStatus.SOLVED and not (np.all(np.isfinite(x)) and np.all(np.isfinite(z))):
+            status = QPStatus.NOT_FINITE
+        if status != QPStatus.SOLVED:
+            # A failed solve leaves proxsuite's internal state unreliable as a warm start.
+            self.reset()
+        return QPSolution(x, z, status, int(res.info.iter))

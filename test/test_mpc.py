@@ -1,0 +1,358 @@
+# SPDX-License-Identifier: Apache-2.0
+"""MPC core against independent derivations: rollouts, closed forms, cost comparisons."""
+
+import copy
+import math
+
+import numpy as np
+import pytest
+
+from tensegrity_mpc import model as M
+from tensegrity_mpc.config import load_params
+from tensegrity_mpc.model import ConfigError, MechanismParams, TensionLimits
+from tensegrity_mpc.mpc import MPC, MPCConfig, MPCStatus, tension_map
+from tensegrity_mpc.prediction import matrix_powers, Predictor
+from tensegrity_mpc.qp import QPSolution, QPStatus
+from tensegrity_mpc.reference import ReferenceTrajectory, StateReferenceBuilder
+
+P = MechanismParams()
+LIM = TensionLimits(4.0, 10.0)
+WIDE = TensionLimits(1e-3, 1e3)     # limits that never bind in these tests
+DEG = math.pi / 180.0
+PARAMS = load_params('mpc_controller')
+
+
+def config(**over):
+    params = copy.deepcopy(PARAMS)
+    params.update(over)
+    return MPCConfig.from_params(params)
+
+
+def equilibrium(theta, tau_norm=8.6):
+    tau = M.tensions_for_lambda(P, theta, tau_norm / P.L)
+    rho = M.rho_for_tensions(P, theta, tau)
+    return np.array([rho[0], rho[1], theta, 0.0, 0.0, 0.0])
+
+
+def preview(cfg, theta_deg, t=0.0):
+    ref = ReferenceTrajectory([0.0, 1.0], ['theta'], [[90.0 * DEG], [theta_deg * DEG]])
+    return StateReferenceBuilder(P, LIM, cfg.sample_time, cfg.horizon_p).build(ref, t).x_ref
+
+
+def rollout(A, B, d, x0, u_prev, dU, hp):
+    """Explicit simulation of x+ = A x + B u + d, input held after the control horizon."""
+    u = u_prev.copy()
+    x = x0.copy()
+    out = []
+    for j in range(hp):
+        if j < len(dU):
+            u = u + dU[j]
+        x = A @ x + B @ u + d
+        out.append(x)
+    return np.array(out)
+
+
+# --- prediction ------------------------------------------------------------------------------
+
+@pytest.mark.parametrize('n', [0, 1, 2, 3, 7, 40, 41])
+def test_matrix_powers_equal_repeated_products(n):
+    A = np.random.default_rng(n).normal(size=(6, 6)) * 0.4
+    P_ = matrix_powers(A, n)
+    for i in range(n + 1):
+        np.testing.assert_allclose(P_[i], np.linalg.matrix_power(A, i), rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize('hp, hu', [(40, 40), (40, 10), (5, 1), (1, 1)])
+def test_condensed_prediction_equals_a_step_by_step_simulation(hp, hu):
+    rng = np.random.default_rng(hp * 100 + hu)
+    x_lin = equilibrium(70 * DEG) + rng.normal(scale=[1e-3, 1e-3, 0.05, 0.01, 0.01, 0.3])
+    A, B, d = M.discretize(*M.linearize(P, x_lin), 0.007)
+    pr = Predictor(6, 2, hp, hu).build(A, B, d)
+    x0 = x_lin + rng.normal(scale=1e-3, size=6)
+    u_prev = np.array([0.06, 0.05])
+    dU = rng.normal(scale=1e-3, size=(hu, 2))
+    Y = pr.Psi @ x0 + pr.gamma @ u_prev + pr.D + pr.Theta @ dU.reshape(-1)
+    np.testing.assert_allclose(Y.reshape(hp, 6), rollout(A, B, d, x0, u_prev, dU, hp),
+                               rtol=1e-9, atol=1e-12)
+
+
+def test_control_horizon_longer_than_prediction_horizon_is_refused():
+    with pytest.raises(ValueError, match='Hu <= Hp'):
+        Predictor(6, 2, 5, 6)
+
+
+# --- the QP ----------------------------------------------------------------------------------
+
+def closed_form_and_rollout_solutions(mpc, x, x_ref, u_prev):
+    """Return the unconstrained optimum via the condensed matrices and via explicit rollouts."""
+    q, r = (np.asarray(w) for w in mpc.weights)
+    A, B, d = mpc.form.model(x)
+    hp, hu = mpc.hp, mpc.hu
+    pr = Predictor(6, 2, hp, hu).build(A, B, d)
+    Q = np.diag(np.tile(q, hp))
+    R = np.diag(np.tile(r, hu))
+    eps = x_ref.reshape(-1) - pr.Psi @ x - pr.gamma @ u_prev - pr.D
+    H = pr.Theta.T @ Q @ pr.Theta + R
+    closed = np.linalg.solve(H, pr.Theta.T @ Q @ eps)
+    # Cost (16) written as a least-squares problem over an explicit rollout: linear in dU,
+    # so its Jacobian columns are rollouts of unit increments.
+    n = hu * 2
+    Y0 = rollout(A, B, d, x, u_prev, np.zeros((hu, 2)), hp).reshape(-1)
+    J = np.column_stack([rollout(A, B, d, x, u_prev, e.reshape(hu, 2), hp).reshape(-1) - Y0
+                         for e in np.eye(n)])
+    lhs = np.vstack([np.sqrt(Q) @ J, np.sqrt(R)])
+    rhs = np.concatenate([np.sqrt(Q) @ (x_ref.reshape(-1) - Y0), np.zeros(n)])
+    lsq = np.linalg.lstsq(lhs, rhs, rcond=None)[0]
+    return closed, lsq
+
+
+@pytest.mark.parametrize('hu', [40, 12])
+def test_unconstrained_solution_equals_the_closed_form_and_the_rollout_optimum(hu):
+    cfg = config(horizon_u=hu)
+    mpc = MPC(P, WIDE, cfg)
+    x = equilibrium(88 * DEG) + np.array([1e-4, -2e-4, 0.0, 0.0, 1e-3, 0.05])
+    x_ref = preview(cfg, 80.0)
+    u_prev = mpc.form.initial_input(x)
+    res = mpc.step(x, x_ref)
+    assert res.status == MPCStatus.OK
+    closed, lsq = closed_form_and_rollout_solutions(mpc, x, x_ref, u_prev)
+    np.testing.assert_allclose(closed, lsq, rtol=1e-6, atol=1e-9 * np.abs(closed).max())
+    np.testing.assert_allclose(res.plan.du.reshape(-1), closed, rtol=1e-4,
+                               atol=1e-6 * np.abs(closed).max())
+    assert np.abs(closed).max() > 1e-5     # the test is not trivially about zeros
+
+
+def qp_cost(mpc, x, x_ref, u_prev, dU):
+    q, r = (np.asarray(w) for w in mpc.weights)
+    A, B, d = mpc.form.model(x)
+    Y = rollout(A, B, d, x, u_prev, dU, mpc.hp)
+    E = x_ref - Y
+    return float(np.sum(E ** 2 * q) + np.sum(dU ** 2 * r))
+
+
+def test_input_limits_bind_on_a_large_step_and_the_plan_never_violates_them():
+    cfg = config(mode='tracking_fast')
+    mpc = MPC(P, LIM, cfg)
+    x = equilibrium(90 * DEG)
+    x_ref = np.repeat(equilibrium(50 * DEG, 9.5)[None], cfg.horizon_p, axis=0)
+    u_prev = mpc.form.initial_input(x)
+    res = mpc.step(x, x_ref)
+    assert res.status == MPCStatus.OK
+    lo, hi = P.R * LIM.tau_min, P.R * LIM.tau_max
+    u = res.plan.u
+    assert np.all(u >= lo) and np.all(u <= hi)
+    np.testing.assert_allclose(np.cumsum(res.plan.du, axis=0) + u_prev, u[:cfg.horizon_u])
+    assert np.any(np.isclose(u, lo, atol=1e-9)) or np.any(np.isclose(u, hi, atol=1e-9))
+    # The constrained optimum: better than the clipped unconstrained plan and than holding.
+    wide = MPC(P, WIDE, cfg)
+    free = wide.step(x, x_ref).plan.du
+    assert np.any(u_prev + np.cumsum(free, axis=0) < lo) or np.any(
+        u_prev + np.cumsum(free, axis=0) > hi)
+    clipped = np.diff(np.vstack([u_prev, np.clip(u_prev + np.cumsum(free, axis=0), lo, hi)]),
+                      axis=0)
+    best = qp_cost(mpc, x, x_ref, u_prev, res.plan.du)
+    assert best <= qp_cost(mpc, x, x_ref, u_prev, clipped) * (1 + 1e-9)
+    assert best <= qp_cost(mpc, x, x_ref, u_prev, np.zeros_like(free)) * (1 + 1e-9)
+    assert np.all((res.tension_setpoint >= LIM.tau_min) & (res.tension_setpoint <= LIM.tau_max))
+
+
+def simulate(mpc, x0, theta_deg, n, xs=None):
+    """Run n steps on the nonlinear model (explicit Euler substeps); return states, results."""
+    cfg = mpc.cfg
+    ref = ReferenceTrajectory([0.0, 0.5], ['theta'], [[x0[2]], [theta_deg * DEG]])
+    b = StateReferenceBuilder(P, LIM, cfg.sample_time, cfg.horizon_p)
+    x = x0.copy()
+    states, results = [], []
+    for k in range(n):
+        if xs is not None:
+            x = xs[k]
+        states.append(x.copy())
+        res = mpc.step(x, b.build(ref, k * cfg.sample_time).x_ref)
+        results.append(res)
+        h = cfg.sample_time / 20
+        for _ in range(20):
+            x = x + h * M.dynamics(P, x, res.u)
+    return states, results
+
+
+@pytest.mark.parametrize('target_deg, binding', [(44.0, True), (80.0, False)])
+def test_warm_start_reduces_iterations(target_deg, binding):
+    x0 = equilibrium(90 * DEG)
+    cfg = config(mode='tracking_fast')
+    states, warm = simulate(MPC(P, LIM, cfg), x0, target_deg, 80)
+    cold_cfg = config(mode='tracking_fast', solver={**PARAMS['solver'], 'warm_start': False})
+    _, cold = simulate(MPC(P, LIM, cold_cfg), x0, target_deg, 80, xs=states)
+    assert all(r.status == MPCStatus.OK for r in warm + cold)
+    lo, hi = P.R * LIM.tau_min, P.R * LIM.tau_max
+    active = sum(bool(np.any(np.isclose(r.plan.u, lo) | np.isclose(r.plan.u, hi)))
+                 for r in warm)
+    assert (active > 20) == binding
+    it_warm = sum(r.iterations for r in warm[1:])
+    it_cold = sum(r.iterations for r in cold[1:])
+    # With limits binding the shifted plan helps; without, the cold guess (the unconstrained
+    # optimum) is already the answer and the MPC uses it.
+    assert it_warm < it_cold if binding else it_warm <= it_cold
+    np.testing.assert_allclose(warm[-1].u, cold[-1].u, rtol=1e-4, atol=1e-7)
+
+
+def test_tension_setpoints_stay_within_the_limits_in_closed_loop():
+    _, results = simulate(MPC(P, LIM, config(mode='tracking_fast')), equilibrium(90 * DEG),
+                          44.0, 150)
+    tau = np.array([r.tension_setpoint for r in results])
+    assert np.all(tau >= LIM.tau_min) and np.all(tau <= LIM.tau_max)
+    assert np.all(np.isfinite(tau))
+
+
+# --- modes -----------------------------------------------------------------------------------
+
+def test_a_mode_switch_changes_the_weights_and_nothing_else():
+    cfg = config()
+    a, b = MPC(P, LIM, cfg), MPC(P, LIM, cfg)
+    x0 = equilibrium(90 * DEG)
+    states, ra = simulate(a, x0, 70.0, 20)
+    simulate(b, x0, 70.0, 20, xs=states)
+    x, x_ref = states[-1] + np.array([0, 0, 0.01, 0, 0, 0.1]), preview(cfg, 70.0, 0.5)
+    u_before = b.u_prev
+    b.request_mode('tracking_fast')
+    assert b.mode == 'tracking' and b.pending == 'tracking_fast'   # not before the next step
+    assert b.weights == cfg.presets['tracking']
+    res_a, res_b = a.step(x, x_ref), b.step(x, x_ref)
+    assert b.mode == 'tracking_fast' and b.weights == cfg.presets['tracking_fast']
+    assert a.steps == b.steps
+    assert not np.allclose(res_a.plan.du, res_b.plan.du)
+    # Same u_{k-1} and state as the unswitched controller: the new weights' unconstrained
+    # optimum from exactly that point (nothing was reset).
+    wide = MPC(P, WIDE, config(mode='tracking_fast'))
+    closed, _ = closed_form_and_rollout_solutions(wide, x, x_ref, u_before)
+    free = u_before + np.cumsum(closed.reshape(-1, 2), axis=0)
+    if np.all((free >= P.R * LIM.tau_min) & (free <= P.R * LIM.tau_max)):
+        np.testing.assert_allclose(res_b.plan.du.reshape(-1), closed, rtol=1e-4,
+                                   atol=1e-6 * np.abs(closed).max())
+    np.testing.assert_allclose(res_b.plan.u[0] - res_b.plan.du[0], u_before, atol=1e-12)
+
+
+def test_switching_back_before_a_step_is_a_no_op():
+    cfg = config()
+    a, b = MPC(P, LIM, cfg), MPC(P, LIM, cfg)
+    x, x_ref = equilibrium(90 * DEG), preview(cfg, 80.0)
+    b.request_mode('stiffness')
+    b.request_mode('tracking')
+    np.testing.assert_array_equal(a.step(x, x_ref).u, b.step(x, x_ref).u)
+
+
+def test_custom_weights_apply_at_the_next_step_and_bad_ones_change_nothing():
+    mpc = MPC(P, LIM, config())
+    before = mpc.weights
+    for bad, match in [({'q_diag': [1.0] * 5}, '6 entries'),
+                       ({'q_diag': [1.0] * 5 + [-1.0]}, r'q_diag\[5\] must be >= 0'),
+                       ({'r_diag': [1.0, math.nan]}, 'finite'),
+                       ({'r_diag': [1.0, 0.0]}, r'> 0'),
+                       ({'q_diag': 'abc'}, 'list of 6 numbers')]:
+        with pytest.raises(ValueError, match=match):
+            mpc.request_weights(**bad)
+        assert mpc.weights == before and mpc.pending is None
+    mpc.request_weights(r_diag=[1e8, 2e8])
+    assert mpc.weights == before
+    mpc.step(equilibrium(90 * DEG), preview(mpc.cfg, 85.0))
+    assert mpc.weights.r == (1e8, 2e8) and mpc.weights.q == before.q and mpc.mode == 'custom'
+    with pytest.raises(ValueError, match='unknown mode'):
+        mpc.request_mode('turbo')
+
+
+# --- fallbacks -------------------------------------------------------------------------------
+
+def test_bad_state_gives_the_shifted_previous_plan_then_a_hold_never_nan():
+    cfg = config(horizon_p=5, horizon_u=5)
+    mpc = MPC(P, LIM, cfg)
+    x, x_ref = equilibrium(90 * DEG), preview(cfg, 80.0)
+    good = mpc.step(x, x_ref)
+    bad = np.full(6, np.nan)
+    out = [mpc.step(bad, x_ref) for _ in range(6)]
+    assert all(r.status == MPCStatus.BAD_INPUT for r in out)
+    assert [r.fallback for r in out] == ['shifted'] * 4 + ['hold'] * 2
+    np.testing.assert_array_equal(out[0].u, good.plan.u[1])
+    np.testing.assert_array_equal(out[3].u, good.plan.u[4])
+    np.testing.assert_array_equal(out[5].u, out[3].u)
+    for r in out:
+        assert np.all(np.isfinite(r.u)) and np.all(np.isfinite(r.tension_setpoint))
+        assert np.all((r.tension_setpoint >= 4.0) & (r.tension_setpoint <= 10.0))
+    # And it recovers.
+    assert mpc.step(x, x_ref).status == MPCStatus.OK
+
+
+def test_solver_failure_falls_back_with_a_status_code(monkeypatch):
+    cfg = config()
+    mpc = MPC(P, LIM, cfg)
+    x, x_ref = equilibrium(90 * DEG), preview(cfg, 80.0)
+    first = mpc.step(x, x_ref)
+    monkeypatch.setattr(mpc._qp, 'solve', lambda *a, **k: QPSolution(
+        np.full(80, np.nan), np.zeros(80), QPStatus.MAX_ITER, 200))
+    res = mpc.step(x, x_ref)
+    assert res.status == MPCStatus.MAX_ITER and res.fallback == 'shifted'
+    np.testing.assert_array_equal(res.u, first.plan.u[1])
+
+
+def test_first_step_failure_holds_the_static_torque():
+    cfg = config()
+    mpc = MPC(P, LIM, cfg)
+    res = mpc.step(np.full(6, np.nan), preview(cfg, 80.0))
+    assert res.fallback == 'hold' and np.all(np.isfinite(res.u))
+
+
+# --- configuration ---------------------------------------------------------------------------
+
+def test_shipped_config_loads_with_all_presets():
+    cfg = MPCConfig.from_params(PARAMS)
+    assert cfg.horizon_p == cfg.horizon_u == 40 and cfg.sample_time == pytest.approx(0.007)
+    assert {'tracking', 'tracking_fast', 'stiffness'} <= set(cfg.presets)
+    vel = config(formulation='velocity')
+    assert {'tracking', 'tracking_fast', 'stiffness'} <= set(vel.presets)
+    assert all(len(w.q) == 4 for w in vel.presets.values())
+
+
+def _bad(**over):
+    p = copy.deepcopy(PARAMS)
+    for k, v in over.items():
+        node = p
+        *parents, leaf = k.split('.')
+        for part in parents:
+            node = node[part]
+        node[leaf] = v
+    return p
+
+
+@pytest.mark.parametrize('params, field', [
+    (_bad(horizon_u=41), 'horizon_u'),
+    (_bad(horizon_p=0), 'horizon_p'),
+    (_bad(horizon_p=40.5), 'horizon_p'),
+    (_bad(sample_time=0.0), 'sample_time'),
+    (_bad(sample_time=-0.007), 'sample_time'),
+    (_bad(sample_time=math.nan), 'sample_time'),
+    (_bad(**{'presets.tracking.q_diag': [1.0] * 5}), 'presets.tracking.q_diag'),
+    (_bad(**{'presets.stiffness.r_diag': [1.0]}), 'presets.stiffness.r_diag'),
+    (_bad(**{'presets.tracking.q_diag': [1.0] * 5 + [-3.0]}), r'tracking.q_diag\[5\]'),
+    (_bad(**{'presets.tracking.q_diag': [1.0] * 5 + [math.nan]}), r'tracking.q_diag\[5\]'),
+    (_bad(**{'presets.tracking_fast.r_diag': [1.0, math.nan]}), r'r_diag\[1\]'),
+    (_bad(mode='turbo'), 'mode'),
+    (_bad(formulation='thrust'), 'formulation'),
+    (_bad(tension_conversion='magic'), 'tension_conversion'),
+    (_bad(tension_lookahead=0), 'tension_lookahead'),
+    (_bad(**{'solver.max_iter': 0}), 'solver.max_iter'),
+    (_bad(**{'solver.eps_abs': -1.0}), 'solver.eps_abs'),
+    (_bad(**{'velocity.max_motor_velocity': -1.0}), 'velocity.max_motor_velocity'),
+    (_bad(formulation='velocity', **{'velocity.presets.tracking.q_diag': [1.0] * 6}),
+     'velocity.presets.tracking.q_diag'),
+])
+def test_bad_configuration_fails_naming_the_field(params, field):
+    with pytest.raises(ConfigError, match=field):
+        MPCConfig.from_params(params)
+
+
+def test_tension_map_is_the_linearisation_of_eq_2():
+    x0 = equilibrium(70 * DEG)
+    K, k0 = tension_map(P, x0)
+    dx = np.array([1e-4, -2e-4, 0.01])
+    lin = K @ (x0[:3] + dx) + k0
+    exact = M.cable_tensions(P, x0[:2] + dx[:2], x0[2] + dx[2])
+    np.testing.assert_allclose(K @ x0[:3] + k0, M.cable_tensions(P, x0[:2], x0[2]), atol=1e-9)
+    np.testing.assert_allclose(lin, exact, atol=1e-3)
