@@ -251,7 +251,7 @@ def _signed_draw(rng: np.random.Generator, magnitude: float, n: int) -> np.ndarr
     """Draw n errors of magnitude in [magnitude / 2, magnitude] with random signs."""
     mag = rng.uniform(0.5, 1.0, n) * magnitude
     sign = np.where(rng.random(n) < 0.5, -1.0, 1.0)
-    return sign * mag
+    return sign * mag + 0.0  # + 0.0: no -0.0 in reports when the magnitude is zero
 
 
 class Plant:
@@ -296,6 +296,8 @@ class Plant:
         p = self.true_params
         self.kp = p.I_m * cfg.drive.bandwidth
         self.ki = self.kp * cfg.drive.integral_corner
+        self._n = cfg.substeps
+        self._h = cfg.sample_time / self._n
         self._check_step_size()
 
         s = cfg.sensors
@@ -303,9 +305,6 @@ class Plant:
         self.motor_resolution = TWO_PI / (s.motor_counts_per_rev * s.gear_ratio)  # rad, pulley
         self.velocity_resolution = s.velocity_unit_rpm * TWO_PI / 60.0 / s.gear_ratio  # rad/s
 
-        n = cfg.substeps
-        self._n = n
-        self._h = cfg.sample_time / n
         self._coulomb = (float(coulomb[0]), float(coulomb[1]))
         self._force = (float(gain[0]), float(gain[1]), float(offset[0]), float(offset[1]),
                        prof.force_noise_std)
@@ -326,7 +325,7 @@ class Plant:
     # --- set-up ----------------------------------------------------------------------------
 
     def _check_step_size(self) -> None:
-        p, prof, h = self.true_params, self.cfg.mismatch, self.cfg.integration_step
+        p, prof, h = self.true_params, self.cfg.mismatch, self._h
         coulomb_max = prof.coulomb_torque * (1.0 + prof.coulomb_spread)
         rate = (self.kp + p.C_v + coulomb_max / prof.friction_velocity) / p.I_m
         if rate * h > _RK4_MAX_RATE_STEP:
