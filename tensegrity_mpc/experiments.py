@@ -15,13 +15,14 @@ import math
 import numpy as np
 
 from tensegrity_mpc import model as M
+from tensegrity_mpc import reference
 from tensegrity_mpc.runlog import PHASE_HOLD, PHASE_STIFFNESS, PHASE_TRACKING
 
 DEG = math.pi / 180.0
 # Nominal pretension |tau| (N) the rig starts at and the tracking references keep where the
 # cables allow; 8.6 N gives K_theta = 0.985 N m/rad at 70 deg, the start value of the paper's
 # stiffness experiment (Fig. 4).
-DEFAULT_PRETENSION = 8.6
+DEFAULT_PRETENSION = reference.DEFAULT_PRETENSION
 HOLD_AFTER_TRACKING = 3.0   # s of hold after each tracking trajectory (static error window)
 REFERENCE_PERIOD = 0.01     # s between reference points (linear interpolation error < 1e-4 rad)
 
@@ -90,16 +91,9 @@ def quintic(t: np.ndarray, duration: float, start: float, end: float,
 
 
 def pretension_lambda(p: M.MechanismParams, theta: float, limits: M.TensionLimits,
-                      pretension: float = DEFAULT_PRETENSION, margin: float = 0.5) -> float:
-    """Null-space coordinate that keeps |tau| near ``pretension`` inside the tension band.
-
-    The nominal value is clamped to the band shrunk by ``margin`` (in |tau|, N) at both ends,
-    or to its middle where the band is narrower than that (45 deg: tau1 in [9.66, 10] N), so
-    the reference never sits on a limit and stays continuous in theta.
-    """
-    b = M.lambda_bounds(p, theta, limits)
-    m = min(margin / p.L, 0.5 * (b.lam_max - b.lam_min))
-    return float(np.clip(pretension / p.L, b.lam_min + m, b.lam_max - m))
+                      pretension: float = DEFAULT_PRETENSION) -> float:
+    """Null-space coordinate of the reference pretension at theta (the MPC's own policy)."""
+    return float(reference.pretension_lambda(p, limits, np.array([theta]), pretension)[0])
 
 
 def _tracking_segment(duration: float, total: float, th0: float, th1: float) -> Segment:

@@ -32,11 +32,13 @@ def test_pretension_reference_stays_strictly_inside_the_tension_band(theta_deg):
     assert M.cable_torque(P, tau, th) == pytest.approx(0.0, abs=1e-12)
 
 
-def test_pretension_is_nominal_where_the_band_allows_and_mid_band_at_45_degrees():
+def test_pretension_is_nominal_where_the_band_allows_and_off_the_limits_at_45_degrees():
     lam70 = E.pretension_lambda(P, 70 * DEG, LIM)
     assert P.L * lam70 == pytest.approx(E.DEFAULT_PRETENSION)
     b = M.lambda_bounds(P, 45 * DEG, LIM)
-    assert E.pretension_lambda(P, 45 * DEG, LIM) == pytest.approx(0.5 * (b.lam_min + b.lam_max))
+    lam45 = E.pretension_lambda(P, 45 * DEG, LIM)
+    width = b.lam_max - b.lam_min
+    assert b.lam_min + 0.2 * width < lam45 < b.lam_max - 0.2 * width
 
 
 def test_stiffness_experiment_modulates_from_end_of_tracking_to_lambda_max():
