@@ -159,16 +159,27 @@ def test_released_near_equilibrium_it_settles_at_the_angle_of_eq4():
     np.testing.assert_allclose(x_end[:2], rho, atol=2e-5)
 
 
-def test_equilibrium_reset_is_at_rest_and_stays_there():
-    plant = Plant(P, ideal(), seed=0)
+@pytest.mark.parametrize('profile', ['ideal', 'realistic'])
+def test_equilibrium_reset_is_at_rest_and_stays_there(profile):
+    plant = Plant(*shipped(profile), seed=4)
+    p = plant.true_params
     theta = 100 * DEG
-    tau, rho = equilibrium(P, theta, 8.0)
+    tau, rho = equilibrium(p, theta, 8.0)
     plant.reset_equilibrium(theta, tau)
     np.testing.assert_allclose(plant.true_state, [rho[0], rho[1], theta, 0, 0, 0], atol=1e-15)
     run(plant, 200)
     np.testing.assert_allclose(plant.true_state[:3], [rho[0], rho[1], theta], atol=1e-12)
     np.testing.assert_allclose(plant.true_tensions, tau, rtol=1e-9)
-    np.testing.assert_allclose(plant.motor_torque, P.R * tau, rtol=1e-9)
+    np.testing.assert_allclose(plant.motor_torque, p.R * tau, rtol=1e-9)
+
+
+def test_a_positive_velocity_command_winds_the_cable_in_and_raises_its_tension():
+    plant = Plant(P, ideal(), seed=0)
+    tau = np.array([6.0, 6.0])
+    plant.reset_equilibrium(90 * DEG, tau)
+    run(plant, 30, np.array([0.5, 0.0]))
+    assert plant.true_tensions[0] > tau[0] + 0.1
+    assert plant.true_state[0] > M.rho_for_tensions(P, 90 * DEG, tau)[0]
 
 
 def test_unbalanced_equilibrium_tensions_are_refused():
