@@ -1,0 +1,771 @@
+# SPDX-License-Identifier: Apache-2.0
+"""rosbag2 (MCAP) bags of this package <-> RunLogs, with ``rosbags`` only (no ROS needed).
+
+Writing (:class:`BagWriter`, used by the ``recorder`` node): a rosbag2 directory with one
+``<name>.mcap`` file and, on a clean close, ``metadata.yaml`` as ``ros2 bag`` writes it
+(version 9, Jazzy types and message definitions). The pending MCAP chunk is closed and flushed
+to the file every ``flush_period`` seconds, so a recorder killed with SIGKILL leaves an MCAP
+file whose complete chunks are all readable; only its summary section, footer and
+``metadata.yaml`` are missing. :func:`recover` turns such an *unfinished* bag into a complete
+one; :func:`bag_to_runlogs` reads unfinished bags transparently (through a patched temporary
+copy), so ``tensegrity-analyse`` works on them as they are.
+
+Reading (:func:`bag_to_runlogs`): series are aligned on the ``joint_states`` stamps (the sample
+times). ``step_info`` and ``ground_truth`` carry the measurement stamp and are matched on it;
+un-stamped topics (commands, stiffness) are held from their arrival until the next sample
+arrives (the command computed from sample k arrives before sample k+1). The reference is
+sampled like the nodes do (linear interpolation from its header stamp, first point before,
+last point held). Phases: a reference with cable joints is stiffness modulation from its
+start; a theta-only reference is tracking while it moves and hold once it stops; a switch of
+the MPC mode to ``stiffness`` (mode topic or parameter event) starts the stiffness phase too.
+
+Errors are :class:`BagError` with a message that names the bag and what is wrong.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+import json
+import math
+from pathlib import Path
+import struct
+import tempfile
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from tensegrity_mpc.runlog import PHASE_HOLD, PHASE_STIFFNESS, PHASE_TRACKING, PHASES, RunLog
+
+NAMESPACE = '/tensegrity'
+RUN_INFO_TOPIC = f'{NAMESPACE}/run_info'
+CUSTOM_DATA_RUN_INFO = 'tensegrity.run_info'
+CUSTOM_DATA_STATS = 'tensegrity.recorder_stats'
+STIFFNESS_MODE = 'stiffness'
+
+MCAP_MAGIC = b'\x89MCAP0\r\n'
+
+
+class BagError(Exception):
+    """A bag cannot be read or written: not a bag, corrupted, truncated, empty, wrong topics."""
+
+
+class TopicSpec(NamedTuple):
+    """One recorded topic: full name, rosbag2 message type and the QoS kind of its publisher."""
+
+    name: str
+    msgtype: str
+    qos: str   # 'sensor', 'command', 'latched', 'info', 'default', 'parameter_events'
+
+
+# The package's topics (doc/ARCHITECTURE.md), in the default namespace.
+TOPICS: tuple[TopicSpec, ...] = (
+    TopicSpec(f'{NAMESPACE}/joint_states', 'sensor_msgs/msg/JointState', 'sensor'),
+    TopicSpec(f'{NAMESPACE}/plant_sim/ground_truth', 'sensor_msgs/msg/JointState', 'sensor'),
+    TopicSpec(f'{NAMESPACE}/reference', 'trajectory_msgs/msg/JointTrajectory', 'latched'),
+    TopicSpec(f'{NAMESPACE}/tension_setpoint', 'std_msgs/msg/Float64MultiArray', 'command'),
+    TopicSpec(f'{NAMESPACE}/motor_velocity_command', 'std_msgs/msg/Float64MultiArray',
+              'command'),
+    TopicSpec(f'{NAMESPACE}/stiffness', 'std_msgs/msg/Float64', 'command'),
+    TopicSpec(f'{NAMESPACE}/external_torque', 'std_msgs/msg/Float64', 'command'),
+    TopicSpec(f'{NAMESPACE}/mpc_controller/mode', 'std_msgs/msg/String', 'latched'),
+    TopicSpec(f'{NAMESPACE}/mpc_controller/step_info', 'std_msgs/msg/Float64MultiArray',
+              'info'),
+    TopicSpec(RUN_INFO_TOPIC, 'std_msgs/msg/String', 'latched'),
+    TopicSpec('/diagnostics', 'diagnostic_msgs/msg/DiagnosticArray', 'default'),
+    TopicSpec('/parameter_events', 'rcl_interfaces/msg/ParameterEvent', 'parameter_events'),
+)
+REQUIRED_SUFFIX = '/joint_states'
+JOINT_NAMES = ('theta', 'cable_1', 'cable_2')
+
+
+def _typestore() -> Any:
+    from rosbags.typesys import get_typestore, Stores
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+# --- writing -------------------------------------------------------------------------------
+
+_INF = (9223372036, 854775807)   # what rosbag2 writes for an infinite QoS duration
+
+
+def _qos(kind: str) -> list[Any]:
+    from rosbags.interfaces import (
+        Qos,
+        QosDurability,
+        QosHistory,
+        QosLiveliness,
+        QosReliability,
+        QosTime,
+    )
+    rel = QosReliability.BEST_EFFORT if kind == 'sensor' else QosReliability.RELIABLE
+    dur = QosDurability.TRANSIENT_LOCAL if kind == 'latched' else QosDurability.VOLATILE
+    depth = {'sensor': 1, 'command': 1, 'latched': 1, 'info': 10, 'default': 10,
+             'parameter_events': 1000}.get(kind, 10)
+    inf = QosTime(*_INF)
+    return [Qos(QosHistory.KEEP_LAST, depth, rel, dur, inf, inf, QosLiveliness.AUTOMATIC, inf,
+                False)]
+
+
+class BagWriter:
+    """A rosbag2 MCAP bag being written, with periodic chunk flushes for crash safety.
+
+    Not thread-safe: one thread (the recorder's writer thread) calls everything.
+
+    Args:
+        path: bag directory to create (must not exist).
+        topics: topics to register, in this order (connection ids 1..n).
+        custom_data: ``custom_data`` strings of ``metadata.yaml``.
+
+    """
+
+    def __init__(self, path: str | Path, topics: Sequence[TopicSpec] = TOPICS,
+                 custom_data: Mapping[str, str] | None = None) -> None:
+        from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
+        self.path = Path(path)
+        self._ts = _typestore()
+        try:
+            self._writer = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
+            for k, v in (custom_data or {}).items():
+                self._writer.set_custom_data(k, v)
+            self._writer.open()
+        except WriterError as exc:
+            raise BagError(f'cannot create bag {self.path}: {exc}') from None
+        self.connections = {}
+        for spec in topics:
+            self.connections[spec.name] = self._writer.add_connection(
+                spec.name, spec.msgtype, typestore=self._ts,
+                offered_qos_profiles=_qos(spec.qos))
+        self.counts: dict[str, int] = dict.fromkeys(self.connections, 0)
+        self._last_ns = 0
+        self.flush()   # schemas and channels reach the file at once
+
+    def write(self, topic: str, stamp_ns: int, data: bytes | memoryview) -> None:
+        """Append one CDR-serialised message received at ``stamp_ns`` (ns, log time)."""
+        # log times must not go backwards: an unindexed (recovered) MCAP is read in file order
+        stamp_ns = max(int(stamp_ns), self._last_ns)
+        self._last_ns = stamp_ns
+        self._writer.write(self.connections[topic], stamp_ns, data)
+        self.counts[topic] += 1
+
+    def set_custom_data(self, key: str, value: str) -> None:
+        """Set a ``custom_data`` entry of metadata.yaml (written at close)."""
+        self._writer.set_custom_data(key, value)
+
+    def flush(self) -> None:
+        """Close the pending MCAP chunk and push it to the OS (survives SIGKILL of the writer).
+
+        rosbags (0.10/0.11) has no public flush: its MCAP storage keeps the open chunk in
+        memory until it exceeds 1 MiB. ``close_chunk`` writes it as a complete chunk record.
+        """
+        storage = getattr(self._writer, 'storage', None)
+        if storage is None:
+            return
+        chunk = getattr(storage, 'chunk', None)
+        if chunk is not None and chunk.bio.tell() and hasattr(storage, 'close_chunk'):
+            storage.close_chunk()
+        bio = getattr(storage, 'bio', None)
+        if bio is not None:
+            bio.flush()
+
+    def close(self) -> None:
+        """Write the MCAP summary and footer and metadata.yaml."""
+        if getattr(self._writer, 'storage', None) is not None:
+            self._writer.close()
+
+
+# --- reading: raw access ---------------------------------------------------------------------
+
+class RawMessage(NamedTuple):
+    """One message of a bag, CDR-serialised."""
+
+    topic: str
+    msgtype: str
+    log_ns: int
+    data: bytes
+
+
+def find_mcap(path: Path) -> Path | None:
+    """Return the MCAP file of a bag directory (or the file itself), None if there is none."""
+    if path.is_file():
+        return path if path.suffix == '.mcap' else None
+    files = sorted(path.glob('*.mcap'))
+    return files[0] if files else None
+
+
+def is_unfinished(path: str | Path) -> bool:
+    """Tell whether a bag was not closed (no metadata.yaml or no MCAP footer)."""
+    path = Path(path)
+    mcap = find_mcap(path)
+    if mcap is None:
+        return False
+    if path.is_dir() and not (path / 'metadata.yaml').exists():
+        return True
+    with mcap.open('rb') as f:
+        size = f.seek(0, 2)
+        if size < len(MCAP_MAGIC) * 2:
+            return True
+        f.seek(-len(MCAP_MAGIC), 2)
+        return f.read() != MCAP_MAGIC
+
+
+def _complete_prefix(mcap: Path) -> int:
+    """Return the byte length of the whole top-level records at the start of an MCAP file."""
+    with mcap.open('rb') as f:
+        if f.read(8) != MCAP_MAGIC:
+            raise BagError(f'{mcap} is not an MCAP file (bad magic)')
+        end = f.seek(0, 2)
+        pos = 8
+        while pos + 9 <= end:
+            f.seek(pos)
+            op, length = struct.unpack('<BQ', f.read(9))
+            if op in (0x00, 0x02) or pos + 9 + length > end:   # footer or cut-off record
+                break
+            pos += 9 + length
+            if op == 0x0F:   # data end: the summary follows
+                break
+        return pos
+
+
+def _patched_copy(mcap: Path, tmpdir: Path) -> Path:
+    """Copy the complete records of an unfinished MCAP and close it with data end + footer."""
+    n = _complete_prefix(mcap)
+    out = tmpdir / mcap.name
+    with mcap.open('rb') as src, out.open('wb') as dst:
+        remaining = n
+        while remaining:
+            buf = src.read(min(remaining, 1 << 20))
+            if not buf:
+                break
+            dst.write(buf)
+            remaining -= len(buf)
+        dst.write(struct.pack('<BQI', 0x0F, 4, 0))               # data end, no CRC
+        dst.write(struct.pack('<BQQQI', 0x02, 20, 0, 0, 0))      # footer, no summary
+        dst.write(MCAP_MAGIC)
+    return out
+
+
+# What rosbags raises on damaged input: its ReaderError, and plain errors from parsing random
+# bytes (lengths that overflow, short reads, failed decompression).
+_READ_ERRORS = (Exception,)
+
+
+def _why(exc: BaseException) -> str:
+    text = str(exc)
+    return text if type(exc).__name__ == 'ReaderError' else f'{type(exc).__name__}: {text}'
+
+
+def _open_reader(mcap_or_dir: Path) -> Any:
+    from rosbags.rosbag2 import Reader
+    try:
+        reader = Reader(mcap_or_dir)
+        reader.open()
+    except _READ_ERRORS as exc:
+        raise BagError(f'cannot read bag {mcap_or_dir}: {_why(exc)}') from None
+    return reader
+
+
+class _Opened:
+    """A bag opened for reading: a finished bag as is, an unfinished one via a patched copy."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._tmp: tempfile.TemporaryDirectory[str] | None = None
+        if not self.path.exists():
+            raise BagError(f'{self.path} does not exist')
+        mcap = find_mcap(self.path)
+        if self.path.is_dir() and mcap is None:
+            what = ('an empty directory' if not any(self.path.iterdir())
+                    else 'a directory with no .mcap file')
+            raise BagError(f'{self.path} is not a rosbag2 MCAP bag ({what})')
+        if mcap is None:
+            raise BagError(f'{self.path} is not a rosbag2 MCAP bag (expected a directory or '
+                           f'a .mcap file)')
+        if mcap.stat().st_size == 0:
+            raise BagError(f'bag {self.path} is empty ({mcap.name} has 0 bytes)')
+        self.unfinished = is_unfinished(self.path)
+        self.metadata = self._metadata()
+        if self.unfinished:
+            self._tmp = tempfile.TemporaryDirectory(prefix='tensegrity-bag-')
+            target = _patched_copy(mcap, Path(self._tmp.name))
+        else:
+            target = self.path
+        try:
+            self.reader = _open_reader(target)
+        except BagError:
+            self.close()
+            raise
+
+    def _metadata(self) -> dict[str, Any]:
+        meta = self.path / 'metadata.yaml' if self.path.is_dir() else None
+        if meta is None or not meta.exists():
+            return {}
+        import yaml
+        try:
+            doc = yaml.safe_load(meta.read_text(encoding='utf-8')) or {}
+        except (OSError, yaml.YAMLError) as exc:
+            raise BagError(f'cannot read {meta}: {exc}') from None
+        return doc.get('rosbag2_bagfile_information', {}) if isinstance(doc, dict) else {}
+
+    def close(self) -> None:
+        reader = getattr(self, 'reader', None)
+        if reader is not None and reader.is_open:
+            reader.close()
+        if self._tmp is not None:
+            self._tmp.cleanup()
+            self._tmp = None
+
+    def __enter__(self) -> _Opened:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def custom_data(path: str | Path) -> dict[str, str]:
+    """Return the ``custom_data`` of a finished bag's metadata.yaml ({} if none)."""
+    with _Opened(path) as bag:
+        return dict(bag.metadata.get('custom_data') or {})
+
+
+def iter_messages(path: str | Path, topics: Iterable[str] | None = None) -> Iterator[RawMessage]:
+    """Yield the raw messages of a bag in log-time order (optionally only some topics)."""
+    with _Opened(path) as bag:
+        conns = [c for c in bag.reader.connections if topics is None or c.topic in set(topics)]
+        try:
+            for conn, ns, data in bag.reader.messages(connections=conns):
+                yield RawMessage(conn.topic, conn.msgtype, ns, bytes(data))
+        except _READ_ERRORS as exc:
+            raise BagError(f'bag {bag.path} is corrupted: {_why(exc)}') from None
+
+
+def topic_counts(path: str | Path) -> dict[str, int]:
+    """Return the number of messages per topic."""
+    counts: dict[str, int] = defaultdict(int)
+    for m in iter_messages(path):
+        counts[m.topic] += 1
+    return dict(counts)
+
+
+def recover(path: str | Path, out: str | Path | None = None) -> Path:
+    """Rewrite an unfinished bag (recorder killed) as a complete bag; return its path.
+
+    The complete MCAP chunks are kept, a cut-off last record is dropped; the new bag (default
+    ``<path>.recovered``) has a summary, a footer and metadata.yaml, so ``ros2 bag info``,
+    Foxglove and indexed readers open it.
+    """
+    from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
+    path = Path(path)
+    out = Path(out) if out is not None else path.with_name(path.name + '.recovered')
+    with _Opened(path) as bag:
+        try:
+            writer = Writer(out, version=9, storage_plugin=StoragePlugin.MCAP)
+            writer.set_custom_data('tensegrity.recovered_from', str(path))
+            writer.open()
+        except WriterError as exc:
+            raise BagError(f'cannot create {out}: {exc}') from None
+        conns = {}
+        for c in bag.reader.connections:
+            conns[c.id] = writer.add_connection(
+                c.topic, c.msgtype, msgdef=c.msgdef.data, rihs01=c.digest or 'RIHS01_' + '0' * 64,
+                offered_qos_profiles=c.ext.offered_qos_profiles)
+        try:
+            for c, ns, data in bag.reader.messages():
+                writer.write(conns[c.id], ns, data)
+        except _READ_ERRORS as exc:
+            raise BagError(f'bag {path} is corrupted: {_why(exc)}') from None
+        finally:
+            writer.close()
+    return out
+
+
+# --- reading: RunLogs ------------------------------------------------------------------------
+
+def _stamp_ns(stamp: Any) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+@dataclass
+class _Reference:
+    log_ns: int
+    start_ns: int          # header stamp; 0 = from receipt
+    names: tuple[str, ...]
+    times: np.ndarray      # (n,) s
+    pos: np.ndarray        # (n, m)
+
+    def sample(self, t_rel: np.ndarray, joint: str) -> np.ndarray:
+        if joint not in self.names:
+            return np.full(t_rel.shape, np.nan)
+        col = self.pos[:, self.names.index(joint)]
+        return np.interp(t_rel, self.times, col)
+
+    def motion_end(self) -> float:
+        """Time since start (s) from which the positions no longer change."""
+        moving = np.any(np.abs(self.pos - self.pos[-1]) > 1e-12, axis=1)
+        if not np.any(moving):
+            return 0.0
+        return float(self.times[int(np.flatnonzero(moving)[-1]) + 1])
+
+
+@dataclass
+class _Series:
+    """Decoded content of one bag, before alignment."""
+
+    js_stamp: list[int] = field(default_factory=list)
+    js_log: list[int] = field(default_factory=list)
+    js_pos: list[list[float]] = field(default_factory=list)
+    js_tau: list[list[float]] = field(default_factory=list)
+    gt: dict[int, tuple[float, float, float]] = field(default_factory=dict)  # theta, tau1, tau2
+    refs: list[_Reference] = field(default_factory=list)
+    held: dict[str, tuple[list[int], list[Any]]] = field(
+        default_factory=lambda: defaultdict(lambda: ([], [])))
+    step: dict[int, tuple[float, float, float, float]] = field(default_factory=dict)
+    modes: list[tuple[int, str]] = field(default_factory=list)
+    run_info: list[tuple[int, dict[str, Any]]] = field(default_factory=list)
+    param_events: list[dict[str, Any]] = field(default_factory=list)
+    topics: set[str] = field(default_factory=set)
+
+
+def _ordered(names: Sequence[str], values: Sequence[float]) -> list[float] | None:
+    names = list(names)
+    if sorted(names) != sorted(JOINT_NAMES) or len(values) != len(names):
+        return None
+    return [float(values[names.index(j)]) for j in JOINT_NAMES]
+
+
+def _param_value(v: Any) -> Any:
+    # rcl_interfaces/ParameterValue: type 1 bool, 2 int, 3 double, 4 string, 5..9 arrays
+    pick = {1: 'bool_value', 2: 'integer_value', 3: 'double_value', 4: 'string_value',
+            5: 'byte_array_value', 6: 'bool_array_value', 7: 'integer_array_value',
+            8: 'double_array_value', 9: 'string_array_value'}.get(int(v.type))
+    if pick is None:
+        return None
+    val = getattr(v, pick)
+    if isinstance(val, np.ndarray):
+        return val.tolist()
+    if isinstance(val, (list, tuple)):
+        return list(val)
+    return val
+
+
+def _decode(path: Path) -> _Series:
+    ts = _typestore()
+    s = _Series()
+    suffix = {spec.name.rsplit(NAMESPACE, 1)[-1]: spec for spec in TOPICS}
+
+    def kind(topic: str) -> str:
+        for key in sorted(suffix, key=len, reverse=True):
+            if topic.endswith(key):
+                return key
+        return topic
+
+    for m in iter_messages(path):
+        s.topics.add(m.topic)
+        k = kind(m.topic)
+        if k not in suffix:
+            continue
+        try:
+            msg = ts.deserialize_cdr(m.data, m.msgtype)
+        except Exception as exc:  # noqa: BLE001 - any decoding failure means a corrupted bag
+            raise BagError(f'bag {path}: cannot decode a {m.msgtype} message on {m.topic} '
+                           f'({type(exc).__name__}: {exc})') from None
+        if k == '/joint_states':
+            pos = _ordered(msg.name, msg.position)
+            eff = _ordered(msg.name, msg.effort)
+            if pos is None or eff is None:
+                continue
+            s.js_stamp.append(_stamp_ns(msg.header.stamp))
+            s.js_log.append(m.log_ns)
+            s.js_pos.append(pos)
+            s.js_tau.append(eff[1:])
+        elif k == '/plant_sim/ground_truth':
+            pos = _ordered(msg.name, msg.position)
+            eff = _ordered(msg.name, msg.effort)
+            if pos is not None and eff is not None:
+                s.gt[_stamp_ns(msg.header.stamp)] = (pos[0], eff[1], eff[2])
+        elif k == '/reference':
+            if not msg.points or not msg.joint_names:
+                continue
+            times = np.array([_stamp_ns(p.time_from_start) * 1e-9 for p in msg.points])
+            try:
+                pos = np.array([list(p.positions) for p in msg.points], dtype=float)
+                pos = pos.reshape(len(msg.points), len(msg.joint_names))
+            except ValueError:
+                continue
+            s.refs.append(_Reference(m.log_ns, _stamp_ns(msg.header.stamp),
+                                     tuple(msg.joint_names), times, pos))
+        elif k in ('/tension_setpoint', '/motor_velocity_command'):
+            if len(msg.data) == 2:
+                s.held[k][0].append(m.log_ns)
+                s.held[k][1].append(np.asarray(msg.data, dtype=float))
+        elif k == '/stiffness':
+            s.held[k][0].append(m.log_ns)
+            s.held[k][1].append(float(msg.data))
+        elif k == '/mpc_controller/step_info':
+            d = np.asarray(msg.data, dtype=float)
+            if d.size >= 4:
+                s.step[int(round(d[0] * 1e9))] = (d[1], d[2], d[3], d[4] if d.size > 4 else 0.0)
+        elif k == '/mpc_controller/mode':
+            s.modes.append((m.log_ns, str(msg.data)))
+        elif k == '/run_info':
+            try:
+                doc = json.loads(msg.data)
+            except ValueError:
+                continue
+            if isinstance(doc, dict):
+                s.run_info.append((m.log_ns, doc))
+        elif k == '/parameter_events':
+            for p in list(msg.new_parameters) + list(msg.changed_parameters):
+                ev = {'log_ns': m.log_ns, 'node': str(msg.node), 'name': str(p.name),
+                      'value': _param_value(p.value)}
+                s.param_events.append(ev)
+                if (p.name == 'mode' and str(msg.node).endswith('mpc_controller')
+                        and isinstance(ev['value'], str)):
+                    s.modes.append((m.log_ns, ev['value']))
+    s.modes.sort(key=lambda x: x[0])
+    return s
+
+
+def _merge_run_info(s: _Series, bag_meta: Mapping[str, Any]) -> dict[str, Any]:
+    info: dict[str, Any] = {}
+    cd = (bag_meta.get('custom_data') or {}).get(CUSTOM_DATA_RUN_INFO)
+    if cd:
+        try:
+            doc = json.loads(cd)
+            if isinstance(doc, dict):
+                info.update(doc)
+        except ValueError:
+            pass
+    nodes: dict[str, Any] = {}
+    for _, doc in s.run_info:
+        if 'node' in doc and 'parameters' in doc:   # parameter snapshot of one node
+            nodes[str(doc['node'])] = doc['parameters']
+        else:
+            info.update(doc)
+    if nodes:
+        info['node_parameters'] = nodes
+        ctrl = next((v for k, v in nodes.items() if k.endswith('mpc_controller')), None)
+        if isinstance(ctrl, dict):
+            info.setdefault('controller', ctrl)
+            if 'formulation' in ctrl:
+                info.setdefault('formulation', ctrl['formulation'])
+            mech = {k.split('.', 1)[1]: v for k, v in ctrl.items()
+                    if k.startswith('mechanism.')}
+            if mech:
+                info.setdefault('mechanism', mech)
+            lim = {k.split('.', 1)[1]: v for k, v in ctrl.items() if k.startswith('limits.')}
+            if {'tau_min', 'tau_max'} <= set(lim):
+                info.setdefault('limits', lim)
+            if 'sample_time' in ctrl:
+                info.setdefault('sample_time', ctrl['sample_time'])
+    return info
+
+
+def _held(log_times: np.ndarray, ev_ns: list[int], values: list[Any], width: int) -> np.ndarray:
+    """Value of an un-stamped topic per sample: the last one that arrived before the next sample.
+
+    The command computed from sample k arrives between sample k and sample k+1.
+    """
+    n = log_times.size
+    out = np.full((n, width) if width > 1 else (n,), np.nan)
+    if not ev_ns:
+        return out
+    ev = np.asarray(ev_ns, dtype=np.int64)
+    vals = np.asarray(values, dtype=float)
+    nxt = np.append(log_times[1:], np.iinfo(np.int64).max)
+    idx = np.searchsorted(ev, nxt, side='left') - 1
+    ok = idx >= 0
+    out[ok] = vals[idx[ok]]
+    return out
+
+
+def _split_points(s: _Series) -> list[tuple[int, dict[str, Any]]]:
+    """Start log times of the experiments in a bag (run_info messages naming an experiment)."""
+    starts = [(ns, d) for ns, d in s.run_info if 'experiment' in d and 'parameters' not in d]
+    out: list[tuple[int, dict[str, Any]]] = []
+    for ns, d in starts:
+        if out and out[-1][1].get('experiment') == d.get('experiment'):
+            continue
+        out.append((ns, d))
+    return out
+
+
+def bag_to_runlogs(path: str | Path) -> dict[str, RunLog]:
+    """Read a bag of this package into RunLogs, one per experiment it holds (name -> RunLog).
+
+    Raises:
+        BagError: not a bag, corrupted, empty, or no usable ``joint_states`` in it.
+
+    """
+    path = Path(path)
+    with _Opened(path) as bag:
+        bag_meta = bag.metadata
+        unfinished = bag.unfinished
+    s = _decode(path)
+    if not any(t.endswith(REQUIRED_SUFFIX) for t in s.topics):
+        have = ', '.join(sorted(s.topics)) or 'no messages at all'
+        raise BagError(f'bag {path} has no {NAMESPACE}{REQUIRED_SUFFIX} topic (it has: {have})')
+    if not s.js_stamp:
+        raise BagError(f'bag {path} has no valid joint_states messages (names must be '
+                       f'{list(JOINT_NAMES)})')
+    info = _merge_run_info(s, bag_meta)
+    splits = _split_points(s)
+    js_log = np.asarray(s.js_log, dtype=np.int64)
+    bounds = [ns for ns, _ in splits[1:]]
+    groups = np.searchsorted(np.asarray(bounds, dtype=np.int64), js_log, side='right') \
+        if bounds else np.zeros(js_log.size, dtype=int)
+    logs: dict[str, RunLog] = {}
+    for g in range(max(1, len(splits))):
+        sel = np.flatnonzero(groups == g)
+        if not sel.size:
+            continue
+        extra = splits[g][1] if splits else {}
+        run_info = {**info, **extra}
+        name = str(run_info.get('experiment') or path.name.removesuffix('.mcap'))
+        start_ns = splits[g][0] if splits else -(2 ** 63)
+        log = _build_runlog(s, sel, start_ns, name, run_info, unfinished, path)
+        if log is not None:
+            logs[name if name not in logs else f'{name}_{g}'] = log
+    if not logs:
+        raise BagError(f'bag {path} has joint_states but no reference: nothing to analyse')
+    return logs
+
+
+def _build_runlog(s: _Series, sel: np.ndarray, start_ns: int, name: str,
+                  info: Mapping[str, Any], unfinished: bool, path: Path) -> RunLog | None:
+    stamp = np.asarray(s.js_stamp, dtype=np.int64)[sel]
+    logt = np.asarray(s.js_log, dtype=np.int64)[sel]
+    pos = np.asarray(s.js_pos, dtype=float)[sel]
+    tau = np.asarray(s.js_tau, dtype=float)[sel]
+    refs = [r for r in s.refs if start_ns <= r.log_ns <= logt[-1]]
+    if not refs:
+        refs = [r for r in s.refs if r.log_ns <= logt[-1]][-1:]
+    if not refs:
+        return None
+    # A reference stamped 0 starts when received: on the sample clock, at the stamp of the
+    # last sample that arrived before it.
+    for r in refs:
+        if r.start_ns == 0:
+            j = max(int(np.searchsorted(logt, r.log_ns, side='right')) - 1, 0)
+            r.start_ns = int(stamp[j])
+    # the experiment starts with its first reference
+    t0 = refs[0].start_ns
+    keep = stamp >= t0
+    if not np.any(keep):
+        return None
+    stamp, logt, pos, tau = stamp[keep], logt[keep], pos[keep], tau[keep]
+    n = stamp.size
+    sample_time = float(info.get('sample_time') or
+                        (np.median(np.diff(stamp)) * 1e-9 if n > 1 else 0.007))
+    modes_seen = [m for _, m in s.modes]
+    modes = list(dict.fromkeys(list(info.get('modes') or []) + modes_seen))
+    source = info.get('source') or ('simulation' if s.gt else 'hardware')
+    meta = {k: v for k, v in info.items() if k not in ('experiment', 'source', 'formulation')}
+    meta['bag'] = str(path)
+    meta['bag_unfinished'] = unfinished
+    log = RunLog.allocate(name, sample_time, n, source=str(source),
+                          formulation=str(info.get('formulation') or 'torque'), modes=modes,
+                          meta=meta)
+    d = log.data
+    d['t'][:] = (stamp - t0) * 1e-9
+    d['theta_meas'][:] = pos[:, 0]
+    d['rho_meas'][:] = pos[:, 1:]
+    d['tau_meas'][:] = tau
+    # reference active at each sample: the last one received before that sample arrived
+    active = np.searchsorted(np.asarray([r.log_ns for r in refs]), logt, side='right') - 1
+    ts_abs = stamp * 1e-9
+    stiff_start = math.inf
+    phase = np.full(n, PHASES.index(PHASE_TRACKING), dtype=float)
+    for i, r in enumerate(refs):
+        idx = np.flatnonzero(active == i)
+        if not idx.size:
+            continue
+        t_rel = ts_abs[idx] - r.start_ns * 1e-9
+        d['theta_ref'][idx] = r.sample(t_rel, 'theta')
+        d['rho_ref'][idx, 0] = r.sample(t_rel, 'cable_1')
+        d['rho_ref'][idx, 1] = r.sample(t_rel, 'cable_2')
+        if 'cable_1' in r.names or 'cable_2' in r.names:
+            stiff_start = min(stiff_start, r.start_ns * 1e-9)
+            phase[idx] = PHASES.index(PHASE_STIFFNESS)
+        else:
+            phase[idx] = np.where(t_rel < r.motion_end() - 1e-9, PHASES.index(PHASE_TRACKING),
+                                  PHASES.index(PHASE_HOLD))
+    # mode per sample (held from arrival); a switch to stiffness starts that phase as well
+    mode = np.full(n, -1.0)
+    for ns, mname in s.modes:
+        after = logt >= ns
+        mode[after] = modes.index(mname)
+        if mname == STIFFNESS_MODE and np.any(after):
+            stiff_start = min(stiff_start, ts_abs[int(np.argmax(after))])
+    if math.isfinite(stiff_start):
+        phase[ts_abs >= stiff_start - 1e-9] = PHASES.index(PHASE_STIFFNESS)
+    d['phase'][:] = phase
+    d['mode'][:] = mode
+    if s.gt:
+        gt = np.array([s.gt.get(int(x), (np.nan, np.nan, np.nan)) for x in stamp])
+        d['theta_true'][:] = gt[:, 0]
+        d['tau_true'][:] = gt[:, 1:]
+    for key, col in (('/tension_setpoint', 'tau_cmd'), ('/motor_velocity_command',
+                                                        'motor_vel_cmd')):
+        if key in s.held:
+            ev, vals = s.held[key]
+            d[col][:] = _held(logt, ev, vals, 2)
+    if '/stiffness' in s.held:
+        ev, vals = s.held['/stiffness']
+        d['k_theta'][:] = _held(logt, ev, vals, 1)
+    if s.step:
+        st = np.array([s.step.get(int(x), (np.nan,) * 4) for x in stamp])
+        d['solve_ms'][:] = st[:, 0]
+        d['qp_iter'][:] = st[:, 2]
+        ok = np.isfinite(st[:, 0])
+        log.deadline_misses = int(np.count_nonzero(st[ok, 0] > 1000.0 * sample_time))
+    return log
+
+
+def write_csv(log: RunLog, path: str | Path) -> Path:
+    """Export a RunLog's aligned time series as CSV (one column per series component)."""
+    path = Path(path)
+    cols: list[str] = []
+    arrays: list[np.ndarray] = []
+    for name in RunLog.series_names():
+        if name not in log.data:
+            continue
+        a = np.asarray(log.data[name], dtype=float)
+        if a.ndim == 1:
+            cols.append(name)
+            arrays.append(a)
+        else:
+            for j in range(a.shape[1]):
+                cols.append(f'{name}_{j + 1}')
+                arrays.append(a[:, j])
+    table = np.column_stack(arrays) if arrays else np.zeros((0, 0))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savetxt(path, table, delimiter=',', header=','.join(cols), comments='', fmt='%.9g')
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m tensegrity_mpc.bag_io recover BAG [OUT]``: repair an unfinished bag."""
+    import argparse
+    import sys
+    ap = argparse.ArgumentParser(prog='python -m tensegrity_mpc.bag_io',
+                                 description='Repair a bag whose recorder was killed.')
+    sub = ap.add_subparsers(dest='cmd', required=True)
+    rec = sub.add_parser('recover', help='rewrite an unfinished bag as a complete one')
+    rec.add_argument('bag', type=Path)
+    rec.add_argument('out', type=Path, nargs='?', default=None,
+                     help='new bag directory (default BAG.recovered)')
+    args = ap.parse_args(argv)
+    try:
+        out = recover(args.bag, args.out)
+    except BagError as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return 1
+    n = sum(topic_counts(out).values())
+    print(f'recovered {n} messages into {out}')
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,296 @@
+# SPDX-License-Identifier: Apache-2.0
+"""``recorder`` node: record the package's topics into a rosbag2 MCAP bag (rosbags, no ros2 CLI).
+
+Subscriptions are ``raw``: the callback gets the CDR bytes as they came off the wire, stamps
+them with the receive time and puts them into a bounded queue; a writer thread drains the queue
+into :class:`tensegrity_mpc.bag_io.BagWriter`. A full queue drops the message and counts it
+(``recorder_stats`` in metadata.yaml, /diagnostics), it never blocks the executor.
+
+Crash safety: the writer closes the open MCAP chunk and flushes it every ``flush_period`` s;
+after SIGKILL the bag holds everything up to the last flush (no metadata.yaml; read it as is
+with ``tensegrity-analyse`` or repair it with ``python -m tensegrity_mpc.bag_io recover BAG``).
+SIGINT/SIGTERM shut rclpy down, ``destroy_node`` drains the queue and closes the bag.
+
+Run information: the ``run_info`` parameter (a JSON object, e.g. experiment, plant profile,
+seed, formulation) goes into metadata.yaml ``custom_data`` and, as the first message, onto
+``/tensegrity/run_info``; the parameters of the nodes named in ``snapshot_nodes`` are fetched
+once they appear and written there too, as ``{"node": ..., "parameters": {...}}``.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+from pathlib import Path
+import queue
+import sys
+import threading
+import time
+from typing import Any
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.srv import GetParameters, ListParameters
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import parameter_value_to_python
+from rclpy.qos import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    qos_profile_parameter_events,
+    QoSProfile,
+    ReliabilityPolicy,
+)
+from rclpy.serialization import serialize_message
+from std_msgs.msg import String
+
+from tensegrity_mpc._threads import limit_blas_threads
+from tensegrity_mpc.bag_io import (
+    BagError,
+    BagWriter,
+    CUSTOM_DATA_RUN_INFO,
+    CUSTOM_DATA_STATS,
+    RUN_INFO_TOPIC,
+    TOPICS,
+    TopicSpec,
+)
+from tensegrity_mpc.model import ConfigError
+
+STOP = object()
+
+
+def _qos(kind: str) -> Any:
+    if kind == 'parameter_events':
+        return qos_profile_parameter_events
+    # Subscriber side: compatible with the publishers' QoS (doc/ARCHITECTURE.md) and deep
+    # enough that a slow executor turn does not overwrite samples in the DDS queue.
+    rel = ReliabilityPolicy.BEST_EFFORT if kind == 'sensor' else ReliabilityPolicy.RELIABLE
+    dur = DurabilityPolicy.TRANSIENT_LOCAL if kind == 'latched' else DurabilityPolicy.VOLATILE
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=rel,
+                      durability=dur)
+
+
+def _msg_class(msgtype: str) -> Any:
+    import importlib
+    pkg, _, name = msgtype.split('/')
+    return getattr(importlib.import_module(f'{pkg}.msg'), name)
+
+
+def _default_output() -> str:
+    return str(Path('bags') / dt.datetime.now().strftime('%Y%m%d-%H%M%S'))
+
+
+class Recorder(Node):
+    """Record the package's topics into one MCAP bag."""
+
+    def __init__(self, node_name: str = 'recorder', namespace: str = '/tensegrity',
+                 **node_kw: Any) -> None:
+        super().__init__(node_name, namespace=namespace, **node_kw)
+        desc = ParameterDescriptor
+        out = self.declare_parameter(
+            'output', _default_output(),
+            desc(description='bag directory to create (must not exist)',
+                 read_only=True)).value
+        qsize = self.declare_parameter(
+            'queue_size', 20000,
+            desc(description='messages buffered between callbacks and the writer thread',
+                 read_only=True)).value
+        self._flush_period = float(self.declare_parameter(
+            'flush_period', 0.5,
+            desc(description='seconds between MCAP chunk flushes (loss window on SIGKILL)',
+                 read_only=True)).value)
+        run_info = self.declare_parameter(
+            'run_info', '{}',
+            desc(description='JSON object describing the run (experiment, seed, ...)',
+                 read_only=True)).value
+        self._snapshot_nodes = list(self.declare_parameter(
+            'snapshot_nodes', ['mpc_controller', 'tension_loop', 'plant_sim'],
+            desc(description='nodes (in this namespace) whose parameters go into the bag',
+                 read_only=True)).value)
+        try:
+            info = json.loads(run_info)
+            if not isinstance(info, dict):
+                raise ValueError('not an object')
+        except ValueError as exc:
+            from tensegrity_mpc.model import ConfigError
+            raise ConfigError(f'run_info must be a JSON object, got {run_info!r} '
+                              f'({exc})') from None
+        ns = self.get_namespace().rstrip('/')
+        # resolve the package's topics in this node's namespace (remappable defaults)
+        self._specs = [TopicSpec(s.name.replace('/tensegrity', ns, 1)
+                                 if s.name.startswith('/tensegrity/') else s.name,
+                                 s.msgtype, s.qos) for s in TOPICS]
+        self._run_info_topic = RUN_INFO_TOPIC.replace('/tensegrity', ns, 1)
+        try:
+            self._bag = BagWriter(out, self._specs,
+                                  {CUSTOM_DATA_RUN_INFO: json.dumps(info, sort_keys=True)})
+        except BagError as exc:
+            from tensegrity_mpc.model import ConfigError
+            raise ConfigError(str(exc)) from None
+        self.output = self._bag.path
+        self._queue: queue.Queue[Any] = queue.Queue(maxsize=int(qsize))
+        self.received: dict[str, int] = {s.name: 0 for s in self._specs}
+        self.dropped: dict[str, int] = {s.name: 0 for s in self._specs}
+        self._error: str | None = None
+        self._enqueue(self._run_info_topic, serialize_message(String(data=json.dumps(info))))
+        self._writer = threading.Thread(target=self._write_loop, name='bag-writer',
+                                        daemon=True)
+        self._writer.start()
+        self._subs = [
+            self.create_subscription(_msg_class(s.msgtype), s.name,
+                                     self._callback(s.name), _qos(s.qos), raw=True)
+            for s in self._specs]
+        self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self._diag_timer = self.create_timer(1.0, self._publish_diagnostics)
+        self._pending: dict[str, Any] = {}
+        self._snapped: set[str] = set()
+        self._snap_timer = self.create_timer(0.5, self._snapshot)
+        self._closed = False
+        self.get_logger().info(f'recording {len(self._specs)} topics into {self.output}')
+
+    # --- receiving (executor thread) -----------------------------------------------------
+    def _callback(self, topic: str) -> Any:
+        def cb(data: bytes) -> None:
+            self._enqueue(topic, data)
+        return cb
+
+    def _enqueue(self, topic: str, data: bytes) -> None:
+        self.received[topic] += 1
+        try:
+            self._queue.put_nowait((topic, time.time_ns(), data))
+        except queue.Full:
+            self.dropped[topic] += 1
+
+    # --- writing (writer thread) ---------------------------------------------------------
+    def _write_loop(self) -> None:
+        last_flush = time.monotonic()
+        while True:
+            try:
+                item = self._queue.get(timeout=self._flush_period)
+            except queue.Empty:
+                item = None
+            if item is STOP:
+                break
+            try:
+                if item is not None:
+                    self._bag.write(*item)
+                if time.monotonic() - last_flush >= self._flush_period:
+                    self._bag.flush()
+                    last_flush = time.monotonic()
+            except Exception as exc:  # noqa: BLE001 - keep draining, report the failure
+                if self._error is None:
+                    self._error = f'{type(exc).__name__}: {exc}'
+
+    # --- parameter snapshots -------------------------------------------------------------
+    def _snapshot(self) -> None:
+        ns = self.get_namespace().rstrip('/') or ''
+        present = {f'{n_ns.rstrip("/")}/{n}' for n, n_ns in
+                   self.get_node_names_and_namespaces()}
+        for name in self._snapshot_nodes:
+            full = f'{ns}/{name}'
+            if full in self._snapped or full in self._pending or full not in present:
+                continue
+            client = self.create_client(ListParameters, f'{full}/list_parameters')
+            if not client.service_is_ready():
+                self.destroy_client(client)
+                continue
+            fut = client.call_async(ListParameters.Request())
+            self._pending[full] = (client, None)
+            fut.add_done_callback(lambda f, full=full: self._listed(full, f))
+
+    def _listed(self, full: str, fut: Any) -> None:
+        client, _ = self._pending.get(full, (None, None))
+        if client is not None:
+            self.destroy_client(client)
+        res = fut.result()
+        if res is None:
+            self._pending.pop(full, None)
+            return
+        names = list(res.result.names)
+        getter = self.create_client(GetParameters, f'{full}/get_parameters')
+        self._pending[full] = (getter, names)
+        fut2 = getter.call_async(GetParameters.Request(names=names))
+        fut2.add_done_callback(lambda f, full=full: self._got(full, f))
+
+    def _got(self, full: str, fut: Any) -> None:
+        getter, names = self._pending.pop(full, (None, []))
+        if getter is not None:
+            self.destroy_client(getter)
+        res = fut.result()
+        if res is None:
+            return
+        params = {}
+        for n, v in zip(names, res.values, strict=False):
+            val = parameter_value_to_python(v)
+            params[n] = list(val) if isinstance(val, (list, tuple)) else val
+        self._snapped.add(full)
+        doc = {'node': full, 'parameters': params}
+        self._enqueue(self._run_info_topic,
+                      serialize_message(String(data=json.dumps(doc, default=str))))
+
+    # --- status ----------------------------------------------------------------------------
+    def stats(self) -> dict[str, Any]:
+        """Return received / dropped counts per topic and the queue depth."""
+        return {'received': dict(self.received), 'dropped': dict(self.dropped),
+                'queue_depth': self._queue.qsize(), 'error': self._error}
+
+    def _publish_diagnostics(self) -> None:
+        dropped = sum(self.dropped.values())
+        st = DiagnosticStatus()
+        st.level = (DiagnosticStatus.ERROR if self._error else
+                    DiagnosticStatus.WARN if dropped else DiagnosticStatus.OK)
+        st.name = f'{self.get_fully_qualified_name()}: bag'
+        st.hardware_id = str(self.output)
+        st.message = self._error or (f'{dropped} dropped' if dropped else 'recording')
+        st.values = [KeyValue(key='received', value=str(sum(self.received.values()))),
+                     KeyValue(key='dropped', value=str(dropped)),
+                     KeyValue(key='queue_depth', value=str(self._queue.qsize()))]
+        arr = DiagnosticArray()
+        arr.header.stamp = self.get_clock().now().to_msg()
+        arr.status = [st]
+        self._diag_pub.publish(arr)
+
+    def close(self) -> None:
+        """Drain the queue and close the bag (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        for sub in self._subs:
+            self.destroy_subscription(sub)
+        self._queue.put(STOP)
+        self._writer.join()
+        self._bag.set_custom_data(CUSTOM_DATA_STATS, json.dumps(self.stats()))
+        self._bag.close()
+        dropped = sum(self.dropped.values())
+        self.get_logger().info(
+            f'closed {self.output}: {sum(self._bag.counts.values())} messages written, '
+            f'{dropped} dropped')
+
+    def destroy_node(self) -> None:
+        """Close the bag, then destroy the node."""
+        self.close()
+        super().destroy_node()
+
+
+def main(args: list[str] | None = None) -> None:
+    """Run the recorder until Ctrl-C / SIGTERM, then close the bag."""
+    limit_blas_threads()
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = Recorder()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ConfigError as exc:
+        print(f'recorder: {exc}', file=sys.stderr)
+        sys.exit(2)
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,155 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Bags written with rosbags read back into RunLogs; an independent MCAP reader; bad bags."""
+
+import math
+
+from bagtools import DEG, SAMPLE, write_tracking_bag
+import numpy as np
+import pytest
+import yaml
+
+from tensegrity_mpc import bag_io, metrics
+from tensegrity_mpc.bag_io import BagError, NAMESPACE
+from tensegrity_mpc.runlog import PHASES
+
+
+def test_a_synthetic_bag_reads_back_into_an_aligned_runlog(tmp_path):
+    _, exp = write_tracking_bag(tmp_path / 'bag', n=300, err=0.01)
+    logs = bag_io.bag_to_runlogs(tmp_path / 'bag')
+    assert list(logs) == ['track_test']
+    log = logs['track_test']
+    assert len(log) == 300
+    assert log.source == 'simulation' and log.formulation == 'torque'
+    assert log.sample_time == SAMPLE
+    np.testing.assert_allclose(log['t'], np.arange(300) * SAMPLE, atol=1e-9)
+    np.testing.assert_allclose(log['theta_ref'], exp['theta_ref'], atol=1e-12)
+    np.testing.assert_allclose(log['theta_ref'] - log['theta_meas'], 0.01, atol=1e-12)
+    np.testing.assert_allclose(log['theta_ref'] - log['theta_true'], 0.005, atol=1e-12)
+    # the set-point computed from sample k (arrives before sample k+1) is held at sample k
+    np.testing.assert_allclose(log['tau_cmd'][:, 0], np.arange(300))
+    np.testing.assert_allclose(log['solve_ms'], 1.0 + np.arange(300) % 10)
+    assert log.deadline_misses == int(np.count_nonzero(1.0 + np.arange(300) % 10 > 7.0))
+    m = metrics.compute(log)
+    assert m['rmse_deg'] == pytest.approx(0.01 / DEG)
+    assert m['rmse_true_deg'] == pytest.approx(0.005 / DEG)
+
+
+def test_phases_come_from_the_reference_and_the_mode_switch(tmp_path):
+    write_tracking_bag(tmp_path / 'bag', n=400, move_s=1.0, stiffness_at=300)
+    log = bag_io.bag_to_runlogs(tmp_path / 'bag')['track_test']
+    t, phase = log['t'], log['phase']
+    assert np.all(phase[t < 0.99] == PHASES.index('tracking'))
+    # the switch arrives after sample 300: it applies from sample 301 on
+    assert np.all(phase[(t > 1.01) & (t < 300.5 * SAMPLE)] == PHASES.index('hold'))
+    assert np.all(phase[t > 300.5 * SAMPLE] == PHASES.index('stiffness'))
+    assert log.modes == ['tracking', 'stiffness']
+    assert log['mode'][0] == 0 and log['mode'][-1] == 1
+    assert metrics.compute(log)['kind'] == 'stiffness'
+
+
+def test_the_bag_has_ros2_bag_metadata_and_run_info(tmp_path):
+    write_tracking_bag(tmp_path / 'bag', n=50, run_info={'seed': 3, 'plant_profile': 'ideal'})
+    doc = yaml.safe_load((tmp_path / 'bag' / 'metadata.yaml').read_text())
+    info = doc['rosbag2_bagfile_information']
+    assert info['version'] == 9 and info['storage_identifier'] == 'mcap'
+    assert info['relative_file_paths'] == ['bag.mcap']
+    topics = {t['topic_metadata']['name']: t for t in info['topics_with_message_count']}
+    assert topics[f'{NAMESPACE}/joint_states']['message_count'] == 50
+    assert topics[f'{NAMESPACE}/joint_states']['topic_metadata']['type'] == \
+        'sensor_msgs/msg/JointState'
+    assert 'best_effort' in str(topics[f'{NAMESPACE}/joint_states']['topic_metadata'])
+    assert '"seed": 3' in info['custom_data']['tensegrity.run_info']
+    log = bag_io.bag_to_runlogs(tmp_path / 'bag')['track_test']
+    assert log.meta['seed'] == 3 and log.meta['plant_profile'] == 'ideal'
+
+
+def test_an_independent_mcap_reader_decodes_the_bag(tmp_path):
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    write_tracking_bag(tmp_path / 'bag', n=40)
+    counts = {}
+    with open(tmp_path / 'bag' / 'bag.mcap', 'rb') as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        assert reader.get_header().profile == 'ros2'
+        for _schema, channel, message, decoded in reader.iter_decoded_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            if channel.topic.endswith('/joint_states'):
+                assert list(decoded.name) == ['theta', 'cable_1', 'cable_2']
+                assert decoded.header.stamp.sec == 1000
+            assert message.log_time > 0
+        summary = reader.get_summary()
+    assert counts[f'{NAMESPACE}/joint_states'] == 40
+    assert summary.statistics.message_count == sum(counts.values())
+
+
+def test_an_unfinished_bag_is_readable_up_to_the_last_flush_and_recoverable(tmp_path):
+    w, exp = write_tracking_bag(tmp_path / 'bag', n=200, close=False, flush_every=50)
+    # simulate SIGKILL: nothing after the last flush (k = 150) reaches the file
+    w._writer.storage.bio.flush()
+    mcap = tmp_path / 'bag' / 'bag.mcap'
+    size = mcap.stat().st_size
+    raw = mcap.read_bytes()
+    killed = tmp_path / 'killed'
+    killed.mkdir()
+    (killed / 'killed.mcap').write_bytes(raw[:size])
+    assert bag_io.is_unfinished(killed)
+    log = bag_io.bag_to_runlogs(killed)['track_test']
+    assert len(log) == 151       # samples 0..150 were flushed
+    assert log.meta['bag_unfinished'] is True
+    # cut in the middle of a chunk: still readable up to the previous complete chunk
+    cut = tmp_path / 'cut'
+    cut.mkdir()
+    (cut / 'cut.mcap').write_bytes(raw[:size - 100])
+    assert 0 < len(bag_io.bag_to_runlogs(cut)['track_test']) <= 151
+    out = bag_io.recover(killed)
+    assert out.name == 'killed.recovered' and (out / 'metadata.yaml').exists()
+    assert not bag_io.is_unfinished(out)
+    assert bag_io.topic_counts(out)[f'{NAMESPACE}/joint_states'] == 151
+    assert bag_io.main(['recover', str(killed), str(tmp_path / 'again')]) == 0
+
+
+@pytest.mark.parametrize('case, match', [
+    ('missing', 'does not exist'),
+    ('empty_dir', 'not a rosbag2 MCAP bag .an empty directory'),
+    ('not_a_bag', 'not a rosbag2 MCAP bag .a directory with no .mcap'),
+    ('empty_file', 'is empty'),
+    ('garbage', 'bad magic|cannot read bag'),
+    ('wrong_topics', 'has no /tensegrity/joint_states topic'),
+    ('corrupt_chunk', 'corrupted|cannot read bag|cannot decode'),
+])
+def test_bad_bags_give_a_clear_bag_error(tmp_path, case, match):
+    bag = tmp_path / case
+    if case == 'empty_dir':
+        bag.mkdir()
+    elif case == 'not_a_bag':
+        bag.mkdir()
+        (bag / 'notes.txt').write_text('hello')
+    elif case == 'empty_file':
+        bag.mkdir()
+        (bag / 'x.mcap').write_bytes(b'')
+    elif case == 'garbage':
+        bag.mkdir()
+        (bag / 'x.mcap').write_bytes(b'this is not an mcap file at all' * 10)
+    elif case == 'wrong_topics':
+        w = bag_io.BagWriter(bag, topics=[bag_io.TOPICS[-2]])
+        w.close()
+    elif case == 'corrupt_chunk':
+        write_tracking_bag(bag, n=100)
+        mcap = bag / f'{case}.mcap'
+        data = bytearray(mcap.read_bytes())
+        mid = len(data) // 2
+        data[mid:mid + 200] = b'\xff' * 200
+        mcap.write_bytes(bytes(data))
+    with pytest.raises(BagError, match=match):
+        bag_io.bag_to_runlogs(bag)
+
+
+def test_csv_export_has_one_column_per_component(tmp_path):
+    write_tracking_bag(tmp_path / 'bag', n=20)
+    log = bag_io.bag_to_runlogs(tmp_path / 'bag')['track_test']
+    path = bag_io.write_csv(log, tmp_path / 'x.csv')
+    head = path.read_text().splitlines()[0].split(',')
+    assert head[:2] == ['t', 'theta_ref'] and 'tau_meas_2' in head
+    data = np.loadtxt(path, delimiter=',', skiprows=1)
+    assert data.shape == (20, len(head))
+    assert math.isclose(data[1, 0], SAMPLE)

@@ -1,0 +1,198 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Recorder node: round trip in process, SIGTERM and SIGKILL of the recorder as a subprocess."""
+
+import json
+import os
+from pathlib import Path
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip('rclpy')
+
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
+from rosbags.typesys import get_typestore, Stores  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
+from std_msgs.msg import Float64MultiArray, String  # noqa: E402
+
+from tensegrity_mpc import bag_io  # noqa: E402
+from tensegrity_mpc.recorder import Recorder  # noqa: E402
+
+NS = '/tensegrity'
+RELIABLE = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+BEST_EFFORT = QoSProfile(depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT)
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def wait_for(cond, timeout=10.0, step=0.02):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(step)
+    return cond()
+
+
+class Publisher:
+    """A node publishing joint_states and step_info like the controller side would."""
+
+    def __init__(self, context):
+        self.node = rclpy.create_node('fake_publisher', namespace=NS, context=context)
+        self.js = self.node.create_publisher(JointState, 'joint_states', BEST_EFFORT)
+        self.step = self.node.create_publisher(Float64MultiArray, 'mpc_controller/step_info',
+                                               RELIABLE)
+        self.sp = self.node.create_publisher(Float64MultiArray, 'tension_setpoint', RELIABLE)
+        self.mode = self.node.create_publisher(String, 'mpc_controller/mode', LATCHED)
+        self.count = 0
+
+    def matched(self):
+        return all(p.get_subscription_count() > 0 for p in (self.js, self.step, self.sp))
+
+    def publish(self, k):
+        t = 100.0 + 0.007 * k
+        msg = JointState()
+        msg.header.stamp.sec = int(t)
+        msg.header.stamp.nanosec = int(round((t - int(t)) * 1e9))
+        msg.name = ['theta', 'cable_1', 'cable_2']
+        msg.position = [1.0, 0.0, 0.0]
+        msg.velocity = [0.0, 0.0, 0.0]
+        msg.effort = [0.0, 8.0, 6.0]
+        self.js.publish(msg)
+        self.step.publish(Float64MultiArray(data=[t, 1.0, 0.5, 3.0, 0.0]))
+        self.sp.publish(Float64MultiArray(data=[8.0, float(k)]))
+        self.count += 1
+
+
+@pytest.fixture
+def context():
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx)
+    yield ctx
+    rclpy.try_shutdown(context=ctx)
+
+
+def test_round_trip_in_process_counts_match_and_stamps_are_monotonic(context, tmp_path):
+    bag = tmp_path / 'bag'
+    rec = Recorder(context=context, parameter_overrides=[
+        Parameter('output', value=str(bag)), Parameter('flush_period', value=0.1),
+        Parameter('run_info', value=json.dumps({'experiment': 'rt', 'seed': 7})),
+        Parameter('snapshot_nodes', value=['mpc_controller'])])
+    ctrl = rclpy.create_node('mpc_controller', namespace=NS, context=context)
+    ctrl.declare_parameter('formulation', 'torque')
+    ctrl.declare_parameter('mechanism.k', 480.0)
+    pub = Publisher(context)
+    ex = SingleThreadedExecutor(context=context)
+    for n in (rec, ctrl, pub.node):
+        ex.add_node(n)
+    spinner = threading.Thread(target=ex.spin, daemon=True)
+    spinner.start()
+    try:
+        assert wait_for(pub.matched), 'recorder did not subscribe'
+        pub.mode.publish(String(data='tracking'))
+        for k in range(100):
+            pub.publish(k)
+            time.sleep(0.002)
+        assert wait_for(lambda: rec.received[f'{NS}/mpc_controller/step_info'] == 100)
+        assert wait_for(lambda: f'{NS}/mpc_controller' in rec._snapped)
+        assert wait_for(lambda: rec.received[f'{NS}/joint_states'] == 100, timeout=3.0)
+    finally:
+        ex.shutdown()
+        spinner.join(timeout=5)
+        rec.destroy_node()
+        ctrl.destroy_node()
+        pub.node.destroy_node()
+    assert sum(rec.dropped.values()) == 0
+    counts = bag_io.topic_counts(bag)
+    for topic in ('joint_states', 'mpc_controller/step_info', 'tension_setpoint'):
+        assert counts[f'{NS}/{topic}'] == 100, topic
+    assert counts[f'{NS}/mpc_controller/mode'] == 1
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    log_times, stamps = [], []
+    for m in bag_io.iter_messages(bag):
+        msg = ts.deserialize_cdr(m.data, m.msgtype)   # every type decodes with Jazzy's store
+        log_times.append(m.log_ns)
+        if m.topic.endswith('/joint_states'):
+            stamps.append(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
+    assert np.all(np.diff(log_times) >= 0) and np.all(np.diff(stamps) > 0)
+    info = bag_io.custom_data(bag)
+    assert json.loads(info['tensegrity.run_info'])['seed'] == 7
+    assert json.loads(info['tensegrity.recorder_stats'])['dropped'][f'{NS}/joint_states'] == 0
+    params = [json.loads(ts.deserialize_cdr(m.data, m.msgtype).data)
+              for m in bag_io.iter_messages(bag, [f'{NS}/run_info'])]
+    snap = next(p for p in params if p.get('node') == f'{NS}/mpc_controller')
+    assert snap['parameters']['formulation'] == 'torque'
+    assert snap['parameters']['mechanism.k'] == 480.0
+
+
+def _start_recorder(bag, flush_period=0.2):
+    env = dict(os.environ)
+    cmd = [sys.executable, '-m', 'tensegrity_mpc.recorder', '--ros-args',
+           '-p', f'output:={bag}', '-p', f'flush_period:={flush_period}',
+           '-p', 'snapshot_nodes:=[""]']
+    return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+
+
+def _publish_for(context, proc, n, bag=None):
+    pub = Publisher(context)
+    ex = SingleThreadedExecutor(context=context)
+    ex.add_node(pub.node)
+    try:
+        assert wait_for(lambda: (ex.spin_once(timeout_sec=0.05), pub.matched())[1],
+                        timeout=20.0), 'recorder subprocess did not subscribe'
+        for k in range(n):
+            pub.publish(k)
+            ex.spin_once(timeout_sec=0.003)
+        # let the last messages arrive and a flush happen
+        time.sleep(0.8)
+    finally:
+        ex.shutdown()
+        pub.node.destroy_node()
+    return pub.count
+
+
+def test_sigterm_closes_the_bag_with_every_message(context, tmp_path):
+    bag = tmp_path / 'bag'
+    proc = _start_recorder(bag)
+    try:
+        sent = _publish_for(context, proc, 150)
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, out
+    assert (bag / 'metadata.yaml').exists()
+    counts = bag_io.topic_counts(bag)
+    assert counts[f'{NS}/mpc_controller/step_info'] == sent
+    assert counts[f'{NS}/tension_setpoint'] == sent
+
+
+def test_sigkill_leaves_a_bag_readable_up_to_the_last_flush(context, tmp_path):
+    bag = tmp_path / 'bag'
+    proc = _start_recorder(bag, flush_period=0.1)
+    try:
+        sent = _publish_for(context, proc, 150)
+        proc.send_signal(signal.SIGKILL)
+        proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert not (bag / 'metadata.yaml').exists()
+    assert bag_io.is_unfinished(bag)
+    counts = bag_io.topic_counts(bag)
+    # everything published had been flushed (0.8 s idle > flush period) before the kill
+    assert counts[f'{NS}/mpc_controller/step_info'] == sent
+    stamps = [m.log_ns for m in bag_io.iter_messages(bag)]
+    assert np.all(np.diff(stamps) >= 0)
+    fixed = bag_io.recover(bag)
+    assert (Path(fixed) / 'metadata.yaml').exists()
+    assert bag_io.topic_counts(fixed) == counts
