@@ -1,0 +1,358 @@
+# SPDX-License-Identifier: Apache-2.0
+"""``experiment`` node: play a named experiment on the running graph, record it, exit.
+
+This is how a user scripts the paper's protocol on the rig (``ros2 run tensegrity_mpc
+experiment --ros-args -p experiment:=track_5s``):
+
+1. wait until the graph runs (``joint_states`` and ``mpc_controller/step_info`` flowing, the
+   controller's parameter services up), then fix the experiment's start at the stamp of the
+   latest sample plus ``start_delay``; set the first phase's mode if the controller is in
+   another one;
+2. publish each reference segment (``reference``, transient local) ``lead`` seconds before it
+   starts, stamped with its start time in the rig's time base (``joint_states`` stamps);
+3. at each phase change, set the controller's ``mode`` through its SetParameters service
+   (:class:`rclpy.parameter_client.AsyncParameterClient`, the service ``ros2 param set``
+   uses), ``lead`` seconds ahead so that the change is applied at the phase's first step;
+4. meanwhile collect a :class:`~tensegrity_mpc.runlog.RunLog` (measurements, ground truth,
+   set-points, commands, step_info, mode) indexed by sample time, exactly like the lockstep
+   loop fills it; save it (``output``, .npz) and exit 0. Exit 1 if the graph never came up or
+   a mode switch was refused.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray
+import numpy as np
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.parameter_client import AsyncParameterClient
+from rclpy.task import Future
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, String
+from trajectory_msgs.msg import JointTrajectory
+
+from tensegrity_mpc import model as M
+from tensegrity_mpc import ros_io as io
+from tensegrity_mpc._threads import limit_blas_threads
+from tensegrity_mpc.config import load_params, mechanism_from_params
+from tensegrity_mpc.runlog import PHASES, RunLog
+
+NODE_NAME = 'experiment'
+
+NODE_DEFAULTS = {
+    'experiment': 'track_5s',
+    'output': '',                  # .npz path; '' = <experiment>.npz in the working directory
+    'controller': 'mpc_controller',  # node name (relative to this node's namespace)
+    'start_delay': 0.2,            # s after the graph is up
+    'lead': 0.021,                 # s: publish segments / request modes this early
+    'ready_timeout': 60.0,         # s to wait for the graph
+    'tail': 0.1,                   # s to wait after the end for late messages
+}
+
+SCHEMA = {
+    'experiment': io.ParamSpec('named experiment (tensegrity_mpc.experiments)',
+                               read_only=True),
+    'output': io.ParamSpec('RunLog output (.npz)', read_only=True),
+    'controller': io.ParamSpec('name of the MPC node', read_only=True),
+    'start_delay': io.ParamSpec('delay between graph up and experiment start (s)',
+                                read_only=True, lo=0.0, hi=60.0),
+    'lead': io.ParamSpec('references and modes are sent this early (s)', read_only=True,
+                         lo=0.0, hi=1.0),
+    'ready_timeout': io.ParamSpec('time to wait for the graph (s)', read_only=True, lo=0.1,
+                                  hi=3600.0),
+    'tail': io.ParamSpec('wait after the end for late messages (s)', read_only=True, lo=0.0,
+                         hi=10.0),
+}
+
+# What the experiment needs from the controller's configuration (same files as the nodes).
+_CONTROLLER_KEYS = ('mechanism', 'limits', 'sample_time', 'horizon_p', 'reference', 'presets',
+                    'formulation')
+
+
+class ExperimentNode(Node):
+    """Plays one experiment and records it."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__(NODE_NAME, **kwargs)
+        from tensegrity_mpc.experiments import get_experiment
+        from tensegrity_mpc.reference import StateReferenceBuilder
+        ctrl = load_params('mpc_controller')
+        defaults = io.merge_defaults(NODE_DEFAULTS,
+                                     {k: v for k, v in ctrl.items() if k in _CONTROLLER_KEYS})
+        params = io.declare_from_defaults(self, defaults, SCHEMA)
+        self._p, self._limits, self._ts = mechanism_from_params(params)
+        ref_kw = {k: float(v) for k, v in (params.get('reference') or {}).items()
+                  if k in ('pretension', 'margin_fraction', 'max_margin')}
+        exp_kw = {}
+        if 'pretension' in ref_kw and not math.isclose(ref_kw['pretension'], 8.6):
+            exp_kw['pretension'] = ref_kw['pretension']
+        self._exp = get_experiment(params['experiment'], self._p, self._limits, **exp_kw)
+        self._builder = StateReferenceBuilder(self._p, self._limits, self._ts,
+                                              int(params.get('horizon_p', 40)), **ref_kw)
+        self._output = params['output'] or f'{self._exp.name}.npz'
+        self._start_delay = float(params['start_delay'])
+        self._lead = float(params['lead'])
+        self._ready_timeout = float(params['ready_timeout'])
+        self._tail = float(params['tail'])
+        self._modes = list((params.get('presets') or {}).keys()) or [
+            'tracking', 'tracking_fast', 'stiffness']
+        self._formulation = params.get('formulation', 'torque')
+        self._n = int(round(self._exp.duration / self._ts))
+        self._log = RunLog.allocate(self._exp.name, self._ts, self._n,
+                                    formulation=self._formulation, modes=self._modes,
+                                    source='simulation',
+                                    meta={'experiment': self._exp.description,
+                                          'extra': self._exp.extra, 'runner': 'graph'})
+        self._refs = [self._reference_of(seg) for seg in self._exp.segments]
+
+        self.done = Future()
+        self.exit_code = 0
+        self._pub_ref = self.create_publisher(JointTrajectory, io.TOPIC_REFERENCE,
+                                              io.LATCHED_QOS)
+        self.create_subscription(JointState, io.TOPIC_JOINT_STATES, self._on_js,
+                                 io.SENSOR_LOG_QOS)
+        self.create_subscription(JointState, io.TOPIC_GROUND_TRUTH, self._on_gt,
+                                 io.SENSOR_LOG_QOS)
+        self.create_subscription(Float64MultiArray, io.TOPIC_STEP_INFO, self._on_info,
+                                 io.INFO_QOS)
+        self.create_subscription(Float64MultiArray, io.TOPIC_TENSION_SETPOINT, self._on_sp,
+                                 io.COMMAND_LOG_QOS)
+        self.create_subscription(Float64MultiArray, io.TOPIC_MOTOR_VELOCITY, self._on_cmd,
+                                 io.COMMAND_LOG_QOS)
+        self.create_subscription(String, io.TOPIC_MODE, self._on_mode, io.LATCHED_QOS)
+        self.create_subscription(DiagnosticArray, io.TOPIC_DIAGNOSTICS, self._on_diag,
+                                 io.DIAGNOSTICS_QOS)
+        self._params = AsyncParameterClient(self, params['controller'])
+
+        self._t_start: float | None = None   # rig time (s) of sample 0
+        self._t_wait0 = time.monotonic()
+        self._last_js_t: float | None = None
+        self._k_last = -1                    # index of the latest sample
+        self._infos = 0
+        self._mode_now: str | None = None
+        self._next_seg = 0
+        self._next_phase = 0
+        self._mode_requests: list[dict] = []
+        self._pending_mode: Future | None = None
+        self._mode_refused: list[str] = []
+        self._diag: dict[str, dict[str, str]] = {}
+        self._received = np.zeros(self._n, dtype=bool)
+        self._end_wall: float | None = None
+        self._step_ms: list[float] = []
+        self._timer = self.create_timer(0.005, self._poll,
+                                        clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.get_logger().info(f'experiment {self._exp.name}: {self._exp.description} '
+                               f'({self._exp.duration:g} s, {self._n} samples) -> '
+                               f'{self._output}')
+
+    @staticmethod
+    def _reference_of(seg):
+        from tensegrity_mpc.reference import ReferenceTrajectory
+        return ReferenceTrajectory(seg.times, seg.joint_names, seg.positions, seg.velocities)
+
+    # --- time bookkeeping -------------------------------------------------------------------
+
+    def _index(self, t: float) -> int:
+        return int(round((t - self._t_start) / self._ts))
+
+    def _poll(self) -> None:
+        """Start when the graph is up; send segments and modes on time; finish at the end."""
+        if self._t_start is None:
+            if (self._last_js_t is not None and self._infos >= 3
+                    and self._params.services_are_ready()):
+                self._start()
+            elif time.monotonic() - self._t_wait0 > self._ready_timeout:
+                self.get_logger().error(
+                    f'graph not up after {self._ready_timeout:g} s (joint_states: '
+                    f'{self._last_js_t is not None}, step_info: {self._infos}, parameter '
+                    f'services: {self._params.services_are_ready()})')
+                self._finish(1, save=False)
+            return
+        if self._last_js_t is None:
+            return
+        t_rel = self._last_js_t - self._t_start + self._lead
+        while (self._next_seg < len(self._exp.segments)
+               and self._exp.segments[self._next_seg].start <= t_rel + 1e-9):
+            self._publish_segment(self._next_seg)
+            self._next_seg += 1
+        phases = self._exp.phases
+        while self._next_phase < len(phases) and phases[self._next_phase].start <= t_rel + 1e-9:
+            self._request_mode(phases[self._next_phase].mode, phases[self._next_phase].name)
+            self._next_phase += 1
+        if self._k_last >= self._n - 1 and self._end_wall is None:
+            self._end_wall = time.monotonic()
+        if self._end_wall is not None and time.monotonic() - self._end_wall >= self._tail:
+            self._finish(1 if self._mode_refused else 0)
+
+    def _start(self) -> None:
+        self._t_start = self._last_js_t + self._start_delay
+        self._k_last = -1
+        self.get_logger().info(f'graph up: experiment starts at rig time {self._t_start:.3f} s')
+
+    def _publish_segment(self, i: int) -> None:
+        seg = self._exp.segments[i]
+        self._pub_ref.publish(io.trajectory_msg(seg.times, seg.joint_names, seg.positions,
+                                                seg.velocities, start=self._t_start + seg.start))
+
+    def _request_mode(self, mode: str, phase: str) -> None:
+        if mode == self._mode_now and not self._mode_requests:
+            return
+        if self._mode_requests and self._mode_requests[-1]['mode'] == mode:
+            return
+        req = {'mode': mode, 'phase': phase, 'sent_wall': time.monotonic(),
+               'sent_rig_t': self._last_js_t - self._t_start}
+        self._mode_requests.append(req)
+        fut = self._params.set_parameters([Parameter('mode', Parameter.Type.STRING, mode)])
+        fut.add_done_callback(lambda f, r=req: self._mode_done(f, r))
+
+    def _mode_done(self, fut: Future, req: dict) -> None:
+        req['reply_ms'] = (time.monotonic() - req['sent_wall']) * 1e3
+        res = fut.result()
+        ok = res is not None and res.results and res.results[0].successful
+        req['accepted'] = bool(ok)
+        if not ok:
+            reason = res.results[0].reason if res is not None and res.results else 'no reply'
+            self._mode_refused.append(f'{req["mode"]}: {reason}')
+            self.get_logger().error(f'controller refused mode {req["mode"]!r}: {reason}')
+
+    # --- recording --------------------------------------------------------------------------
+
+    def _on_js(self, msg: JointState) -> None:
+        try:
+            s = io.joint_state_to_sample(msg)
+        except io.MessageError:
+            return
+        self._last_js_t = s.t
+        if self._t_start is None:
+            return
+        k = self._index(s.t)
+        self._k_last = max(self._k_last, k)
+        if not 0 <= k < self._n:
+            return
+        d = self._log.data
+        t = k * self._ts
+        self._received[k] = True
+        d['t'][k] = t
+        d['theta_meas'][k] = s.theta
+        d['rho_meas'][k] = s.rho
+        d['tau_meas'][k] = s.tau
+        d['k_theta'][k] = M.angular_stiffness(self._p, s.theta, s.tau)
+        phase = self._exp.phase_at(t)
+        d['phase'][k] = PHASES.index(phase.name)
+        d['mode'][k] = self._modes.index(self._mode_now) if self._mode_now in self._modes else -1
+        seg = self._exp.segment_at(t)
+        ref = self._refs[self._exp.segments.index(seg)]
+        # The reference at t is the first preview point of a step one period earlier, as the
+        # lockstep loop logs it.
+        x_ref = self._builder.build(ref, t - seg.start - self._ts).x_ref[0]
+        d['theta_ref'][k] = x_ref[2]
+        d['rho_ref'][k] = x_ref[:2]
+
+    def _on_gt(self, msg: JointState) -> None:
+        if self._t_start is None:
+            return
+        try:
+            s = io.joint_state_to_sample(msg)
+        except io.MessageError:
+            return
+        k = self._index(s.t)
+        if 0 <= k < self._n:
+            self._log.data['theta_true'][k] = s.theta
+            self._log.data['tau_true'][k] = s.tau
+
+    def _on_info(self, msg: Float64MultiArray) -> None:
+        self._infos += 1
+        if self._t_start is None or len(msg.data) < 5:
+            return
+        k = self._index(msg.data[0])
+        if 0 <= k < self._n:
+            self._log.data['solve_ms'][k] = msg.data[1]
+            self._log.data['qp_iter'][k] = msg.data[3]
+            self._step_ms.append(msg.data[1])
+
+    def _on_sp(self, msg: Float64MultiArray) -> None:
+        if self._t_start is not None and 0 <= self._k_last < self._n and len(msg.data) == 2:
+            self._log.data['tau_cmd'][self._k_last] = msg.data
+
+    def _on_cmd(self, msg: Float64MultiArray) -> None:
+        if self._t_start is not None and 0 <= self._k_last < self._n and len(msg.data) == 2:
+            self._log.data['motor_vel_cmd'][self._k_last] = msg.data
+
+    def _on_mode(self, msg: String) -> None:
+        self._mode_now = msg.data
+        for req in self._mode_requests:
+            if req['mode'] == msg.data and 'applied_rig_t' not in req and self._last_js_t:
+                req['applied_rig_t'] = self._last_js_t - self._t_start
+
+    def _on_diag(self, msg: DiagnosticArray) -> None:
+        for st in msg.status:
+            vals = {kv.key: kv.value for kv in st.values}
+            vals['level'] = str(io.status_level(st))
+            vals['message'] = st.message
+            self._diag[st.name] = vals
+
+    # --- the end ----------------------------------------------------------------------------
+
+    def _finish(self, code: int, save: bool = True) -> None:
+        if self.done.done():
+            return
+        self._timer.cancel()
+        if save:
+            lost = int(np.count_nonzero(~self._received))
+            log = self._log
+            keep = ('tau_cmd',) if self._formulation == 'velocity' else ()
+            filled = _fill_gaps(log, keep)
+            log.deadline_misses = int(sum(ms > self._ts * 1e3 for ms in self._step_ms))
+            log.meta.update({
+                'lost_samples': lost,
+                'filled_rows': filled,
+                'mode_requests': self._mode_requests,
+                'mode_refused': self._mode_refused,
+                'diagnostics': self._diag,
+                'sample_time': self._ts,
+                'mechanism': self._p.to_dict(),
+                'limits': {'tau_min': self._limits.tau_min, 'tau_max': self._limits.tau_max},
+            })
+            log.save_npz(self._output)
+            self.get_logger().info(f'saved {self._output} ({self._n} samples, {lost} lost, '
+                                   f'{log.deadline_misses} deadline misses)')
+        self.exit_code = code
+        self.done.set_result(code)
+
+
+def _fill_gaps(log: RunLog, keep_nan: tuple[str, ...] = ()) -> dict[str, int]:
+    """Hold the last value over rows lost on the way (best-effort sensors, late messages).
+
+    Leading gaps take the first value. Return the number of filled rows per series.
+    """
+    d = log.data
+    n = len(log)
+    d['t'][:] = np.arange(n) * log.sample_time
+    filled = {}
+    for name, arr in d.items():
+        if name == 't' or name in keep_nan:
+            continue
+        missing = np.isnan(arr) if arr.ndim == 1 else np.all(np.isnan(arr), axis=1)
+        if not missing.any() or missing.all():
+            continue
+        filled[name] = int(missing.sum())
+        idx = np.where(~missing, np.arange(n), 0)
+        np.maximum.accumulate(idx, out=idx)
+        first = int(np.argmax(~missing))
+        idx[:first] = first
+        d[name] = arr[idx]
+    return filled
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the experiment node (``ros2 run tensegrity_mpc experiment``); exit code 0 = ok."""
+    limit_blas_threads()
+    return io.run_node(ExperimentNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,363 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Start and stop the ROS 2 graph as separate processes, and run experiments on it.
+
+Used by ``tensegrity-bringup``, by ``tensegrity-experiment NAME`` (graph mode) and by the graph
+tests (``launch``/``launch_testing`` are not needed). Every process gets loopback-only
+discovery (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``) and the caller's ``ROS_DOMAIN_ID``
+(a random one when unset).
+
+Parameter files: rcl applies a ``plant_sim:`` section only to a node whose fully qualified
+name is ``/plant_sim``; the graph runs in the ``/tensegrity`` namespace. So each node gets one
+generated file whose ``/**`` section holds exactly what
+:func:`tensegrity_mpc.config.load_params` gives that node from the caller's files, plus the
+run's settings (seed, profile, initial state, mode). The nodes see the same values as the
+lockstep runner, whatever the section names in the caller's files.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+import contextlib
+import math
+import os
+from pathlib import Path
+import random
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from typing import Any
+
+import yaml
+
+from tensegrity_mpc.config import load_params
+
+NAMESPACE = '/tensegrity'
+SIM_NODES = ('plant_sim', 'mpc_controller', 'tension_loop')
+_MODULES = {
+    'plant_sim': 'tensegrity_sim.plant_sim',
+    'mpc_controller': 'tensegrity_mpc.mpc_controller',
+    'tension_loop': 'tensegrity_mpc.tension_loop',
+    'experiment': 'tensegrity_mpc.experiment',
+    'recorder': 'tensegrity_mpc.recorder',
+    'hw_interface': 'tensegrity_hw.hw_interface',
+}
+
+Progress = Callable[[str, float, float], None]
+
+
+class GraphError(RuntimeError):
+    """A node of the graph did not start, died, or the run failed."""
+
+
+def ros_env(domain_id: int | None = None, extra: Mapping[str, str] | None = None,
+            ) -> dict[str, str]:
+    """Return the environment for graph processes: loopback discovery, one BLAS thread."""
+    env = dict(os.environ)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    if domain_id is not None:
+        env['ROS_DOMAIN_ID'] = str(domain_id)
+    elif 'ROS_DOMAIN_ID' not in env:
+        env['ROS_DOMAIN_ID'] = str(random.SystemRandom().randint(10, 200))
+    for var in ('OPENBLAS_NUM_THREADS', 'OMP_NUM_THREADS', 'MKL_NUM_THREADS'):
+        env[var] = '1'
+    env.setdefault('PYTHONUNBUFFERED', '1')
+    env.setdefault('RCUTILS_LOGGING_BUFFERED_STREAM', '0')
+    if extra:
+        env.update(extra)
+    return env
+
+
+def node_command(name: str) -> list[str]:
+    """Return the command that starts a node: its console script, else ``python -m``."""
+    exe = Path(sys.executable).parent / name
+    if exe.is_file() and os.access(exe, os.X_OK):
+        return [str(exe)]
+    try:
+        from ament_index_python.packages import get_package_prefix
+        lib = Path(get_package_prefix('tensegrity_mpc')) / 'lib' / 'tensegrity_mpc' / name
+        if lib.is_file():
+            return [str(lib)]
+    except Exception:  # noqa: BLE001 - not an ament install
+        pass
+    found = shutil.which(name)
+    if found:
+        return [found]
+    return [sys.executable, '-m', _MODULES[name]]
+
+
+# PyYAML (YAML 1.1) reads '8.0e4' as a string; rcl's parser (YAML 1.2) as a double.
+_FLOAT_RE = re.compile(r'^[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$')
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, str) and _FLOAT_RE.match(value.strip()):
+        return float(value)
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if hasattr(value, 'item'):
+        return value.item()
+    return value
+
+
+def write_params_file(path: Path, node_name: str, files: Sequence[str | os.PathLike] | None,
+                      extra: Mapping[str, Any] | None = None) -> Path:
+    """Write the parameters ``node_name`` gets from ``files`` (+ ``extra``) under ``/**``."""
+    params = load_params(node_name, list(files) if files else None)
+    for key, value in (extra or {}).items():
+        node = params
+        *parents, leaf = key.split('.')
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, 'w', encoding='utf-8') as fh:
+        yaml.safe_dump({'/**': {'ros__parameters': _plain(params)}}, fh, sort_keys=False)
+    return path
+
+
+class NodeProcess:
+    """One node in its own process (own session, so the caller decides how it stops)."""
+
+    def __init__(self, name: str, argv: list[str], env: dict[str, str], log_path: Path | None,
+                 ) -> None:
+        self.name = name
+        self.argv = argv
+        self.log_path = log_path
+        self._log = open(log_path, 'wb') if log_path is not None else subprocess.DEVNULL
+        self.popen = subprocess.Popen(argv, env=env, stdout=self._log,
+                                      stderr=subprocess.STDOUT, start_new_session=True)
+
+    @property
+    def pid(self) -> int:
+        """Process id."""
+        return self.popen.pid
+
+    def poll(self) -> int | None:
+        """Return the exit code, None while running."""
+        return self.popen.poll()
+
+    def signal(self, sig: int) -> None:
+        """Send a signal if still running."""
+        if self.popen.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                self.popen.send_signal(sig)
+
+    def wait(self, timeout: float | None = None) -> int | None:
+        """Wait for the exit code (None on timeout)."""
+        try:
+            return self.popen.wait(timeout)
+        except subprocess.TimeoutExpired:
+            return None
+
+    def close(self) -> None:
+        """Close the log file."""
+        if self._log is not subprocess.DEVNULL:
+            self._log.close()
+
+    def output(self) -> str:
+        """Return what the process printed so far (empty without a log file)."""
+        if self.log_path is None or not self.log_path.exists():
+            return ''
+        return self.log_path.read_text(errors='replace')
+
+
+class Graph:
+    """A set of node processes started and stopped together (a context manager).
+
+    ``stop()`` sends SIGINT (rclpy's handler: clean shutdown, nodes destroyed) in reverse
+    start order, waits, then SIGTERM, then SIGKILL for anything still running.
+    """
+
+    def __init__(self, log_dir: Path | None = None, domain_id: int | None = None,
+                 namespace: str = NAMESPACE, env_extra: Mapping[str, str] | None = None,
+                 ) -> None:
+        self.log_dir = Path(log_dir) if log_dir is not None else None
+        if self.log_dir is not None:
+            self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.env = ros_env(domain_id, env_extra)
+        self.namespace = namespace
+        self.procs: dict[str, NodeProcess] = {}
+
+    @property
+    def domain_id(self) -> int:
+        """ROS_DOMAIN_ID of the graph."""
+        return int(self.env['ROS_DOMAIN_ID'])
+
+    def start(self, name: str, params_files: Sequence[str | os.PathLike] = (),
+              params: Mapping[str, Any] | None = None, ros_args: Sequence[str] = (),
+              label: str | None = None) -> NodeProcess:
+        """Start node ``name`` with parameter files, ``-p`` parameters and extra ros args."""
+        label = label or name
+        argv = node_command(name) + ['--ros-args', '-r', f'__ns:={self.namespace}']
+        for f in params_files:
+            argv += ['--params-file', str(f)]
+        for key, value in (params or {}).items():
+            argv += ['-p', f'{key}:={_yaml_value(value)}']
+        argv += list(ros_args)
+        log = self.log_dir / f'{label}.log' if self.log_dir is not None else None
+        proc = NodeProcess(label, argv, self.env, log)
+        self.procs[label] = proc
+        return proc
+
+    def check_alive(self) -> None:
+        """Raise GraphError naming any node that exited."""
+        dead = {n: p.poll() for n, p in self.procs.items() if p.poll() is not None}
+        if dead:
+            details = '; '.join(f'{n} exited {rc}: {self.procs[n].output()[-800:]}'
+                                for n, rc in dead.items())
+            raise GraphError(f'node(s) exited: {details}')
+
+    def stop(self, names: Sequence[str] | None = None, timeout: float = 5.0,
+             ) -> dict[str, int | None]:
+        """Stop nodes (all by default) cleanly; return their exit codes."""
+        labels = list(names) if names is not None else list(self.procs)[::-1]
+        for sig, wait in ((signal.SIGINT, timeout), (signal.SIGTERM, 2.0),
+                          (signal.SIGKILL, 2.0)):
+            running = [n for n in labels if self.procs[n].poll() is None]
+            if not running:
+                break
+            for n in running:
+                self.procs[n].signal(sig)
+            deadline = time.monotonic() + wait
+            for n in running:
+                self.procs[n].wait(max(0.0, deadline - time.monotonic()))
+        codes = {n: self.procs[n].poll() for n in labels}
+        for n in labels:
+            self.procs[n].close()
+        return codes
+
+    def __enter__(self) -> Graph:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def _yaml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return 'true' if value else 'false'
+    if isinstance(value, (list, tuple)):
+        return '[' + ', '.join(_yaml_value(v) for v in value) + ']'
+    if isinstance(value, float):
+        return repr(float(value))
+    return str(value)
+
+
+def start_sim_graph(graph: Graph, params_dir: Path, params_files=None, seed: int = 0,
+                    plant_profile: str = 'realistic', formulation: str | None = None,
+                    mode: str | None = None, initial_theta: float | None = None,
+                    initial_tau=None) -> dict[str, NodeProcess]:
+    """Start plant_sim, mpc_controller and (torque formulation) tension_loop."""
+    plant_extra: dict[str, Any] = {'seed': int(seed), 'profile': plant_profile}
+    if initial_theta is not None:
+        plant_extra['initial_theta'] = float(initial_theta)
+    if initial_tau is not None:
+        plant_extra['initial_tau'] = [float(v) for v in initial_tau]
+    ctrl_extra: dict[str, Any] = {}
+    if formulation is not None:
+        ctrl_extra['formulation'] = formulation
+    if mode is not None:
+        ctrl_extra['mode'] = mode
+    ctrl_params = load_params('mpc_controller', list(params_files) if params_files else None)
+    form = formulation or ctrl_params.get('formulation', 'torque')
+    files = {
+        'plant_sim': write_params_file(params_dir / 'plant_sim.yaml', 'plant_sim',
+                                       params_files, plant_extra),
+        'mpc_controller': write_params_file(params_dir / 'mpc_controller.yaml',
+                                            'mpc_controller', params_files, ctrl_extra),
+        'tension_loop': write_params_file(params_dir / 'tension_loop.yaml', 'tension_loop',
+                                          params_files),
+    }
+    procs = {'plant_sim': graph.start('plant_sim', [files['plant_sim']])}
+    procs['mpc_controller'] = graph.start('mpc_controller', [files['mpc_controller']])
+    if form != 'velocity':
+        procs['tension_loop'] = graph.start('tension_loop', [files['tension_loop']])
+    return procs
+
+
+def run_graph_experiment(name: str, out_dir: str | os.PathLike, seed: int = 0,
+                         plant_profile: str = 'realistic', formulation: str | None = None,
+                         params_files: Sequence[str] | None = None, record: bool = False,
+                         progress: Progress | None = None, timeout: float | None = None,
+                         domain_id: int | None = None, executor: str | None = None):
+    """Run experiment ``name`` on a freshly started simulated graph; return its RunLog.
+
+    Starts plant_sim (at the experiment's initial state), mpc_controller (in the first
+    phase's mode), tension_loop and the ``experiment`` node as separate processes, waits for
+    the experiment node to exit, stops everything and loads the RunLog it saved. Logs of
+    every process go to ``out_dir/graph/<name>/``. Raises GraphError if a node dies or the
+    experiment fails.
+    """
+    from tensegrity_mpc.config import mechanism_from_params
+    from tensegrity_mpc.experiments import get_experiment
+    from tensegrity_mpc.runlog import RunLog
+
+    out = Path(out_dir)
+    work = out / 'graph' / name
+    work.mkdir(parents=True, exist_ok=True)
+    files = list(params_files) if params_files else None
+    ctrl = load_params('mpc_controller', files)
+    if formulation is not None:
+        ctrl['formulation'] = formulation
+    p, limits, ts = mechanism_from_params(ctrl)
+    pre = float((ctrl.get('reference') or {}).get('pretension', 8.6))
+    exp = get_experiment(name, p, limits,
+                         **({} if math.isclose(pre, 8.6) else {'pretension': pre}))
+    env_extra = {'TENSEGRITY_EXECUTOR': executor} if executor else None
+    npz = work / f'{name}.npz'
+    if npz.exists():
+        npz.unlink()
+    graph = Graph(work, domain_id=domain_id, env_extra=env_extra)
+    t_wall0 = time.monotonic()
+    try:
+        start_sim_graph(graph, work, files, seed, plant_profile, formulation,
+                        mode=exp.mode_at(0.0), initial_theta=exp.theta0,
+                        initial_tau=list(exp.tau0))
+        exp_file = write_params_file(
+            work / 'experiment.yaml', 'mpc_controller', files,
+            {'experiment': name, 'output': str(npz.resolve())}
+            | ({'formulation': formulation} if formulation else {}))
+        proc = graph.start('experiment', [exp_file])
+        if record:
+            with contextlib.suppress(Exception):
+                graph.start('recorder', params={'output': str((out / 'bags' / name).resolve())})
+        limit = timeout if timeout is not None else exp.duration + 90.0
+        while True:
+            rc = proc.poll()
+            if rc is not None:
+                break
+            elapsed = time.monotonic() - t_wall0
+            for n in ('plant_sim', 'mpc_controller', 'tension_loop'):
+                if n in graph.procs and graph.procs[n].poll() is not None:
+                    raise GraphError(f'{n} exited with {graph.procs[n].poll()} during '
+                                     f'{name}:\n{graph.procs[n].output()[-2000:]}')
+            if elapsed > limit:
+                raise GraphError(f'{name} did not finish within {limit:.0f} s')
+            if progress is not None:
+                progress(name, min(max(elapsed - 3.0, 0.0), exp.duration * 0.999),
+                         exp.duration)
+            time.sleep(0.25)
+    finally:
+        codes = graph.stop()
+    if rc != 0 or not npz.exists():
+        raise GraphError(f'experiment node for {name} exited with {rc}:\n'
+                         f'{graph.procs["experiment"].output()[-3000:]}')
+    if progress is not None:
+        progress(name, exp.duration, exp.duration)
+    log = RunLog.load_npz(str(npz))
+    log.meta.update({
+        'controller': _plain(ctrl), 'plant_profile': plant_profile, 'seed': seed,
+        'exit_codes': codes, 'wall_time_s': time.monotonic() - t_wall0,
+        'ros_domain_id': graph.domain_id,
+        'executor': executor or os.environ.get('TENSEGRITY_EXECUTOR', 'default'),
+    })
+    with contextlib.suppress(Exception):
+        from tensegrity_sim.plant import Plant, PlantConfig
+        cfg = PlantConfig.from_params(load_params('plant_sim', files), profile=plant_profile)
+        log.meta['plant_true_params'] = Plant(p, cfg, seed=seed).true_params.to_dict()
+    return log

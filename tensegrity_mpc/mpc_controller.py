@@ -1,0 +1,352 @@
+# SPDX-License-Identifier: Apache-2.0
+"""``mpc_controller`` node: one MPC step per measurement, tension set-point out.
+
+Thin wrapper of :class:`tensegrity_mpc.mpc.MPC`: on each new ``joint_states`` sample it runs
+estimator -> reference preview -> MPC step and publishes ``tension_setpoint`` (torque
+formulation; the velocity formulation publishes ``motor_velocity_command`` directly),
+``mpc_controller/step_info`` and ``stiffness`` (eq. 5 from the measured tensions).
+
+Parameters (``ros2 param describe`` shows every descriptor):
+
+* ``mode`` (tracking | tracking_fast | stiffness, the presets of the config) and the live
+  weights ``q_diag`` / ``r_diag``. Setting ``mode`` also sets ``q_diag``/``r_diag`` to the
+  preset's values in the same atomic set (pre-set callback), so ``ros2 param get`` always
+  shows the weights in use; setting the weights directly overrides the preset.
+* Everything else (horizons, sample time, limits, formulation, presets, solver) is read-only.
+
+A change is validated in the on-set callback (refused with a reason naming the value, the
+controller keeps its weights) and handed to the core with ``request_mode``/``request_weights``
+in the post-set callback; the core commits it at the start of the next step, never half-way.
+The mode in use is echoed on the latched ``mpc_controller/mode`` after the step that applied it.
+
+Stale measurements (none for ``stale_cycles`` periods) stop the controller from publishing
+(the inner loop and the actuator side then go safe on their own) and turn diagnostics ERROR;
+when samples return, the estimator restarts from the first one.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray
+import numpy as np
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64, Float64MultiArray, String
+from trajectory_msgs.msg import JointTrajectory
+
+from tensegrity_mpc import model as M
+from tensegrity_mpc import ros_io as io
+from tensegrity_mpc._threads import limit_blas_threads
+from tensegrity_mpc.config import load_params, mechanism_from_params
+from tensegrity_mpc.model import ConfigError
+
+NODE_NAME = 'mpc_controller'
+
+NODE_DEFAULTS = {
+    'stale_cycles': 5,
+}
+
+SCHEMA = {
+    'sample_time': io.ParamSpec('control period (s)', read_only=True, lo=1e-4, hi=1.0),
+    'formulation': io.ParamSpec('MPC input: motor torques (paper) or motor velocities',
+                                read_only=True, choices=('torque', 'velocity')),
+    'horizon_p': io.ParamSpec('prediction horizon Hp (steps)', read_only=True, lo=1, hi=500),
+    'horizon_u': io.ParamSpec('control horizon Hu <= Hp (steps)', read_only=True, lo=1,
+                              hi=500),
+    'mode': io.ParamSpec('weight preset in use; setting it also sets q_diag and r_diag',
+                         choices=('tracking', 'tracking_fast', 'stiffness')),
+    'limits.tau_min': io.ParamSpec('lowest cable tension (N)', read_only=True, lo=0.0,
+                                   hi=1000.0),
+    'limits.tau_max': io.ParamSpec('highest cable tension (N)', read_only=True, lo=0.0,
+                                   hi=1000.0),
+    'stale_cycles': io.ParamSpec('periods without a measurement before the controller holds',
+                                 lo=1, hi=1000),
+}
+
+
+def _weights_schema(nx: int) -> dict[str, io.ParamSpec]:
+    return {
+        'q_diag': io.ParamSpec(f'diagonal of Q in use ({nx} values >= 0, SI units)',
+                               length=nx),
+        'r_diag': io.ParamSpec('diagonal of R in use (2 values > 0)', length=M.NU),
+    }
+
+
+class MPCController(Node):
+    """MPC node: measurements in, tension set-points out."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__(NODE_NAME, **kwargs)
+        from tensegrity_mpc.estimator import StateEstimator
+        from tensegrity_mpc.mpc import MPC, MPCConfig
+        from tensegrity_mpc.reference import StateReferenceBuilder
+
+        defaults = io.merge_defaults(NODE_DEFAULTS, load_params(NODE_NAME))
+        params = io.declare_from_defaults(self, defaults, SCHEMA)
+        self._p, self._limits, self._ts = mechanism_from_params(params)
+        self._cfg = MPCConfig.from_params(params)
+        self._mpc = MPC(self._p, self._limits, self._cfg)
+        self._nx, self._nu = self._cfg.nx, self._cfg.nu
+        preset = self._cfg.presets[self._cfg.mode]
+        # The weights in use are parameters too; their defaults are the start mode's preset,
+        # an override (params file, -p) replaces them from the first step.
+        weights = io.declare_from_defaults(
+            self, {'q_diag': list(preset.q), 'r_diag': list(preset.r)},
+            _weights_schema(self._nx))
+        self._check_start_weights(weights)
+        self._stale_cycles = int(params['stale_cycles'])
+        self._velocity_out = self._cfg.formulation == 'velocity'
+        ref_kw = {k: float(v) for k, v in (params.get('reference') or {}).items()
+                  if k in ('pretension', 'margin_fraction', 'max_margin')}
+        self._builder = StateReferenceBuilder(self._p, self._limits, self._ts,
+                                              self._cfg.horizon_p, **ref_kw)
+        self._est = StateEstimator(self._p, self._ts)
+
+        self.add_pre_set_parameters_callback(self._pre_set)
+        self.add_on_set_parameters_callback(self._on_set)
+        self.add_post_set_parameters_callback(self._post_set)
+
+        if self._velocity_out:
+            self._pub_cmd = self.create_publisher(Float64MultiArray, io.TOPIC_MOTOR_VELOCITY,
+                                                  io.COMMAND_QOS)
+        else:
+            self._pub_cmd = self.create_publisher(Float64MultiArray, io.TOPIC_TENSION_SETPOINT,
+                                                  io.COMMAND_QOS)
+        self._pub_info = self.create_publisher(Float64MultiArray, io.TOPIC_STEP_INFO,
+                                               io.INFO_QOS)
+        self._pub_k = self.create_publisher(Float64, io.TOPIC_STIFFNESS, io.COMMAND_QOS)
+        self._pub_mode = self.create_publisher(String, io.TOPIC_MODE, io.LATCHED_QOS)
+        self._pub_diag = self.create_publisher(DiagnosticArray, io.TOPIC_DIAGNOSTICS,
+                                               io.DIAGNOSTICS_QOS)
+        self.create_subscription(JointState, io.TOPIC_JOINT_STATES, self._on_measurement,
+                                 io.SENSOR_QOS)
+        self.create_subscription(JointTrajectory, io.TOPIC_REFERENCE, self._on_reference,
+                                 io.LATCHED_QOS)
+
+        self._drops = io.DropCounter(self)
+        self._ref = None                  # ReferenceTrajectory in use
+        self._ref_start: float | None = None
+        self._new_ref = None              # (ReferenceTrajectory, start or None) to switch to
+        self._last_t = -math.inf
+        self._last_rx = None              # steady time of the last accepted sample
+        self._stale = False
+        self._stale_events = 0
+        self._initialised = False
+        self._step_stats = io.TimingStats(self._ts)
+        self._qp_stats = io.TimingStats(self._ts)
+        self._iterations = 0
+        self._status = 0
+        self._fallbacks = 0
+        self._mode_published = None
+        self._rejected_sets = 0
+        self._publish_mode()
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(1.0, self._publish_diagnostics, clock=steady)
+        self.create_timer(max(self._ts, 0.01), self._check_stale, clock=steady)
+        self.get_logger().info(
+            f'mpc_controller: {self._cfg.formulation} formulation, Hp {self._cfg.horizon_p}, '
+            f'Hu {self._cfg.horizon_u}, Ts {self._ts * 1e3:.1f} ms, mode {self._mpc.mode}')
+
+    # --- parameters -------------------------------------------------------------------------
+
+    def _check_start_weights(self, weights: dict) -> None:
+        from tensegrity_mpc.mpc import validate_weights
+        w = validate_weights(NODE_NAME, weights['q_diag'], weights['r_diag'], self._nx,
+                             self._nu)
+        if w != self._mpc.weights:
+            self._mpc.request_weights(w.q, w.r)
+
+    def _pre_set(self, parameters: list[Parameter]) -> list[Parameter]:
+        """Complete a mode change with the preset's weights, set in the same atomic change."""
+        names = {p.name for p in parameters}
+        out = list(parameters)
+        for prm in parameters:
+            if prm.name == 'mode' and prm.value in self._cfg.presets:
+                w = self._cfg.presets[prm.value]
+                if 'q_diag' not in names:
+                    out.append(Parameter('q_diag', Parameter.Type.DOUBLE_ARRAY, list(w.q)))
+                if 'r_diag' not in names:
+                    out.append(Parameter('r_diag', Parameter.Type.DOUBLE_ARRAY, list(w.r)))
+        return out
+
+    def _on_set(self, parameters: list[Parameter]):
+        """Validate a change as a whole; refuse with a reason naming the value."""
+        from tensegrity_mpc.mpc import validate_weights
+        q = r = None
+        for prm in parameters:
+            if prm.name == 'mode':
+                if prm.value not in self._cfg.presets:
+                    self._rejected_sets += 1
+                    return io.rejected(f'mode {prm.value!r} is not a preset; known: '
+                                       f'{sorted(self._cfg.presets)}')
+            elif prm.name == 'q_diag':
+                q = list(prm.value)
+            elif prm.name == 'r_diag':
+                r = list(prm.value)
+            elif prm.name == 'stale_cycles' and int(prm.value) < 1:
+                self._rejected_sets += 1
+                return io.rejected(f'stale_cycles must be >= 1, got {prm.value!r}')
+        if q is not None or r is not None:
+            cur = self._pending_weights()
+            try:
+                validate_weights(NODE_NAME, cur.q if q is None else q,
+                                 cur.r if r is None else r, self._nx, self._nu)
+            except ConfigError as exc:
+                self._rejected_sets += 1
+                return io.rejected(str(exc))
+        return io.accepted()
+
+    def _pending_weights(self):
+        from tensegrity_mpc.mpc import Weights
+        return Weights(tuple(self.get_parameter('q_diag').value),
+                       tuple(self.get_parameter('r_diag').value))
+
+    def _post_set(self, parameters: list[Parameter]) -> None:
+        """Hand an accepted change to the core; it commits it at the start of the next step."""
+        values = {p.name: p.value for p in parameters}
+        if 'stale_cycles' in values:
+            self._stale_cycles = int(values['stale_cycles'])
+        mode = values.get('mode')
+        q = list(values['q_diag']) if 'q_diag' in values else None
+        r = list(values['r_diag']) if 'r_diag' in values else None
+        if mode is not None:
+            self._mpc.request_mode(mode)
+            w = self._cfg.presets[mode]
+            if (q is not None and tuple(q) != w.q) or (r is not None and tuple(r) != w.r):
+                self._mpc.request_weights(q, r)
+            self.get_logger().info(f'mode {mode!r} requested for the next step')
+        elif q is not None or r is not None:
+            self._mpc.request_weights(q, r)
+            self.get_logger().info('custom weights requested for the next step')
+
+    # --- inputs -----------------------------------------------------------------------------
+
+    def _on_reference(self, msg: JointTrajectory) -> None:
+        from tensegrity_mpc.reference import ReferenceTrajectory
+        try:
+            tr = io.trajectory_from_msg(msg)
+            ref = ReferenceTrajectory(tr.times, tr.names, tr.positions, tr.velocities)
+            if 'theta' not in tr.names and not {'cable_1', 'cable_2'} <= set(tr.names):
+                raise io.MessageError(f'joints {list(tr.names)} do not define the state: give '
+                                      'theta, or both cable_1 and cable_2')
+        except (io.MessageError, ValueError) as exc:
+            self._drops.drop('reference', str(exc))
+            return
+        # Switched at the next step; a zero stamp means 'from that step on'.
+        self._new_ref = (ref, tr.start if tr.start > 0.0 else None)
+
+    def _on_measurement(self, msg: JointState) -> None:
+        try:
+            s = io.joint_state_to_sample(msg)
+        except io.MessageError as exc:
+            self._drops.drop('joint_states', str(exc))
+            return
+        if s.t <= self._last_t:
+            self._drops.drop('joint_states', f'stamp {s.t:.6f} s not newer than the last '
+                                             f'{self._last_t:.6f} s')
+            return
+        self._last_t = s.t
+        self._last_rx = time.monotonic()
+        self._step(s)
+
+    def _check_stale(self) -> None:
+        if self._last_rx is None or self._stale:
+            return
+        age = time.monotonic() - self._last_rx
+        if age > self._stale_cycles * self._ts:
+            self._stale = True
+            self._stale_events += 1
+            self.get_logger().error(f'no measurement for {age * 1e3:.0f} ms: holding (no '
+                                    'set-points published)')
+
+    # --- the step ---------------------------------------------------------------------------
+
+    def _step(self, s: io.JointSample) -> None:
+        from tensegrity_mpc.reference import ReferenceTrajectory
+        t0 = time.perf_counter()
+        if self._stale or not self._initialised:
+            if self._stale:
+                self.get_logger().info('measurements are back: estimator restarted')
+            self._stale = False
+            self._initialised = True
+            self._est.reset()
+        if self._new_ref is not None:
+            self._ref, start = self._new_ref
+            self._ref_start = s.t if start is None else start
+            self._new_ref = None
+        if self._ref is None:
+            # No reference yet: hold the angle and cables where the rig is.
+            self._ref = ReferenceTrajectory([0.0], list(io.JOINT_NAMES),
+                                            [[s.theta, s.rho[0], s.rho[1]]])
+            self._ref_start = s.t
+        x_hat = np.asarray(self._est.update(s), dtype=float)
+        preview = self._builder.build(self._ref, s.t - self._ref_start)
+        res = self._mpc.step(x_hat, preview.x_ref)
+        if self._velocity_out:
+            out = res.motor_velocity
+        else:
+            out = res.tension_setpoint
+        self._pub_cmd.publish(io.array_msg(out, 'motor_velocity' if self._velocity_out
+                                           else 'tension'))
+        step_s = time.perf_counter() - t0
+        qp_s = float(res.timings.get('qp', 0.0))
+        self._step_stats.add(step_s)
+        self._qp_stats.add(qp_s)
+        self._iterations = int(res.iterations)
+        self._status = int(res.status)
+        if self._status != 0:
+            self._fallbacks += 1
+        self._pub_info.publish(io.array_msg(
+            [s.t, step_s * 1e3, qp_s * 1e3, float(res.iterations), float(res.status)],
+            'step_info'))
+        self._pub_k.publish(Float64(data=float(M.angular_stiffness(self._p, s.theta, s.tau))))
+        if self._mpc.mode != self._mode_published:
+            self._publish_mode()
+
+    def _publish_mode(self) -> None:
+        self._mode_published = self._mpc.mode
+        self._pub_mode.publish(String(data=self._mode_published))
+
+    # --- diagnostics ------------------------------------------------------------------------
+
+    def _publish_diagnostics(self) -> None:
+        if self._stale:
+            level, text = io.ERROR, 'stale measurements: holding'
+        elif not self._initialised:
+            level, text = io.WARN, 'waiting for joint_states'
+        elif self._status != 0:
+            level, text = io.WARN, f'fallback (status {self._status})'
+        elif self._drops.count:
+            level, text = io.WARN, 'running; dropped inputs'
+        else:
+            level, text = io.OK, 'running'
+        w = self._mpc.weights
+        values = {
+            'mode': self._mpc.mode, 'pending': self._mpc.pending or '',
+            'formulation': self._cfg.formulation, 'steps': self._step_stats.count,
+            'solve_ms_last': self._qp_stats.last * 1e3, 'solve_ms_max': self._qp_stats.max * 1e3,
+            'step_ms_last': self._step_stats.last * 1e3, 'step_ms_max': self._step_stats.max * 1e3,
+            'step_ms_mean': self._step_stats.mean * 1e3,
+            'iterations': self._iterations, 'status': self._status, 'fallbacks': self._fallbacks,
+            'deadline_misses': self._step_stats.misses,
+            'dropped_inputs': self._drops.count, 'last_drop': self._drops.last_reason,
+            'stale_events': self._stale_events, 'rejected_parameter_sets': self._rejected_sets,
+            'reference_clamped': self._builder.clamped_total,
+            'q_diag': list(w.q), 'r_diag': list(w.r),
+        }
+        st = io.diagnostic_status(f'{self.get_name()}: MPC', 'controller', level, text, values)
+        self._pub_diag.publish(io.diagnostic_array(self, [st]))
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the mpc_controller node (``ros2 run tensegrity_mpc mpc_controller``)."""
+    limit_blas_threads()
+    return io.run_node(MPCController, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,190 @@
+# SPDX-License-Identifier: Apache-2.0
+"""``tension_loop`` node: the inner tension loop, tension set-point -> motor velocity command.
+
+Thin wrapper of :class:`tensegrity_mpc.tension_control.TensionController`. The controller is
+stepped exactly once per measurement period, as in the lockstep loop: a measurement opens the
+period, the set-point the MPC computed from it closes it (step, publish). If a new measurement
+arrives before that set-point (MPC late), the open period is closed with the held set-point
+and counted as a late set-point. After ``setpoint_timeout_cycles`` measurements without any
+set-point, the node stops commanding (diagnostics ERROR) so that the actuator side's watchdog
+stops the motors; it resumes, with a reset integrator, when set-points return.
+
+It measures sensor-stamp -> motor-command latency (ROS time at publish minus the measurement's
+stamp) and reports median/p99 in diagnostics.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+import math
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray
+import numpy as np
+from rclpy.clock import Clock, ClockType
+import rclpy.logging
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from tensegrity_mpc import ros_io as io
+from tensegrity_mpc._threads import limit_blas_threads
+from tensegrity_mpc.config import load_params
+
+NODE_NAME = 'tension_loop'
+
+NODE_DEFAULTS = {
+    'setpoint_timeout_cycles': 5,
+}
+
+SCHEMA = {
+    'sample_time': io.ParamSpec('period of the loop (s)', read_only=True, lo=1e-4, hi=1.0),
+    'setpoint_timeout_cycles': io.ParamSpec(
+        'measurements without a set-point before the loop stops commanding', lo=1, hi=1000),
+}
+
+LATENCY_WINDOW = 20000
+
+
+class TensionLoop(Node):
+    """Inner tension loop node."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__(NODE_NAME, **kwargs)
+        from tensegrity_mpc.tension_control import TensionControlConfig, TensionController
+        defaults = io.merge_defaults(NODE_DEFAULTS, load_params(NODE_NAME))
+        params = io.declare_from_defaults(self, defaults, SCHEMA)
+        self._ts = float(params['sample_time'])
+        self._timeout = int(params['setpoint_timeout_cycles'])
+        self.add_post_set_parameters_callback(self._post_set)
+        self._tc = TensionController(TensionControlConfig.from_params(params), self._ts)
+
+        self._pub = self.create_publisher(Float64MultiArray, io.TOPIC_MOTOR_VELOCITY,
+                                          io.COMMAND_QOS)
+        self._pub_diag = self.create_publisher(DiagnosticArray, io.TOPIC_DIAGNOSTICS,
+                                               io.DIAGNOSTICS_QOS)
+        self.create_subscription(JointState, io.TOPIC_JOINT_STATES, self._on_measurement,
+                                 io.SENSOR_QOS)
+        self.create_subscription(Float64MultiArray, io.TOPIC_TENSION_SETPOINT, self._on_setpoint,
+                                 io.COMMAND_QOS)
+        self._drops = io.DropCounter(self)
+        self._setpoint: np.ndarray | None = None
+        self._pending: io.JointSample | None = None   # measurement waiting for its set-point
+        self._last_stamp = -math.inf
+        self._since_setpoint = 0         # measurements since the last set-point
+        self._stopped = False
+        self._steps = 0
+        self._late = 0
+        self._cmd = np.zeros(2)
+        self._step_stats = io.TimingStats(self._ts)
+        self._latency: deque[float] = deque(maxlen=LATENCY_WINDOW)
+        self.create_timer(1.0, self._publish_diagnostics,
+                          clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    def _post_set(self, parameters) -> None:
+        for prm in parameters:
+            if prm.name == 'setpoint_timeout_cycles':
+                self._timeout = int(prm.value)
+
+    def _on_measurement(self, msg: JointState) -> None:
+        try:
+            s = io.joint_state_to_sample(msg)
+        except io.MessageError as exc:
+            self._drops.drop('joint_states', str(exc))
+            return
+        if s.t <= self._last_stamp:
+            self._drops.drop('joint_states', f'stamp {s.t:.6f} s not newer than the last')
+            return
+        self._last_stamp = s.t
+        if self._pending is not None and self._setpoint is not None and not self._stopped:
+            self._late += 1
+            self._step(self._pending, self._setpoint)
+        self._pending = s
+        self._since_setpoint += 1
+        if self._since_setpoint > self._timeout and not self._stopped:
+            self._stopped = True
+            self._pending = None
+            self.get_logger().error(
+                f'no tension set-point for {self._since_setpoint} measurements: stopped '
+                'commanding the motors')
+
+    def _on_setpoint(self, msg: Float64MultiArray) -> None:
+        try:
+            sp = io.array_from_msg(msg, 2, 'tension_setpoint')
+        except io.MessageError as exc:
+            self._drops.drop('tension_setpoint', str(exc))
+            return
+        self._setpoint = sp
+        self._since_setpoint = 0
+        if self._stopped:
+            self._stopped = False
+            self._tc.reset()
+            self.get_logger().info('tension set-points are back: commanding again')
+        if self._pending is not None:
+            self._step(self._pending, sp)
+            self._pending = None
+
+    def _step(self, s: io.JointSample, sp: np.ndarray) -> None:
+        t0 = time.perf_counter()
+        cmd = np.asarray(self._tc.step(sp, s.tau), dtype=float)
+        if not np.all(np.isfinite(cmd)):
+            self._drops.drop('tension controller output', f'not finite: {cmd.tolist()}')
+            return
+        self._pub.publish(io.array_msg(cmd, 'motor_velocity'))
+        self._step_stats.add(time.perf_counter() - t0)
+        self._latency.append(self.get_clock().now().nanoseconds * 1e-9 - s.t)
+        self._cmd = cmd
+        self._steps += 1
+
+    def latency_summary(self) -> dict:
+        """Return measurement-stamp -> command latency statistics (ms)."""
+        lat = np.asarray(self._latency)
+        if lat.size == 0:
+            return {'latency_n': 0}
+        return {'latency_n': int(lat.size),
+                'latency_median_ms': float(np.median(lat) * 1e3),
+                'latency_p99_ms': float(np.percentile(lat, 99) * 1e3),
+                'latency_max_ms': float(lat.max() * 1e3)}
+
+    def _publish_diagnostics(self) -> None:
+        if self._stopped:
+            level, text = io.ERROR, (f'no tension set-point for {self._since_setpoint} '
+                                     'measurements: not commanding')
+        elif self._setpoint is None:
+            level, text = io.WARN, 'waiting for tension set-points'
+        elif self._drops.count:
+            level, text = io.WARN, 'running; dropped inputs'
+        else:
+            level, text = io.OK, 'running'
+        values = {'steps': self._steps, 'late_setpoints': self._late,
+                  'deadline_misses': self._step_stats.misses,
+                  'step_ms_last': self._step_stats.last * 1e3,
+                  'step_ms_max': self._step_stats.max * 1e3,
+                  'setpoint': [] if self._setpoint is None else self._setpoint.tolist(),
+                  'command': self._cmd.tolist(),
+                  'dropped_inputs': self._drops.count, 'last_drop': self._drops.last_reason}
+        values.update(self.latency_summary())
+        st = io.diagnostic_status(f'{self.get_name()}: tension loop', 'controller', level, text,
+                                  values)
+        self._pub_diag.publish(io.diagnostic_array(self, [st]))
+
+    def destroy_node(self) -> None:
+        """Log the latency summary, then destroy the node."""
+        s = self.latency_summary()
+        if s['latency_n']:
+            # A plain logger: the node's would try to publish to /rosout after shutdown.
+            rclpy.logging.get_logger(self.get_name()).info(
+                f'measurement stamp -> motor command latency over {s["latency_n"]} steps: '
+                f'median {s["latency_median_ms"]:.3f} ms, p99 {s["latency_p99_ms"]:.3f} ms; '
+                f'late set-points {self._late}')
+        super().destroy_node()
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the tension_loop node (``ros2 run tensegrity_mpc tension_loop``)."""
+    limit_blas_threads()
+    return io.run_node(TensionLoop, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
