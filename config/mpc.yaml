@@ -12,10 +12,14 @@ mpc_controller:
     # How the torque output u_k becomes the inner loop's tension set-point tau^d:
     #   predicted: the plan's predicted tension tension_lookahead steps ahead (eq. 11)
     #   static:    tau^d = C / R, the static balance of eq. (9) that the torque limits assume
-    tension_conversion: predicted
+    tension_conversion: static
     tension_lookahead: 1
     tension_constraints: false # torque formulation: also constrain predicted tensions
     tension_margin: 0.0        # N, tightening of predicted-tension constraints
+    reference:                 # cable references of angle-only trajectories (reference.py)
+      pretension: 8.6          # nominal |tau| (N): K_theta = 0.985 N m/rad at 70 deg
+      margin_fraction: 0.25    # keep this share of the tension band free on each side ...
+      max_margin: 0.5          # ... but at most this much |tau| (N)
     solver:
       eps_abs: 1.0e-8          # on the scaled, normalised QP (see qp.py)
       eps_rel: 0.0
@@ -32,7 +36,7 @@ mpc_controller:
         q_diag: [1.0e-3, 1.0e-3, 2.1e5, 1.0e-3, 1.0e-3, 8.0]
         r_diag: [9.0e8, 9.0e8]
       stiffness:
-        q_diag: [7.2e5, 7.2e5, 1.0, 1.0, 1.0, 1.0e-3]
+        q_diag: [7.2e5, 7.2e5, 8.0e4, 1.0, 1.0, 1.0e-3]
         r_diag: [7.0e7, 7.0e7]
     velocity:
       max_motor_velocity: 30.0       # rad/s (motor shaft)
@@ -54,7 +58,7 @@ tension_loop:
   ros__parameters:
     kp: 8.0                    # rad/s per N
     ki: 80.0                   # rad/s per N s
-    feedforward: 1.0           # share of the set-point rate fed forward (0..1)
+    feedforward: 0.0           # share of the set-point rate fed forward (0..1); see doc/mpc.md
     max_motor_velocity: 30.0   # rad/s
     max_motor_acceleration: 3000.0  # rad/s^2
     antiwindup_gain: 1.0       # back-calculation gain, x ki / kp

@@ -111,7 +111,7 @@ class MPCConfig:
     horizon_u: int = 40
     mode: str = 'tracking'
     presets: Mapping[str, Weights] = field(default_factory=dict)
-    tension_conversion: str = 'predicted'
+    tension_conversion: str = 'static'
     tension_lookahead: int = 1
     tension_constraints: bool = False
     tension_margin: float = 0.0
@@ -367,8 +367,8 @@ class MPCResult(NamedTuple):
     """Output of :meth:`MPC.step`."""
 
     u: np.ndarray                   # input to apply now (N m, or m/s for 'velocity')
-    tension_setpoint: np.ndarray    # tau^d (N), always within the limits
-    motor_velocity: np.ndarray | None  # motor command (rad/s) of the velocity formulation
+    tension_setpoint: np.ndarray | None  # tau^d (N) within the limits; None for 'velocity'
+    motor_velocity_command: np.ndarray | None  # rad/s, velocity formulation only, else None
     plan: Plan | None               # None when no plan exists (hold fallback)
     status: MPCStatus
     fallback: str                   # '' (none), 'shifted' or 'hold'
@@ -427,6 +427,11 @@ class MPC:
     # --- weights and modes ---------------------------------------------------------------
 
     @property
+    def config(self) -> MPCConfig:
+        """The configuration this controller was built with."""
+        return self.cfg
+
+    @property
     def mode(self) -> str:
         """Name of the weights in use ('custom' after :meth:`request_weights`)."""
         return self._mode
@@ -470,9 +475,15 @@ class MPC:
 
     # --- the step ------------------------------------------------------------------------
 
-    def reset(self) -> None:
-        """Forget u_{k-1}, the previous plan and the warm start (weights are kept)."""
-        self._u_prev = None
+    def reset(self, u_prev: np.ndarray | None = None) -> None:
+        """Forget the previous plan and the warm start; weights and pending requests stay.
+
+        ``u_prev`` sets u_{k-1} for the first step (clipped to the input limits); without it
+        the formulation's bumpless start from the first state is used.
+        """
+        self._u_prev = (None if u_prev is None else
+                        np.clip(np.asarray(u_prev, dtype=float).reshape(self.nu),
+                                self._u_lo, self._u_hi))
         self._last_plan = None
         self._last_du = None
         self._last_z = None
@@ -570,7 +581,9 @@ class MPC:
             start += size
         return x0, z0
 
-    def _tension_setpoint(self, plan: Plan, shift: int) -> np.ndarray:
+    def _tension_setpoint(self, plan: Plan, shift: int) -> np.ndarray | None:
+        if self.form.name == 'velocity':
+            return None
         lo, hi = self.limits.tau_min, self.limits.tau_max
         j = min(shift + self.cfg.tension_lookahead - 1, self.hp - 1)
         if self.form.name == 'torque' and self.cfg.tension_conversion == 'static':
@@ -607,12 +620,12 @@ class MPC:
                 if self.form.name == 'velocity':
                     self._u_prev = np.zeros(self.nu)
             u = self._u_prev.copy()
-            if self._last_tau_sp is not None:
+            if self.form.name == 'velocity':
+                tau_sp = None
+            elif self._last_tau_sp is not None:
                 tau_sp = self._last_tau_sp.copy()
-            elif self.form.name == 'torque':
-                tau_sp = np.clip(u / self.p.R, self.limits.tau_min, self.limits.tau_max)
             else:
-                tau_sp = np.full(2, 0.5 * (self.limits.tau_min + self.limits.tau_max))
+                tau_sp = np.clip(u / self.p.R, self.limits.tau_min, self.limits.tau_max)
             plan = None
             kind = 'hold'
             if self.form.name == 'velocity':

@@ -1,0 +1,136 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Inner cable-tension loop C_tau of the torque formulation (paper Fig. 2).
+
+Each cable is an integrator from motor velocity to tension: with the end effector still,
+``d tau_i / dt = k R alpha_dot_i`` (4.8 N/s per rad/s with k = 480 N/m, R = 0.01 m). A discrete
+PI on the tension error therefore closes a loop of crossover ``omega_c ~ k R kp``; the
+integral removes what the angle's motion and the drives' friction add. The set-point rate is
+fed forward through the same plant gain, so a ramping set-point does not need an error to
+be followed. Output: motor (pulley-shaft) velocity commands (rad/s), limited in velocity and
+acceleration, with back-calculation anti-windup against both limits.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+import math
+from typing import Any
+
+import numpy as np
+
+from tensegrity_mpc.model import ConfigError, MechanismParams
+
+
+def _num(name: str, value: Any, lo: float, strict: bool) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ConfigError(f'tension_loop.{name} must be a number, got {value!r}')
+    v = float(value)
+    if not math.isfinite(v) or v < lo or (strict and v == lo):
+        raise ConfigError(f'tension_loop.{name} must be finite and {">" if strict else ">="} '
+                          f'{lo}, got {value!r}')
+    return v
+
+
+@dataclass(frozen=True)
+class TensionControlConfig:
+    """Gains and limits of the tension loop (SI; velocities at the motor/pulley shaft)."""
+
+    kp: float = 8.0                       # rad/s per N
+    ki: float = 80.0                      # rad/s per N s
+    feedforward: float = 0.0              # share of the set-point rate fed forward, 0..1
+    max_motor_velocity: float = 30.0      # rad/s
+    max_motor_acceleration: float = 3000.0  # rad/s^2
+    antiwindup_gain: float = 1.0          # back-calculation gain, in units of ki / kp
+    cable_stiffness: float = 480.0        # k (N/m), for the feedforward
+    pulley_radius: float = 0.01           # R (m), for the feedforward
+
+    def __post_init__(self) -> None:
+        for name, lo, strict in (('kp', 0.0, True), ('ki', 0.0, False),
+                                 ('feedforward', 0.0, False),
+                                 ('max_motor_velocity', 0.0, True),
+                                 ('max_motor_acceleration', 0.0, True),
+                                 ('antiwindup_gain', 0.0, False),
+                                 ('cable_stiffness', 0.0, True), ('pulley_radius', 0.0, True)):
+            object.__setattr__(self, name, _num(name, getattr(self, name), lo, strict))
+        if self.feedforward > 1.0:
+            raise ConfigError(f'tension_loop.feedforward must be <= 1, got {self.feedforward}')
+
+    @classmethod
+    def from_params(cls, params: Mapping[str, Any]) -> TensionControlConfig:
+        """Build from ``load_params('tension_loop')``; k and R come from ``mechanism``."""
+        known = ('kp', 'ki', 'feedforward', 'max_motor_velocity', 'max_motor_acceleration',
+                 'antiwindup_gain')
+        kw = {k: params[k] for k in known if k in params}
+        mech = MechanismParams.from_dict(params.get('mechanism') or {})
+        return cls(cable_stiffness=mech.k, pulley_radius=mech.R, **kw)
+
+    def bandwidth(self) -> float:
+        """Continuous-time crossover of the proportional loop, k R kp (rad/s)."""
+        return self.cable_stiffness * self.pulley_radius * self.kp
+
+
+class TensionController:
+    """Discrete PI tension controller with feedforward, limits and anti-windup (two cables).
+
+    Args:
+        cfg: gains and limits.
+        sample_time: control period (s).
+
+    """
+
+    def __init__(self, cfg: TensionControlConfig, sample_time: float) -> None:
+        if not (math.isfinite(sample_time) and sample_time > 0.0):
+            raise ConfigError(f'sample_time must be finite and > 0, got {sample_time!r}')
+        self.cfg = cfg
+        self.ts = float(sample_time)
+        self._plant_gain = cfg.cable_stiffness * cfg.pulley_radius   # N/s per rad/s
+        self.reset()
+
+    def reset(self, motor_velocity: np.ndarray | None = None) -> None:
+        """Clear the integrators; the acceleration limit starts from ``motor_velocity``."""
+        self._integral = np.zeros(2)
+        self._prev_out = (np.zeros(2) if motor_velocity is None
+                          else np.asarray(motor_velocity, dtype=float).copy())
+        self._prev_sp: np.ndarray | None = None
+
+    @property
+    def integral(self) -> np.ndarray:
+        """Integrator state (rad/s), a copy."""
+        return self._integral.copy()
+
+    def step(self, tau_setpoint: np.ndarray, tau_measured: np.ndarray,
+             velocity_feedforward: np.ndarray | None = None) -> np.ndarray:
+        """Return the motor velocity command (rad/s, (2,)) for this period.
+
+        ``velocity_feedforward`` (rad/s) is added before the limits, e.g. the cable velocity
+        a plan predicts divided by R. Non-finite inputs stop the motors (zero command through
+        the acceleration limit) and leave the integrators untouched.
+        """
+        cfg = self.cfg
+        sp = np.asarray(tau_setpoint, dtype=float).reshape(2)
+        meas = np.asarray(tau_measured, dtype=float).reshape(2)
+        ff = np.zeros(2)
+        if velocity_feedforward is not None:
+            ff = np.asarray(velocity_feedforward, dtype=float).reshape(2)
+        if not (np.all(np.isfinite(sp)) and np.all(np.isfinite(meas)) and np.all(np.isfinite(ff))):
+            return self._limit(np.zeros(2))
+        if self._prev_sp is not None and cfg.feedforward > 0.0:
+            ff = ff + cfg.feedforward * (sp - self._prev_sp) / (self.ts * self._plant_gain)
+        self._prev_sp = sp
+        e = sp - meas
+        raw = cfg.kp * e + self._integral + ff
+        out = self._limit(raw)
+        # Back-calculation: while a limit cuts the output, bleed the integrator towards
+        # what the limit allows instead of letting it wind up.
+        aw = cfg.antiwindup_gain * cfg.ki / cfg.kp
+        self._integral += self.ts * (cfg.ki * e + aw * (out - raw))
+        return out
+
+    def _limit(self, v: np.ndarray) -> np.ndarray:
+        cfg = self.cfg
+        v = np.clip(v, -cfg.max_motor_velocity, cfg.max_motor_velocity)
+        dv = cfg.max_motor_acceleration * self.ts
+        v = np.clip(v, self._prev_out - dv, self._prev_out + dv)
+        self._prev_out = v
+        return v.copy()

@@ -1,0 +1,109 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Tension loop on an integrating cable model: step response, anti-windup and limits."""
+
+import math
+
+import numpy as np
+import pytest
+
+from tensegrity_mpc.config import load_params
+from tensegrity_mpc.model import ConfigError
+from tensegrity_mpc.tension_control import TensionControlConfig, TensionController
+
+TS = 0.007
+K, R = 480.0, 0.01
+
+
+def cable(cfg, setpoint, n, tau0=(6.0, 6.0), drive_tc=0.005, disturbance=0.0):
+    """Run the loop on tau_dot = k R omega + disturbance, drive as a first-order lag."""
+    tc = TensionController(cfg, TS)
+    tau = np.array(tau0, dtype=float)
+    omega = np.zeros(2)
+    taus, cmds = [], []
+    h = TS / 20
+    for k in range(n):
+        sp = setpoint(k * TS) if callable(setpoint) else np.asarray(setpoint, dtype=float)
+        cmd = tc.step(sp, tau)
+        cmds.append(cmd)
+        for _ in range(20):
+            omega += h / drive_tc * (cmd - omega)
+            tau += h * (K * R * omega + disturbance)
+        taus.append(tau.copy())
+    return np.array(taus), np.array(cmds), tc
+
+
+def test_shipped_gains_load_and_give_a_fast_loop():
+    cfg = TensionControlConfig.from_params(load_params('tension_loop'))
+    assert cfg.cable_stiffness == K and cfg.pulley_radius == R
+    # Much faster than the paper's ~1 s loop: crossover k R kp of tens of rad/s.
+    assert 20.0 <= cfg.bandwidth() <= 60.0
+
+
+def test_step_response_settles_without_steady_state_error():
+    cfg = TensionControlConfig.from_params(load_params('tension_loop'))
+    taus, _, _ = cable(cfg, [7.0, 5.0], 200)
+    np.testing.assert_allclose(taus[-1], [7.0, 5.0], atol=1e-3)
+    # Rise time (10 -> 90 %) of a loop with crossover ~38 rad/s is ~2.2 / 38 s ~ 60 ms.
+    rise = taus[:, 0] - 6.0
+    t10 = np.argmax(rise >= 0.1) * TS
+    t90 = np.argmax(rise >= 0.9) * TS
+    assert 0.02 < t90 - t10 < 0.12
+    assert np.max(taus[:, 0]) < 7.0 + 0.3     # modest overshoot
+
+
+def test_integral_action_rejects_a_constant_tension_drift():
+    cfg = TensionControlConfig()
+    taus, _, tc = cable(cfg, [6.0, 6.0], 400, disturbance=-2.0)
+    np.testing.assert_allclose(taus[-1], [6.0, 6.0], atol=1e-3)
+    np.testing.assert_allclose(tc.integral, 2.0 / (K * R), rtol=1e-3)
+
+
+def test_velocity_and_acceleration_limits_hold():
+    cfg = TensionControlConfig(max_motor_velocity=5.0, max_motor_acceleration=200.0)
+    _, cmds, _ = cable(cfg, [10.0, 4.0], 150)
+    assert np.all(np.abs(cmds) <= 5.0 + 1e-12)
+    steps = np.diff(np.vstack([np.zeros(2), cmds]), axis=0)
+    assert np.all(np.abs(steps) <= 200.0 * TS + 1e-12)
+    assert np.any(np.isclose(np.abs(cmds), 5.0))
+
+
+def test_anti_windup_keeps_the_integrator_bounded_and_the_overshoot_small():
+    limited = TensionControlConfig(max_motor_velocity=2.0)
+    no_aw = TensionControlConfig(max_motor_velocity=2.0, antiwindup_gain=0.0)
+    t_aw, _, tc_aw = cable(limited, [10.0, 4.0], 300)
+    t_no, _, _ = cable(no_aw, [10.0, 4.0], 300)
+    over_aw = np.max(t_aw[:, 0]) - 10.0
+    over_no = np.max(t_no[:, 0]) - 10.0
+    assert over_aw < 0.5 * over_no
+    assert over_aw < 0.3
+    np.testing.assert_allclose(t_aw[-1], [10.0, 4.0], atol=1e-2)
+
+
+def test_setpoint_feedforward_follows_a_ramp_with_less_lag():
+    ramp = lambda t: np.array([6.0 + 2.0 * t, 6.0])  # noqa: E731
+    with_ff = TensionControlConfig(feedforward=1.0)
+    without = TensionControlConfig(feedforward=0.0)
+    t_ff, _, _ = cable(with_ff, ramp, 100)
+    t_no, _, _ = cable(without, ramp, 100)
+    lag = lambda taus: abs(taus[-1, 0] - ramp(100 * TS)[0])  # noqa: E731
+    assert lag(t_ff) < 0.5 * lag(t_no)
+
+
+def test_non_finite_inputs_stop_the_motors_through_the_acceleration_limit():
+    cfg = TensionControlConfig(max_motor_acceleration=100.0)
+    tc = TensionController(cfg, TS)
+    v = tc.step([10.0, 10.0], [6.0, 6.0])
+    assert np.all(v > 0)
+    stop = tc.step([math.nan, 10.0], [6.0, 6.0])
+    assert np.all(np.abs(stop) <= np.abs(v)) and np.all(np.isfinite(stop))
+
+
+@pytest.mark.parametrize('kw, field', [
+    ({'kp': 0.0}, 'kp'), ({'kp': -1.0}, 'kp'), ({'ki': math.nan}, 'ki'),
+    ({'max_motor_velocity': 0.0}, 'max_motor_velocity'),
+    ({'max_motor_acceleration': -3.0}, 'max_motor_acceleration'),
+    ({'feedforward': 1.5}, 'feedforward'), ({'kp': 'fast'}, 'kp'),
+])
+def test_bad_gains_fail_naming_the_field(kw, field):
+    with pytest.raises(ConfigError, match=f'tension_loop.{field}'):
+        TensionControlConfig(**kw)
