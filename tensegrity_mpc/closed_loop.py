@@ -1,0 +1,181 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Lockstep closed loop: estimator -> MPC -> tension loop -> plant, in one process.
+
+This is the do-mpc style loop (``u = mpc.make_step(x); y = simulator.make_step(u)``) with the
+paper's cascade. It runs exactly the cores the ROS nodes run, in the order the graph runs them
+within one 7 ms period: the plant publishes a measurement, the controller answers before the
+next tick, the plant holds that command for the following period. Deterministic for a seed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+import math
+import time
+from typing import Any
+
+import numpy as np
+
+from tensegrity_mpc import config as cfgmod
+from tensegrity_mpc import model as M
+from tensegrity_mpc.experiments import Experiment, get_experiment, Segment
+from tensegrity_mpc.reference import ReferenceTrajectory, StateReferenceBuilder
+from tensegrity_mpc.runlog import PHASES, RunLog
+
+Progress = Callable[[str, float, float], None]
+
+
+def reference_of(seg: Segment) -> ReferenceTrajectory:
+    """Return the ReferenceTrajectory a segment's JointTrajectory message would carry."""
+    return ReferenceTrajectory(seg.times, seg.joint_names, seg.positions, seg.velocities)
+
+
+@dataclass
+class Stack:
+    """Everything one closed loop needs, built from the same parameter files as the nodes."""
+
+    p: M.MechanismParams
+    limits: M.TensionLimits
+    ts: float
+    mpc: Any
+    estimator: Any
+    tension: Any
+    plant: Any
+    builder: StateReferenceBuilder
+    meta: dict[str, Any]
+
+
+def build_stack(seed: int = 0, plant_profile: str = 'realistic',
+                formulation: str | None = None,
+                params_files: list[str] | None = None) -> Stack:
+    """Build controller and plant from parameter files (defaults: the shipped config)."""
+    from tensegrity_mpc.estimator import StateEstimator
+    from tensegrity_mpc.mpc import MPC, MPCConfig
+    from tensegrity_mpc.tension_control import TensionControlConfig, TensionController
+    from tensegrity_sim.plant import Plant, PlantConfig
+
+    ctrl_params = cfgmod.load_params('mpc_controller', params_files)
+    if formulation is not None:
+        ctrl_params['formulation'] = formulation
+    p, limits, ts = cfgmod.mechanism_from_params(ctrl_params)
+    mpc_cfg = MPCConfig.from_params(ctrl_params)
+    tc_cfg = TensionControlConfig.from_params(cfgmod.load_params('tension_loop', params_files))
+    plant_cfg = PlantConfig.from_params(cfgmod.load_params('plant_sim', params_files),
+                                        profile=plant_profile)
+    mpc = MPC(p, limits, mpc_cfg)
+    plant = Plant(p, plant_cfg, seed=seed)
+    builder = StateReferenceBuilder(p, limits, ts, mpc_cfg.horizon_p,
+                                    **_pretension_kwargs(ctrl_params))
+    meta = {
+        'mechanism': p.to_dict(),
+        'limits': {'tau_min': limits.tau_min, 'tau_max': limits.tau_max},
+        'sample_time': ts,
+        'controller': _jsonable(ctrl_params),
+        'plant_profile': plant_profile,
+        'seed': seed,
+        'plant_true_params': plant.true_params.to_dict(),
+    }
+    return Stack(p, limits, ts, mpc, StateEstimator(p, ts), TensionController(tc_cfg, ts), plant,
+                 builder, meta)
+
+
+def _pretension_kwargs(params: dict[str, Any]) -> dict[str, float]:
+    ref = params.get('reference') or {}
+    return {k: float(v) for k, v in ref.items() if k in ('pretension', 'margin_fraction',
+                                                          'max_margin')}
+
+
+def _jsonable(d: Any) -> Any:
+    if isinstance(d, dict):
+        return {str(k): _jsonable(v) for k, v in d.items()}
+    if isinstance(d, (list, tuple)):
+        return [_jsonable(v) for v in d]
+    return d
+
+
+class ClosedLoop:
+    """Run experiments on a :class:`Stack`, filling a RunLog step by step."""
+
+    def __init__(self, stack: Stack) -> None:
+        self.s = stack
+
+    def run(self, exp: Experiment, progress: Progress | None = None) -> RunLog:
+        """Play the experiment from rest; return its RunLog."""
+        s = self.s
+        n = int(round(exp.duration / s.ts))
+        modes = list(s.mpc.cfg.presets)
+        formulation = s.mpc.cfg.formulation
+        log = RunLog.allocate(exp.name, s.ts, n, formulation=formulation, modes=modes,
+                              meta=dict(s.meta, experiment=exp.description, extra=exp.extra))
+        d = log.data
+        s.plant.reset_equilibrium(exp.theta0, np.asarray(exp.tau0, dtype=float))
+        s.estimator.reset()
+        s.mpc.reset()
+        s.tension.reset()
+        mode = None
+        seg = None
+        ref = None
+        # reference state at the current sample: the first preview point of the step before
+        x_ref_now = np.concatenate([M.rho_for_tensions(s.p, exp.theta0, exp.tau0),
+                                    [exp.theta0, 0.0, 0.0, 0.0]])
+        deadline = s.ts
+        misses = 0
+        for k in range(n):
+            t = k * s.ts
+            phase = exp.phase_at(t)
+            if phase.mode != mode:
+                s.mpc.request_mode(phase.mode)
+                mode = phase.mode
+            new_seg = exp.segment_at(t)
+            if new_seg is not seg:
+                seg, ref = new_seg, reference_of(new_seg)
+            meas = s.plant.measure()
+            t0 = time.perf_counter()
+            x_hat = s.estimator.update(meas.t, meas.theta, meas.rho, meas.rho_dot, meas.tau)
+            preview = s.builder.build(ref, t - seg.start)
+            res = s.mpc.step(x_hat, preview.x_ref)
+            if res.motor_velocity_command is None:
+                cmd = s.tension.step(res.tension_setpoint, meas.tau)
+            else:
+                cmd = res.motor_velocity_command
+            elapsed = time.perf_counter() - t0
+            misses += elapsed > deadline
+            # log the sample at time t (what the rig shows at t)
+            d['t'][k] = t
+            d['theta_ref'][k] = x_ref_now[2]
+            d['rho_ref'][k] = x_ref_now[:2]
+            x_ref_now = preview.x_ref[0]
+            d['theta_meas'][k] = meas.theta
+            d['theta_true'][k] = s.plant.true_state[2]
+            d['rho_meas'][k] = meas.rho
+            d['tau_meas'][k] = meas.tau
+            d['tau_true'][k] = s.plant.true_tensions
+            d['tau_cmd'][k] = (np.nan if res.tension_setpoint is None
+                               else res.tension_setpoint)
+            d['motor_vel_cmd'][k] = cmd
+            d['k_theta'][k] = M.angular_stiffness(s.p, meas.theta, meas.tau)
+            d['solve_ms'][k] = 1e3 * elapsed
+            d['qp_iter'][k] = res.iterations
+            d['phase'][k] = PHASES.index(phase.name)
+            d['mode'][k] = modes.index(mode) if mode in modes else -1
+            s.plant.step(np.asarray(cmd, dtype=float))
+            if progress is not None and (k % 200 == 0 or k == n - 1):
+                progress(exp.name, (k + 1) * s.ts, exp.duration)
+        log.deadline_misses = int(misses)
+        log.meta['reference_clamped'] = int(s.builder.clamped_total)
+        return log
+
+
+def run_lockstep(name: str, seed: int = 0, plant_profile: str = 'realistic',
+                 formulation: str | None = None, params_files: list[str] | None = None,
+                 progress: Progress | None = None) -> RunLog:
+    """Run one named experiment in lockstep on a freshly built stack."""
+    stack = build_stack(seed, plant_profile, formulation, params_files)
+    exp = get_experiment(name, stack.p, stack.limits, **_exp_kwargs(stack))
+    return ClosedLoop(stack).run(exp, progress)
+
+
+def _exp_kwargs(stack: Stack) -> dict[str, float]:
+    pre = stack.builder.pretension
+    return {} if math.isclose(pre, 8.6) else {'pretension': pre}
