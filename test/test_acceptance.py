@@ -1,0 +1,92 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Closed-loop acceptance of the core issue: the paper's experiments in lockstep simulation.
+
+Realistic plant profile, default seed. The bounds are the paper's hardware results (we must be
+at least as good in simulation) and the physics the paper's stiffness figure implies; the
+stored reference (test/data/paper_lockstep_metrics.json) catches silent regressions.
+"""
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tensegrity_mpc import metrics
+from tensegrity_mpc import model as M
+from tensegrity_mpc.closed_loop import run_lockstep
+from tensegrity_mpc.experiments import EXPERIMENTS
+
+REFERENCE = Path(__file__).parent / 'data' / 'paper_lockstep_metrics.json'
+PAPER_RMSE = {'track_30s': 0.47, 'track_5s': 1.28, 'track_1s': 4.36}
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope='module')
+def runs():
+    logs = {name: run_lockstep(name, seed=0, plant_profile='realistic') for name in EXPERIMENTS}
+    return logs, {name: metrics.compute(log) for name, log in logs.items()}
+
+
+@pytest.mark.parametrize('name', sorted(PAPER_RMSE))
+def test_tracking_is_at_least_as_good_as_the_papers_hardware(runs, name):
+    m = runs[1][name]
+    assert m['rmse_deg'] <= PAPER_RMSE[name]
+    assert m['static_err_deg'] <= 0.225
+
+
+@pytest.mark.parametrize('name', EXPERIMENTS)
+def test_commanded_tensions_stay_in_the_limits_and_cables_never_slacken(runs, name):
+    log = runs[0][name]
+    cmd = log['tau_cmd'][np.isfinite(log['tau_cmd'][:, 0])]
+    assert cmd.min() >= 4.0 - 1e-9 and cmd.max() <= 10.0 + 1e-9
+    assert log['tau_meas'].min() >= 3.5 and log['tau_meas'].max() <= 10.5
+    assert log['tau_true'].min() > 0.0
+
+
+def test_stiffness_modulation_goes_from_eq5_at_start_to_eq5_at_lambda_max(runs):
+    m = runs[1]['stiffness_70deg']
+    p, lim = M.MechanismParams(), M.TensionLimits()
+    th = math.radians(70)
+    k_end = M.angular_stiffness(p, th, M.tensions_for_lambda(
+        p, th, M.lambda_bounds(p, th, lim).lam_max))
+    assert m['k_theta_end'] == pytest.approx(k_end, abs=0.02)
+    assert m['k_theta_start'] == pytest.approx(0.98, abs=0.01)
+    assert m['k_theta_monotonic'] and m['k_theta_linearity_r2'] > 0.95
+    assert m['theta_max_dev_deg'] <= 0.225
+
+
+def test_metrics_match_the_stored_reference_run(runs):
+    if not REFERENCE.exists():
+        pytest.skip(f'no reference stored: write it with `python {__file__}`')
+    ref = json.loads(REFERENCE.read_text())
+    for name, keys in ref.items():
+        for key, value in keys.items():
+            got = runs[1][name][key]
+            # Different BLAS builds reorder sums: allow a little, far less than any tuning
+            # change moves these numbers.
+            assert got == pytest.approx(value, rel=0.05, abs=0.01), (name, key)
+
+
+def test_lockstep_is_deterministic_for_a_seed():
+    a = run_lockstep('track_1s', seed=5)
+    b = run_lockstep('track_1s', seed=5)
+    c = run_lockstep('track_1s', seed=6)
+    for key in ('theta_meas', 'tau_meas', 'motor_vel_cmd'):
+        np.testing.assert_array_equal(a[key], b[key])
+    assert not np.array_equal(a['tau_meas'], c['tau_meas'])
+
+
+KEYS = ('rmse_deg', 'rmse_true_deg', 'static_err_deg', 'max_abs_err_deg', 'tension_min_n',
+        'tension_max_n', 'k_theta_start', 'k_theta_end', 'theta_max_dev_deg')
+
+if __name__ == '__main__':
+    from tensegrity_mpc._threads import limit_blas_threads
+    limit_blas_threads()
+    out = {}
+    for name in EXPERIMENTS:
+        m = metrics.compute(run_lockstep(name, seed=0, plant_profile='realistic'))
+        out[name] = {k: m[k] for k in KEYS if m.get(k) is not None}
+    REFERENCE.write_text(json.dumps(out, indent=2, sort_keys=True) + '\n')
+    print(f'wrote {REFERENCE}')
