@@ -15,6 +15,7 @@ import os
 import threading
 from typing import NamedTuple, Optional
 
+from canopen import objectdictionary as odict
 import cantools
 
 from tensegrity_hw.errors import HwConfigError
@@ -44,6 +45,28 @@ def load_dbc(path: str | os.PathLike[str]) -> cantools.database.can.Database:
             msg = f'sensor DBC {path}: frame {frame} lacks signal(s) {missing}'
             raise HwConfigError(msg)
     return db
+
+
+def sensor_board_od(node_id: int) -> odict.ObjectDictionary:
+    """Return the board's minimal object dictionary (device type, heartbeat, identity)."""
+    od = odict.ObjectDictionary()
+    od.node_id = node_id
+    for index, name, dtype, access, default in (
+            (0x1000, 'Device type', odict.UNSIGNED32, 'ro', 0x00000194),
+            (0x1001, 'Error register', odict.UNSIGNED8, 'ro', 0),
+            (0x1017, 'Producer heartbeat time', odict.UNSIGNED16, 'rw', 0)):
+        var = odict.ODVariable(name, index)
+        var.data_type, var.access_type, var.default = dtype, access, default
+        od.add_object(var)
+    ident = odict.ODRecord('Identity object', 0x1018)
+    for sub, name, default in ((0, 'Highest sub-index supported', 2), (1, 'Vendor-ID', 0),
+                               (2, 'Product code', 0x7E53)):
+        var = odict.ODVariable(name, 0x1018, sub)
+        var.data_type = odict.UNSIGNED8 if sub == 0 else odict.UNSIGNED32
+        var.access_type, var.default = 'ro', default
+        ident.add_member(var)
+    od.add_object(ident)
+    return od
 
 
 class SensorReading(NamedTuple):

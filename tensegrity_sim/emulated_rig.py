@@ -1,0 +1,194 @@
+# SPDX-License-Identifier: Apache-2.0
+"""The emulated rig: two emulated drives + the sensor board on their own bus, one plant.
+
+On each SYNC (the notifier thread of the emulator's bus): the drives send their TPDOs with
+the values sampled now, the board sends Forces and Encoder, the drives apply the RPDOs
+latched before the SYNC, and the plant advances one period with the drives' velocity
+demands. A housekeeping thread watches the drives' heartbeat consumers and keeps physical
+time running when no SYNC comes (a drive keeps its last demand until its own watchdog trips),
+so the emulation shows what a silent PC does to a real rig.
+
+``brake = True`` (default) models a holding brake / non-back-drivable gear: a drive that is
+not energised holds its position. With ``False`` the plant's motors go free when no drive is
+energised (the plant has one enable for both drives).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import math
+import os
+import threading
+import time
+from typing import Optional
+
+import can
+import canopen
+import numpy as np
+
+from tensegrity_hw.units import DriveUnits, EncoderUnits
+from tensegrity_mpc.model import MechanismParams
+from tensegrity_sim.emulated_drive import EmulatedDrive, ENERGISED
+from tensegrity_sim.emulated_sensors import EmulatedSensorBoard
+from tensegrity_sim.plant import Plant, PlantConfig
+
+CONFIG_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'config')
+
+
+@dataclass(frozen=True)
+class EmulationConfig:
+    """Devices to emulate and how."""
+
+    channel: str
+    interface: str = 'virtual'
+    drive_ids: tuple[int, int] = (1, 2)
+    sensor_id: int = 3
+    eds_path: str = os.path.join(CONFIG_DIR, 'tensegrity_drive.eds')
+    dbc_path: str = os.path.join(CONFIG_DIR, 'tensegrity_sensors.dbc')
+    units: tuple[DriveUnits, DriveUnits] = (DriveUnits(2048, 19.0, 0.01, 1.0),
+                                            DriveUnits(2048, 19.0, 0.01, 1.0))
+    encoder: EncoderUnits = EncoderUnits(1600)
+    period: float = 0.007
+    missing: tuple[int, ...] = ()     # node ids that never boot
+    supports_csv: bool = True
+    brake: bool = True
+
+
+class EmulatedRig:
+    """Emulated devices + plant on a bus of their own (same channel as the PC)."""
+
+    def __init__(self, cfg: EmulationConfig, plant: Optional[Plant] = None) -> None:
+        self.cfg = cfg
+        if plant is None:
+            plant = Plant(MechanismParams(), PlantConfig(sample_time=cfg.period), seed=0)
+        if abs(plant.cfg.sample_time - cfg.period) > 1e-9:
+            raise ValueError(f'plant sample_time {plant.cfg.sample_time} != SYNC period '
+                             f'{cfg.period}')
+        self.plant = plant
+        self.bus = can.Bus(interface=cfg.interface, channel=cfg.channel,
+                           receive_own_messages=False)
+        self.network = canopen.Network(bus=self.bus)
+        self.network.NOTIFIER_CYCLE = 0.05      # quick shutdown; recv wakes on frames anyway
+        self.network.connect()
+        self._lock = threading.Lock()
+        self.drives = [EmulatedDrive(self.network, nid, cfg.eds_path, u, cfg.supports_csv)
+                       for nid, u in zip(cfg.drive_ids, cfg.units, strict=True)]
+        self.sensors = EmulatedSensorBoard(self.network, cfg.sensor_id, cfg.dbc_path,
+                                           cfg.encoder)
+        self._rho_boot = plant.true_state[:2].copy()
+        self.network.subscribe(0x80, self._on_sync)
+        self.syncs = 0
+        self.sync_times: list[float] = []
+        self._last_step = time.monotonic()
+        self._stop = threading.Event()
+        self._thread: Optional[threading.Thread] = None
+        self.free_steps = 0
+        self.history: list[tuple[float, np.ndarray, tuple[float, float]]] = []
+
+    def start(self) -> EmulatedRig:
+        """Power on every device not listed as missing, start housekeeping."""
+        for dev in (*self.drives, self.sensors):
+            if dev.id in self.cfg.missing:
+                dev.go_silent()
+            else:
+                dev.boot()
+        self._thread = threading.Thread(target=self._housekeeping, name='emulator',
+                                        daemon=True)
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        """Stop everything and release the bus."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(1.0)
+        for d in self.drives:
+            d.stop()
+        self.sensors.stop()
+        self.network.disconnect()
+
+    def __enter__(self) -> EmulatedRig:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --- physics --------------------------------------------------------------------------
+
+    def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        now = time.monotonic()
+        with self._lock:
+            self.syncs += 1
+            self.sync_times.append(now)
+            x = self.plant.true_state
+            m = self.plant.measure()
+            r = self.plant.true_params.R
+            for i, d in enumerate(self.drives):
+                d.sync_sample((x[i] - self._rho_boot[i]) / r, x[3 + i] / r)
+            self.sensors.sync(float(x[2]), (float(m.tau[0]), float(m.tau[1])))
+            demands = [d.sync_apply(self.cfg.period) for d in self.drives]
+            self._step(demands)
+            self._last_step = now
+
+    def _step(self, demands: list[float]) -> None:
+        if not self.cfg.brake:
+            self.plant.set_drive_enabled(any(d.state in ENERGISED for d in self.drives))
+        self.plant.step(np.array(demands))
+        self.history.append((self.plant.t, self.plant.true_state, (demands[0], demands[1])))
+        del self.history[:-5000]
+
+    def _housekeeping(self) -> None:
+        period = self.cfg.period
+        while not self._stop.wait(period / 2):
+            now = time.monotonic()
+            for d in self.drives:
+                d.check_heartbeat_consumer(now)
+            with self._lock:
+                if now - self._last_step > 2.0 * period:
+                    # no SYNC: physical time goes on with the drives' current demands
+                    demands = [d.sync_apply(period) for d in self.drives]
+                    self._step(demands)
+                    self.free_steps += 1
+                    self._last_step = now - period
+
+    # --- injection helpers ----------------------------------------------------------------
+
+    def inject_error_frame(self, bus_off: bool = True) -> None:
+        """Put an error frame on the bus (bus off, else controller error passive)."""
+        if bus_off:
+            msg = can.Message(arbitration_id=0x040, is_error_frame=True, data=bytes(8),
+                              is_extended_id=False)
+        else:
+            msg = can.Message(arbitration_id=0x004, is_error_frame=True,
+                              data=bytes([0, 0x30, 0, 0, 0, 0, 0, 0]), is_extended_id=False)
+        self.bus.send(msg)
+
+    def demands(self) -> tuple[float, float]:
+        """Velocity demands the drives apply now (rad/s)."""
+        return self.drives[0].demand, self.drives[1].demand
+
+    def true_velocity(self) -> np.ndarray:
+        """Return the true pulley velocities (rad/s)."""
+        x = self.plant.true_state
+        return x[3:5] / self.plant.true_params.R
+
+    def wait_syncs(self, n: int, timeout: float = 2.0) -> None:
+        """Wait until n more SYNCs have arrived."""
+        target = self.syncs + n
+        deadline = time.monotonic() + timeout
+        while self.syncs < target:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f'only {self.syncs - target + n} of {n} SYNCs arrived')
+            time.sleep(0.002)
+
+
+def time_to_standstill(emu: EmulatedRig, t0: float, timeout: float = 2.0,
+                       threshold: float = 0.05) -> float:
+    """Wall time (s) from t0 until the drives' demands and true velocities are ~0."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if max(abs(v) for v in emu.demands()) < 1e-9 and \
+                float(np.max(np.abs(emu.true_velocity()))) < threshold:
+            return time.monotonic() - t0
+        time.sleep(0.001)
+    return math.inf
