@@ -143,6 +143,7 @@ class MPCController(Node):
         self._fallbacks = 0
         self._mode_published = None
         self._rejected_sets = 0
+        self._diag_drops = 0
         self._publish_mode()
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(1.0, self._publish_diagnostics, clock=steady)
@@ -320,8 +321,8 @@ class MPCController(Node):
             level, text = io.WARN, 'waiting for joint_states'
         elif self._status != 0:
             level, text = io.WARN, f'fallback (status {self._status})'
-        elif self._drops.count:
-            level, text = io.WARN, 'running; dropped inputs'
+        elif self._drops.count != self._diag_drops:
+            level, text = io.WARN, 'running; dropped inputs in the last second'
         else:
             level, text = io.OK, 'running'
         w = self._mpc.weights
@@ -338,6 +339,7 @@ class MPCController(Node):
             'reference_clamped': self._builder.clamped_total,
             'q_diag': list(w.q), 'r_diag': list(w.r),
         }
+        self._diag_drops = self._drops.count
         st = io.diagnostic_status(f'{self.get_name()}: MPC', 'controller', level, text, values)
         self._pub_diag.publish(io.diagnostic_array(self, [st]))
 

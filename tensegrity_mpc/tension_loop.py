@@ -78,6 +78,7 @@ class TensionLoop(Node):
         self._cmd = np.zeros(2)
         self._step_stats = io.TimingStats(self._ts)
         self._latency: deque[float] = deque(maxlen=LATENCY_WINDOW)
+        self._diag_drops = 0
         self.create_timer(1.0, self._publish_diagnostics,
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
 
@@ -152,8 +153,8 @@ class TensionLoop(Node):
                                      'measurements: not commanding')
         elif self._setpoint is None:
             level, text = io.WARN, 'waiting for tension set-points'
-        elif self._drops.count:
-            level, text = io.WARN, 'running; dropped inputs'
+        elif self._drops.count != self._diag_drops:
+            level, text = io.WARN, 'running; dropped inputs in the last second'
         else:
             level, text = io.OK, 'running'
         values = {'steps': self._steps, 'late_setpoints': self._late,
@@ -164,6 +165,7 @@ class TensionLoop(Node):
                   'command': self._cmd.tolist(),
                   'dropped_inputs': self._drops.count, 'last_drop': self._drops.last_reason}
         values.update(self.latency_summary())
+        self._diag_drops = self._drops.count
         st = io.diagnostic_status(f'{self.get_name()}: tension loop', 'controller', level, text,
                                   values)
         self._pub_diag.publish(io.diagnostic_array(self, [st]))

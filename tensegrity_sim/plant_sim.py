@@ -121,6 +121,7 @@ class PlantSim(Node):
         self._latency: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self._last_pub_steady: float | None = None
         self._latency_pending = False
+        self._diag_counts = (0, 0)          # (late ticks, drops) at the last report
 
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         # Anchor: sample k is stamped t0 + k Ts (ROS time), due at s0 + k Ts (steady).
@@ -266,8 +267,8 @@ class PlantSim(Node):
                                      f'{self._cycles_without_cmd} periods, motors stopped')
         elif not self._have_cmd:
             level, text = io.WARN, 'waiting for motor commands (motors stopped)'
-        elif self._late_ticks or self._drops.count:
-            level, text = io.WARN, 'running; late ticks or dropped inputs'
+        elif (self._late_ticks, self._drops.count) != self._diag_counts:
+            level, text = io.WARN, 'running; late ticks or dropped inputs in the last second'
         else:
             level, text = io.OK, 'running'
         values = {
@@ -282,6 +283,7 @@ class PlantSim(Node):
             'external_torque': self._ext_torque,
         }
         values.update(self.latency_summary())
+        self._diag_counts = (self._late_ticks, self._drops.count)
         st = io.diagnostic_status(f'{self.get_name()}: simulated rig', 'plant_sim', level, text,
                                   values)
         self._pub_diag.publish(io.diagnostic_array(self, [st]))

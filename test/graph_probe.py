@@ -1,0 +1,143 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Test-side observer of a running graph: an rclpy node spun in a background thread.
+
+Records what the graph publishes (with receive times) and calls the controller's parameter
+services through :class:`rclpy.parameter_client.AsyncParameterClient`, the service that
+``ros2 param set`` uses. It has its own rclpy Context, so tests can start and stop several.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+import os
+import random
+import threading
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.parameter_client import AsyncParameterClient
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64, Float64MultiArray, String
+
+from tensegrity_mpc import ros_io as io
+
+
+def fresh_domain_id() -> int:
+    """Return a domain id for one graph test, different from the test run's default."""
+    base = int(os.environ.get('ROS_DOMAIN_ID', '0'))
+    while True:
+        d = random.SystemRandom().randint(20, 200)
+        if d != base:
+            return d
+
+
+class Probe:
+    """Subscribe to the graph's topics in namespace /tensegrity; records (t_rx, msg)."""
+
+    TOPICS = {
+        io.TOPIC_JOINT_STATES: (JointState, io.SENSOR_LOG_QOS),
+        io.TOPIC_GROUND_TRUTH: (JointState, io.SENSOR_LOG_QOS),
+        io.TOPIC_TENSION_SETPOINT: (Float64MultiArray, io.COMMAND_LOG_QOS),
+        io.TOPIC_MOTOR_VELOCITY: (Float64MultiArray, io.COMMAND_LOG_QOS),
+        io.TOPIC_STEP_INFO: (Float64MultiArray, io.INFO_QOS),
+        io.TOPIC_STIFFNESS: (Float64, io.COMMAND_LOG_QOS),
+        io.TOPIC_MODE: (String, io.LATCHED_QOS),
+        io.TOPIC_DIAGNOSTICS: (DiagnosticArray, io.DIAGNOSTICS_QOS),
+    }
+
+    def __init__(self, domain_id: int, namespace: str = '/tensegrity') -> None:
+        self.ctx = Context()
+        rclpy.init(context=self.ctx, domain_id=domain_id)
+        self.node = Node('probe', namespace=namespace, context=self.ctx)
+        self.lock = threading.Lock()
+        self.msgs: dict[str, list] = defaultdict(list)
+        for topic, (typ, qos) in self.TOPICS.items():
+            self.node.create_subscription(typ, topic, self._cb(topic), qos)
+        self.params = AsyncParameterClient(self.node, 'mpc_controller')
+        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.executor.add_node(self.node)
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    def _cb(self, topic: str):
+        def cb(msg) -> None:
+            t = time.monotonic()
+            with self.lock:
+                self.msgs[topic].append((t, msg))
+        return cb
+
+    def _spin(self) -> None:
+        try:
+            self.executor.spin()
+        except Exception:  # noqa: BLE001 - context shut down while spinning
+            pass
+
+    def get(self, topic: str) -> list:
+        """Return a copy of the (t_rx, msg) list of a topic."""
+        with self.lock:
+            return list(self.msgs[topic])
+
+    def clear(self, topic: str | None = None) -> None:
+        """Forget what was received (one topic, or all but the latched mode)."""
+        with self.lock:
+            if topic is None:
+                for name in list(self.msgs):
+                    if name != io.TOPIC_MODE:
+                        self.msgs[name].clear()
+            else:
+                self.msgs[topic].clear()
+
+    def wait_for(self, predicate, timeout: float, what: str = 'condition'):
+        """Poll ``predicate()`` until it is truthy; return its value or raise AssertionError."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            v = predicate()
+            if v:
+                return v
+            time.sleep(0.01)
+        raise AssertionError(f'timed out after {timeout} s waiting for {what}')
+
+    def wait_count(self, topic: str, n: int, timeout: float) -> list:
+        """Wait until ``n`` messages of a topic arrived."""
+        return self.wait_for(lambda: len(self.get(topic)) >= n and self.get(topic), timeout,
+                             f'{n} messages on {topic}')
+
+    def diagnostics(self, name_prefix: str) -> list[tuple[float, int, str, dict]]:
+        """Return (t_rx, level, message, values) of statuses whose name starts with a prefix."""
+        out = []
+        for t, arr in self.get(io.TOPIC_DIAGNOSTICS):
+            for st in arr.status:
+                if st.name.startswith(name_prefix):
+                    out.append((t, io.status_level(st), st.message,
+                                {kv.key: kv.value for kv in st.values}))
+        return out
+
+    def set_params(self, params: list[Parameter], timeout: float = 5.0):
+        """Call the controller's SetParameters service; return the list of results."""
+        fut = self.params.set_parameters(params)
+        self.wait_for(fut.done, timeout, 'set_parameters reply')
+        return fut.result().results
+
+    def get_params(self, names: list[str], timeout: float = 5.0) -> dict:
+        """Return the controller's parameter values by name."""
+        fut = self.params.get_parameters(names)
+        self.wait_for(fut.done, timeout, 'get_parameters reply')
+        return {n: Parameter.from_parameter_msg(
+            _as_param_msg(n, v)).value for n, v in zip(names, fut.result().values, strict=True)}
+
+    def close(self) -> None:
+        """Stop spinning and shut the context down."""
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.ctx)
+        self._thread.join(timeout=2.0)
+
+
+def _as_param_msg(name, value):
+    from rcl_interfaces.msg import Parameter as ParameterMsg
+    return ParameterMsg(name=name, value=value)

@@ -1,0 +1,214 @@
+# SPDX-License-Identifier: Apache-2.0
+"""The simulated graph as separate processes over DDS (loopback): rate, modes, faults.
+
+One graph (plant_sim, mpc_controller, tension_loop from their console scripts) serves the
+tests of this module in order; the last one kills the controller.
+"""
+
+import math
+import time
+
+from graph_probe import fresh_domain_id, Probe
+import numpy as np
+import pytest
+from rclpy.parameter import Parameter
+
+from tensegrity_mpc import ros_io as io
+from tensegrity_mpc.config import load_params
+from tensegrity_mpc.graph_runner import Graph, SIM_NODES, start_sim_graph
+
+pytestmark = pytest.mark.graph
+
+TS = 0.007
+
+
+@pytest.fixture(scope='module')
+def graph(tmp_path_factory):
+    work = tmp_path_factory.mktemp('graph_sim')
+    domain = fresh_domain_id()
+    g = Graph(work, domain_id=domain)
+    probe = None
+    try:
+        start_sim_graph(g, work, mode='tracking')
+        probe = Probe(domain)
+        # Up = the controller steps and its parameter services answer.
+        probe.wait_count(io.TOPIC_STEP_INFO, 50, timeout=60.0)
+        # DDS discovery of each publisher takes its own time (up to a few s here).
+        for topic in (io.TOPIC_JOINT_STATES, io.TOPIC_GROUND_TRUTH, io.TOPIC_MOTOR_VELOCITY):
+            probe.wait_count(topic, 20, timeout=30.0)
+        probe.wait_for(lambda: all(probe.diagnostics(n) for n in SIM_NODES), 10.0,
+                       'diagnostics of every node')
+        probe.wait_for(probe.params.services_are_ready, 30.0, 'parameter services')
+        yield g, probe
+    finally:
+        if probe is not None:
+            probe.close()
+        codes = g.stop()
+        print('exit codes', codes)
+
+
+def _step_stamps(probe):
+    return [m.data[0] for _, m in probe.get(io.TOPIC_STEP_INFO)]
+
+
+def test_graph_comes_up_and_samples_flow_every_7_ms(graph):
+    g, probe = graph
+    g.check_alive()
+    probe.clear(io.TOPIC_JOINT_STATES)
+    time.sleep(3.0)
+    js = probe.get(io.TOPIC_JOINT_STATES)
+    stamps = np.array([io.stamp_to_sec(m.header.stamp) for _, m in js])
+    rx = np.array([t for t, _ in js])
+    assert len(js) > 350
+    # The stamps are the sample times: whole periods apart (best effort: a sample lost on a
+    # busy machine shows as a gap of two), in order, few lost.
+    periods = np.diff(stamps) / TS
+    np.testing.assert_allclose(periods, np.round(periods), atol=1e-3)
+    assert np.all(np.round(periods) >= 1)
+    n_sent = round((stamps[-1] - stamps[0]) / TS) + 1
+    assert len(js) >= 0.95 * n_sent
+    # The sample clock keeps real time within a few percent: 1 / 7 ms as seen by a receiver.
+    rate = (n_sent - 1) / (rx[-1] - rx[0])
+    assert rate == pytest.approx(1.0 / TS, rel=0.03)
+
+
+def test_controller_answers_each_sample_with_tensions_inside_the_limits(graph):
+    _, probe = graph
+    probe.clear()
+    time.sleep(1.5)
+    sp = np.array([m.data for _, m in probe.get(io.TOPIC_TENSION_SETPOINT)])
+    info = np.array([m.data for _, m in probe.get(io.TOPIC_STEP_INFO)])
+    cmds = probe.get(io.TOPIC_MOTOR_VELOCITY)
+    n_js = len(probe.get(io.TOPIC_JOINT_STATES))
+    # Keep-last-1 inputs: a step that overruns skips a sample; allow some on a busy machine.
+    assert len(info) >= 0.6 * n_js and len(cmds) >= 0.6 * n_js
+    assert np.all((sp >= 4.0 - 1e-9) & (sp <= 10.0 + 1e-9))
+    assert np.all(info[:, 4] == 0), 'MPC fell back'
+    assert np.median(info[:, 1]) < TS * 1e3
+    k = [m.data for _, m in probe.get(io.TOPIC_STIFFNESS)]
+    assert k and all(0.5 < v < 1.5 for v in k)
+
+
+def test_every_node_publishes_diagnostics_at_1_hz(graph):
+    _, probe = graph
+    probe.clear(io.TOPIC_DIAGNOSTICS)
+    time.sleep(2.6)
+    for prefix in ('plant_sim', 'mpc_controller', 'tension_loop'):
+        st = probe.diagnostics(prefix)
+        assert 2 <= len(st) <= 4, prefix
+        _, level, message, values = st[-1]
+        # WARN is allowed: a late tick on a loaded machine is reported, not hidden.
+        assert level in (io.OK, io.WARN), (prefix, message, values)
+        assert 'dropped_inputs' in values and 'deadline_misses' in values
+    mpc = probe.diagnostics('mpc_controller')[-1][3]
+    assert mpc['mode'] == 'tracking'
+    for key in ('solve_ms_last', 'solve_ms_max', 'iterations'):
+        assert key in mpc
+
+
+def test_mode_switch_through_the_parameter_service_applies_within_one_step(graph):
+    _, probe = graph
+    assert probe.get(io.TOPIC_MODE)[-1][1].data == 'tracking'
+    last_before = _step_stamps(probe)[-1]
+    res = probe.set_params([Parameter('mode', Parameter.Type.STRING, 'stiffness')])
+    assert res[0].successful, res[0].reason
+    reply_stamp = _step_stamps(probe)[-1]
+    probe.wait_for(lambda: probe.get(io.TOPIC_MODE)[-1][1].data == 'stiffness', 2.0,
+                   'mode topic to say stiffness')
+    # The mode is echoed after the step that applied it: the step after the request, or the
+    # one in flight while the reply travelled.
+    applied_stamp = _step_stamps(probe)[-1]
+    assert applied_stamp - reply_stamp <= 2 * TS + 1e-6
+    assert applied_stamp - last_before <= 0.1
+    # ros2 param get shows the preset's weights now in use.
+    got = probe.get_params(['mode', 'q_diag', 'r_diag'])
+    assert got['mode'] == 'stiffness'
+    preset = load_params('mpc_controller')['presets']['stiffness']
+    assert list(got['q_diag']) == pytest.approx([float(v) for v in preset['q_diag']])
+    assert list(got['r_diag']) == pytest.approx([float(v) for v in preset['r_diag']])
+    # The QP kept running through the switch: no fallback, no stall (a busy machine may
+    # skip the odd sample whatever the mode does).
+    time.sleep(0.1)
+    info = probe.get(io.TOPIC_STEP_INFO)
+    around = [m.data for _, m in info if abs(m.data[0] - applied_stamp) < 0.1]
+    assert all(d[4] == 0 for d in around)
+    stamps = sorted(d[0] for d in around)
+    assert len(stamps) > 10 and max(np.diff(stamps)) < 6 * TS
+    res = probe.set_params([Parameter('mode', Parameter.Type.STRING, 'tracking')])
+    assert res[0].successful
+    probe.wait_for(lambda: probe.get(io.TOPIC_MODE)[-1][1].data == 'tracking', 2.0,
+                   'mode topic to say tracking')
+
+
+@pytest.mark.parametrize('name, value, words', [
+    ('mode', 'fast', ['fast', 'tracking']),
+    ('q_diag', [1.0, 1.0, 1.0, 1.0, 1.0], ['q_diag', '6']),
+    ('q_diag', [1.0, -1.0, 1.0, 1.0, 1.0, 1.0], ['q_diag', '-1']),
+    ('q_diag', [1.0, math.nan, 1.0, 1.0, 1.0, 1.0], ['q_diag', 'finite']),
+    ('r_diag', [0.0, 9.0e8], ['r_diag', '> 0']),
+    ('horizon_p', 20, ['read-only']),
+])
+def test_bad_values_are_refused_with_a_reason_and_change_nothing(graph, name, value, words):
+    _, probe = graph
+    before = probe.get_params(['mode', 'q_diag', 'r_diag'])
+    n_steps = len(probe.get(io.TOPIC_STEP_INFO))
+    if isinstance(value, str):
+        prm = Parameter(name, Parameter.Type.STRING, value)
+    elif isinstance(value, list):
+        prm = Parameter(name, Parameter.Type.DOUBLE_ARRAY, value)
+    else:
+        prm = Parameter(name, Parameter.Type.INTEGER, value)
+    res = probe.set_params([prm])[0]
+    assert not res.successful
+    for w in words:
+        assert w in res.reason.lower() or w in res.reason, res.reason
+    after = probe.get_params(['mode', 'q_diag', 'r_diag'])
+    assert after['mode'] == before['mode']
+    assert list(after['q_diag']) == list(before['q_diag'])
+    assert list(after['r_diag']) == list(before['r_diag'])
+    time.sleep(0.1)
+    assert len(probe.get(io.TOPIC_STEP_INFO)) > n_steps + 5, 'controller stopped stepping'
+    assert probe.get(io.TOPIC_MODE)[-1][1].data == before['mode']
+
+
+def test_direct_weights_override_the_preset_from_the_next_step(graph):
+    _, probe = graph
+    q = [1.0e-3, 1.0e-3, 1.0e5, 1.0e-3, 1.0e-3, 20.0]
+    res = probe.set_params([Parameter('q_diag', Parameter.Type.DOUBLE_ARRAY, q)])
+    assert res[0].successful, res[0].reason
+    probe.wait_for(lambda: probe.get(io.TOPIC_MODE)[-1][1].data == 'custom', 2.0,
+                   'mode topic to say custom')
+    assert list(probe.get_params(['q_diag'])['q_diag']) == pytest.approx(q)
+    res = probe.set_params([Parameter('mode', Parameter.Type.STRING, 'tracking')])
+    assert res[0].successful
+    probe.wait_for(lambda: probe.get(io.TOPIC_MODE)[-1][1].data == 'tracking', 2.0,
+                   'mode topic to say tracking')
+
+
+def test_killing_the_controller_stops_the_motors_and_diagnostics_say_so(graph):
+    g, probe = graph
+    import signal
+    probe.clear()
+    time.sleep(0.3)
+    g.procs['mpc_controller'].signal(signal.SIGKILL)
+    t_kill = time.monotonic()
+    g.procs['mpc_controller'].wait(5.0)
+    # The tension loop stops commanding a few periods later ...
+    probe.wait_for(lambda: probe.diagnostics('tension_loop')
+                   and probe.diagnostics('tension_loop')[-1][1] == io.ERROR, 3.0,
+                   'tension_loop diagnostics ERROR')
+    cmds = [t for t, _ in probe.get(io.TOPIC_MOTOR_VELOCITY)]
+    last_cmd = max(cmds) - t_kill if cmds else 0.0
+    assert last_cmd < 0.1, f'motor commands went on for {last_cmd:.3f} s'
+    # ... and the plant's watchdog stops the motors and says so.
+    st = probe.wait_for(
+        lambda: [s for s in probe.diagnostics('plant_sim') if s[0] > t_kill
+                 and s[1] == io.ERROR], 3.0, 'plant_sim diagnostics ERROR')
+    _, _, message, values = st[-1]
+    assert 'watchdog' in message and values['watchdog_tripped'] == 'True'
+    # Motors at rest: the cables stop moving (ground truth rho_dot).
+    time.sleep(0.3)
+    gt = probe.get(io.TOPIC_GROUND_TRUTH)[-20:]
+    rho_dot = np.array([m.velocity[1:] for _, m in gt])
+    assert np.max(np.abs(rho_dot)) < 1e-3
+    assert g.procs['plant_sim'].poll() is None and g.procs['tension_loop'].poll() is None
