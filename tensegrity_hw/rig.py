@@ -503,11 +503,10 @@ class Rig:
 
     def start_cycle(self, on_sample: Optional[Callable[[RigSample], None]] = None) -> None:
         """Start the cycle thread (write, receive window, read, ``on_sample``)."""
+        if on_sample is not None:
+            self._on_sample = on_sample
         if self._thread is not None:
-            if on_sample is not None:
-                self._on_sample = on_sample
             return
-        self._on_sample = on_sample
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name='rig-cycle', daemon=True)
         self._thread.start()
@@ -598,6 +597,10 @@ class Rig:
         sensor_fresh = sr.forces_fresh and sr.encoder_fresh and sr.forces_time >= time_ \
             and sr.encoder_time >= time_
         drive_fresh = [s.status_time >= time_ and s.position_time >= time_ for s in ds]
+        # late (answer to the previous SYNC arriving now) is counted, not stale
+        since = self._prev_read_sync or time_
+        drive_answered = [s.status_time >= since and s.position_time >= since for s in ds]
+        self._prev_read_sync = time_
         for i, f in enumerate(drive_fresh):
             if not f:
                 self.stale_counts[f'drive {i + 1}'] += 1
@@ -624,7 +627,7 @@ class Rig:
             hb = d.heartbeat_time()
             devices.append(DeviceHealth(f'drive {i + 1} (node {d.cfg.node_id})',
                                         now - hb if hb else math.inf,
-                                        d.cfg.heartbeat_producer_ms / 1e3, drive_fresh[i],
+                                        d.cfg.heartbeat_producer_ms / 1e3, drive_answered[i],
                                         fault, emcy))
         status = None
         if sr.forces_status or sr.encoder_status:
@@ -656,6 +659,7 @@ class Rig:
         return sample
 
     _prev_sync_theta_t = 0.0
+    _prev_read_sync = 0.0
     _sent = (0.0, 0.0)
     _on_sample: Optional[Callable[[RigSample], None]] = None
 

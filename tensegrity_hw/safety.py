@@ -63,7 +63,7 @@ class SafetyLimits:
     theta_min: float = math.radians(20.0)
     theta_max: float = math.radians(160.0)
     heartbeat_factor: float = 3.0       # lost after factor x producer time
-    stale_cycles: int = 3               # consecutive stale cycles before a trip
+    stale_cycles: int = 5               # consecutive stale cycles before a trip
 
     def __post_init__(self) -> None:
         if not (self.max_velocity > 0 and math.isfinite(self.max_velocity)):

@@ -166,7 +166,8 @@ def test_joint_states_match_the_plant_truth(active):
     s = active.rig._last
     x = active.emu.plant.true_state
     assert abs(x[2] - math.pi / 2) > math.radians(1.0)      # it did move
-    assert s.theta == pytest.approx(x[2], abs=math.radians(0.225))
+    # one encoder count plus one period of the (undamped, ideal-plant) end-effector motion
+    assert s.theta == pytest.approx(x[2], abs=math.radians(0.5))
     # rho offsets come from the tension calibration at activate (nominal k, load-cell noise)
     assert s.rho == pytest.approx(tuple(x[:2]), abs=5e-4)
     assert s.tau == pytest.approx(tuple(active.emu.plant.true_tensions), abs=0.3)

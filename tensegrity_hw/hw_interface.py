@@ -1,0 +1,280 @@
+# SPDX-License-Identifier: Apache-2.0
+"""``hw_interface`` lifecycle node: the real rig (or its emulation) in place of ``plant_sim``.
+
+Same topics, units and period as ``plant_sim``: publishes ``joint_states`` every SYNC cycle
+(7 ms) while active, applies ``motor_velocity_command``. The CAN work lives in
+:class:`tensegrity_hw.rig.Rig`; this node owns the bus, parameters, services, diagnostics.
+
+Transitions (SUCCESS / FAILURE):
+
+* configure: open the bus, reset communication, wait for the boot-up of nodes 1, 2, 3,
+  configure the drives by SDO, map PDOs. FAILURE (back to unconfigured, bus closed) names
+  the missing node or the refused object.
+* activate: NMT start, PC heartbeat, 7 ms SYNC cycle, enable operation with zero target.
+  FAILURE if a drive does not reach OPERATION ENABLED (the drives are quick-stopped).
+* deactivate: zero velocity, quick stop, disable operation. cleanup / shutdown: disable, NMT
+  stop, close the bus. on_error: best-effort quick stop, then close.
+
+Services (std_srvs/Trigger, names as ros2_canopen): ``~/init`` and ``~/enable`` (enable
+operation at zero velocity), ``~/halt`` (quick stop, stays energised), ``~/recover`` (fault
+reset with the bit-7 edge, clear the safety trip if the cause is gone, re-enable at zero),
+``~/tare`` (load cells read 0 N now).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from typing import Any, Optional
+
+import can
+from diagnostic_msgs.msg import DiagnosticArray
+import numpy as np
+from rclpy.lifecycle import Node as LifecycleNode
+from rclpy.lifecycle import State as LcState
+from rclpy.lifecycle import TransitionCallbackReturn
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+from std_srvs.srv import Trigger
+
+from tensegrity_hw.errors import HwError
+from tensegrity_hw.rig import Phase, Rig, RigConfig, RigSample
+from tensegrity_mpc import ros_io as io
+from tensegrity_mpc._threads import limit_blas_threads
+from tensegrity_mpc.config import config_file, load_params
+
+NODE_NAME = 'hw_interface'
+
+
+def default_params() -> dict[str, Any]:
+    """Return the shipped parameters (mechanism.yaml + hw.yaml) as the node would see them."""
+    return load_params(NODE_NAME, [config_file('mechanism.yaml'), config_file('hw.yaml')])
+
+
+class HwInterface(LifecycleNode):
+    """Lifecycle node around :class:`Rig`."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(NODE_NAME, **kwargs)
+        self._params = io.declare_from_defaults(self, default_params(), {})
+        self._cfg = RigConfig.from_params(self._params)
+        self._emu = None
+        self._bus: Optional[can.BusABC] = None
+        self._rig: Optional[Rig] = None
+        self._stamp_offset = 0.0
+        self._drops = 0
+        self._lock = threading.Lock()
+        self._pub_js = self.create_publisher(JointState, io.TOPIC_JOINT_STATES, io.SENSOR_QOS)
+        self._pub_diag = self.create_publisher(DiagnosticArray, io.TOPIC_DIAGNOSTICS,
+                                               io.DIAGNOSTICS_QOS)
+        self.create_subscription(Float64MultiArray, io.TOPIC_MOTOR_VELOCITY, self._on_command,
+                                 io.COMMAND_QOS)
+        for name, fn in (('init', self._srv_enable), ('enable', self._srv_enable),
+                         ('halt', self._srv_halt), ('recover', self._srv_recover),
+                         ('tare', self._srv_tare)):
+            self.create_service(Trigger, f'~/{name}', fn)
+        self.create_timer(1.0, self._publish_diagnostics)
+        if self._params['emulate_devices']:
+            self._start_emulation()
+        if self._params['autostart']:
+            self._autostart_timer = self.create_timer(0.05, self._autostart)
+
+    # --- emulation ------------------------------------------------------------------------
+
+    def _start_emulation(self) -> None:
+        from tensegrity_mpc.model import MechanismParams
+        from tensegrity_sim.emulated_rig import EmulatedRig, EmulationConfig
+        from tensegrity_sim.plant import Plant, PlantConfig
+        if self._params['interface'] != 'virtual':
+            raise HwError(f"emulate_devices needs interface 'virtual', got "
+                          f"{self._params['interface']!r}")
+        em = self._params['emulation']
+        plant_params = load_params('plant_sim', [config_file('mechanism.yaml'),
+                                                 config_file('plant.yaml')])
+        plant = Plant(MechanismParams.from_dict(self._params['mechanism']),
+                      PlantConfig.from_params(plant_params, profile=em['profile']),
+                      seed=int(em['seed']))
+        th = float(em['initial_theta'])
+        tau = float(em['initial_tension'])
+        plant.reset_equilibrium(th, np.array([tau * math.cos(th / 2), tau * math.sin(th / 2)]))
+        c = self._cfg
+        self._emu = EmulatedRig(EmulationConfig(
+            channel=self._params['channel'], drive_ids=tuple(d.node_id for d in c.drives),
+            sensor_id=c.sensor_node_id, eds_path=c.eds_path, dbc_path=c.dbc_path,
+            units=tuple(d.units for d in c.drives), encoder=c.encoder, period=c.sync_period,
+            supports_csv=bool(em['supports_csv']), brake=bool(em['brake'])), plant).start()
+        self.get_logger().info(f'emulated drives + sensor board on virtual channel '
+                               f'{self._params["channel"]!r} (plant {em["profile"]}, seed '
+                               f'{em["seed"]})')
+
+    def _autostart(self) -> None:
+        self._autostart_timer.cancel()
+        if self.trigger_configure() == TransitionCallbackReturn.SUCCESS:
+            self.trigger_activate()
+
+    # --- transitions ----------------------------------------------------------------------
+
+    def on_configure(self, state: LcState) -> TransitionCallbackReturn:
+        """Open the bus and configure every node; FAILURE leaves the node unconfigured."""
+        p = self._params
+        kwargs: dict[str, Any] = {'interface': p['interface'], 'channel': p['channel']}
+        if p['interface'] not in ('virtual', 'socketcan'):
+            kwargs['bitrate'] = int(p['bitrate'])
+        try:
+            self._bus = can.Bus(**kwargs)
+        except (can.CanError, OSError, ValueError) as exc:
+            self.get_logger().error(f'configure: cannot open CAN {kwargs}: {exc}')
+            return TransitionCallbackReturn.FAILURE
+        self._rig = Rig(self._bus, self._cfg)
+        try:
+            self._rig.configure()
+        except HwError as exc:
+            self.get_logger().error(f'configure failed: {exc}')
+            self._close_bus()
+            return TransitionCallbackReturn.FAILURE
+        self.get_logger().info(f'configured: drives in mode {self._rig.modes}')
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LcState) -> TransitionCallbackReturn:
+        """Start the cycle and enable operation; FAILURE quick-stops and stays inactive."""
+        assert self._rig is not None
+        self._stamp_offset = self.get_clock().now().nanoseconds * 1e-9 - time.monotonic()
+        self._rig.set_on_sample(self._on_sample)
+        try:
+            self._rig.activate()
+        except HwError as exc:
+            self.get_logger().error(f'activate failed: {exc}')
+            self._rig.emergency_stop()
+            return TransitionCallbackReturn.FAILURE
+        self.get_logger().info('active: drives enabled, commands applied')
+        return super().on_activate(state)
+
+    def on_deactivate(self, state: LcState) -> TransitionCallbackReturn:
+        """Zero velocity, quick stop, disable operation."""
+        assert self._rig is not None
+        try:
+            self._rig.deactivate()
+        except HwError as exc:
+            self.get_logger().error(f'deactivate: {exc}')
+            return TransitionCallbackReturn.FAILURE
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: LcState) -> TransitionCallbackReturn:
+        """Disable, NMT stop, close the bus."""
+        self._close_bus()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LcState) -> TransitionCallbackReturn:
+        """Quick stop, then as cleanup."""
+        if self._rig is not None:
+            self._rig.emergency_stop()
+        self._close_bus()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_error(self, state: LcState) -> TransitionCallbackReturn:
+        """Best-effort quick stop, close the bus, go to unconfigured."""
+        self.get_logger().error('error processing: quick stop')
+        if self._rig is not None:
+            self._rig.emergency_stop()
+        self._close_bus()
+        return TransitionCallbackReturn.SUCCESS
+
+    def _close_bus(self) -> None:
+        if self._rig is not None:
+            try:
+                self._rig.cleanup()
+            except Exception as exc:  # noqa: BLE001 - closing must go on
+                self.get_logger().error(f'cleanup: {exc}')
+            self._rig = None
+        if self._bus is not None:
+            self._bus.shutdown()
+            self._bus = None
+
+    def destroy_node(self) -> None:
+        """Stop the rig and the emulation, then destroy the node."""
+        if self._rig is not None:
+            self._rig.emergency_stop()
+        self._close_bus()
+        if self._emu is not None:
+            self._emu.close()
+            self._emu = None
+        super().destroy_node()
+
+    # --- data -----------------------------------------------------------------------------
+
+    def _on_sample(self, s: RigSample) -> None:
+        """Publish joint_states (cycle thread) while active."""
+        rig = self._rig
+        if rig is None or rig.phase is not Phase.ACTIVE:
+            return
+        self._pub_js.publish(io.joint_state_msg(s.t + self._stamp_offset, s.theta, s.rho,
+                                                s.theta_dot, s.rho_dot, s.tau))
+
+    def _on_command(self, msg: Float64MultiArray) -> None:
+        v = list(msg.data)
+        if len(v) != 2 or not all(math.isfinite(x) for x in v):
+            self._drops += 1
+            self.get_logger().warning(f'dropped malformed motor_velocity_command {v!r}',
+                                      throttle_duration_sec=1.0)
+            return
+        if self._rig is not None and self._rig.phase is Phase.ACTIVE:
+            self._rig.set_command((v[0], v[1]))
+
+    # --- services -------------------------------------------------------------------------
+
+    def _call(self, what: str, fn, response: Trigger.Response) -> Trigger.Response:
+        if self._rig is None:
+            response.success, response.message = False, f'{what}: not configured'
+            return response
+        try:
+            out = fn()
+        except HwError as exc:
+            response.success, response.message = False, f'{what}: {exc}'
+            return response
+        response.success = True
+        response.message = f'{what}: done' + ('' if out is None else f' {out}')
+        return response
+
+    def _srv_enable(self, request: Trigger.Request, response: Trigger.Response):
+        return self._call('enable', lambda: self._rig.enable(), response)
+
+    def _srv_halt(self, request: Trigger.Request, response: Trigger.Response):
+        return self._call('halt', lambda: self._rig.halt(), response)
+
+    def _srv_recover(self, request: Trigger.Request, response: Trigger.Response):
+        return self._call('recover', lambda: self._rig.recover(), response)
+
+    def _srv_tare(self, request: Trigger.Request, response: Trigger.Response):
+        def tare() -> str:
+            try:
+                off = self._rig.tare()
+                return f'offsets {off[0]:.3f} N, {off[1]:.3f} N'
+            except RuntimeError as exc:
+                raise HwError(str(exc)) from None
+        return self._call('tare', tare, response)
+
+    def _publish_diagnostics(self) -> None:
+        rig = self._rig
+        statuses = []
+        if rig is None:
+            statuses.append(io.diagnostic_status(f'{NODE_NAME}: rig', NODE_NAME, 1,
+                                                 'not configured', {}))
+        else:
+            for d in rig.diagnostics():
+                values = dict(d['values'])
+                if d['name'] == 'rig':
+                    values['dropped_commands'] = str(self._drops)
+                statuses.append(io.diagnostic_status(f'{NODE_NAME}: {d["name"]}', NODE_NAME,
+                                                     d['level'], d['message'], values))
+        self._pub_diag.publish(io.diagnostic_array(self, statuses))
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the hw_interface node (``ros2 run tensegrity_mpc hw_interface``)."""
+    limit_blas_threads()
+    return io.run_node(HwInterface, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

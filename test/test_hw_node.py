@@ -1,0 +1,101 @@
+# SPDX-License-Identifier: Apache-2.0
+"""The hw_interface lifecycle node in-process (own rclpy Context) against the emulation."""
+
+import math
+import threading
+import time
+import uuid
+
+import pytest
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.lifecycle import TransitionCallbackReturn
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+from std_srvs.srv import Trigger
+
+from tensegrity_hw.cia402 import State
+from tensegrity_hw.hw_interface import HwInterface
+from tensegrity_mpc import ros_io as io
+
+
+@pytest.fixture
+def graph():
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx)
+    channel = f'node-{uuid.uuid4().hex[:8]}'
+    node = HwInterface(context=ctx, parameter_overrides=[Parameter('channel', value=channel)])
+    probe = rclpy.create_node('probe', context=ctx)
+    probe.msgs = []
+    probe.create_subscription(JointState, io.TOPIC_JOINT_STATES, probe.msgs.append,
+                              io.SENSOR_QOS)
+    probe.pub = probe.create_publisher(Float64MultiArray, io.TOPIC_MOTOR_VELOCITY,
+                                       io.COMMAND_QOS)
+    probe.clients_ = {n: probe.create_client(Trigger, f'/hw_interface/{n}')
+                      for n in ('recover', 'halt', 'enable')}
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    ex.add_node(probe)
+    thread = threading.Thread(target=ex.spin, daemon=True)
+    thread.start()
+    yield node, probe
+    ex.shutdown()
+    thread.join(2.0)
+    node.destroy_node()
+    probe.destroy_node()
+    rclpy.try_shutdown(context=ctx)
+
+
+def _call(probe, name):
+    cli = probe.clients_[name]
+    assert cli.wait_for_service(timeout_sec=2.0)
+    fut = cli.call_async(Trigger.Request())
+    end = time.monotonic() + 5.0
+    while not fut.done() and time.monotonic() < end:
+        time.sleep(0.01)
+    return fut.result()
+
+
+def test_lifecycle_configure_activate_publish_command_deactivate(graph):
+    node, probe = graph
+    msgs, pub = probe.msgs, probe.pub
+    assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
+    assert node.trigger_activate() == TransitionCallbackReturn.SUCCESS
+    end = time.monotonic() + 3.0
+    while len(msgs) < 20 and time.monotonic() < end:
+        time.sleep(0.01)
+    assert len(msgs) >= 20
+    m = msgs[-1]
+    assert list(m.name) == ['theta', 'cable_1', 'cable_2']
+    assert m.position[0] == pytest.approx(math.pi / 2, abs=math.radians(0.5))
+    assert m.effort[0] == 0.0 and m.effort[1] > 3.0
+    stamps = [io.stamp_to_sec(x.header.stamp) for x in msgs[-10:]]
+    gaps = sorted(b - a for a, b in zip(stamps[:-1], stamps[1:], strict=True))
+    assert gaps[0] > 0.0 and 0.005 < gaps[len(gaps) // 2] < 0.009     # best effort may drop
+    # commands reach the drives
+    end = time.monotonic() + 0.3
+    while time.monotonic() < end:
+        pub.publish(io.array_msg([1.0, -1.0]))
+        time.sleep(0.005)
+    assert node._emu.demands() == pytest.approx((1.0, -1.0), abs=0.01)
+    # a fault, then recover through the service
+    node._emu.drives[0].inject_fault(0x2310)
+    end = time.monotonic() + 1.0
+    while node._rig.safety.trip is None and time.monotonic() < end:
+        time.sleep(0.005)
+    assert node._rig.safety.trip is not None
+    res = _call(probe, 'recover')
+    assert res.success, res.message
+    assert node._rig._last.states == (State.OPERATION_ENABLED, State.OPERATION_ENABLED)
+    assert node.trigger_deactivate() == TransitionCallbackReturn.SUCCESS
+    assert node._emu.demands() == (0.0, 0.0)
+    assert node.trigger_cleanup() == TransitionCallbackReturn.SUCCESS
+    assert all(d.nmt_state == 'STOPPED' for d in node._emu.drives)
+
+
+def test_configure_failure_names_the_missing_node(graph):
+    node, _probe = graph
+    node._emu.drives[1].go_silent()
+    assert node.trigger_configure() == TransitionCallbackReturn.FAILURE
+    assert node._rig is None and node._bus is None
