@@ -31,6 +31,7 @@ from typing import Any, Optional
 import can
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
+from rclpy._rclpy_pybind11 import RCLError
 from rclpy.lifecycle import Node as LifecycleNode
 from rclpy.lifecycle import State as LcState
 from rclpy.lifecycle import TransitionCallbackReturn
@@ -206,10 +207,13 @@ class HwInterface(LifecycleNode):
     def _on_sample(self, s: RigSample) -> None:
         """Publish joint_states (cycle thread) while active."""
         rig = self._rig
-        if rig is None or rig.phase is not Phase.ACTIVE:
+        if rig is None or rig.phase is not Phase.ACTIVE or not self.context.ok():
             return
-        self._pub_js.publish(io.joint_state_msg(s.t + self._stamp_offset, s.theta, s.rho,
-                                                s.theta_dot, s.rho_dot, s.tau))
+        try:
+            self._pub_js.publish(io.joint_state_msg(s.t + self._stamp_offset, s.theta, s.rho,
+                                                    s.theta_dot, s.rho_dot, s.tau))
+        except RCLError:
+            pass        # context shut down under the cycle thread (Ctrl-C): destroy follows
 
     def _on_command(self, msg: Float64MultiArray) -> None:
         v = list(msg.data)
