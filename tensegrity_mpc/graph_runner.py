@@ -128,9 +128,11 @@ class NodeProcess:
         self.name = name
         self.argv = argv
         self.log_path = log_path
-        self._log = open(log_path, 'wb') if log_path is not None else subprocess.DEVNULL
+        # No log file: the process shares the caller's terminal output.
+        self._log = open(log_path, 'wb') if log_path is not None else None
         self.popen = subprocess.Popen(argv, env=env, stdout=self._log,
-                                      stderr=subprocess.STDOUT, start_new_session=True)
+                                      stderr=subprocess.STDOUT if self._log else None,
+                                      start_new_session=True)
 
     @property
     def pid(self) -> int:
@@ -156,7 +158,7 @@ class NodeProcess:
 
     def close(self) -> None:
         """Close the log file."""
-        if self._log is not subprocess.DEVNULL:
+        if self._log is not None:
             self._log.close()
 
     def output(self) -> str:

@@ -556,10 +556,10 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> int:
         executor = make_executor(executor_kind())
         executor.add_node(node)
         done = getattr(node, 'done', None)
-        if done is not None:
-            executor.spin_until_future_complete(done)
-        else:
-            executor.spin()
+        # spin_once in a loop rather than spin(): rclpy's EventsExecutor.spin() (Jazzy) does
+        # not return on SIGINT/SIGTERM; spin_once does, for both executors.
+        while rclpy.ok() and not (done is not None and done.done()):
+            executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except ConfigError as exc:

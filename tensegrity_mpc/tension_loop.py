@@ -101,6 +101,8 @@ class TensionLoop(Node):
             self._late += 1
             self._step(self._pending, self._setpoint)
         self._pending = s
+        if self._setpoint is None:
+            return          # not started yet: nothing to hold, the actuator side stays at rest
         self._since_setpoint += 1
         if self._since_setpoint > self._timeout and not self._stopped:
             self._stopped = True

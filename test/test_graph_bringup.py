@@ -1,0 +1,48 @@
+# SPDX-License-Identifier: Apache-2.0
+"""tensegrity-bringup --sim starts the graph as processes and stops all of them on SIGTERM."""
+
+import os
+from pathlib import Path
+import re
+import signal
+import subprocess
+import sys
+
+from graph_probe import fresh_domain_id, Probe
+import pytest
+
+from tensegrity_mpc import ros_io as io
+
+pytestmark = pytest.mark.graph
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # A zombie is gone for our purposes.
+    stat = Path(f'/proc/{pid}/stat')
+    return stat.exists() and stat.read_text().split()[2] != 'Z'
+
+
+@pytest.mark.parametrize('sig', [signal.SIGTERM, signal.SIGINT])
+def test_bringup_starts_the_sim_graph_and_stops_it_cleanly(tmp_path, sig):
+    domain = fresh_domain_id()
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    exe = Path(sys.executable).parent / 'tensegrity-bringup'
+    proc = subprocess.Popen([str(exe), '--sim', '--log-dir', str(tmp_path)], env=env,
+                            stderr=subprocess.PIPE, text=True)
+    probe = Probe(domain)
+    try:
+        probe.wait_count(io.TOPIC_MOTOR_VELOCITY, 20, timeout=60.0)
+        probe.wait_count(io.TOPIC_JOINT_STATES, 20, timeout=30.0)
+    finally:
+        probe.close()
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err
+    pids = [int(p) for p in re.findall(r'pid (\d+)', err)]
+    assert len(pids) == 3, err
+    assert not any(_alive(p) for p in pids)
+    assert re.search(r'stopped tension_loop \(0\), mpc_controller \(0\), plant_sim \(0\)', err)
