@@ -532,11 +532,11 @@ def make_executor(kind: str):
 
 
 def executor_kind() -> str:
-    """Return the executor selected by TENSEGRITY_EXECUTOR (default 'events', see doc/ros.md)."""
+    """Return the executor selected by TENSEGRITY_EXECUTOR (default: DEFAULT_EXECUTOR)."""
     return os.environ.get('TENSEGRITY_EXECUTOR', DEFAULT_EXECUTOR)
 
 
-DEFAULT_EXECUTOR = 'single'
+DEFAULT_EXECUTOR = 'events'   # measured in doc/ros.md
 
 
 def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> int:
@@ -559,7 +559,13 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> int:
         # spin_once in a loop rather than spin(): rclpy's EventsExecutor.spin() (Jazzy) does
         # not return on SIGINT/SIGTERM; spin_once does, for both executors.
         while rclpy.ok() and not (done is not None and done.done()):
-            executor.spin_once(timeout_sec=0.1)
+            try:
+                executor.spin_once(timeout_sec=0.1)
+            except RuntimeError:
+                # EventsExecutor may raise from a callback interrupted by shutdown.
+                if rclpy.ok():
+                    raise
+                break
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except ConfigError as exc:

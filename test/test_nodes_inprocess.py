@@ -1,0 +1,139 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Node logic in one process, callbacks called directly (no spinning, no other processes)."""
+
+import math
+
+import numpy as np
+import pytest
+import rclpy
+from rclpy.context import Context
+from rclpy.parameter import Parameter
+
+from tensegrity_mpc import ros_io as io
+
+
+@pytest.fixture
+def ctx():
+    c = Context()
+    rclpy.init(context=c, args=['--ros-args', '-r', '__ns:=/inprocess_test'])
+    yield c
+    rclpy.try_shutdown(context=c)
+
+
+def _js(t, tau=(6.0, 6.0)):
+    return io.joint_state_msg(t, math.pi / 2, [0.0, 0.0], 0.0, [0.0, 0.0], tau)
+
+
+def test_plant_sim_holds_a_command_then_its_watchdog_stops_the_motors(ctx):
+    from tensegrity_sim.plant_sim import PlantSim
+    node = PlantSim(context=ctx)
+    try:
+        node._on_command(io.array_msg([1.0, -1.0]))
+        assert np.array_equal(node._applied_command(), [1.0, -1.0])
+        held = [node._applied_command().tolist() for _ in range(node._watchdog_cycles - 1)]
+        assert held == [[1.0, -1.0]] * (node._watchdog_cycles - 1)
+        assert np.array_equal(node._applied_command(), [0.0, 0.0])
+        assert node._watchdog_tripped and node._watchdog_trips == 1
+        node._on_command(io.array_msg([0.5, 0.5]))
+        assert np.array_equal(node._applied_command(), [0.5, 0.5])
+        assert not node._watchdog_tripped
+    finally:
+        node.destroy_node()
+
+
+def test_plant_sim_clamps_and_drops_bad_commands(ctx):
+    from tensegrity_sim.plant_sim import PlantSim
+    node = PlantSim(context=ctx)
+    try:
+        node._on_command(io.array_msg([1e3, -1e3]))
+        assert np.array_equal(node._cmd, [node._vmax, -node._vmax]) and node._clamped == 1
+        node._on_command(io.array_msg([math.nan, 0.0]))
+        node._on_command(io.array_msg([1.0]))
+        assert node._drops.count == 2
+        assert np.array_equal(node._cmd, [node._vmax, -node._vmax])
+        res = node.set_parameters([Parameter('max_motor_velocity', value=-1.0)])[0]
+        assert not res.successful
+    finally:
+        node.destroy_node()
+
+
+def test_tension_loop_steps_once_per_period_and_stops_without_setpoints(ctx):
+    from tensegrity_mpc.tension_loop import TensionLoop
+    node = TensionLoop(context=ctx)
+    sent = []
+    node._pub.publish = lambda msg: sent.append(list(msg.data))
+    try:
+        node._on_measurement(_js(1.000))
+        assert sent == []                      # nothing to hold before the first set-point
+        node._on_setpoint(io.array_msg([6.5, 6.5]))
+        assert len(sent) == 1
+        node._on_setpoint(io.array_msg([6.5, 6.5]))
+        assert len(sent) == 1                  # a second set-point for the same sample
+        node._on_measurement(_js(1.007))
+        node._on_measurement(_js(1.014))       # the set-point for 1.007 never came
+        assert len(sent) == 2 and node._late == 1
+        node._on_measurement(_js(1.014))       # duplicate stamp: dropped
+        assert node._drops.count == 1
+        for k in range(3, 3 + node._timeout + 1):
+            node._on_measurement(_js(1.0 + 0.007 * k))
+        assert node._stopped
+        n = len(sent)
+        node._on_measurement(_js(2.0))
+        assert len(sent) == n
+        node._on_setpoint(io.array_msg([6.0, 6.0]))
+        assert not node._stopped and len(sent) == n + 1
+    finally:
+        node.destroy_node()
+
+
+@pytest.mark.parametrize('prm, ok', [
+    (Parameter('mode', Parameter.Type.STRING, 'stiffness'), True),
+    (Parameter('mode', Parameter.Type.STRING, 'unknown'), False),
+    (Parameter('q_diag', Parameter.Type.DOUBLE_ARRAY, [1.0] * 6), True),
+    (Parameter('q_diag', Parameter.Type.DOUBLE_ARRAY, [1.0] * 7), False),
+    (Parameter('q_diag', Parameter.Type.DOUBLE_ARRAY, [1.0, math.inf, 1.0, 1.0, 1.0, 1.0]), False),
+    (Parameter('q_diag', Parameter.Type.STRING, 'abc'), False),
+    (Parameter('r_diag', Parameter.Type.DOUBLE_ARRAY, [1.0, -1.0]), False),
+    (Parameter('r_diag', Parameter.Type.DOUBLE_ARRAY, [1.0, 1.0]), True),
+    (Parameter('horizon_p', Parameter.Type.INTEGER, 10), False),
+    (Parameter('formulation', Parameter.Type.STRING, 'velocity'), False),
+    (Parameter('limits.tau_max', Parameter.Type.DOUBLE, 20.0), False),
+])
+def test_mpc_controller_parameters_are_validated_and_applied_at_the_next_step(ctx, prm, ok):
+    from tensegrity_mpc.mpc_controller import MPCController
+    node = MPCController(context=ctx)
+    try:
+        w0 = node._mpc.weights
+        res = node.set_parameters([prm])[0]
+        assert res.successful == ok, res.reason
+        if not ok:
+            assert res.reason
+            assert node._mpc.pending is None and node._mpc.weights == w0
+            return
+        assert node._mpc.pending is not None
+        assert node._mpc.weights == w0          # not before the next step
+        node._step(io.joint_state_to_sample(_js(1.0)))
+        assert node._mpc.pending is None
+        q = tuple(node.get_parameter('q_diag').value)
+        assert node._mpc.weights.q == q         # the parameter shows the weights in use
+    finally:
+        node.destroy_node()
+
+
+def test_mpc_controller_drops_malformed_inputs_and_keeps_stepping(ctx):
+    from tensegrity_mpc.mpc_controller import MPCController
+    node = MPCController(context=ctx)
+    sent = []
+    node._pub_cmd.publish = lambda msg: sent.append(list(msg.data))
+    try:
+        bad = _js(1.0)
+        bad.position = [math.nan, 0.0, 0.0]
+        node._on_measurement(bad)
+        node._on_reference(io.trajectory_msg([0.0, 1.0], ['elbow'], np.zeros((2, 1))))
+        assert node._drops.count == 2 and sent == []
+        node._on_measurement(_js(1.0))
+        node._on_measurement(_js(1.007))
+        assert len(sent) == 2
+        assert all(4.0 <= v <= 10.0 for v in sent[-1])
+    finally:
+        node.destroy_node()
