@@ -110,6 +110,7 @@ class ClosedLoop:
                               meta=dict(s.meta, experiment=exp.description, extra=exp.extra))
         d = log.data
         s.plant.reset_equilibrium(exp.theta0, np.asarray(exp.tau0, dtype=float))
+        s.plant.set_external_torque(0.0)
         s.estimator.reset()
         s.mpc.reset()
         s.tension.reset()
@@ -130,6 +131,8 @@ class ClosedLoop:
             new_seg = exp.segment_at(t)
             if new_seg is not seg:
                 seg, ref = new_seg, reference_of(new_seg)
+            torque = exp.external_torque_at(t)
+            s.plant.set_external_torque(torque)
             meas = s.plant.measure()
             t0 = time.perf_counter()
             x_hat = s.estimator.update(meas.t, meas.theta, meas.rho, meas.rho_dot, meas.tau)
@@ -155,6 +158,7 @@ class ClosedLoop:
                                else res.tension_setpoint)
             d['motor_vel_cmd'][k] = cmd
             d['k_theta'][k] = M.angular_stiffness(s.p, meas.theta, meas.tau)
+            d['ext_torque'][k] = torque
             d['solve_ms'][k] = 1e3 * elapsed
             d['qp_iter'][k] = res.iterations
             d['phase'][k] = PHASES.index(phase.name)

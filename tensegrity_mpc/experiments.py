@@ -72,6 +72,13 @@ class Experiment:
         """Return the controller mode scheduled at time t."""
         return self.phase_at(t).mode
 
+    def external_torque_at(self, t: float) -> float:
+        """Return the external torque (N m) the protocol applies at time t (simulator only)."""
+        for start, end, torque in self.extra.get('torque_schedule', ()):
+            if start <= t < end:
+                return float(torque)
+        return 0.0
+
     def segment_at(self, t: float) -> Segment:
         """Return the reference segment in force at time t."""
         current = self.segments[0]
@@ -159,8 +166,59 @@ def stiffness_experiment(p: M.MechanismParams, limits: M.TensionLimits,
     )
 
 
-EXPERIMENTS = ('track_30s', 'track_5s', 'track_1s', 'stiffness_70deg')
-GROUPS = {'paper': EXPERIMENTS}
+def stiffness_probe_experiment(p: M.MechanismParams, limits: M.TensionLimits,
+                               theta_deg: float = 70.0, levels: int = 5,
+                               torque: float = 0.03, torque_margin: float = 0.7,
+                               ramp: float = 1.0, settle: float = 1.5,
+                               step_time: float = 1.2) -> Experiment:
+    """Measure K_theta = dGamma/dtheta with external torque steps at several lambda.
+
+    At each pretension level the controller (stiffness mode) holds the cables at the rho of
+    that lambda while the end effector receives torque steps 0, +G, -G, +G/2, -G/2 (N m);
+    the stiffness is the slope of the torque against the steady deflection. The lambda
+    range is the band of eq. (22) shrunk by ``torque_margin`` N of |tau| at both ends, so the
+    tensions stay inside the limits while the torque deflects the mechanism.
+    """
+    th = theta_deg * DEG
+    b = M.lambda_bounds(p, th, limits)
+    lams = np.linspace(b.lam_min + torque_margin / p.L, b.lam_max - torque_margin / p.L,
+                       levels)
+    steps = (0.0, torque, -torque, 0.5 * torque, -0.5 * torque)
+    per_level = settle + step_time * len(steps)
+    rho = [M.rho_for_tensions(p, th, M.tensions_for_lambda(p, th, lam)) for lam in lams]
+    segments, schedule, windows = [], [], []
+    for i, lam in enumerate(lams):
+        t0 = i * per_level
+        start = rho[i - 1] if i else rho[0]
+        times = np.arange(0.0, per_level + 1e-9, REFERENCE_PERIOD)
+        s = np.clip(times / ramp, 0.0, 1.0)[:, None] if i else np.ones((times.size, 1))
+        r = start + s * (rho[i] - start)
+        rd = np.gradient(r, times, axis=0)
+        pos = np.column_stack([np.full(times.size, th), r])
+        vel = np.column_stack([np.zeros(times.size), rd])
+        segments.append(Segment(t0, ('theta', 'cable_1', 'cable_2'), times, pos, vel))
+        for j, g in enumerate(steps):
+            a = t0 + settle + j * step_time
+            schedule.append((a, a + step_time, g))
+            # steady part of each step: its second half
+            windows.append({'level': i, 'lambda': float(lam), 'torque': g,
+                            'start': a + 0.5 * step_time, 'end': a + step_time})
+    total = per_level * levels
+    return Experiment(
+        name='stiffness_probe', duration=total, theta0=th,
+        tau0=M.tensions_for_lambda(p, th, lams[0]), segments=tuple(segments),
+        phases=(Phase(PHASE_HOLD, 0.0, total, 'stiffness'),),
+        description=f'K_theta by torque steps of +-{torque:g} N m at {theta_deg:g} deg, '
+                    f'{levels} pretension levels',
+        extra={'torque_schedule': schedule, 'probe_windows': windows,
+               'lambdas': lams.tolist(), 'theta': th,
+               'k_theta_eq5': [M.angular_stiffness(p, th, M.tensions_for_lambda(p, th, lam))
+                               for lam in lams]},
+    )
+
+
+EXPERIMENTS = ('track_30s', 'track_5s', 'track_1s', 'stiffness_70deg', 'stiffness_probe')
+GROUPS = {'paper': EXPERIMENTS[:4]}
 
 
 def expand(names: list[str] | tuple[str, ...]) -> list[str]:
@@ -184,5 +242,7 @@ def get_experiment(name: str, p: M.MechanismParams, limits: M.TensionLimits,
         return tracking_experiment(name, float(name[6:-1]), p, limits, pretension)
     if name == 'stiffness_70deg':
         return stiffness_experiment(p, limits, pretension)
+    if name == 'stiffness_probe':
+        return stiffness_probe_experiment(p, limits)
     expand([name])  # raises with the list of known names
     raise ValueError(f'{name!r} is a group, not an experiment')

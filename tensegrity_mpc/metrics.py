@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from tensegrity_mpc.model import MechanismParams, TensionLimits
+from tensegrity_mpc.model import angular_stiffness, MechanismParams, TensionLimits
 from tensegrity_mpc.runlog import PHASE_HOLD, PHASE_STIFFNESS, PHASE_TRACKING, PHASES, RunLog
 
 # Window (s) averaged at the start and at the end of the stiffness phase for k_theta_start/end.
@@ -203,6 +203,52 @@ def _stiffness_metrics(log: RunLog) -> dict[str, Any]:
     return out
 
 
+def probe_metrics(log: RunLog) -> dict[str, Any]:
+    """Stiffness measured by external torque steps (``stiffness_probe``) against eq. (5).
+
+    Per pretension level, K is the least-squares slope of the applied torque against the
+    steady mean angle of each step (measured encoder angle, and the true angle beside it);
+    eq. (5) is evaluated from the mean measured tensions and angle of the zero-torque step.
+    """
+    extra = log.meta.get('extra') or {}
+    windows = extra.get('probe_windows') or []
+    t = np.asarray(log['t'], dtype=float)
+    p = mechanism_of(log)
+    levels: dict[int, dict[str, list[float]]] = {}
+    for w in windows:
+        idx = (t >= w['start']) & (t < w['end'])
+        if not np.any(idx):
+            continue
+        lv = levels.setdefault(int(w['level']), {'lambda': w['lambda'], 'g': [], 'th': [],
+                                                  'th_true': [], 'k5': []})
+        lv['g'].append(float(np.mean(log['ext_torque'][idx])))
+        lv['th'].append(float(np.mean(log['theta_meas'][idx])))
+        lv['th_true'].append(float(np.nanmean(log['theta_true'][idx])))
+        if w['torque'] == 0.0:
+            tau = np.mean(log['tau_meas'][idx], axis=0)
+            lv['k5'].append(angular_stiffness(p, lv['th'][-1], tau))
+
+    def slope_k(g: list[float], th: list[float]) -> float | None:
+        if len(g) < 2 or np.ptp(th) == 0.0:
+            return None
+        # Gamma_ext = K (theta - theta_0): K = -dGamma/dtheta of the cables.
+        return float(np.polyfit(np.asarray(th), np.asarray(g), 1)[0])
+
+    rows = []
+    for i in sorted(levels):
+        lv = levels[i]
+        rows.append({'lambda': lv['lambda'], 'tau_norm_n': p.L * lv['lambda'],
+                     'k_measured': slope_k(lv['g'], lv['th']),
+                     'k_measured_true_angle': slope_k(lv['g'], lv['th_true']),
+                     'k_eq5': lv['k5'][0] if lv['k5'] else None})
+    errs = [abs(r['k_measured'] / r['k_eq5'] - 1.0) for r in rows
+            if r['k_measured'] is not None and r['k_eq5']]
+    km = [r['k_measured'] for r in rows if r['k_measured'] is not None]
+    return {'probe': rows,
+            'k_probe_max_rel_err': max(errs) if errs else None,
+            'k_probe_decreases_with_tension': bool(len(km) > 1 and np.all(np.diff(km) < 0))}
+
+
 def is_stiffness_experiment(log: RunLog) -> bool:
     """Tell whether a run has a stiffness-modulation phase (by name or by its phase labels)."""
     return log.experiment.startswith('stiffness') or bool(_phase_index(log, PHASE_STIFFNESS).size)
@@ -245,7 +291,10 @@ def compute(log: RunLog) -> dict[str, Any]:
         'tau_min_n': lim.tau_min, 'tau_max_n': lim.tau_max,
     })
     out.update(_solve_stats(log))
-    if out['kind'] == 'stiffness':
+    if log.experiment == 'stiffness_probe':
+        out['kind'] = 'probe'
+        out.update(probe_metrics(log))
+    elif out['kind'] == 'stiffness':
         out.update(_stiffness_metrics(log))
     return {k: (_finite_or_none(v) if isinstance(v, float) else v) for k, v in out.items()}
 

@@ -31,6 +31,7 @@ _SERIES = {
     'tau_true': 2,           # simulator's true tensions (N); NaN on hardware
     'tau_cmd': 2,            # commanded tension set-point (N); NaN where none (velocity form.)
     'motor_vel_cmd': 2,      # motor velocity command (rad/s)
+    'ext_torque': 1,         # external torque applied to the end effector (N m); sim only
     'k_theta': 1,            # stiffness from measured tensions, eq. (5) (N m/rad)
     'solve_ms': 1,           # MPC step time (ms)
     'qp_iter': 1,            # QP iterations

@@ -69,4 +69,4 @@ def test_tracking_experiments_use_the_fast_preset_for_short_trajectories():
 def test_unknown_experiment_names_list_the_known_ones():
     with pytest.raises(ValueError, match='known: track_30s'):
         E.expand(['track_2s'])
-    assert E.expand(['paper']) == list(E.EXPERIMENTS)
+    assert E.expand(['paper']) == list(E.GROUPS['paper'])

@@ -186,3 +186,34 @@ def test_mechanism_and_limits_come_from_the_log_meta():
     assert metrics.mechanism_of(log).k == 500.0
     assert metrics.limits_of(log).tau_max == 9.0
     assert metrics.compute(log)['tau_max_n'] == 9.0
+
+
+def test_probe_recovers_a_known_stiffness_from_torque_steps():
+    from tensegrity_mpc.experiments import stiffness_probe_experiment
+    p, lim = MechanismParams(), TensionLimits()
+    exp = stiffness_probe_experiment(p, lim, levels=3)
+    ts = 0.007
+    n = int(exp.duration / ts)
+    log = RunLog.allocate('stiffness_probe', ts, n,
+                          meta={'mechanism': p.to_dict(), 'extra': exp.extra})
+    t = np.arange(n) * ts
+    log.data['t'][:] = t
+    g = np.array([exp.external_torque_at(x) for x in t])
+    level = np.minimum((t // (exp.duration / 3)).astype(int), 2)
+    k_true = np.array([0.9, 0.8, 0.7])[level]    # a stiffness that falls with pretension
+    log.data['ext_torque'][:] = g
+    log.data['theta_meas'][:] = exp.theta0 + g / k_true   # steady: Gamma_ext = K (theta - theta_0)
+    log.data['theta_true'][:] = log.data['theta_meas']
+    log.data['theta_ref'][:] = exp.theta0
+    lam = np.array(exp.extra['lambdas'])[level]
+    tau = np.stack([p.L * np.cos(exp.theta0 / 2) * lam, p.L * np.sin(exp.theta0 / 2) * lam], 1)
+    log.data['tau_meas'][:] = tau
+    m = metrics.compute(log)
+    assert m['kind'] == 'probe'
+    got = [r['k_measured'] for r in m['probe']]
+    np.testing.assert_allclose(got, [0.9, 0.8, 0.7], rtol=1e-9)
+    for r, lam_i in zip(m['probe'], exp.extra['lambdas'], strict=True):
+        th = exp.theta0
+        assert r['k_eq5'] == pytest.approx(angular_stiffness(
+            p, th, [p.L * math.cos(th / 2) * lam_i, p.L * math.sin(th / 2) * lam_i]))
+    assert m['k_probe_decreases_with_tension']
