@@ -287,10 +287,7 @@ class MPCController(Node):
         x_hat = np.asarray(self._est.update(s), dtype=float)
         preview = self._builder.build(self._ref, s.t - self._ref_start)
         res = self._mpc.step(x_hat, preview.x_ref)
-        if self._velocity_out:
-            out = res.motor_velocity
-        else:
-            out = res.tension_setpoint
+        out = res.motor_velocity_command if self._velocity_out else res.tension_setpoint
         self._pub_cmd.publish(io.array_msg(out, 'motor_velocity' if self._velocity_out
                                            else 'tension'))
         step_s = time.perf_counter() - t0
