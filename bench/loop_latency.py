@@ -1,0 +1,371 @@
+# SPDX-License-Identifier: Apache-2.0
+"""The ROS 2 graph on this machine: sensor-stamp -> motor-command latency, jitter, misses.
+
+The simulated graph (``plant_sim``, ``mpc_controller``, ``tension_loop``; started with
+``tensegrity_mpc.graph_runner.start_sim_graph``, the process launching the experiment runner
+uses) runs for ``--duration`` s (default 60) per configuration, tracking a reference that
+swings theta 90 -> 45 -> 90 deg in 5 s quintics (``tracking_fast``, the QPs of track_5s).
+Configurations: executor ``single`` (SingleThreadedExecutor) and ``events`` (EventsExecutor),
+chosen through the nodes' ``TENSEGRITY_EXECUTOR`` variable (``tensegrity_mpc.ros_io``), each
+without and with a CPU hog (a bounded busy loop pinned to the last core).
+
+Every process runs with ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` in a ``ROS_DOMAIN_ID`` of
+its own (a fresh one per configuration), so no traffic leaves loopback.
+
+Figures per configuration:
+
+* ``latency_ms``: a probe node in this process receives ``joint_states`` and
+  ``motor_velocity_command``; the latency of sample k is the ROS time the first command after
+  it arrived minus the sample's stamp (its nominal time t0 + k Ts). It includes the plant
+  timer's lateness, both DDS hops, MPC, tension loop and the probe's own receive delay.
+* ``node_latency_ms``: what the nodes measure themselves over the window (tension_loop:
+  publish time minus stamp; plant_sim: publish -> first command, steady clock), from their
+  diagnostics.
+* ``sample_period_ms`` / ``jitter_ms``: period between consecutive ``joint_states`` at the
+  probe and its deviation from Ts; ``publish_delay_ms``: receive time minus stamp.
+* ``deadline_misses``: samples with no command before the next sample (probe view), plus the
+  nodes' counters over the window (tension_loop late set-points, plant_sim late ticks,
+  dropped periods, watchdog trips; MPC steps longer than Ts from ``step_info``).
+* ``mpc_step_ms`` / ``mpc_qp_ms``: the controller's own ``step_info`` over the window.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+import random
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from typing import Any
+
+from tensegrity_mpc._threads import limit_blas_threads
+
+limit_blas_threads()
+
+import numpy as np  # noqa: E402
+
+from bench import common  # noqa: E402
+
+NAME = 'loop_latency'
+EXECUTORS = ('single', 'events')
+TARGET_P99_MS = 3.0
+STARTUP_TIMEOUT = 30.0    # s from starting the processes to the first MPC step
+_HOG = ('import time\n'
+        'end = time.monotonic() + {seconds}\n'
+        'x = 0\n'
+        'while time.monotonic() < end:\n'
+        '    x += 1\n')
+
+
+def _domain_ids(n: int) -> list[int]:
+    """Return n distinct domain ids, none equal to the caller's ROS_DOMAIN_ID."""
+    own = os.environ.get('ROS_DOMAIN_ID')
+    pool = [d for d in range(101, 231) if str(d) != own]
+    return random.SystemRandom().sample(pool, n)
+
+
+def reference_msg(duration: float):
+    """Return a JointTrajectory swinging theta 90 -> 45 -> 90 deg in 5 s quintics."""
+    from tensegrity_mpc import ros_io as io
+    from tensegrity_mpc.experiments import DEG, quintic, REFERENCE_PERIOD
+    leg = 5.0
+    n_legs = int(math.ceil((duration + 20.0) / leg))
+    times, pos, vel = [], [], []
+    for i in range(n_legs):
+        a, b = (90.0, 45.0) if i % 2 == 0 else (45.0, 90.0)
+        t = np.arange(0.0, leg, REFERENCE_PERIOD)
+        p, v = quintic(t, leg, a * DEG, b * DEG)
+        times.append(t + i * leg)
+        pos.append(p)
+        vel.append(v)
+    times = np.concatenate(times)
+    pos = np.concatenate(pos)[:, None]
+    vel = np.concatenate(vel)[:, None]
+    return io.trajectory_msg(times, ['theta'], pos, vel, start=0.0)
+
+
+class Probe:
+    """An rclpy node in its own context, recording (receive ns, stamp ns) per topic."""
+
+    def __init__(self, domain_id: int) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.node import Node
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import Float64MultiArray
+        from trajectory_msgs.msg import JointTrajectory
+
+        from tensegrity_mpc import ros_io as io
+
+        self.io = io
+        self.ctx = Context()
+        rclpy.init(context=self.ctx, domain_id=domain_id)
+        self.node = Node('bench_probe', namespace='/tensegrity', context=self.ctx)
+        self.clock = self.node.get_clock()
+        self.lock = threading.Lock()
+        self.js: list[tuple[int, int]] = []        # (rx ns, stamp ns)
+        self.cmd: list[int] = []                   # rx ns
+        self.info: list[tuple[float, ...]] = []    # step_info rows
+        self.diag: dict[str, dict[str, str]] = {}  # latest values per status name
+        self.recording = False
+        self.info_seen = False
+        node = self.node
+        node.create_subscription(JointState, io.TOPIC_JOINT_STATES, self._on_js,
+                                 io.SENSOR_LOG_QOS)
+        node.create_subscription(Float64MultiArray, io.TOPIC_MOTOR_VELOCITY, self._on_cmd,
+                                 io.COMMAND_LOG_QOS)
+        node.create_subscription(Float64MultiArray, io.TOPIC_STEP_INFO, self._on_info,
+                                 io.INFO_QOS)
+        node.create_subscription(DiagnosticArray, io.TOPIC_DIAGNOSTICS, self._on_diag,
+                                 io.DIAGNOSTICS_QOS)
+        self.ref_pub = node.create_publisher(JointTrajectory, io.TOPIC_REFERENCE,
+                                             io.LATCHED_QOS)
+        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.executor.add_node(node)
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    def _now(self) -> int:
+        return self.clock.now().nanoseconds
+
+    def _on_js(self, msg) -> None:
+        t = self._now()
+        if self.recording:
+            st = msg.header.stamp
+            self.js.append((t, st.sec * 1_000_000_000 + st.nanosec))
+
+    def _on_cmd(self, msg) -> None:
+        t = self._now()
+        if self.recording:
+            self.cmd.append(t)
+
+    def _on_info(self, msg) -> None:
+        if self.recording:
+            self.info.append(tuple(msg.data))
+        else:
+            self.info_seen = True
+
+    def _on_diag(self, msg) -> None:
+        with self.lock:
+            for st in msg.status:
+                self.diag[st.name] = {kv.key: kv.value for kv in st.values}
+
+    def _spin(self) -> None:
+        try:
+            self.executor.spin()
+        except Exception:  # noqa: BLE001 - context shut down while spinning
+            pass
+
+    def diag_value(self, prefix: str, key: str) -> float | None:
+        """Return the latest numeric diagnostics value ``key`` of a status named prefix*."""
+        with self.lock:
+            for name, values in self.diag.items():
+                if name.startswith(prefix) and key in values:
+                    try:
+                        return float(values[key])
+                    except ValueError:
+                        return None
+        return None
+
+    def close(self) -> None:
+        """Stop spinning and shut the context down."""
+        import rclpy
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.ctx)
+        self._thread.join(timeout=2.0)
+
+
+_COUNTERS = (('plant_sim', 'late_ticks'), ('plant_sim', 'dropped_periods'),
+             ('plant_sim', 'watchdog_trips'), ('plant_sim', 'deadline_misses'),
+             ('tension_loop', 'late_setpoints'), ('tension_loop', 'deadline_misses'),
+             ('mpc_controller', 'deadline_misses'), ('mpc_controller', 'fallbacks'))
+_NODE_LAT = (('tension_loop', 'latency_median_ms'), ('tension_loop', 'latency_p99_ms'),
+             ('tension_loop', 'latency_max_ms'), ('plant_sim', 'latency_median_ms'),
+             ('plant_sim', 'latency_p99_ms'), ('plant_sim', 'latency_max_ms'))
+
+
+def _analyse(probe: Probe, ts: float) -> dict[str, Any]:
+    js = np.array(probe.js, dtype=np.int64).reshape(-1, 2)
+    cmd = np.array(probe.cmd, dtype=np.int64)
+    out: dict[str, Any] = {'samples': int(len(js)), 'commands': int(len(cmd))}
+    if len(js) < 3:
+        return out
+    rx, stamp = js[:, 0], js[:, 1]
+    # First command received after each sample and before the next one.
+    idx = np.searchsorted(cmd, rx, side='right')
+    lat, missed = [], 0
+    for k in range(len(js) - 1):
+        i = idx[k]
+        if i < len(cmd) and cmd[i] < rx[k + 1]:
+            lat.append((cmd[i] - stamp[k]) * 1e-9)
+        else:
+            missed += 1
+    out['latency_ms'] = common.stats(lat)
+    out['latency_over_target'] = int(np.count_nonzero(np.asarray(lat) > TARGET_P99_MS * 1e-3))
+    period = np.diff(rx) * 1e-9
+    out['sample_period_ms'] = common.stats(period)
+    out['jitter_ms'] = common.stats(np.abs(period - ts))
+    out['publish_delay_ms'] = common.stats((rx - stamp) * 1e-9)
+    stamp_gaps = np.diff(stamp) * 1e-9
+    out['samples_lost'] = int(np.sum(np.maximum(0, np.round(stamp_gaps / ts) - 1)))
+    out['probe_missed_commands'] = int(missed)
+    info = np.array(probe.info, dtype=float).reshape(-1, 5) if probe.info else np.zeros((0, 5))
+    out['mpc_step_ms'] = common.stats(info[:, 1], scale=1.0)
+    out['mpc_qp_ms'] = common.stats(info[:, 2], scale=1.0)
+    out['mpc_steps_over_ts'] = int(np.count_nonzero(info[:, 1] > ts * 1e3))
+    out['mpc_fallback_steps'] = int(np.count_nonzero(info[:, 4] != 0))
+    return out
+
+
+def run_config(executor: str, hog: bool, duration: float, domain_id: int,
+               work: Path) -> dict[str, Any]:
+    """Start the graph, warm up, measure ``duration`` s, stop; return the figures."""
+    from tensegrity_mpc.config import load_params, mechanism_from_params
+    from tensegrity_mpc.graph_runner import Graph, start_sim_graph
+
+    _, _, ts = mechanism_from_params(load_params('mpc_controller'))
+    label = f'{executor}{"_hog" if hog else ""}'
+    wdir = work / label
+    hog_proc = None
+    probe = None
+    graph = Graph(wdir, domain_id=domain_id, env_extra={'TENSEGRITY_EXECUTOR': executor})
+    assert graph.env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
+    out: dict[str, Any] = {'executor': executor, 'cpu_hog': hog, 'duration_s': duration,
+                           'ros_domain_id': domain_id}
+    t_start = time.monotonic()
+    try:
+        os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+        start_sim_graph(graph, wdir, mode='tracking_fast', initial_theta=math.pi / 2)
+        probe = Probe(domain_id)
+        deadline = time.monotonic() + STARTUP_TIMEOUT
+        while not probe.info_seen:
+            graph.check_alive()
+            if time.monotonic() > deadline:
+                raise RuntimeError(
+                    f'no mpc_controller/step_info within {STARTUP_TIMEOUT:g} s of starting the '
+                    f'graph (executor {executor!r}); node logs: '
+                    + '; '.join(f'{n}: {p.output()[-300:].strip()!r}'
+                                for n, p in graph.procs.items()))
+            time.sleep(0.05)
+        out['startup_s'] = round(time.monotonic() - t_start, 2)
+        probe.ref_pub.publish(reference_msg(duration))
+        if hog:
+            cpu = max(os.sched_getaffinity(0))
+            hog_proc = subprocess.Popen(
+                [sys.executable, '-c', _HOG.format(seconds=duration + 15.0)],
+                preexec_fn=lambda: os.sched_setaffinity(0, {cpu}))
+            out['cpu_hog_core'] = cpu
+        time.sleep(1.5)                     # reference in force, hog running
+        graph.check_alive()
+        before = {f'{n}.{k}': probe.diag_value(n, k) for n, k in _COUNTERS}
+        load = common.LoadMonitor()
+        probe.recording = True
+        t_end = time.monotonic() + duration
+        while time.monotonic() < t_end:
+            time.sleep(min(0.5, max(0.0, t_end - time.monotonic())))
+            graph.check_alive()
+        probe.recording = False
+        ld = load.snapshot()
+        time.sleep(1.1)                     # one more diagnostics period
+        after = {f'{n}.{k}': probe.diag_value(n, k) for n, k in _COUNTERS}
+        out.update(_analyse(probe, ts))
+        out['node_counters'] = {k: (None if after[k] is None or before[k] is None
+                                    else after[k] - before[k]) for k in after}
+        out['node_latency_ms'] = {f'{n}.{k}': probe.diag_value(n, k) for n, k in _NODE_LAT}
+        nc = out['node_counters']
+        out['deadline_misses'] = int(out.get('probe_missed_commands', 0))
+        out['late_setpoints'] = nc.get('tension_loop.late_setpoints')
+        out['load'] = ld
+    finally:
+        if hog_proc is not None and hog_proc.poll() is None:
+            hog_proc.terminate()
+            try:
+                hog_proc.wait(5.0)
+            except subprocess.TimeoutExpired:
+                hog_proc.kill()
+        if probe is not None:
+            probe.close()
+        codes = graph.stop()
+        out['exit_codes'] = codes
+    out['wall_s'] = round(time.monotonic() - t_start, 1)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = common.parser(NAME, __doc__.splitlines()[0])
+    ap.add_argument('--duration', type=float, default=None,
+                    help='measured seconds per configuration (default 60, quick 5)')
+    ap.add_argument('--executors', nargs='+', choices=EXECUTORS, default=list(EXECUTORS))
+    ap.add_argument('--hog', choices=('both', 'off', 'on'), default='both',
+                    help='run without and/or with the CPU hog (default both)')
+    ap.add_argument('--keep-logs', type=Path, default=None,
+                    help='keep the node logs in this directory (default: a temp dir)')
+    args = ap.parse_args(argv)
+    duration = args.duration or (5.0 if args.quick else 60.0)
+    hogs = {'both': (False, True), 'off': (False,), 'on': (True,)}[args.hog]
+    configs = [(e, h) for h in hogs for e in args.executors]
+    domains = _domain_ids(len(configs))
+    results: dict[str, Any] = {'sample_time_ms': 7.0, 'target_latency_p99_ms': TARGET_P99_MS,
+                               'reference': 'theta 90 -> 45 -> 90 deg, 5 s quintics, '
+                                            'tracking_fast', 'configs': {}}
+    tmp = None
+    if args.keep_logs is None:
+        tmp = tempfile.TemporaryDirectory(prefix='bench_loop_')
+        work = Path(tmp.name)
+    else:
+        work = args.keep_logs
+    overall = common.LoadMonitor()
+    try:
+        for (ex, hog), dom in zip(configs, domains, strict=True):
+            label = f'{ex}{"_hog" if hog else ""}'
+            print(f'  {label}: {duration:g} s in ROS_DOMAIN_ID {dom} ...', file=sys.stderr,
+                  flush=True)
+            try:
+                results['configs'][label] = run_config(ex, hog, duration, dom, work)
+            except Exception as exc:  # noqa: BLE001 - report and go on with the next
+                results['configs'][label] = {'executor': ex, 'cpu_hog': hog,
+                                             'error': f'{type(exc).__name__}: {exc}'}
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+    ld = overall.snapshot()
+    results['load'] = ld
+    base = results['configs'].get('single', {}).get('latency_ms', {}).get('p99')
+    for r in results['configs'].values():
+        lat = r.get('latency_ms', {}).get('p99')
+        r['latency_p99_ratio_vs_single'] = common.ratio(lat, base)
+        r['target_met'] = (lat is not None and lat <= TARGET_P99_MS
+                           and r.get('deadline_misses', 1) == 0)
+    path = common.write_result(NAME, results, args.out_dir, args, ld)
+    rows = []
+    for label, r in results['configs'].items():
+        if 'error' in r:
+            rows.append([label, 'error: ' + r['error'][:90]] + [''] * 11)
+            continue
+        lat = r.get('latency_ms', {})
+        nl = r.get('node_latency_ms', {})
+        rows.append([label, r.get('samples'), lat.get('p50'), lat.get('p99'), lat.get('max'),
+                     nl.get('tension_loop.latency_p99_ms'), r['jitter_ms'].get('p99'),
+                     r['jitter_ms'].get('max'), r.get('deadline_misses'),
+                     r.get('late_setpoints'), r['mpc_step_ms'].get('p99'),
+                     r.get('latency_p99_ratio_vs_single'),
+                     r['load'].get('others_cpu_share')])
+    common.print_table(
+        f'Sensor stamp -> motor command over DDS ({duration:g} s per config, Ts 7 ms, '
+        f'target p99 <= {TARGET_P99_MS:g} ms, no misses)',
+        ['config', 'samples', 'lat p50', 'lat p99', 'lat max', 'node p99', 'jitter p99',
+         'jitter max', 'misses', 'late sp', 'mpc p99', 'p99/single', 'others cpu'], rows)
+    print('  ' + common.load_line(ld))
+    print(f'  wrote {path}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
