@@ -3,7 +3,7 @@
 # (the node reads both by itself when started without --params-file). The mechanism section
 # (R, k, L) and sample_time (= SYNC period) come from mechanism.yaml. SI units (m, rad, N, s)
 # unless the name says otherwise. Device profile and fault table: doc/hardware.md.
-hw_interface:
+/**/hw_interface:
   ros__parameters:
     emulate_devices: true     # true: emulated drives + sensor board + plant in-process on a
                               # python-can 'virtual' channel; false: the real rig

@@ -2,7 +2,7 @@
 # reads it with --params-file, lockstep tools with load_params('plant_sim'), which merges the
 # '/**' section of mechanism.yaml (mechanism, limits, sample_time) underneath.
 # Values and their reasons: doc/plant.md.
-plant_sim:
+/**/plant_sim:
   ros__parameters:
     profile: realistic         # ideal | realistic (PlantConfig.from_params(..., profile=) wins)
     integration_step: 0.001    # RK4 step (s): 7 substeps per 7 ms sample

@@ -8,9 +8,9 @@ started with ``--ros-args --params-file``.
 
 from __future__ import annotations
 
-import fnmatch
 import os
 from pathlib import Path
+import re
 import sys
 from typing import Any
 
@@ -19,6 +19,33 @@ import yaml
 from tensegrity_mpc.model import ConfigError
 
 PACKAGE = 'tensegrity_mpc'
+
+
+class _Yaml12Loader(yaml.SafeLoader):
+    """SafeLoader that reads 8.0e4 and 1e-3 as floats, as rcl's YAML 1.2 parser does.
+
+    PyYAML implements YAML 1.1, where an exponent needs a sign and a dot ('8.0e4' is a
+    string); a parameter file must mean the same to the nodes and to the lockstep tools.
+    """
+
+
+_Yaml12Loader.yaml_implicit_resolvers = {
+    k: [(tag, rx) for tag, rx in v if tag != 'tag:yaml.org,2002:float']
+    for k, v in yaml.SafeLoader.yaml_implicit_resolvers.items()}
+_Yaml12Loader.add_implicit_resolver(
+    'tag:yaml.org,2002:float',
+    re.compile(r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+                  |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
+                  |\.[0-9_]+(?:[eE][-+]?[0-9]+)?
+                  |[-+]?\.(?:inf|Inf|INF)
+                  |\.(?:nan|NaN|NAN))$""", re.X),
+    list('-+0123456789.'))
+
+
+def load_yaml(path: str | os.PathLike[str]) -> Any:
+    """Read a YAML file with YAML 1.2 float rules (see _Yaml12Loader)."""
+    with open(path, encoding='utf-8') as fh:
+        return yaml.load(fh, Loader=_Yaml12Loader)  # noqa: S506 - a SafeLoader subclass
 
 
 def config_dir() -> Path:
@@ -55,28 +82,37 @@ def _deep_merge(dst: dict[str, Any], src: dict[str, Any]) -> dict[str, Any]:
     return dst
 
 
+def _node_matches(key: str, node_name: str) -> bool:
+    """Tell whether a parameter-file key applies to a node, with rcl's wildcard rules.
+
+    ``/**`` stands for any number of namespace levels (none included), ``*`` for one name;
+    a key or node name without a leading slash is in the root namespace.
+    """
+    pattern = '/' + key.lstrip('/')
+    regex = re.escape(pattern).replace(r'/\*\*', '(?:/[^/]+)*').replace(r'\*', '[^/]+')
+    return re.fullmatch(regex, '/' + node_name.lstrip('/')) is not None
+
+
 def load_params(node_name: str, files: list[str | os.PathLike[str]] | None = None,
                 ) -> dict[str, Any]:
     """Return the nested parameters that ``node_name`` gets from the given parameter files.
 
-    Sections whose key matches the node name (``/**`` wildcards, an optional leading ``/``)
-    are merged in file order, later ones winning, as rcl does. Without files, the shipped
-    defaults (every config/*.yaml except hw.yaml) are used.
+    Sections whose key matches the node's fully qualified name (rcl's ``/**`` and ``*``
+    wildcards, see :func:`_node_matches`) are merged in file order, later ones winning.
+    Without files, the shipped defaults (every config/*.yaml except hw.yaml) are used.
     """
     if files is None:
         files = sorted(p for p in config_dir().glob('*.yaml') if p.name != 'hw.yaml')
     merged: dict[str, Any] = {}
     for f in files:
-        with open(f, encoding='utf-8') as fh:
-            try:
-                doc = yaml.safe_load(fh) or {}
-            except yaml.YAMLError as exc:
-                raise ConfigError(f'{f}: not valid YAML: {exc}') from None
+        try:
+            doc = load_yaml(f) or {}
+        except yaml.YAMLError as exc:
+            raise ConfigError(f'{f}: not valid YAML: {exc}') from None
         if not isinstance(doc, dict):
             raise ConfigError(f'{f}: expected a mapping of node names to ros__parameters')
         for key, section in doc.items():
-            pattern = str(key).lstrip('/')
-            if fnmatch.fnmatchcase(node_name.lstrip('/'), pattern.replace('**', '*')):
+            if _node_matches(str(key), node_name):
                 params = (section or {}).get('ros__parameters')
                 if not isinstance(params, dict):
                     raise ConfigError(f'{f}: section {key!r} has no ros__parameters mapping')

@@ -22,7 +22,6 @@ import math
 import os
 from pathlib import Path
 import random
-import re
 import shutil
 import signal
 import subprocess
@@ -88,13 +87,7 @@ def node_command(name: str) -> list[str]:
     return [sys.executable, '-m', _MODULES[name]]
 
 
-# PyYAML (YAML 1.1) reads '8.0e4' as a string; rcl's parser (YAML 1.2) as a double.
-_FLOAT_RE = re.compile(r'^[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$')
-
-
 def _plain(value: Any) -> Any:
-    if isinstance(value, str) and _FLOAT_RE.match(value.strip()):
-        return float(value)
     if isinstance(value, dict):
         return {str(k): _plain(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):

@@ -26,7 +26,6 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 import math
 import os
-import re
 import sys
 import time
 from typing import Any, NamedTuple
@@ -328,21 +327,9 @@ def descriptor(name: str, value: Any, spec: ParamSpec) -> ParameterDescriptor:
     return d
 
 
-# PyYAML (YAML 1.1) reads '8.0e4' as a string; rcl's parser (YAML 1.2) as a double.
-_FLOAT_RE = re.compile(r'^[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$')
-
-
-def _yaml12(value: Any) -> Any:
-    if isinstance(value, str) and _FLOAT_RE.match(value.strip()):
-        return float(value)
-    return value
-
-
 def _coerce_default(value: Any) -> Any:
-    """Make YAML values ROS parameter values (YAML 1.2 floats, int lists that are float)."""
-    value = _yaml12(value)
+    """Make YAML values ROS parameter values (int lists that are float become float)."""
     if isinstance(value, (list, tuple)):
-        value = [_yaml12(v) for v in value]
         if value and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
             if any(isinstance(v, float) for v in value):
                 return [float(v) for v in value]

@@ -7,7 +7,7 @@ import random
 os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 # One domain per test run so parallel runs on this machine do not cross-talk; graph tests
-# that start several graphs pick further domains with ros_domain_id() below.
+# that start several graphs pick further domains with graph_probe.fresh_domain_id().
 os.environ.setdefault('ROS_DOMAIN_ID', str(random.SystemRandom().randint(20, 200)))
 os.environ.setdefault('MPLBACKEND', 'Agg')
 

@@ -58,3 +58,32 @@ def test_nan_in_mechanism_file_is_refused(tmp_path):
     with pytest.raises(ConfigError, match='mechanism.m'):
         config.mechanism_from_params(config.load_params('x', [f]))
     assert math.isinf(config.load_params('x', [f])['mechanism']['m'])
+
+
+def test_exponent_floats_read_as_floats_as_rcl_does(tmp_path):
+    f = write(tmp_path, '/**:\n  ros__parameters:\n    a: 8.0e4\n    b: [1e-3, 2E5, 3]\n'
+              '    c: "8.0e4"\n    d: .nan\n    e: 7\n')
+    got = config.load_params('x', [f])
+    assert got['a'] == 8.0e4 and isinstance(got['a'], float)
+    assert got['b'] == [1e-3, 2e5, 3] and isinstance(got['b'][1], float)
+    assert got['c'] == '8.0e4' and math.isnan(got['d']) and got['e'] == 7
+
+
+@pytest.mark.parametrize(('key', 'node', 'applies'), [
+    ('/**', '/tensegrity/mpc_controller', True),
+    ('/**/mpc_controller', 'mpc_controller', True),
+    ('/**/mpc_controller', '/tensegrity/mpc_controller', True),
+    ('/**/mpc_controller', '/tensegrity/plant_sim', False),
+    ('mpc_controller', '/tensegrity/mpc_controller', False),   # rcl: root namespace only
+    ('/tensegrity/*', '/tensegrity/plant_sim', True),
+    ('/tensegrity/*', '/other/plant_sim', False),
+])
+def test_section_keys_follow_rcl_wildcards(tmp_path, key, node, applies):
+    f = write(tmp_path, f'{key}:\n  ros__parameters:\n    x: 1\n')
+    assert config.load_params(node, [f]) == ({'x': 1} if applies else {})
+
+
+def test_shipped_node_sections_apply_in_the_tensegrity_namespace():
+    for node in ('mpc_controller', 'tension_loop', 'plant_sim'):
+        assert config.load_params(f'/tensegrity/{node}') == config.load_params(node)
+        assert set(config.load_params(node)) - {'mechanism', 'limits', 'sample_time'}, node
