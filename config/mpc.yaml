@@ -3,7 +3,7 @@
 # Units: SI. Weights multiply squared errors in SI units (m, rad, m/s, rad/s) and squared
 # input increments (N m for the torque formulation, m/s for the velocity one).
 # See doc/mpc.md for how the presets were chosen.
-mpc_controller:
+/**/mpc_controller:
   ros__parameters:
     formulation: torque        # torque (paper) | velocity (issue 6); not switchable mid-run
     horizon_p: 40              # prediction horizon Hp (steps of sample_time), paper: 40
@@ -30,14 +30,14 @@ mpc_controller:
     # R over [dC1, dC2]. Start values: paper section 4.
     presets:
       tracking:
-        q_diag: [1.0e-3, 1.0e-3, 8.0e4, 1.0e-3, 1.0e-3, 50.0]
-        r_diag: [9.0e8, 9.0e8]
+        q_diag: [1.0e-3, 1.0e-3, 8.0e+4, 1.0e-3, 1.0e-3, 50.0]
+        r_diag: [9.0e+8, 9.0e+8]
       tracking_fast:
-        q_diag: [1.0e-3, 1.0e-3, 2.1e5, 1.0e-3, 1.0e-3, 8.0]
-        r_diag: [9.0e8, 9.0e8]
+        q_diag: [1.0e-3, 1.0e-3, 2.1e+5, 1.0e-3, 1.0e-3, 8.0]
+        r_diag: [9.0e+8, 9.0e+8]
       stiffness:
-        q_diag: [7.2e5, 7.2e5, 8.0e4, 1.0, 1.0, 1.0e-3]
-        r_diag: [7.0e7, 7.0e7]
+        q_diag: [7.2e+5, 7.2e+5, 8.0e+4, 1.0, 1.0, 1.0e-3]
+        r_diag: [7.0e+7, 7.0e+7]
     velocity:
       max_motor_velocity: 30.0       # rad/s (motor shaft)
       max_motor_acceleration: 3000.0 # rad/s^2
@@ -45,16 +45,16 @@ mpc_controller:
       # [d rho1_dot, d rho2_dot] (m/s).
       presets:
         tracking:
-          q_diag: [1.0e-3, 1.0e-3, 8.0e4, 50.0]
-          r_diag: [1.0e3, 1.0e3]
+          q_diag: [1.0e-3, 1.0e-3, 8.0e+4, 50.0]
+          r_diag: [1.0e+6, 1.0e+6]
         tracking_fast:
-          q_diag: [1.0e-3, 1.0e-3, 2.1e5, 8.0]
-          r_diag: [1.0e3, 1.0e3]
+          q_diag: [1.0e-3, 1.0e-3, 2.1e+5, 8.0]
+          r_diag: [1.0e+6, 1.0e+6]
         stiffness:
-          q_diag: [7.2e5, 7.2e5, 1.0, 1.0e-3]
-          r_diag: [1.0e3, 1.0e3]
+          q_diag: [7.2e+5, 7.2e+5, 8.0e+4, 1.0e-3]
+          r_diag: [1.0e+6, 1.0e+6]
 
-tension_loop:
+/**/tension_loop:
   ros__parameters:
     kp: 8.0                    # rad/s per N
     ki: 80.0                   # rad/s per N s

@@ -28,6 +28,7 @@ import time
 from typing import Any, NamedTuple
 
 import numpy as np
+import scipy.linalg.blas
 
 from tensegrity_mpc import model as M
 from tensegrity_mpc.model import ConfigError
@@ -35,6 +36,9 @@ from tensegrity_mpc.prediction import input_integrator, Predictor
 from tensegrity_mpc.qp import DenseQP, QPSettings, QPStatus
 
 FORMULATIONS = ('torque', 'velocity')
+_FAR = 1.0e4            # far bound of one-sided tension rows (N)
+_SLACK_SCALE = 1.0      # typical slack (N), its QP variable scale
+_SLACK_PENALTY = 1.0e3  # linear slack weight, relative to the largest scaled curvature
 TENSION_CONVERSIONS = ('predicted', 'static')
 
 
@@ -361,6 +365,7 @@ class Plan(NamedTuple):
     u: np.ndarray         # (Hp, nu) absolute inputs (held after Hu)
     x: np.ndarray         # (Hp, nx) predicted formulation states x_{k+1..k+Hp}
     tau: np.ndarray       # (Hp, 2) predicted tensions (linearised eq. 11) (N)
+    slack: float = 0.0    # tension-limit violation the plan needed (N); 0 when feasible
 
 
 class MPCResult(NamedTuple):
@@ -394,24 +399,49 @@ class MPC:
         self.nx, self.nu, self.hp, self.hu = nx, nu, hp, hu
         self._pred = Predictor(nx, nu, hp, hu)
         self._u_lo, self._u_hi = f.input_bounds()
+        n_u = hu * nu
         # Constraint rows: absolute inputs; optionally |du| per step; optionally tensions.
         rows = [input_integrator(hu, nu)]
         # (rows per step, rows) of each constraint group, to shift its multipliers.
-        self._blocks = [(nu, hu * nu)]
+        self._blocks = [(nu, n_u)]
         rate = f.rate_bound()
         if rate is not None:
-            rows.append(np.eye(hu * nu))
-            self._blocks.append((nu, hu * nu))
+            rows.append(np.eye(n_u))
+            self._blocks.append((nu, n_u))
         self._rate = rate
         self._n_fixed = sum(r.shape[0] for r in rows)
-        n_in = self._n_fixed + (hp * 2 if f.tension_constraints else 0)
-        if f.tension_constraints:
-            self._blocks.append((2, 2 * hp))
-        self._C = np.zeros((n_in, hu * nu))
-        self._C[:self._n_fixed] = np.vstack(rows)
+        self._state_rows = bool(f.tension_constraints)
+        # With state constraints a state may already violate a limit that the plan cannot
+        # restore at once. One slack s >= 0 (N) softens all tension rows,
+        # tau_min - s <= tau <= tau_max + s, so the QP stays feasible; an exact (linear)
+        # penalty keeps s at zero whenever the hard problem is feasible. (proxsuite's own
+        # closest-feasible mode was tried: thousands of iterations on such states.)
+        n_var = n_u + (1 if self._state_rows else 0)
+        n_in = self._n_fixed + (4 * hp + 1 if self._state_rows else 0)
+        if self._state_rows:
+            self._blocks += [(2, 2 * hp), (2, 2 * hp), (1, 1)]
+        self._C = np.zeros((n_in, n_var))
+        self._C[:self._n_fixed, :n_u] = np.vstack(rows)
         self._l = np.empty(n_in)
         self._u = np.empty(n_in)
-        self._qp = DenseQP(hu * nu, n_in, cfg.solver, np.tile(f.input_scale(), hu))
+        if self._state_rows:
+            r0, nt = self._n_fixed, 2 * hp
+            self._C[r0:r0 + nt, -1] = 1.0
+            self._C[r0 + nt:r0 + 2 * nt, -1] = -1.0
+            self._C[-1, -1] = 1.0
+            # One-sided rows get a finite far bound: 1e20 upsets proxsuite's scaling.
+            self._u[r0:r0 + nt] = _FAR
+            self._l[r0 + nt:r0 + 2 * nt] = -_FAR
+            self._l[-1], self._u[-1] = 0.0, _FAR
+        scale = np.tile(f.input_scale(), hu)
+        if self._state_rows:
+            scale = np.append(scale, _SLACK_SCALE)
+        self._scale = scale
+        self._qp = DenseQP(n_var, n_in, cfg.solver, scale)
+        self._n_u, self._n_var = n_u, n_var
+        self._c_sent = False
+        self._tril = np.tril_indices(n_u, -1)
+        self._diag = np.diag_indices(n_u)
         self._weights = cfg.presets[cfg.mode]
         self._mode = cfg.mode
         self._pending: tuple[str, Weights] | None = None
@@ -471,6 +501,7 @@ class MPC:
 
     def _apply_weights(self, w: Weights) -> None:
         self._qv = np.tile(np.asarray(w.q), self.hp)
+        self._sqrt_qv = np.sqrt(self._qv)
         self._rv = np.tile(np.asarray(w.r), self.hu)
 
     # --- the step ------------------------------------------------------------------------
@@ -502,7 +533,7 @@ class MPC:
         x_ref = np.asarray(x_ref, dtype=float)
         timings = {'linearise': 0.0, 'condense': 0.0, 'qp': 0.0, 'total': 0.0}
         if (x.shape != (M.NX,) or x_ref.shape != (self.hp, M.NX)
-                or not np.all(np.isfinite(x)) or not np.all(np.isfinite(x_ref))):
+                or not math.isfinite(float(x.sum() + x_ref.sum()))):
             return self._fallback(MPCStatus.BAD_INPUT, 0, timings, t0)
         f = self.form
         if self._u_prev is None:
@@ -516,12 +547,14 @@ class MPC:
         T = f.reference(x_ref).reshape(-1)
         free = pr.Psi @ xs + pr.gamma @ u_prev + pr.D      # prediction with dU = 0
         eps = T - free
-        QTheta = pr.Theta * self._qv[:, None]
-        H = pr.Theta.T @ QTheta
-        H[np.diag_indices_from(H)] += self._rv
-        G = -2.0 * (QTheta.T @ eps)
-        hu, nu = self.hu, self.nu
-        n_u = hu * nu
+        # H = Theta' Q Theta + R as a symmetric rank-k update of sqrt(Q) Theta (half the
+        # flops of a general product); BLAS fills the upper triangle only.
+        Wt = (pr.Theta * self._sqrt_qv[:, None]).T
+        hu, nu, n_u = self.hu, self.nu, self._n_u
+        Huu = scipy.linalg.blas.dsyrk(1.0, Wt, trans=0)
+        Huu[self._tril] = Huu[self._tril[1], self._tril[0]]
+        Huu[self._diag] += self._rv
+        Guu = -2.0 * (Wt @ (self._sqrt_qv * eps))
         self._l[:n_u] = np.tile(self._u_lo - u_prev, hu)
         self._u[:n_u] = np.tile(self._u_hi - u_prev, hu)
         row = n_u
@@ -529,25 +562,42 @@ class MPC:
             self._l[row:row + n_u] = -np.tile(self._rate, hu)
             self._u[row:row + n_u] = np.tile(self._rate, hu)
             row += n_u
-        if f.tension_constraints:
+        if self._state_rows:
+            H = np.zeros((self._n_var, self._n_var))
+            H[:n_u, :n_u] = Huu
+            G = np.append(Guu, 0.0)
+            # Slack weights relative to the problem's own curvature, so that the scaled QP
+            # stays balanced whatever the mode; the linear part makes the penalty exact.
+            w = float(np.max(Huu[self._diag] * self._scale[:n_u] ** 2)) / _SLACK_SCALE ** 2
+            H[-1, -1] = w
+            G[-1] = _SLACK_PENALTY * w * _SLACK_SCALE
             K, k0 = tension_map(self.p, x)
             # Tensions of all predicted states: blockdiag(K) (free + Theta dU) + k0.
             Kt = np.zeros((2, self.nx))
             Kt[:, :3] = K
-            tau_free = free.reshape(self.hp, self.nx) @ Kt.T + k0
-            self._C[row:] = (Kt @ pr.Theta.reshape(self.hp, self.nx, n_u)).reshape(-1, n_u)
-            m = self.cfg.tension_margin
-            self._l[row:] = (self.limits.tau_min + m - tau_free).reshape(-1)
-            self._u[row:] = (self.limits.tau_max - m - tau_free).reshape(-1)
+            tau_free = (free.reshape(self.hp, self.nx) @ Kt.T + k0).reshape(-1)
+            KTh = (Kt @ pr.Theta.reshape(self.hp, self.nx, n_u)).reshape(-1, n_u)
+            nt = 2 * self.hp
+            self._C[row:row + nt, :n_u] = KTh
+            self._C[row + nt:row + 2 * nt, :n_u] = KTh
+            # A hair inside, so that the solver's tolerance cannot put the plan outside.
+            m = self.cfg.tension_margin + 1e-6
+            self._l[row:row + nt] = self.limits.tau_min + m - tau_free
+            self._u[row + nt:row + 2 * nt] = self.limits.tau_max - m - tau_free
+        else:
+            H, G = Huu, Guu
         t2 = time.perf_counter()
         x0, z0 = self._warm_start()
         # proxsuite minimises 1/2 x' H x + g' x: pass 2H for the paper's dU' H dU.
-        sol = self._qp.solve(2.0 * H, G, self._C, self._l, self._u, x0, z0)
+        # The input-limit rows never change; only tension rows follow the linearisation.
+        C = self._C if (self._state_rows or not self._c_sent) else None
+        self._c_sent = True
+        sol = self._qp.solve(2.0 * H, G, C, self._l, self._u, x0, z0)
         t3 = time.perf_counter()
         timings.update(linearise=t1 - t0, condense=t2 - t1, qp=t3 - t2)
         if sol.status != QPStatus.SOLVED:
             return self._fallback(_FROM_QP[sol.status], sol.iterations, timings, t0)
-        du = sol.x.reshape(hu, nu)
+        du = sol.x[:n_u].reshape(hu, nu)
         # Solver tolerance may leave inputs a hair outside; clipping keeps the plan feasible.
         u_abs = np.clip(u_prev + np.cumsum(du, axis=0), self._u_lo, self._u_hi)
         du = np.diff(np.vstack([u_prev, u_abs]), axis=0)
@@ -555,8 +605,9 @@ class MPC:
         y = (free + pr.Theta @ du.reshape(-1)).reshape(self.hp, self.nx)
         K, k0 = tension_map(self.p, x)
         tau_plan = y[:, :3] @ K.T + k0
-        plan = Plan(du, u_plan, y, tau_plan)
-        self._last_du, self._last_z = du.reshape(-1), sol.z
+        slack = float(sol.x[-1]) if self._state_rows else 0.0
+        plan = Plan(du, u_plan, y, tau_plan, slack if slack > 1e-6 else 0.0)
+        self._last_du, self._last_z = sol.x, sol.z
         self._last_plan, self._plan_age = plan, 0
         self._u_prev = u_abs[0].copy()
         self.steps += 1
@@ -571,7 +622,9 @@ class MPC:
             # unconstrained, optimum) is then most likely the answer and beats any shift.
             return None, None
         # The previous plan shifted by one step: du_{k+j} ~ du_{(k-1)+(j+1)}, last one zero.
-        x0 = np.concatenate([self._last_du[self.nu:], np.zeros(self.nu)])
+        x0 = np.zeros(self._n_var)
+        x0[:self._n_u - self.nu] = self._last_du[self.nu:self._n_u]
+        x0[self._n_u:] = self._last_du[self._n_u:]
         z0 = np.empty_like(self._last_z)
         start = 0
         for width, size in self._blocks:

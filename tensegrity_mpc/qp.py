@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 import enum
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -33,8 +34,7 @@ _PROXQP_STATUS = {
     proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED: QPStatus.SOLVED,
     proxsuite.proxqp.QPSolverOutput.PROXQP_MAX_ITER_REACHED: QPStatus.MAX_ITER,
     proxsuite.proxqp.QPSolverOutput.PROXQP_PRIMAL_INFEASIBLE: QPStatus.PRIMAL_INFEASIBLE,
-    proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE:
-        QPStatus.PRIMAL_INFEASIBLE,
+    proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE: QPStatus.SOLVED,
     proxsuite.proxqp.QPSolverOutput.PROXQP_DUAL_INFEASIBLE: QPStatus.DUAL_INFEASIBLE,
 }
 
@@ -48,6 +48,7 @@ class QPSettings:
     max_iter: int = 200
     warm_start: bool = True
     update_preconditioner: bool = False
+    closest_feasible: bool = False   # if infeasible, return the closest feasible solution
 
 
 class QPSolution(NamedTuple):
@@ -57,6 +58,7 @@ class QPSolution(NamedTuple):
     z: np.ndarray           # inequality multipliers of the caller's problem
     status: QPStatus
     iterations: int
+    closest_feasible: bool = False   # the constraints could not all be met (see QPSettings)
 
 
 class DenseQP:
@@ -78,6 +80,9 @@ class DenseQP:
         if s.shape != (self.n,) or not np.all(np.isfinite(s)) or np.any(s <= 0.0):
             raise ValueError(f'x_scale must be ({self.n},) finite and > 0')
         self._s = s
+        self._ss = np.outer(s, s)
+        self._diag = np.diag_indices(self.n)
+        self._Cs: np.ndarray | None = None
         self._solver = self._new_solver()
         self._initialised = False
 
@@ -86,7 +91,9 @@ class DenseQP:
         qp.settings.eps_abs = self.settings.eps_abs
         qp.settings.eps_rel = self.settings.eps_rel
         qp.settings.max_iter = self.settings.max_iter
+        qp.settings.max_iter_in = self.settings.max_iter
         qp.settings.verbose = False
+        qp.settings.primal_infeasibility_solving = self.settings.closest_feasible
         return qp
 
     def reset(self) -> None:
@@ -94,29 +101,36 @@ class DenseQP:
         self._solver = self._new_solver()
         self._initialised = False
 
-    def solve(self, H: np.ndarray, g: np.ndarray, C: np.ndarray, l: np.ndarray,  # noqa: E741
+    def solve(self, H: np.ndarray, g: np.ndarray, C: np.ndarray | None, l: np.ndarray,  # noqa: E741
               u: np.ndarray, x0: np.ndarray | None = None, z0: np.ndarray | None = None,
               ) -> QPSolution:
         """Solve; ``x0``/``z0`` warm-start the primal/dual variables when given.
 
-        Raises nothing for solver trouble: the status says what happened and x may then be
-        unusable (check ``status`` first).
+        ``C = None`` reuses the constraint matrix of the previous call (it is then neither
+        copied nor rescaled). Raises nothing for solver trouble: the status says what happened
+        and x may then be unusable (check ``status`` first).
         """
         s = self._s
-        Hs = H * np.outer(s, s)
-        c = float(np.max(np.abs(np.diag(Hs))))
-        if not np.isfinite(c) or c <= 0.0:
+        Hs = H * self._ss
+        c = float(np.max(np.abs(Hs[self._diag])))
+        if not math.isfinite(c) or c <= 0.0:
             c = 1.0
-        Hs /= c
-        gs = (g * s) / c
-        Cs = C * s
+        Hs *= 1.0 / c
+        gs = g * (s / c)
+        if C is not None:
+            self._Cs = C * s
+        elif self._Cs is None:
+            raise ValueError('the first solve needs the constraint matrix C')
         qp = self._solver
         try:
             if not self._initialised:
-                qp.init(Hs, gs, None, None, Cs, l, u)
+                qp.init(Hs, gs, None, None, self._Cs, l, u)
                 self._initialised = True
+            elif C is not None:
+                qp.update(H=Hs, g=gs, C=self._Cs, l=l, u=u,
+                          update_preconditioner=self.settings.update_preconditioner)
             else:
-                qp.update(H=Hs, g=gs, C=Cs, l=l, u=u,
+                qp.update(H=Hs, g=gs, l=l, u=u,
                           update_preconditioner=self.settings.update_preconditioner)
             IG = proxsuite.proxqp.InitialGuess
             if self.settings.warm_start and x0 is not None:
@@ -131,11 +145,13 @@ class DenseQP:
             return QPSolution(np.full(self.n, np.nan), np.zeros(self.n_in), QPStatus.ERROR, 0)
         res = qp.results
         status = _PROXQP_STATUS.get(res.info.status, QPStatus.ERROR)
+        closest = (res.info.status
+                   == proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE)
         x = res.x * s
         z = res.z * c
-        if status == QPStatus.SOLVED and not (np.all(np.isfinite(x)) and np.all(np.isfinite(z))):
+        if status == QPStatus.SOLVED and not math.isfinite(float(x.sum() + z.sum())):
             status = QPStatus.NOT_FINITE
         if status != QPStatus.SOLVED:
             # A failed solve leaves proxsuite's internal state unreliable as a warm start.
             self.reset()
-        return QPSolution(x, z, status, int(res.info.iter))
+        return QPSolution(x, z, status, int(res.info.iter), closest)

@@ -88,7 +88,9 @@ def closed_form_and_rollout_solutions(mpc, x, x_ref, u_prev):
     q, r = (np.asarray(w) for w in mpc.weights)
     A, B, d = mpc.form.model(x)
     hp, hu = mpc.hp, mpc.hu
-    pr = Predictor(6, 2, hp, hu).build(A, B, d)
+    x_ref = mpc.form.reference(x_ref)
+    x = mpc.form.state(x)
+    pr = Predictor(x.size, 2, hp, hu).build(A, B, d)
     Q = np.diag(np.tile(q, hp))
     R = np.diag(np.tile(r, hu))
     eps = x_ref.reshape(-1) - pr.Psi @ x - pr.gamma @ u_prev - pr.D
@@ -356,3 +358,76 @@ def test_tension_map_is_the_linearisation_of_eq_2():
     exact = M.cable_tensions(P, x0[:2] + dx[:2], x0[2] + dx[2])
     np.testing.assert_allclose(K @ x0[:3] + k0, M.cable_tensions(P, x0[:2], x0[2]), atol=1e-9)
     np.testing.assert_allclose(lin, exact, atol=1e-3)
+
+
+# --- velocity formulation (issue 6) ----------------------------------------------------------
+
+def velocity_config(**over):
+    return config(formulation='velocity', **over)
+
+
+def test_velocity_model_matches_the_nonlinear_dynamics_over_one_step():
+    cfg = velocity_config()
+    mpc = MPC(P, LIM, cfg)
+    x = equilibrium(70 * DEG) + np.array([1e-4, -1e-4, 0.01, 0.0, 0.0, 0.2])
+    u = np.array([0.002, -0.001])            # cable velocities (m/s)
+    A, B, d = mpc.form.model(x)
+    pred = A @ mpc.form.state(x) + B @ u + d
+    # Independent: integrate rho_dot = u and J theta_ddot = W(theta) tau(rho, theta).
+    z = x.copy()
+    z[3:5] = u
+    h = cfg.sample_time / 200
+    for _ in range(200):
+        tau = M.cable_tensions(P, z[:2], z[2])
+        z = z + h * np.array([u[0], u[1], z[5], 0.0, 0.0, M.cable_torque(P, tau, z[2]) / P.J])
+    err = np.abs(pred - z[[0, 1, 2, 5]])
+    # Euler's own error on theta is ~ h T theta_ddot / 2 ~ 3e-6 rad; rho is exact.
+    assert np.all(err <= [1e-12, 1e-12, 1e-5, 1e-4]), err
+
+
+def test_velocity_unconstrained_solution_equals_the_closed_form():
+    cfg = velocity_config()
+    mpc = MPC(P, WIDE, cfg)
+    x = equilibrium(88 * DEG) + np.array([1e-4, -2e-4, 0.0, 0.0, 0.0, 0.05])
+    x_ref = preview(cfg, 85.0)
+    res = mpc.step(x, x_ref)
+    assert res.status == MPCStatus.OK and res.plan.slack == 0.0
+    closed, lsq = closed_form_and_rollout_solutions(mpc, x, x_ref, mpc.form.initial_input(x))
+    np.testing.assert_allclose(closed, lsq, rtol=1e-6, atol=1e-9 * np.abs(closed).max())
+    np.testing.assert_allclose(res.plan.du.reshape(-1), closed, rtol=1e-4,
+                               atol=1e-5 * np.abs(closed).max())
+    assert res.tension_setpoint is None
+    np.testing.assert_allclose(res.motor_velocity_command, res.u / P.R)
+
+
+def test_velocity_plan_keeps_predicted_tensions_inside_the_limits():
+    cfg = velocity_config(mode='tracking_fast')
+    mpc = MPC(P, LIM, cfg)
+    # Asked to go far beyond what the cables allow: tensions would have to leave the band.
+    x = equilibrium(50 * DEG, 10.0)          # tau = [9.06, 4.23] N, inside the band
+    x_ref = np.repeat(equilibrium(30 * DEG, 9.0)[None], cfg.horizon_p, axis=0)
+    res = mpc.step(x, x_ref)
+    assert res.status == MPCStatus.OK and res.plan.slack == 0.0
+    tau = res.plan.tau
+    assert np.all(tau >= LIM.tau_min) and np.all(tau <= LIM.tau_max)
+    assert np.any(np.isclose(tau, LIM.tau_min, atol=1e-4) | np.isclose(tau, LIM.tau_max,
+                                                                      atol=1e-4))
+    # Motor velocity and acceleration limits too.
+    v = cfg.velocity
+    assert np.all(np.abs(res.plan.u) <= P.R * v.max_motor_velocity + 1e-12)
+    assert np.all(np.abs(res.plan.du) <= P.R * v.max_motor_acceleration * cfg.sample_time
+                  + 1e-9)
+    # The tension map is the model's: predicted states give the same tensions via eq. (2).
+    K, k0 = tension_map(P, x)
+    np.testing.assert_allclose(tau, res.plan.x[:, :3] @ K.T + k0)
+
+
+def test_an_unavoidable_tension_violation_is_softened_not_a_failure():
+    cfg = velocity_config()
+    mpc = MPC(P, LIM, cfg)
+    x = equilibrium(90 * DEG, 8.6)
+    x[0] -= 5.0 / P.k            # cable 1 at ~1 N: the drives cannot restore 4 N in one step
+    res = mpc.step(x, preview(cfg, 90.0))
+    assert res.status == MPCStatus.OK and 0.0 < res.plan.slack < 3.0
+    assert np.all(np.isfinite(res.u))
+    assert np.all(res.plan.tau >= LIM.tau_min - res.plan.slack - 1e-6)
