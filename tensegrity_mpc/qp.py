@@ -94,6 +94,10 @@ class DenseQP:
         qp.settings.max_iter_in = self.settings.max_iter
         qp.settings.verbose = False
         qp.settings.primal_infeasibility_solving = self.settings.closest_feasible
+        # Our QPs are feasible by construction (inputs: dU = 0; tension rows: the slack);
+        # proxsuite's infeasibility test gave false alarms on them at its default 1e-4.
+        qp.settings.eps_primal_inf = 1e-14
+        qp.settings.eps_dual_inf = 1e-14
         return qp
 
     def reset(self) -> None:
