@@ -6,7 +6,14 @@ The console-script twin of ``launch/tensegrity_sim_launch.py`` for machines with
 
     tensegrity-bringup --sim                      # plant_sim, mpc_controller, tension_loop
     tensegrity-bringup --sim --params-file my.yaml --seed 3 --plant-profile ideal
-    tensegrity-bringup --hw                       # hw_interface instead of plant_sim
+    tensegrity-bringup --hw-emulated              # hw_interface + emulated CANopen devices
+    tensegrity-bringup --hw                       # hw_interface on the real rig (socketcan can0)
+    tensegrity-bringup --sim --record             # + recorder: bags/<timestamp>/ (or --bag DIR)
+
+``--hw-emulated`` runs ``hw_interface`` (autostart) against emulated drives and sensor board
+on a python-can ``virtual`` channel of its own (``--channel``, default a fresh ``hw_<hex>``),
+driven by the plant model with ``--seed``/``--plant-profile``; ``--hw`` talks to the rig over
+``--can-interface`` (socketcan) ``--channel`` (can0).
 
 Each node runs in its own process (own session) in the ``/tensegrity`` namespace with
 loopback-only discovery. Ctrl-C or SIGTERM stops all of them cleanly (SIGINT to each, in
@@ -22,6 +29,7 @@ import signal
 import sys
 import tempfile
 import threading
+import time
 
 from tensegrity_mpc._threads import limit_blas_threads
 
@@ -30,10 +38,24 @@ def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog='tensegrity-bringup', description=__doc__.split('\n')[0])
     rig = ap.add_mutually_exclusive_group(required=True)
     rig.add_argument('--sim', action='store_true', help='simulated rig (plant_sim)')
-    rig.add_argument('--hw', action='store_true', help='real rig (hw_interface)')
+    rig.add_argument('--hw-emulated', action='store_true',
+                     help='hw_interface against emulated CANopen drives + sensor board')
+    rig.add_argument('--hw', action='store_true', help='real rig (hw_interface, socketcan)')
+    ap.add_argument('--channel', default=None,
+                    help='CAN channel (--hw: default can0; --hw-emulated: default a fresh '
+                         'virtual channel hw_<hex>, one per graph)')
+    ap.add_argument('--can-interface', default='socketcan',
+                    help='python-can interface of the real rig (--hw)')
+    ap.add_argument('--no-autostart', action='store_true',
+                    help='--hw: leave hw_interface unconfigured (drive it through its '
+                         'lifecycle services)')
+    ap.add_argument('--record', action='store_true',
+                    help='also start the recorder (bag under --bag, default '
+                         'bags/<timestamp>)')
+    ap.add_argument('--bag', type=Path, default=None, help='bag directory for --record')
     ap.add_argument('--params-file', action='append', default=None, metavar='YAML',
                     help='ROS 2 parameter file(s) replacing the shipped config (repeatable)')
-    ap.add_argument('--seed', type=int, default=0, help='plant seed (--sim)')
+    ap.add_argument('--seed', type=int, default=0, help='plant seed (--sim, --hw-emulated)')
     ap.add_argument('--plant-profile', choices=('realistic', 'ideal'), default='realistic')
     ap.add_argument('--formulation', choices=('torque', 'velocity'), default=None)
     ap.add_argument('--mode', default=None, help='start mode of the MPC (default: config)')
@@ -48,8 +70,8 @@ def main(argv: list[str] | None = None) -> int:
     """Start the graph and wait for Ctrl-C / SIGTERM; return the exit code."""
     limit_blas_threads()
     args = _parser().parse_args(argv)
+    from tensegrity_mpc import graph_runner as gr
     from tensegrity_mpc.config import load_params
-    from tensegrity_mpc.graph_runner import Graph, GraphError, start_sim_graph, write_params_file
 
     stop = threading.Event()
 
@@ -59,39 +81,53 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, _on_signal)
     signal.signal(signal.SIGTERM, _on_signal)
     params_dir = Path(tempfile.mkdtemp(prefix='tensegrity-bringup-'))
-    graph = Graph(args.log_dir, domain_id=args.domain_id)
+    graph = gr.Graph(args.log_dir, domain_id=args.domain_id)
     print(f'tensegrity-bringup: ROS_DOMAIN_ID={graph.domain_id}, namespace '
           f'{graph.namespace}, parameters in {params_dir}', file=sys.stderr)
     rc = 0
     try:
-        if args.sim:
-            start_sim_graph(graph, params_dir, args.params_file, seed=args.seed,
-                            plant_profile=args.plant_profile, formulation=args.formulation,
-                            mode=args.mode)
+        plant = 'sim' if args.sim else 'hw-emulated' if args.hw_emulated else 'hw'
+        if plant == 'hw':
+            gr.start_hw_graph(graph, params_dir, args.params_file, emulated=False,
+                              formulation=args.formulation, mode=args.mode,
+                              channel=args.channel, interface=args.can_interface,
+                              autostart=not args.no_autostart)
         else:
-            files = args.params_file
-            extra = {'formulation': args.formulation} if args.formulation else {}
+            gr.start_graph(graph, params_dir, plant, args.params_file, seed=args.seed,
+                           plant_profile=args.plant_profile, formulation=args.formulation,
+                           mode=args.mode, channel=args.channel)
+        if 'hw_interface' in graph.procs:
+            print(f'tensegrity-bringup: CAN channel {graph.procs["hw_interface"].channel}',
+                  file=sys.stderr)
+        if args.record:
+            ctrl = load_params('mpc_controller', args.params_file)
+            if args.formulation:
+                ctrl['formulation'] = args.formulation
             if args.mode:
-                extra['mode'] = args.mode
-            graph.start('hw_interface', [write_params_file(params_dir / 'hw_interface.yaml',
-                                                           'hw_interface', files)])
-            graph.start('mpc_controller', [write_params_file(
-                params_dir / 'mpc_controller.yaml', 'mpc_controller', files, extra)])
-            form = args.formulation or load_params('mpc_controller', files).get('formulation')
-            if form != 'velocity':
-                graph.start('tension_loop', [write_params_file(
-                    params_dir / 'tension_loop.yaml', 'tension_loop', files)])
+                ctrl['mode'] = args.mode
+            bag = args.bag or Path('bags') / time.strftime('%Y%m%d-%H%M%S')
+            rec = gr.start_recorder(graph, params_dir, bag,
+                                    gr.run_info(None, plant, ctrl, args.seed,
+                                                args.plant_profile),
+                                    gr.snapshot_nodes_for(plant))
+            print(f'tensegrity-bringup: recording into {rec.bag}', file=sys.stderr)
         print('tensegrity-bringup: started ' + ', '.join(
             f'{n} (pid {p.pid})' for n, p in graph.procs.items()), file=sys.stderr)
         while not stop.wait(0.2):
             try:
                 graph.check_alive()
-            except GraphError as exc:
+            except gr.GraphError as exc:
                 print(f'tensegrity-bringup: {exc}', file=sys.stderr)
                 rc = 1
                 break
     finally:
-        codes = graph.stop()
+        # the recorder first (it closes its bag while the publishers are still there)
+        codes = {}
+        if 'recorder' in graph.procs:
+            codes.update(graph.stop(['recorder'], timeout=30.0))
+        codes = {**graph.stop(), **codes}
+        if any(c != 0 for c in codes.values()):
+            rc = 1
         print('tensegrity-bringup: stopped ' + ', '.join(f'{n} ({c})' for n, c in codes.items()),
               file=sys.stderr)
     return rc

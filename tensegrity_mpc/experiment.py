@@ -6,14 +6,22 @@ experiment --ros-args -p experiment:=track_5s``):
 
 1. wait until the graph runs (``joint_states`` and ``mpc_controller/step_info`` flowing, the
    controller's parameter services up), then fix the experiment's start at the stamp of the
-   latest sample plus ``start_delay``; set the first phase's mode if the controller is in
-   another one;
+   latest sample plus ``start_delay`` (rounded to whole sample periods, so that sample k of
+   the run is stamped exactly start + k Ts, as the bag analysis aligns it); with
+   ``wait_for_nodes`` (comma-separated, e.g. ``recorder``) also wait until those nodes
+   subscribe to ``joint_states`` and ``reference``; set the first phase's mode if the
+   controller is in another one;
 2. publish each reference segment (``reference``, transient local) ``lead`` seconds before it
    starts, stamped with its start time in the rig's time base (``joint_states`` stamps);
 3. at each phase change, set the controller's ``mode`` through its SetParameters service
    (:class:`rclpy.parameter_client.AsyncParameterClient`, the service ``ros2 param set``
    uses), ``lead`` seconds ahead so that the change is applied at the phase's first step;
-4. meanwhile collect a :class:`~tensegrity_mpc.runlog.RunLog` (measurements, ground truth,
+4. follow the experiment's external-torque schedule (``stiffness_probe``): on each sample
+   k publish ``external_torque`` (std_msgs/Float64, N m, only when the value changes) with
+   the torque scheduled at t_k, so that it acts over [t_k, t_k+1] as in the lockstep loop;
+   log it as ``ext_torque`` (and check it against the torque plant_sim reports in its
+   ground truth: ``meta['ext_torque_mismatch']``);
+5. meanwhile collect a :class:`~tensegrity_mpc.runlog.RunLog` (measurements, ground truth,
    set-points, commands, step_info, mode) indexed by sample time, exactly like the lockstep
    loop fills it; save it (``output``, .npz) and exit 0. Exit 1 if the graph never came up or
    a mode switch was refused.
@@ -32,7 +40,7 @@ from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
 from rclpy.task import Future
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray, String
+from std_msgs.msg import Float64, Float64MultiArray, String
 from trajectory_msgs.msg import JointTrajectory
 
 from tensegrity_mpc import model as M
@@ -51,6 +59,10 @@ NODE_DEFAULTS = {
     'lead': 0.021,                 # s: publish segments / request modes this early
     'ready_timeout': 60.0,         # s to wait for the graph
     'tail': 0.1,                   # s to wait after the end for late messages
+    'source': 'simulation',        # RunLog source: simulation (plant_sim, emulated rig) or
+                                   # hardware (the real rig)
+    'wait_for_nodes': '',          # comma-separated node names that must subscribe to
+                                   # joint_states and reference before the start (recorder)
 }
 
 SCHEMA = {
@@ -66,6 +78,11 @@ SCHEMA = {
                                   hi=3600.0),
     'tail': io.ParamSpec('wait after the end for late messages (s)', read_only=True, lo=0.0,
                          hi=10.0),
+    'source': io.ParamSpec('source of the run', read_only=True,
+                           choices=('simulation', 'hardware')),
+    'wait_for_nodes': io.ParamSpec('nodes that must subscribe to joint_states and reference '
+                                   'before the experiment starts (comma-separated)',
+                                   read_only=True),
 }
 
 # What the experiment needs from the controller's configuration (same files as the nodes).
@@ -101,18 +118,29 @@ class ExperimentNode(Node):
         self._modes = list((params.get('presets') or {}).keys()) or [
             'tracking', 'tracking_fast', 'stiffness']
         self._formulation = params.get('formulation', 'torque')
+        if params['source'] not in ('simulation', 'hardware'):
+            raise M.ConfigError(f"experiment.source must be 'simulation' or 'hardware', got "
+                                f"{params['source']!r}")
+        self._wait_for = [n.strip() for n in str(params['wait_for_nodes']).split(',')
+                          if n.strip()]
         self._n = int(round(self._exp.duration / self._ts))
         self._log = RunLog.allocate(self._exp.name, self._ts, self._n,
                                     formulation=self._formulation, modes=self._modes,
-                                    source='simulation',
+                                    source=params['source'],
                                     meta={'experiment': self._exp.description,
                                           'extra': self._exp.extra, 'runner': 'graph'})
         self._refs = [self._reference_of(seg) for seg in self._exp.segments]
+        self._torque_schedule = bool(self._exp.extra.get('torque_schedule'))
+        self._torque_sent: float | None = None
+        self._gt_torque = np.full(self._n, np.nan)
 
         self.done = Future()
         self.exit_code = 0
         self._pub_ref = self.create_publisher(JointTrajectory, io.TOPIC_REFERENCE,
                                               io.LATCHED_QOS)
+        self._pub_torque = (self.create_publisher(Float64, io.TOPIC_EXTERNAL_TORQUE,
+                                                  io.COMMAND_QOS)
+                            if self._torque_schedule else None)
         self.create_subscription(JointState, io.TOPIC_JOINT_STATES, self._on_js,
                                  io.SENSOR_LOG_QOS)
         self.create_subscription(JointState, io.TOPIC_GROUND_TRUTH, self._on_gt,
@@ -129,6 +157,8 @@ class ExperimentNode(Node):
         self._params = AsyncParameterClient(self, params['controller'])
 
         self._t_start: float | None = None   # rig time (s) of sample 0
+        self._t_start_ns: int | None = None  # the same, exact (stamps are integer ns)
+        self._last_js_ns: int | None = None
         self._t_wait0 = time.monotonic()
         self._last_js_t: float | None = None
         self._k_last = -1                    # index of the latest sample
@@ -162,14 +192,16 @@ class ExperimentNode(Node):
     def _poll(self) -> None:
         """Start when the graph is up; send segments and modes on time; finish at the end."""
         if self._t_start is None:
+            missing = self._missing_nodes()
             if (self._last_js_t is not None and self._infos >= 3
-                    and self._params.services_are_ready()):
+                    and self._params.services_are_ready() and not missing):
                 self._start()
             elif time.monotonic() - self._t_wait0 > self._ready_timeout:
                 self.get_logger().error(
                     f'graph not up after {self._ready_timeout:g} s (joint_states: '
                     f'{self._last_js_t is not None}, step_info: {self._infos}, parameter '
-                    f'services: {self._params.services_are_ready()})')
+                    f'services: {self._params.services_are_ready()}, not subscribed yet: '
+                    f'{missing or "none"})')
                 self._finish(1, save=False)
             return
         if self._last_js_t is None:
@@ -188,15 +220,32 @@ class ExperimentNode(Node):
         if self._end_wall is not None and time.monotonic() - self._end_wall >= self._tail:
             self._finish(1 if self._mode_refused else 0)
 
+    def _missing_nodes(self) -> list[str]:
+        """Return the ``wait_for_nodes`` not yet subscribed to joint_states and reference."""
+        if not self._wait_for:
+            return []
+        subs = None
+        for topic in (io.TOPIC_JOINT_STATES, io.TOPIC_REFERENCE):
+            names = {i.node_name for i in self.get_subscriptions_info_by_topic(
+                self.resolve_topic_name(topic))}
+            subs = names if subs is None else subs & names
+        return [n for n in self._wait_for if n not in subs]
+
     def _start(self) -> None:
-        self._t_start = self._last_js_t + self._start_delay
+        periods = max(1, int(round(self._start_delay / self._ts)))
+        self._t_start_ns = self._last_js_ns + periods * int(round(self._ts * 1e9))
+        self._t_start = self._t_start_ns * 1e-9
         self._k_last = -1
         self.get_logger().info(f'graph up: experiment starts at rig time {self._t_start:.3f} s')
 
     def _publish_segment(self, i: int) -> None:
         seg = self._exp.segments[i]
-        self._pub_ref.publish(io.trajectory_msg(seg.times, seg.joint_names, seg.positions,
-                                                seg.velocities, start=self._t_start + seg.start))
+        msg = io.trajectory_msg(seg.times, seg.joint_names, seg.positions, seg.velocities,
+                                start=self._t_start + seg.start)
+        # exact in ns: a float of ~1e9 s is only good to ~0.2 us, and the bag analysis starts
+        # the run at the first sample stamped at or after the reference's stamp
+        msg.header.stamp = io.ns_to_stamp(self._t_start_ns + int(round(seg.start * 1e9)))
+        self._pub_ref.publish(msg)
 
     def _request_mode(self, mode: str, phase: str) -> None:
         if mode == self._mode_now and not self._mode_requests:
@@ -227,6 +276,7 @@ class ExperimentNode(Node):
         except io.MessageError:
             return
         self._last_js_t = s.t
+        self._last_js_ns = io.stamp_to_ns(msg.header.stamp)
         if self._t_start is None:
             return
         k = self._index(s.t)
@@ -235,6 +285,11 @@ class ExperimentNode(Node):
             return
         d = self._log.data
         t = k * self._ts
+        torque = self._exp.external_torque_at(t)
+        if self._pub_torque is not None and torque != self._torque_sent:
+            self._pub_torque.publish(Float64(data=float(torque)))
+            self._torque_sent = torque
+        d['ext_torque'][k] = torque
         self._received[k] = True
         d['t'][k] = t
         d['theta_meas'][k] = s.theta
@@ -263,6 +318,7 @@ class ExperimentNode(Node):
         if 0 <= k < self._n:
             self._log.data['theta_true'][k] = s.theta
             self._log.data['tau_true'][k] = s.tau
+            self._gt_torque[k] = s.ext_torque   # in effect over [t_k-1, t_k]
 
     def _on_info(self, msg: Float64MultiArray) -> None:
         self._infos += 1
@@ -288,6 +344,22 @@ class ExperimentNode(Node):
             if req['mode'] == msg.data and 'applied_rig_t' not in req and self._last_js_t:
                 req['applied_rig_t'] = self._last_js_t - self._t_start
 
+    def _torque_mismatch(self) -> dict[str, int] | None:
+        """Compare the scheduled torque of sample k with what the plant applied after it.
+
+        plant_sim reports the torque in effect over [t_k-1, t_k] in the ground truth of
+        sample k; the torque scheduled at k should be in effect over [t_k, t_k+1]. Return the
+        number of compared samples and of those where the plant had another value (a late
+        external_torque message), None without ground truth.
+        """
+        sched = self._log.data['ext_torque'][:-1]
+        applied = self._gt_torque[1:]
+        ok = np.isfinite(sched) & np.isfinite(applied)
+        if not np.any(ok):
+            return None
+        return {'compared': int(np.count_nonzero(ok)),
+                'differ': int(np.count_nonzero(np.abs(sched[ok] - applied[ok]) > 1e-12))}
+
     def _on_diag(self, msg: DiagnosticArray) -> None:
         for st in msg.status:
             vals = {kv.key: kv.value for kv in st.values}
@@ -301,14 +373,21 @@ class ExperimentNode(Node):
         if self.done.done():
             return
         self._timer.cancel()
+        if self._pub_torque is not None and self._torque_sent:
+            self._pub_torque.publish(Float64(data=0.0))   # release the end effector
+            self._torque_sent = 0.0
         if save:
             lost = int(np.count_nonzero(~self._received))
             log = self._log
             keep = ('tau_cmd',) if self._formulation == 'velocity' else ()
+            mismatch = self._torque_mismatch()
             filled = _fill_gaps(log, keep)
             log.deadline_misses = int(sum(ms > self._ts * 1e3 for ms in self._step_ms))
             log.meta.update({
                 'lost_samples': lost,
+                'received_samples': int(np.count_nonzero(self._received)),
+                'start_stamp_ns': self._t_start_ns,
+                'ext_torque_mismatch': mismatch,
                 'filled_rows': filled,
                 'mode_requests': self._mode_requests,
                 'mode_refused': self._mode_refused,

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
 import contextlib
+import json
 import math
 import os
 from pathlib import Path
@@ -28,6 +29,7 @@ import subprocess
 import sys
 import time
 from typing import Any
+import uuid
 
 import yaml
 
@@ -35,6 +37,9 @@ from tensegrity_mpc.config import load_params
 
 NAMESPACE = '/tensegrity'
 SIM_NODES = ('plant_sim', 'mpc_controller', 'tension_loop')
+HW_NODES = ('hw_interface', 'mpc_controller', 'tension_loop')
+# Rig sides of the graph: simulator, hw_interface + emulated devices, the real rig.
+PLANTS = ('sim', 'hw-emulated', 'hw')
 _MODULES = {
     'plant_sim': 'tensegrity_sim.plant_sim',
     'mpc_controller': 'tensegrity_mpc.mpc_controller',
@@ -253,6 +258,84 @@ def start_sim_graph(graph: Graph, params_dir: Path, params_files=None, seed: int
         plant_extra['initial_theta'] = float(initial_theta)
     if initial_tau is not None:
         plant_extra['initial_tau'] = [float(v) for v in initial_tau]
+    procs = {'plant_sim': graph.start('plant_sim', [write_params_file(
+        params_dir / 'plant_sim.yaml', 'plant_sim', params_files, plant_extra)])}
+    procs.update(_start_controller(graph, params_dir, params_files, formulation, mode))
+    return procs
+
+
+def unique_channel() -> str:
+    """Return a python-can ``virtual`` channel name of its own for one graph."""
+    return f'hw_{uuid.uuid4().hex[:12]}'
+
+
+def hw_overrides(emulated: bool = True, channel: str | None = None, seed: int = 0,
+                 plant_profile: str = 'realistic', initial_theta: float | None = None,
+                 initial_tau=None, interface: str = 'socketcan', autostart: bool = True,
+                 ) -> dict[str, Any]:
+    """Return the ``-p`` overrides of ``hw_interface`` for the emulated or the real rig.
+
+    Emulated: ``virtual`` bus on a channel of its own (``channel`` or a fresh one), the
+    emulator's plant with ``seed``/``plant_profile`` at rest at ``initial_theta`` with
+    ``|initial_tau|`` of pretension (the shipped experiments start in the null-space
+    direction, ``tau = |tau| (cos theta/2, sin theta/2)``, which is what the emulator sets).
+    Real: ``interface``/``channel`` (default socketcan ``can0``), no emulation.
+    """
+    params: dict[str, Any] = {'autostart': bool(autostart)}
+    if emulated:
+        params.update({'emulate_devices': True, 'interface': 'virtual',
+                       'channel': channel or unique_channel(),
+                       'emulation.seed': int(seed), 'emulation.profile': plant_profile})
+        if initial_theta is not None:
+            params['emulation.initial_theta'] = float(initial_theta)
+        if initial_tau is not None:
+            params['emulation.initial_tension'] = float(math.hypot(*map(float, initial_tau)))
+    else:
+        params.update({'emulate_devices': False, 'interface': interface,
+                       'channel': channel or 'can0'})
+    return params
+
+
+def start_hw_graph(graph: Graph, params_dir: Path, params_files=None, emulated: bool = True,
+                   seed: int = 0, plant_profile: str = 'realistic',
+                   formulation: str | None = None, mode: str | None = None,
+                   initial_theta: float | None = None, initial_tau=None,
+                   channel: str | None = None, interface: str = 'socketcan',
+                   autostart: bool = True) -> dict[str, NodeProcess]:
+    """Start hw_interface (emulated devices or the real rig), mpc_controller, tension_loop.
+
+    ``hw_interface`` takes the shipped ``hw.yaml`` as its defaults; the generated file holds
+    what the caller's files give it, and the rig selection goes on the command line (``-p``),
+    as doc/hardware.md shows.
+    """
+    over = hw_overrides(emulated, channel, seed, plant_profile, initial_theta, initial_tau,
+                        interface, autostart)
+    procs = {'hw_interface': graph.start(
+        'hw_interface', [write_params_file(params_dir / 'hw_interface.yaml', 'hw_interface',
+                                           params_files)], params=over)}
+    procs['hw_interface'].channel = over['channel']
+    procs.update(_start_controller(graph, params_dir, params_files, formulation, mode))
+    return procs
+
+
+def start_graph(graph: Graph, params_dir: Path, plant: str = 'sim', params_files=None,
+                seed: int = 0, plant_profile: str = 'realistic', formulation: str | None = None,
+                mode: str | None = None, initial_theta: float | None = None, initial_tau=None,
+                channel: str | None = None) -> dict[str, NodeProcess]:
+    """Start the rig side chosen by ``plant`` (one of PLANTS) and the controller."""
+    if plant not in PLANTS:
+        raise ValueError(f'plant must be one of {PLANTS}, got {plant!r}')
+    if plant == 'sim':
+        return start_sim_graph(graph, params_dir, params_files, seed, plant_profile,
+                               formulation, mode, initial_theta, initial_tau)
+    return start_hw_graph(graph, params_dir, params_files, emulated=plant == 'hw-emulated',
+                          seed=seed, plant_profile=plant_profile, formulation=formulation,
+                          mode=mode, initial_theta=initial_theta, initial_tau=initial_tau,
+                          channel=channel)
+
+
+def _start_controller(graph: Graph, params_dir: Path, params_files, formulation: str | None,
+                      mode: str | None) -> dict[str, NodeProcess]:
     ctrl_extra: dict[str, Any] = {}
     if formulation is not None:
         ctrl_extra['formulation'] = formulation
@@ -260,38 +343,122 @@ def start_sim_graph(graph: Graph, params_dir: Path, params_files=None, seed: int
         ctrl_extra['mode'] = mode
     ctrl_params = load_params('mpc_controller', list(params_files) if params_files else None)
     form = formulation or ctrl_params.get('formulation', 'torque')
-    files = {
-        'plant_sim': write_params_file(params_dir / 'plant_sim.yaml', 'plant_sim',
-                                       params_files, plant_extra),
-        'mpc_controller': write_params_file(params_dir / 'mpc_controller.yaml',
-                                            'mpc_controller', params_files, ctrl_extra),
-        'tension_loop': write_params_file(params_dir / 'tension_loop.yaml', 'tension_loop',
-                                          params_files),
-    }
-    procs = {'plant_sim': graph.start('plant_sim', [files['plant_sim']])}
-    procs['mpc_controller'] = graph.start('mpc_controller', [files['mpc_controller']])
+    procs = {'mpc_controller': graph.start('mpc_controller', [write_params_file(
+        params_dir / 'mpc_controller.yaml', 'mpc_controller', params_files, ctrl_extra)])}
     if form != 'velocity':
-        procs['tension_loop'] = graph.start('tension_loop', [files['tension_loop']])
+        procs['tension_loop'] = graph.start('tension_loop', [write_params_file(
+            params_dir / 'tension_loop.yaml', 'tension_loop', params_files)])
     return procs
 
+
+# --- recording -------------------------------------------------------------------------------
+
+def run_info(experiment: str | None, plant: str, ctrl: Mapping[str, Any], seed: int,
+             plant_profile: str, exp=None, **more: Any) -> dict[str, Any]:
+    """Return the ``run_info`` document of a recording (doc/recording.md).
+
+    ``ctrl`` is the controller's parameters (``load_params('mpc_controller', files)`` with
+    the run's formulation); ``exp`` the Experiment (duration, description, probe data).
+    """
+    from tensegrity_mpc.config import mechanism_from_params
+    p, limits, ts = mechanism_from_params(dict(ctrl))
+    info: dict[str, Any] = {
+        'source': 'hardware' if plant == 'hw' else 'simulation',
+        'plant': plant,
+        'formulation': ctrl.get('formulation', 'torque'),
+        'sample_time': ts,
+        'plant_profile': None if plant == 'hw' else plant_profile,
+        'seed': None if plant == 'hw' else int(seed),
+        'mechanism': p.to_dict(),
+        'limits': {'tau_min': limits.tau_min, 'tau_max': limits.tau_max},
+        'mode': ctrl.get('mode'),
+        'modes': list((ctrl.get('presets') or {}).keys()),
+        'presets': ctrl.get('presets') or {},
+        'controller': dict(ctrl),
+        'runner': 'graph',
+    }
+    if experiment is not None:
+        info['experiment'] = experiment
+    if exp is not None:
+        info.update({'duration': exp.duration, 'description': exp.description,
+                     'extra': exp.extra, 'mode': exp.mode_at(0.0)})
+    info.update(more)
+    return _plain(info)
+
+
+def start_recorder(graph: Graph, params_dir: Path, output: Path, info: Mapping[str, Any],
+                   snapshot_nodes: Sequence[str] | None = None) -> NodeProcess:
+    """Start the recorder node writing ``output`` with ``info`` as its run_info.
+
+    ``run_info`` is a JSON string; it goes through a parameter file (a ``-p`` value would be
+    parsed as YAML by rcl). An existing ``output`` is moved aside to ``output.N`` (the
+    recorder refuses to overwrite a bag).
+    """
+    output = Path(output).resolve()
+    if output.exists():
+        n = 1
+        while output.with_name(f'{output.name}.{n}').exists():
+            n += 1
+        output.rename(output.with_name(f'{output.name}.{n}'))
+    output.parent.mkdir(parents=True, exist_ok=True)
+    params: dict[str, Any] = {'output': str(output),
+                              'run_info': json.dumps(_plain(dict(info)), sort_keys=True,
+                                                     default=str)}
+    if snapshot_nodes is not None:
+        params['snapshot_nodes'] = list(snapshot_nodes)
+    path = params_dir / 'recorder.yaml'
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, 'w', encoding='utf-8') as fh:
+        yaml.safe_dump({'/**': {'ros__parameters': params}}, fh, sort_keys=False)
+    proc = graph.start('recorder', [path])
+    proc.bag = output
+    return proc
+
+
+def stop_recorder(graph: Graph, timeout: float = 30.0) -> int | None:
+    """Stop the recorder with SIGINT and wait until it has closed its bag; return its code."""
+    if 'recorder' not in graph.procs:
+        return None
+    return graph.stop(['recorder'], timeout=timeout)['recorder']
+
+
+def snapshot_nodes_for(plant: str) -> list[str]:
+    """Nodes whose parameters the recorder snapshots for a rig side."""
+    rig = 'plant_sim' if plant == 'sim' else 'hw_interface'
+    return ['mpc_controller', 'tension_loop', rig]
+
+
+# --- experiments -----------------------------------------------------------------------------
 
 def run_graph_experiment(name: str, out_dir: str | os.PathLike, seed: int = 0,
                          plant_profile: str = 'realistic', formulation: str | None = None,
                          params_files: Sequence[str] | None = None, record: bool = False,
                          progress: Progress | None = None, timeout: float | None = None,
-                         domain_id: int | None = None, executor: str | None = None):
-    """Run experiment ``name`` on a freshly started simulated graph; return its RunLog.
+                         domain_id: int | None = None, executor: str | None = None,
+                         plant: str = 'sim', channel: str | None = None):
+    """Run experiment ``name`` on a freshly started graph; return its RunLog.
 
-    Starts plant_sim (at the experiment's initial state), mpc_controller (in the first
-    phase's mode), tension_loop and the ``experiment`` node as separate processes, waits for
-    the experiment node to exit, stops everything and loads the RunLog it saved. Logs of
-    every process go to ``out_dir/graph/<name>/``. Raises GraphError if a node dies or the
-    experiment fails.
+    ``plant`` chooses the rig side: ``'sim'`` (plant_sim), ``'hw-emulated'`` (hw_interface
+    with emulated CANopen drives and sensor board on a python-can ``virtual`` channel of its
+    own, driven by the same plant model, seed and profile) or ``'hw'`` (the real rig over
+    socketcan; the experiment starts from wherever the rig is). The rig side starts at the
+    experiment's initial state, mpc_controller in the first phase's mode, then tension_loop,
+    (``record``) the recorder and the ``experiment`` node, each its own process. When the
+    experiment node has exited, the recorder gets SIGINT and is waited for (bag closed,
+    ``OUT/bags/<name>/``), then the rest is stopped and the RunLog the node saved is loaded.
+    Logs of every process go to ``out_dir/graph/<name>/``. Raises GraphError if a node dies,
+    the experiment fails or the bag was not closed.
+
+    hw_interface publishes no ground truth: the RunLog's ``theta_true``/``tau_true`` stay NaN
+    with ``plant='hw-emulated'``, and the ``external_torque`` of ``stiffness_probe`` reaches
+    only plant_sim.
     """
     from tensegrity_mpc.config import mechanism_from_params
     from tensegrity_mpc.experiments import get_experiment
     from tensegrity_mpc.runlog import RunLog
 
+    if plant not in PLANTS:
+        raise ValueError(f'plant must be one of {PLANTS}, got {plant!r}')
     out = Path(out_dir)
     work = out / 'graph' / name
     work.mkdir(parents=True, exist_ok=True)
@@ -307,28 +474,43 @@ def run_graph_experiment(name: str, out_dir: str | os.PathLike, seed: int = 0,
     npz = work / f'{name}.npz'
     if npz.exists():
         npz.unlink()
+    source = 'hardware' if plant == 'hw' else 'simulation'
     graph = Graph(work, domain_id=domain_id, env_extra=env_extra)
     t_wall0 = time.monotonic()
+    bag: Path | None = None
+    recorder_rc: int | None = None
+    rig_nodes: list[str] = []
     try:
-        start_sim_graph(graph, work, files, seed, plant_profile, formulation,
-                        mode=exp.mode_at(0.0), initial_theta=exp.theta0,
-                        initial_tau=list(exp.tau0))
-        exp_file = write_params_file(
-            work / 'experiment.yaml', 'mpc_controller', files,
-            {'experiment': name, 'output': str(npz.resolve())}
-            | ({'formulation': formulation} if formulation else {}))
-        proc = graph.start('experiment', [exp_file])
+        started = start_graph(graph, work, plant, files, seed, plant_profile, formulation,
+                              mode=exp.mode_at(0.0), initial_theta=exp.theta0,
+                              initial_tau=list(exp.tau0), channel=channel)
+        rig_nodes = list(started)
+        wait_for: list[str] = []
         if record:
-            with contextlib.suppress(Exception):
-                graph.start('recorder', params={'output': str((out / 'bags' / name).resolve())})
+            info = run_info(name, plant, ctrl, seed, plant_profile, exp)
+            if 'hw_interface' in started:
+                info['can_channel'] = started['hw_interface'].channel
+            rec = start_recorder(graph, work, out / 'bags' / name, info,
+                                 snapshot_nodes_for(plant))
+            bag = rec.bag
+            wait_for.append('recorder')
+        exp_extra: dict[str, Any] = {'experiment': name, 'output': str(npz.resolve()),
+                                     'source': source}
+        if formulation:
+            exp_extra['formulation'] = formulation
+        if wait_for:
+            exp_extra['wait_for_nodes'] = wait_for
+        exp_file = write_params_file(work / 'experiment.yaml', 'mpc_controller', files,
+                                     exp_extra)
+        proc = graph.start('experiment', [exp_file])
         limit = timeout if timeout is not None else exp.duration + 90.0
         while True:
             rc = proc.poll()
             if rc is not None:
                 break
             elapsed = time.monotonic() - t_wall0
-            for n in ('plant_sim', 'mpc_controller', 'tension_loop'):
-                if n in graph.procs and graph.procs[n].poll() is not None:
+            for n in rig_nodes + (['recorder'] if record else []):
+                if graph.procs[n].poll() is not None:
                     raise GraphError(f'{n} exited with {graph.procs[n].poll()} during '
                                      f'{name}:\n{graph.procs[n].output()[-2000:]}')
             if elapsed > limit:
@@ -337,22 +519,35 @@ def run_graph_experiment(name: str, out_dir: str | os.PathLike, seed: int = 0,
                 progress(name, min(max(elapsed - 3.0, 0.0), exp.duration * 0.999),
                          exp.duration)
             time.sleep(0.25)
+        # The experiment is over: close the bag first (while the graph still runs, so the
+        # recorder's shutdown is not disturbed by vanishing publishers), then the rest.
+        recorder_rc = stop_recorder(graph)
     finally:
         codes = graph.stop()
+    if recorder_rc is not None:
+        codes['recorder'] = recorder_rc
     if rc != 0 or not npz.exists():
         raise GraphError(f'experiment node for {name} exited with {rc}:\n'
                          f'{graph.procs["experiment"].output()[-3000:]}')
+    if record and (recorder_rc != 0 or bag is None or not (bag / 'metadata.yaml').exists()):
+        raise GraphError(f'recorder for {name} exited with {recorder_rc} and did not close '
+                         f'{bag}:\n{graph.procs["recorder"].output()[-3000:]}')
     if progress is not None:
         progress(name, exp.duration, exp.duration)
     log = RunLog.load_npz(str(npz))
     log.meta.update({
-        'controller': _plain(ctrl), 'plant_profile': plant_profile, 'seed': seed,
-        'exit_codes': codes, 'wall_time_s': time.monotonic() - t_wall0,
+        'controller': _plain(ctrl), 'plant': plant, 'plant_profile': plant_profile,
+        'seed': seed, 'exit_codes': codes, 'wall_time_s': time.monotonic() - t_wall0,
         'ros_domain_id': graph.domain_id,
         'executor': executor or os.environ.get('TENSEGRITY_EXECUTOR', 'default'),
     })
-    with contextlib.suppress(Exception):
-        from tensegrity_sim.plant import Plant, PlantConfig
-        cfg = PlantConfig.from_params(load_params('plant_sim', files), profile=plant_profile)
-        log.meta['plant_true_params'] = Plant(p, cfg, seed=seed).true_params.to_dict()
+    if bag is not None:
+        log.meta['bag'] = str(bag)
+    if 'hw_interface' in graph.procs:
+        log.meta['can_channel'] = graph.procs['hw_interface'].channel
+    if plant != 'hw':
+        with contextlib.suppress(Exception):
+            from tensegrity_sim.plant import Plant, PlantConfig
+            cfg = PlantConfig.from_params(load_params('plant_sim', files), profile=plant_profile)
+            log.meta['plant_true_params'] = Plant(p, cfg, seed=seed).true_params.to_dict()
     return log
