@@ -227,9 +227,9 @@ def test_a_mode_switch_changes_the_weights_and_nothing_else():
     wide = MPC(P, WIDE, config(mode='tracking_fast'))
     closed, _ = closed_form_and_rollout_solutions(wide, x, x_ref, u_before)
     free = u_before + np.cumsum(closed.reshape(-1, 2), axis=0)
-    if np.all((free >= P.R * LIM.tau_min) & (free <= P.R * LIM.tau_max)):
-        np.testing.assert_allclose(res_b.plan.du.reshape(-1), closed, rtol=1e-4,
-                                   atol=1e-6 * np.abs(closed).max())
+    assert np.all((free >= P.R * LIM.tau_min) & (free <= P.R * LIM.tau_max))  # none binds
+    np.testing.assert_allclose(res_b.plan.du.reshape(-1), closed, rtol=1e-4,
+                               atol=1e-6 * np.abs(closed).max())
     np.testing.assert_allclose(res_b.plan.u[0] - res_b.plan.du[0], u_before, atol=1e-12)
 
 
