@@ -29,7 +29,7 @@ experiment --ros-args -p experiment:=track_5s``):
 
 from __future__ import annotations
 
-import math
+import json
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray
@@ -63,6 +63,8 @@ NODE_DEFAULTS = {
                                    # hardware (the real rig)
     'wait_for_nodes': '',          # comma-separated node names that must subscribe to
                                    # joint_states and reference before the start (recorder)
+    'experiment_args': '',         # JSON object: keyword arguments of the experiment's
+                                   # factory (a shortened stiffness_probe), '' = as named
 }
 
 SCHEMA = {
@@ -83,6 +85,8 @@ SCHEMA = {
     'wait_for_nodes': io.ParamSpec('nodes that must subscribe to joint_states and reference '
                                    'before the experiment starts (comma-separated)',
                                    read_only=True),
+    'experiment_args': io.ParamSpec('JSON keyword arguments of the experiment factory',
+                                    read_only=True),
 }
 
 # What the experiment needs from the controller's configuration (same files as the nodes).
@@ -95,7 +99,7 @@ class ExperimentNode(Node):
 
     def __init__(self, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        from tensegrity_mpc.experiments import get_experiment
+        from tensegrity_mpc.graph_runner import build_experiment
         from tensegrity_mpc.reference import StateReferenceBuilder
         ctrl = load_params('mpc_controller')
         defaults = io.merge_defaults(NODE_DEFAULTS,
@@ -104,10 +108,15 @@ class ExperimentNode(Node):
         self._p, self._limits, self._ts = mechanism_from_params(params)
         ref_kw = {k: float(v) for k, v in (params.get('reference') or {}).items()
                   if k in ('pretension', 'margin_fraction', 'max_margin')}
-        exp_kw = {}
-        if 'pretension' in ref_kw and not math.isclose(ref_kw['pretension'], 8.6):
-            exp_kw['pretension'] = ref_kw['pretension']
-        self._exp = get_experiment(params['experiment'], self._p, self._limits, **exp_kw)
+        try:
+            exp_args = json.loads(params['experiment_args'] or '{}')
+            if not isinstance(exp_args, dict):
+                raise ValueError('not a JSON object')
+            self._exp = build_experiment(params['experiment'], self._p, self._limits,
+                                         ref_kw.get('pretension', 8.6), exp_args)
+        except (ValueError, TypeError) as exc:
+            raise M.ConfigError(f'experiment {params["experiment"]!r} with experiment_args '
+                                f'{params["experiment_args"]!r}: {exc}') from None
         self._builder = StateReferenceBuilder(self._p, self._limits, self._ts,
                                               int(params.get('horizon_p', 40)), **ref_kw)
         self._output = params['output'] or f'{self._exp.name}.npz'

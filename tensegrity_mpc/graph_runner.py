@@ -430,12 +430,37 @@ def snapshot_nodes_for(plant: str) -> list[str]:
 
 # --- experiments -----------------------------------------------------------------------------
 
+# Experiments whose protocol can be shortened with keyword arguments (``experiment_args``).
+_EXPERIMENT_FACTORIES = {
+    'stiffness_probe': 'stiffness_probe_experiment',
+}
+
+
+def build_experiment(name: str, p, limits, pretension: float = 8.6,
+                     args: Mapping[str, Any] | None = None):
+    """Return the named Experiment; ``args`` are keyword arguments of its factory.
+
+    Without ``args`` this is :func:`tensegrity_mpc.experiments.get_experiment`. With them
+    (only ``stiffness_probe``: ``levels``, ``torque``, ``settle``, ``step_time``, ...) the
+    protocol is built by its factory, e.g. a short probe for a test. The experiment node and
+    the runner call this with the same values, so both see the same protocol.
+    """
+    from tensegrity_mpc import experiments
+    pre = {} if math.isclose(pretension, 8.6) else {'pretension': pretension}
+    if not args:
+        return experiments.get_experiment(name, p, limits, **pre)
+    if name not in _EXPERIMENT_FACTORIES:
+        raise ValueError(f'experiment_args are supported for {sorted(_EXPERIMENT_FACTORIES)}, '
+                         f'not {name!r}')
+    return getattr(experiments, _EXPERIMENT_FACTORIES[name])(p, limits, **dict(args))
+
 def run_graph_experiment(name: str, out_dir: str | os.PathLike, seed: int = 0,
                          plant_profile: str = 'realistic', formulation: str | None = None,
                          params_files: Sequence[str] | None = None, record: bool = False,
                          progress: Progress | None = None, timeout: float | None = None,
                          domain_id: int | None = None, executor: str | None = None,
-                         plant: str = 'sim', channel: str | None = None):
+                         plant: str = 'sim', channel: str | None = None,
+                         experiment_args: Mapping[str, Any] | None = None):
     """Run experiment ``name`` on a freshly started graph; return its RunLog.
 
     ``plant`` chooses the rig side: ``'sim'`` (plant_sim), ``'hw-emulated'`` (hw_interface
@@ -447,14 +472,14 @@ def run_graph_experiment(name: str, out_dir: str | os.PathLike, seed: int = 0,
     experiment node has exited, the recorder gets SIGINT and is waited for (bag closed,
     ``OUT/bags/<name>/``), then the rest is stopped and the RunLog the node saved is loaded.
     Logs of every process go to ``out_dir/graph/<name>/``. Raises GraphError if a node dies,
-    the experiment fails or the bag was not closed.
+    the experiment fails or the bag was not closed. ``experiment_args`` shorten a protocol
+    (:func:`build_experiment`).
 
     hw_interface publishes no ground truth: the RunLog's ``theta_true``/``tau_true`` stay NaN
     with ``plant='hw-emulated'``, and the ``external_torque`` of ``stiffness_probe`` reaches
     only plant_sim.
     """
     from tensegrity_mpc.config import mechanism_from_params
-    from tensegrity_mpc.experiments import get_experiment
     from tensegrity_mpc.runlog import RunLog
 
     if plant not in PLANTS:
@@ -468,8 +493,7 @@ def run_graph_experiment(name: str, out_dir: str | os.PathLike, seed: int = 0,
         ctrl['formulation'] = formulation
     p, limits, ts = mechanism_from_params(ctrl)
     pre = float((ctrl.get('reference') or {}).get('pretension', 8.6))
-    exp = get_experiment(name, p, limits,
-                         **({} if math.isclose(pre, 8.6) else {'pretension': pre}))
+    exp = build_experiment(name, p, limits, pre, experiment_args)
     env_extra = {'TENSEGRITY_EXECUTOR': executor} if executor else None
     npz = work / f'{name}.npz'
     if npz.exists():
@@ -487,7 +511,9 @@ def run_graph_experiment(name: str, out_dir: str | os.PathLike, seed: int = 0,
         rig_nodes = list(started)
         wait_for: list[str] = []
         if record:
-            info = run_info(name, plant, ctrl, seed, plant_profile, exp)
+            info = run_info(name, plant, ctrl, seed, plant_profile, exp,
+                            **({'experiment_args': dict(experiment_args)}
+                               if experiment_args else {}))
             if 'hw_interface' in started:
                 info['can_channel'] = started['hw_interface'].channel
             rec = start_recorder(graph, work, out / 'bags' / name, info,
@@ -499,7 +525,9 @@ def run_graph_experiment(name: str, out_dir: str | os.PathLike, seed: int = 0,
         if formulation:
             exp_extra['formulation'] = formulation
         if wait_for:
-            exp_extra['wait_for_nodes'] = wait_for
+            exp_extra['wait_for_nodes'] = ','.join(wait_for)
+        if experiment_args:
+            exp_extra['experiment_args'] = json.dumps(_plain(dict(experiment_args)))
         exp_file = write_params_file(work / 'experiment.yaml', 'mpc_controller', files,
                                      exp_extra)
         proc = graph.start('experiment', [exp_file])

@@ -24,14 +24,38 @@ def test_one_bag_gives_the_runner_document_report_figures_and_csv(tmp_path):
     assert (out / 'csv' / 'track_test.csv').exists()
 
 
+def metrics_differences(live, bag, rel=2e-3, abs_tol=2e-3, path=''):
+    """Return {key: (live, bag)} where two metrics documents differ.
+
+    Numbers compare within ``rel``/``abs_tol`` (degrees, N, ms: the units of metrics.json),
+    everything else exactly; nested dicts and lists (the probe rows) key by dotted path.
+    """
+    out = {}
+    if isinstance(live, dict) and isinstance(bag, dict):
+        for k in sorted(set(live) | set(bag)):
+            out.update(metrics_differences(live.get(k), bag.get(k), rel, abs_tol,
+                                           f'{path}.{k}' if path else str(k)))
+    elif isinstance(live, list) and isinstance(bag, list) and len(live) == len(bag):
+        for i, (a, b) in enumerate(zip(live, bag, strict=True)):
+            out.update(metrics_differences(a, b, rel, abs_tol, f'{path}[{i}]'))
+    elif (isinstance(live, (int, float)) and isinstance(bag, (int, float))
+          and not isinstance(live, bool) and not isinstance(bag, bool)):
+        if live != pytest.approx(bag, rel=rel, abs=abs_tol):
+            out[path] = (live, bag)
+    elif live != bag:
+        out[path] = (live, bag)
+    return out
+
+
 def test_metrics_from_the_bag_equal_metrics_from_the_runlog_it_holds(tmp_path):
-    # Hook for the live-run equality test (issue 5): once the graph runner records, compare
-    # metrics.compute(live RunLog) with metrics.compute(bag_to_runlogs(bag)[name]) the same way.
+    # The live-run twin of this check is test_graph_record.py (a recorded graph run: metrics
+    # of the runner's RunLog against those of bag_to_runlogs); both use metrics_differences.
     write_tracking_bag(tmp_path / 'bag', n=200)
     log = bag_io.bag_to_runlogs(tmp_path / 'bag')['track_test']
     path = tmp_path / 'log.npz'
     log.save_npz(str(path))
     again = type(log).load_npz(str(path))
+    assert metrics_differences(metrics.compute(again), metrics.compute(log), 0.0, 0.0) == {}
     assert metrics.compute(again) == metrics.compute(log)
 
 

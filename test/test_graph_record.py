@@ -1,0 +1,139 @@
+# SPDX-License-Identifier: Apache-2.0
+"""tensegrity-experiment --record on the graph: one bag per experiment, equal to the live run.
+
+One recorded ``track_1s`` run (plant_sim, real time, about 10 s) is shared by the tests: the
+bag is closed, holds every sample the plant published during the run, decodes with the Jazzy
+typestore, carries the run information, and the metrics computed from it equal those the
+runner computed from the experiment node's RunLog.
+"""
+
+import json
+
+from graph_probe import fresh_domain_id
+import numpy as np
+import pytest
+from test_analyse import metrics_differences
+
+from tensegrity_mpc import bag_io, metrics
+
+pytestmark = pytest.mark.graph
+
+NAME = 'track_1s'
+# metrics that come from mpc_controller/step_info (matched to the samples on its stamp)
+STEP_INFO_KEYS = {'solve_ms_median', 'solve_ms_p99', 'solve_ms_max', 'solve_ms_over_deadline',
+                  'qp_iter_median', 'deadline_misses'}
+
+
+@pytest.fixture(scope='module')
+def run(tmp_path_factory):
+    from tensegrity_mpc.graph_runner import run_graph_experiment
+    out = tmp_path_factory.mktemp('record')
+    log = run_graph_experiment(NAME, out, seed=0, record=True, domain_id=fresh_domain_id())
+    return out, log
+
+
+def _window(bag_log, live):
+    """Keep the run's samples of a bag RunLog: the first len(live) after the reference.
+
+    The bag holds the recorder's whole lifetime (it is stopped after the experiment node has
+    exited), bag_to_runlogs does not end the run at run_info['duration'] yet (see
+    test_bag_io_ends_the_run_at_its_duration).
+    """
+    if len(bag_log) > len(live):
+        bag_log.truncate(len(live))
+    return bag_log
+
+
+def test_the_bag_is_closed_and_holds_every_sample_of_the_run(run):
+    out, live = run
+    bag = out / 'bags' / NAME
+    assert live.meta['bag'] == str(bag.resolve())
+    assert (bag / 'metadata.yaml').exists() and not bag_io.is_unfinished(bag)
+    assert live.meta['exit_codes']['recorder'] == 0
+    stats = json.loads(bag_io.custom_data(bag)[bag_io.CUSTOM_DATA_STATS])
+    assert sum(stats['dropped'].values()) == 0 and stats['error'] is None
+    counts = bag_io.topic_counts(bag)
+    # every message the recorder received is in the bag (+ its own run_info messages)
+    for topic, n in stats['received'].items():
+        assert counts.get(topic, 0) == n, topic
+
+    from rosbags.typesys import get_typestore, Stores
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    last_log = 0
+    js_stamps = []
+    for m in bag_io.iter_messages(bag):
+        msg = ts.deserialize_cdr(m.data, m.msgtype)      # every message decodes
+        assert m.log_ns >= last_log                       # log times monotonic
+        last_log = m.log_ns
+        if m.topic == '/tensegrity/joint_states':
+            js_stamps.append(msg.header.stamp.sec * 10 ** 9 + msg.header.stamp.nanosec)
+    js = np.asarray(js_stamps, dtype=np.int64)
+    assert np.all(np.diff(js) > 0)                        # sample stamps strictly increasing
+
+    # The run: n samples from the start stamp, one every sample_time, none missing in the bag.
+    n, ts_ns = len(live), int(round(live.sample_time * 1e9))
+    start = live.meta['start_stamp_ns']
+    in_run = js[(js >= start) & (js < start + n * ts_ns)]
+    assert in_run.size == n, f'bag has {in_run.size} of the {n} samples of the run'
+    assert np.all(np.diff(in_run) == ts_ns)
+    # ... and the experiment node logged the same samples; samples it lost on its own
+    # best-effort subscription (none on an idle machine) are counted and held-filled.
+    assert live.meta['received_samples'] + live.meta['lost_samples'] == n
+    assert live.meta['lost_samples'] <= 0.01 * n
+    print(f'{NAME}: {n} samples in the bag, experiment node logged '
+          f'{live.meta["received_samples"]} (lost {live.meta["lost_samples"]})')
+
+
+def test_the_bag_carries_the_run_information(run):
+    out, live = run
+    bag = out / 'bags' / NAME
+    info = json.loads(bag_io.custom_data(bag)[bag_io.CUSTOM_DATA_RUN_INFO])
+    assert info['experiment'] == NAME and info['source'] == 'simulation'
+    assert info['plant'] == 'sim' and info['plant_profile'] == 'realistic' and info['seed'] == 0
+    assert info['formulation'] == live.formulation
+    assert info['sample_time'] == live.sample_time
+    assert info['mechanism'] == live.meta['mechanism']
+    assert info['limits'] == live.meta['limits']
+    assert info['modes'] == live.modes and info['mode'] == 'tracking_fast'
+    assert set(info['presets']) == set(live.modes)
+    assert info['presets']['tracking_fast']['q_diag'] == \
+        live.meta['controller']['presets']['tracking_fast']['q_diag']
+    assert info['duration'] == pytest.approx(len(live) * live.sample_time, abs=live.sample_time)
+    log = bag_io.bag_to_runlogs(bag)[NAME]
+    # parameter snapshots of the running nodes (recorder's snapshot_nodes)
+    assert {'/tensegrity/mpc_controller', '/tensegrity/plant_sim'} <= \
+        set(log.meta['node_parameters'])
+    assert log.meta['node_parameters']['/tensegrity/plant_sim']['seed'] == 0
+
+
+def test_metrics_from_the_bag_equal_the_live_metrics(run):
+    out, live = run
+    bag_log = _window(bag_io.bag_to_runlogs(out / 'bags' / NAME)[NAME], live)
+    assert len(bag_log) == len(live)
+    assert np.allclose(bag_log['t'], live['t'], atol=1e-9)
+    assert np.array_equal(bag_log['theta_meas'], live['theta_meas'], equal_nan=True) or \
+        live.meta['lost_samples']
+    live_m, bag_m = metrics.compute(live), metrics.compute(bag_log)
+    diff = metrics_differences(live_m, bag_m)
+    allowed = set()
+    if not np.any(np.isfinite(bag_log['solve_ms'])):
+        # bag_io matches step_info on round(stamp_s * 1e9), which a float of ~1.8e9 s misses
+        # by up to ~0.2 us (see test_bag_io_matches_step_info_on_the_stamp)
+        allowed |= STEP_INFO_KEYS
+    print('differ:', {k: v for k, v in diff.items()})
+    assert set(diff) <= allowed, {k: v for k, v in diff.items() if k not in allowed}
+
+
+@pytest.mark.xfail(strict=True, reason='bag_io.bag_to_runlogs keeps the samples after the '
+                   "run's end (run_info duration); fix proposed to bag_io's owner")
+def test_bag_io_ends_the_run_at_its_duration(run):
+    out, live = run
+    assert len(bag_io.bag_to_runlogs(out / 'bags' / NAME)[NAME]) == len(live)
+
+
+@pytest.mark.xfail(strict=True, reason='bag_io matches step_info on a float stamp rounded to '
+                   "ns; fix proposed to bag_io's owner")
+def test_bag_io_matches_step_info_on_the_stamp(run):
+    out, live = run
+    log = _window(bag_io.bag_to_runlogs(out / 'bags' / NAME)[NAME], live)
+    assert np.count_nonzero(np.isfinite(log['solve_ms'])) >= 0.95 * len(log)
