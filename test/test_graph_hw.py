@@ -1,0 +1,110 @@
+# SPDX-License-Identifier: Apache-2.0
+"""The graph with hw_interface + emulated CANopen devices in place of plant_sim (issue 4).
+
+* ``tensegrity-bringup --hw-emulated``: joint_states every 7 ms through the CAN cycle, motor
+  commands flowing, SIGINT / SIGTERM stop every node cleanly (exit 0, bus closed);
+* ``track_5s`` closed loop through hw_interface and the emulators within 2x the plant_sim
+  RMSE of the same seed and profile.
+"""
+
+import os
+from pathlib import Path
+import re
+import signal
+import subprocess
+import sys
+import time
+
+from graph_probe import fresh_domain_id, Probe
+import numpy as np
+import pytest
+
+from tensegrity_mpc import ros_io as io
+
+pytestmark = [pytest.mark.graph, pytest.mark.slow]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    stat = Path(f'/proc/{pid}/stat')
+    return stat.exists() and stat.read_text().split()[2] != 'Z'
+
+
+def _rmse_deg(log):
+    m = log.phase_mask('tracking')
+    err = np.degrees(log['theta_meas'][m] - log['theta_ref'][m])
+    return float(np.sqrt(np.mean(err ** 2)))
+
+
+@pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
+def test_bringup_hw_emulated_runs_at_7ms_and_stops_cleanly(tmp_path, sig):
+    domain = fresh_domain_id()
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    exe = Path(sys.executable).parent / 'tensegrity-bringup'
+    proc = subprocess.Popen([str(exe), '--hw-emulated', '--log-dir', str(tmp_path)], env=env,
+                            stderr=subprocess.PIPE, text=True)
+    probe = Probe(domain)
+    try:
+        probe.wait_count(io.TOPIC_MOTOR_VELOCITY, 20, timeout=60.0)
+        probe.wait_count(io.TOPIC_JOINT_STATES, 20, timeout=30.0)
+        probe.clear()
+        t0 = time.monotonic()
+        time.sleep(3.0)
+        js = probe.get(io.TOPIC_JOINT_STATES)
+        cmds = probe.get(io.TOPIC_MOTOR_VELOCITY)
+        wall = time.monotonic() - t0
+    finally:
+        probe.close()
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=60)
+    stamps = np.array([io.stamp_to_ns(m.header.stamp) for _, m in js]) * 1e-9
+    gaps = np.diff(stamps)
+    # stamps: SYNC times, one per 7 ms cycle (best effort may drop one now and then)
+    assert np.median(gaps) == pytest.approx(0.007, rel=0.03)
+    assert np.all(gaps > 0.0)
+    span = stamps[-1] - stamps[0]
+    assert len(js) >= 0.95 * span / 0.007, f'{len(js)} samples over {span:.2f} s'
+    assert len(js) / wall == pytest.approx(1 / 0.007, rel=0.1)
+    assert len(cmds) >= 0.8 * len(js)               # the controller answers the samples
+    print(f'hw-emulated: {len(js)} joint_states in {wall:.2f} s, stamp gap median '
+          f'{np.median(gaps) * 1e3:.3f} ms, p99 {np.percentile(gaps, 99) * 1e3:.3f} ms, max '
+          f'{gaps.max() * 1e3:.3f} ms; {len(cmds)} motor commands')
+
+    assert proc.returncode == 0, err
+    assert re.search(r'CAN channel hw_[0-9a-f]{12}', err)
+    pids = [int(p) for p in re.findall(r'pid (\d+)', err)]
+    assert len(pids) == 3, err
+    assert not any(_alive(p) for p in pids)
+    assert re.search(r'stopped tension_loop \(0\), mpc_controller \(0\), hw_interface \(0\)',
+                     err), err
+    hw_log = (tmp_path / 'hw_interface.log').read_text()
+    assert 'active: drives enabled' in hw_log
+    # destroy_node closes the rig and the bus; any failure there is logged
+    for bad in ('Traceback', 'cleanup:', 'emergency stop failed'):
+        assert bad not in hw_log, hw_log[-2000:]
+    if 'safety trip' in hw_log:   # not a shutdown failure; seen once under heavy load
+        print('hw_interface tripped while idle:', hw_log[hw_log.index('safety trip'):][:200])
+
+
+def test_track_5s_through_hw_interface_is_within_twice_the_plant_sim_rmse(tmp_path):
+    from tensegrity_mpc.graph_runner import run_graph_experiment
+    sim = run_graph_experiment('track_5s', tmp_path / 'sim', seed=0, plant_profile='realistic',
+                               domain_id=fresh_domain_id())
+    hw = run_graph_experiment('track_5s', tmp_path / 'hw', seed=0, plant_profile='realistic',
+                              domain_id=fresh_domain_id(), plant='hw-emulated')
+    assert len(hw) == len(sim)
+    assert hw.meta['plant'] == 'hw-emulated' and hw.source == 'simulation'
+    assert re.fullmatch(r'hw_[0-9a-f]{12}', hw.meta['can_channel'])
+    assert hw.meta['exit_codes'] == {'experiment': 0, 'tension_loop': 0, 'mpc_controller': 0,
+                                     'hw_interface': 0}
+    assert hw.meta['lost_samples'] < 0.05 * len(hw)
+    assert np.all(np.isfinite(hw['theta_meas'])) and np.all(np.isfinite(hw['tau_cmd']))
+    assert np.all((hw['tau_cmd'] >= 4.0 - 1e-9) & (hw['tau_cmd'] <= 10.0 + 1e-9))
+    # hw_interface publishes no ground truth
+    assert np.all(np.isnan(hw['theta_true']))
+    rmse_sim, rmse_hw = _rmse_deg(sim), _rmse_deg(hw)
+    print(f'track_5s tracking RMSE: hw-emulated {rmse_hw:.3f} deg, plant_sim {rmse_sim:.3f} deg')
+    assert rmse_hw <= 2.0 * rmse_sim
