@@ -113,16 +113,22 @@ def record_sequence(experiments: tuple[str, ...]) -> dict[str, Any]:
 
 
 def load_sequence(experiments: tuple[str, ...], out_dir: Path, force: bool = False,
-                  log=print) -> dict[str, Any]:
-    """Return the recorded sequence, recording it first if missing, stale or forced."""
+                  log=print, accept_stale: bool = False) -> dict[str, Any]:
+    """Return the recorded sequence, recording it first if missing, stale or forced.
+
+    ``accept_stale`` uses a cached sequence even if the sources changed since (qp_solvers
+    right after mpc_step in one ``make bench``, while others edit the code); ``stale`` in
+    the returned dict says so.
+    """
     key = _source_key(experiments)
     path = Path(out_dir) / (SEQUENCE_FILE if experiments == PAPER
                             else f'mpc_sequence_{"_".join(experiments)}.npz')
     if path.exists() and not force:
         with np.load(path, allow_pickle=False) as z:
-            if str(z['key']) == key:
+            if str(z['key']) == key or accept_stale:
                 seq = {k: z[k] for k in z.files}
                 seq['cached'] = True
+                seq['stale'] = str(z['key']) != key
                 return seq
     log(f'recording the MPC inputs of a lockstep run of {", ".join(experiments)} ...')
     seq = record_sequence(experiments)
@@ -130,6 +136,7 @@ def load_sequence(experiments: tuple[str, ...], out_dir: Path, force: bool = Fal
     np.savez_compressed(path, key=np.array(key), **seq)
     seq['key'] = np.array(key)
     seq['cached'] = False
+    seq['stale'] = False
     return seq
 
 
@@ -352,6 +359,7 @@ def main(argv: list[str] | None = None) -> int:
             'replayed_steps_per_config': n_steps,
             'windows': [list(w) for w in wins],
             'cached': bool(seq['cached']),
+            'stale': bool(seq['stale']),
             'key': str(seq['key']),
             'record_or_load_s': round(t_rec, 2),
             'source': 'lockstep, torque formulation, shipped config, realistic plant, seed 0',

@@ -12,6 +12,7 @@ config/mpc.yaml where the solver has one; DAQP's ``primal_tol``; quadprog is exa
 * ``proxsuite_warm``: one persistent dense ProxQP, ``update`` + warm start from the shifted
   previous solution exactly as the MPC does (cold guess when nothing was active);
 * ``proxsuite_cold``: the same object, always the equality-constrained initial guess;
+* ``proxsuite_warm_gap``: as ``proxsuite_warm`` with ``check_duality_gap`` (gap <= eps_abs);
 * ``proxsuite_densqp``: ``tensegrity_mpc.qp.DenseQP.solve`` as called by the MPC (scaling
   included), i.e. what ``MPCResult.timings['qp']`` measures;
 * ``daqp``: dual active set, one call per QP (``daqp.solve``), cold;
@@ -38,7 +39,8 @@ import numpy as np  # noqa: E402
 from bench import common, mpc_step  # noqa: E402
 
 NAME = 'qp_solvers'
-SOLVERS = ('proxsuite_warm', 'proxsuite_cold', 'proxsuite_densqp', 'daqp', 'osqp', 'quadprog')
+SOLVERS = ('proxsuite_warm', 'proxsuite_cold', 'proxsuite_warm_gap', 'proxsuite_densqp', 'daqp',
+           'osqp', 'quadprog')
 
 
 class CapturedQP(NamedTuple):
@@ -100,9 +102,11 @@ class Result(NamedTuple):
     t: float
     it: int
     ok: bool
+    cpu: float = math.nan   # thread CPU time of the same call (blind to preemption)
 
 
-def run_proxsuite(qps: list[CapturedQP], settings, warm: bool) -> list[Result]:
+def run_proxsuite(qps: list[CapturedQP], settings, warm: bool, gap: bool = False,
+                  ) -> list[Result]:
     import proxsuite
     n, m = qps[0].Hs.shape[0], qps[0].Cs.shape[0]
     solver = proxsuite.proxqp.dense.QP(n, 0, m)
@@ -110,13 +114,19 @@ def run_proxsuite(qps: list[CapturedQP], settings, warm: bool) -> list[Result]:
     solver.settings.eps_rel = settings.eps_rel
     solver.settings.max_iter = settings.max_iter
     solver.settings.verbose = False
+    if gap:
+        # Also require the duality gap below the tolerance: without it ProxQP can stop with
+        # small residuals on a wrong active set.
+        solver.settings.check_duality_gap = True
+        solver.settings.eps_duality_gap_abs = settings.eps_abs
+        solver.settings.eps_duality_gap_rel = 0.0
     IG = proxsuite.proxqp.InitialGuess
     ok_status = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
     res = []
     first = True
     prev_c = None
     for q in qps:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         if first:
             solver.init(q.Hs, q.gs, None, None, q.Cs, q.l, q.u)
             first = False
@@ -133,9 +143,9 @@ def run_proxsuite(qps: list[CapturedQP], settings, warm: bool) -> list[Result]:
         else:
             solver.settings.initial_guess = IG.EQUALITY_CONSTRAINED_INITIAL_GUESS
             solver.solve()
-        t = time.perf_counter() - t0
+        t, cpu = time.perf_counter() - t0, time.thread_time() - c0
         r = solver.results
-        res.append(Result(np.array(r.x), t, int(r.info.iter), r.info.status == ok_status))
+        res.append(Result(np.array(r.x), t, int(r.info.iter), r.info.status == ok_status, cpu))
     return res
 
 
@@ -148,10 +158,10 @@ def run_densqp(qps: list[CapturedQP], settings) -> list[Result]:
         # Newer DenseQP: C = None reuses the previous constraint matrix, as the MPC does.
         C = None if (q.C is prev_c and _accepts_none()) else q.C
         prev_c = q.C
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         sol = qp.solve(q.H, q.g, C, q.l, q.u, q.x0, q.z0)
-        t = time.perf_counter() - t0
-        res.append(Result(sol.x / q.s, t, sol.iterations, sol.status == QPStatus.SOLVED))
+        t, cpu = time.perf_counter() - t0, time.thread_time() - c0
+        res.append(Result(sol.x / q.s, t, sol.iterations, sol.status == QPStatus.SOLVED, cpu))
     return res
 
 
@@ -167,13 +177,13 @@ def run_daqp(qps: list[CapturedQP], settings) -> list[Result]:
     res = []
     for q in qps:
         # DAQP wants C-contiguous float64; the copy is part of the cost of using it.
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         x, _, flag, info = daqp.solve(np.ascontiguousarray(q.Hs), q.gs,
                                       np.ascontiguousarray(q.Cs), q.u, q.l,
                                       np.zeros(q.l.size, dtype=np.intc),
                                       primal_tol=settings.eps_abs)
-        t = time.perf_counter() - t0
-        res.append(Result(np.array(x), t, int(info.get('iterations', -1)), flag >= 1))
+        t, cpu = time.perf_counter() - t0, time.thread_time() - c0
+        res.append(Result(np.array(x), t, int(info.get('iterations', -1)), flag >= 1, cpu))
     return res
 
 
@@ -198,14 +208,14 @@ def run_osqp(qps: list[CapturedQP], settings, max_iter: int = 20000) -> list[Res
                  max_iter=max_iter, polishing=True, verbose=False, warm_starting=True)
     res = []
     for i, q in enumerate(qps):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         if i:
             solver.update(Px=q.Hs[rows, cols], Ax=q.Cs.T.reshape(-1), q=q.gs, l=q.l, u=q.u)
         r = solver.solve()
-        t = time.perf_counter() - t0
+        t, cpu = time.perf_counter() - t0, time.thread_time() - c0
         status = str(r.info.status).lower()
         res.append(Result(np.array(r.x), t, int(r.info.iter),
-                          'solved' in status and 'inaccurate' not in status))
+                          'solved' in status and 'inaccurate' not in status, cpu))
     return res
 
 
@@ -228,7 +238,7 @@ def run_quadprog(qps: list[CapturedQP]) -> list[Result]:
     import quadprog
     res = []
     for q in qps:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         # max 1/2 x'Gx - a'x ... quadprog: min 1/2 x'Gx - a'x s.t. C'x >= b.
         Cq = np.vstack([q.Cs, -q.Cs]).T
         b = np.concatenate([q.l, -q.u])
@@ -237,8 +247,8 @@ def run_quadprog(qps: list[CapturedQP]) -> list[Result]:
             ok = True
         except ValueError:
             x, iters, ok = np.full(q.Hs.shape[0], np.nan), (0, 0), False
-        t = time.perf_counter() - t0
-        res.append(Result(np.array(x), t, int(iters[0]), ok))
+        t, cpu = time.perf_counter() - t0, time.thread_time() - c0
+        res.append(Result(np.array(x), t, int(iters[0]), ok, cpu))
     return res
 
 
@@ -254,6 +264,7 @@ def summarise(qps: list[CapturedQP], res: list[Result], ref: list[Result]) -> di
     it = np.array([r.it for r in res], dtype=float)
     return {
         'time_ms': common.stats([r.t for r in res]),
+        'cpu_ms': common.stats([r.cpu for r in res]),
         'iterations': {'p50': float(np.median(it)), 'p99': float(np.percentile(it, 99)),
                        'max': int(it.max())},
         'failed': int(sum(not r.ok for r in res)),
@@ -271,7 +282,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     experiments = mpc_step.QUICK if args.quick else mpc_step.PAPER
     limit = args.max_qps or (40 if args.quick else 1600)
-    seq = mpc_step.load_sequence(experiments, args.out_dir,
+    seq = mpc_step.load_sequence(experiments, args.out_dir, accept_stale=True,
                                  log=lambda m: print(m, file=sys.stderr))
     n_exp = len(seq['experiments'])
     per_exp = 1 if args.quick else 4
@@ -286,6 +297,7 @@ def main(argv: list[str] | None = None) -> int:
     runners = {
         'proxsuite_warm': lambda: run_proxsuite(qps, settings, True),
         'proxsuite_cold': lambda: run_proxsuite(qps, settings, False),
+        'proxsuite_warm_gap': lambda: run_proxsuite(qps, settings, True, gap=True),
         'proxsuite_densqp': lambda: run_densqp(qps, settings),
         'daqp': lambda: run_daqp(qps, settings),
         'osqp': lambda: _quiet_fd1(run_osqp, qps, settings),
@@ -309,6 +321,7 @@ def main(argv: list[str] | None = None) -> int:
         'qps': len(qps), 'n_variables': int(qps[0].Hs.shape[0]),
         'n_constraints': int(qps[0].Cs.shape[0]),
         'active_constraint_share': round(float(np.mean(active)), 3) if active else None,
+        'sequence_stale': bool(seq['stale']),
         'warm_started_share': round(float(np.mean([q.x0 is not None for q in qps])), 3),
         'tolerance': {'eps_abs': settings.eps_abs, 'eps_rel': settings.eps_rel,
                       'max_iter': settings.max_iter},
@@ -323,6 +336,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for n, s in results['solvers'].items():
         rows.append([n, s['time_ms']['p50'], s['time_ms']['p99'], s['time_ms']['max'],
+                     s['cpu_ms']['p99'],
                      s['p50_ratio_vs_proxsuite_warm'], s['iterations']['p50'],
                      s['iterations']['max'], s['failed'],
                      f'{s["max_deviation_vs_quadprog"]:.1e}'
@@ -330,8 +344,8 @@ def main(argv: list[str] | None = None) -> int:
     common.print_table(
         f'QP solvers over {len(qps)} MPC QPs (torque, Hp=Hu=40; {results["n_variables"]} vars, '
         f'{results["n_constraints"]} rows, active in {results["active_constraint_share"]})',
-        ['solver', 'p50 ms', 'p99 ms', 'max ms', 'p50/prox warm', 'iter p50', 'iter max',
-         'failed', 'max |dx|'], rows)
+        ['solver', 'p50 ms', 'p99 ms', 'max ms', 'cpu p99', 'p50/prox warm', 'iter p50',
+         'iter max', 'failed', 'max |dx|'], rows)
     for n, e in errors.items():
         print(f'  {n}: {e}')
     print('  ' + common.load_line(ld))

@@ -37,19 +37,24 @@ def lockstep(names: tuple[str, ...]) -> dict[str, Any]:
     from tensegrity_mpc.closed_loop import run_lockstep
     out: dict[str, Any] = {}
     sim_total = wall_total = 0.0
+    cpu_total = 0.0
     for name in names:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         log = run_lockstep(name)
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        cpu_total += cpu
         sim = len(log) * log.sample_time
         out[name] = {'simulated_s': round(sim, 3), 'wall_s': round(wall, 3),
                      'real_time_factor': round(sim / wall, 2), 'steps': len(log),
+                     'cpu_s': round(cpu, 3), 'cpu_real_time_factor': round(sim / cpu, 2),
                      'ms_per_step': round(1e3 * wall / max(1, len(log)), 4),
                      'deadline_misses': int(log.deadline_misses)}
         sim_total += sim
         wall_total += wall
     out['total'] = {'simulated_s': round(sim_total, 3), 'wall_s': round(wall_total, 3),
                     'real_time_factor': round(sim_total / wall_total, 2),
+                    'cpu_s': round(cpu_total, 3),
+                    'cpu_real_time_factor': round(sim_total / cpu_total, 2),
                     'target': TARGET_RTF, 'met': sim_total / wall_total >= TARGET_RTF}
     return out
 
@@ -157,12 +162,14 @@ def main(argv: list[str] | None = None) -> int:
     path = common.write_result(NAME, results, args.out_dir, args, worst)
 
     rows = [[k, v['simulated_s'], v['wall_s'], v['real_time_factor'],
-             v.get('ms_per_step', '')] for k, v in ls.items() if isinstance(v, dict)
-            and 'real_time_factor' in v]
+             v.get('cpu_real_time_factor'), v.get('ms_per_step', '')]
+            for k, v in ls.items() if isinstance(v, dict) and 'real_time_factor' in v]
     rows.append(['plant alone', round(pl['samples'] * 0.007, 2), pl['wall_s'],
-                 pl['real_time_factor'], pl['step_plus_measure_ms']['mean']])
-    common.print_table(f'Lockstep real-time factor (target >= {TARGET_RTF:g}x)',
-                       ['run', 'simulated s', 'wall s', 'x real time', 'ms/step'], rows)
+                 pl['real_time_factor'], '', pl['step_plus_measure_ms']['mean']])
+    common.print_table(f'Lockstep real-time factor (target >= {TARGET_RTF:g}x; "cpu": simulated '
+                       'time over the CPU time of this process)',
+                       ['run', 'simulated s', 'wall s', 'x real time', 'x (cpu)', 'ms/step'],
+                       rows)
     print('  lockstep: ' + common.load_line(ls_load))
     print('  plant:    ' + common.load_line(pl_load))
     common.print_table(
