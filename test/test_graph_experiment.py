@@ -43,3 +43,30 @@ def test_stiffness_experiment_switches_mode_through_the_parameter_service(tmp_pa
     assert np.all(log['mode'][first + 5:][stiff[first + 5:]] == mode_idx)
     k = log['k_theta'][stiff]
     assert k[-50:].mean() < k[:50].mean()       # stiffness goes down as tensions go up
+
+
+def test_stiffness_probe_applies_its_torque_schedule_and_gives_the_probe_metrics(tmp_path):
+    # A short probe (2 pretension levels, 0.8 s steps: 10 s) against the lockstep loop
+    # playing the same protocol.
+    from tensegrity_mpc import metrics
+    from tensegrity_mpc.closed_loop import build_stack, ClosedLoop
+    from tensegrity_mpc.graph_runner import build_experiment, run_graph_experiment
+    args = {'levels': 2, 'settle': 1.0, 'step_time': 0.8}
+    log = run_graph_experiment('stiffness_probe', tmp_path, domain_id=fresh_domain_id(),
+                               experiment_args=args)
+    stack = build_stack(0, 'realistic', None, None)
+    exp = build_experiment('stiffness_probe', stack.p, stack.limits, args=args)
+    lock = ClosedLoop(stack).run(exp)
+    assert len(log) == len(lock)
+    # the torque the node logged is the schedule, and plant_sim applied it after each sample
+    sched = np.array([exp.external_torque_at(t) for t in log['t']])
+    assert np.array_equal(log['ext_torque'], sched) and np.ptp(sched) > 0.0
+    mism = log.meta['ext_torque_mismatch']
+    assert mism['compared'] > 0.9 * len(log) and mism['differ'] <= 0.02 * mism['compared']
+    m, ml = metrics.compute(log), metrics.compute(lock)
+    assert m['kind'] == 'probe' and len(m['probe']) == 2
+    print('probe K measured graph', [r['k_measured'] for r in m['probe']], 'lockstep',
+          [r['k_measured'] for r in ml['probe']], 'eq5', [r['k_eq5'] for r in m['probe']])
+    for g, lk in zip(m['probe'], ml['probe'], strict=True):
+        assert g['k_measured'] == pytest.approx(lk['k_measured'], rel=0.25)
+    assert m['k_probe_decreases_with_tension'] == ml['k_probe_decreases_with_tension']
