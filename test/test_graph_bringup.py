@@ -46,3 +46,32 @@ def test_bringup_starts_the_sim_graph_and_stops_it_cleanly(tmp_path, sig):
     assert len(pids) == 3, err
     assert not any(_alive(p) for p in pids)
     assert re.search(r'stopped tension_loop \(0\), mpc_controller \(0\), plant_sim \(0\)', err)
+
+
+def test_bringup_record_closes_its_bag_on_sigint(tmp_path):
+    import json
+
+    from tensegrity_mpc import bag_io
+    domain = fresh_domain_id()
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    exe = Path(sys.executable).parent / 'tensegrity-bringup'
+    bag = tmp_path / 'bag'
+    proc = subprocess.Popen([str(exe), '--sim', '--seed', '3', '--record', '--bag', str(bag),
+                             '--log-dir', str(tmp_path / 'logs')], env=env,
+                            stderr=subprocess.PIPE, text=True)
+    probe = Probe(domain)
+    try:
+        probe.wait_count(io.TOPIC_MOTOR_VELOCITY, 100, timeout=60.0)
+    finally:
+        probe.close()
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    assert re.search(r'stopped recorder \(0\), tension_loop \(0\), mpc_controller \(0\), '
+                     r'plant_sim \(0\)', err), err
+    assert (bag / 'metadata.yaml').exists()
+    info = json.loads(bag_io.custom_data(bag)[bag_io.CUSTOM_DATA_RUN_INFO])
+    assert info['seed'] == 3 and info['plant'] == 'sim' and 'experiment' not in info
+    counts = bag_io.topic_counts(bag)
+    assert counts['/tensegrity/joint_states'] > 50
+    assert counts['/tensegrity/motor_velocity_command'] > 50
