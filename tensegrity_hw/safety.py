@@ -204,3 +204,51 @@ class SafetyMonitor:
                 v = math.copysign(vmax, v)
             out.append(float(v))
         return out[0], out[1]
+
+
+@dataclass(frozen=True)
+class TensionGuard:
+    """Actuator-side tension envelope: motor velocities that would leave a tension band.
+
+    Independent of the controller. With the end effector still, winding a cable in at
+    ``v`` rad/s raises its tension at ``k R v`` N/s, so a command that winds cable ``i`` in is
+    limited to ``gain (tau_max - tau_i)`` and one that pays it out to ``gain (tau_i - tau_min)``
+    (rad/s, ``gain`` in rad/s per N): a misbehaving controller drives the tensions towards the
+    band edges exponentially, never across them, and commands back into the band are never
+    limited. The band lies outside the controller's own limits, so it never acts in normal
+    operation. ``tau`` is the measured tension (N).
+    """
+
+    tau_min: float = 2.0
+    tau_max: float = 15.0
+    gain: float = 10.0
+
+    def __post_init__(self) -> None:
+        for name in ('tau_min', 'tau_max', 'gain'):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ValueError(f'tension guard {name} must be a finite number, got {v!r}')
+        if not 0.0 <= self.tau_min < self.tau_max:
+            raise ValueError(f'tension guard: need 0 <= tau_min ({self.tau_min}) < tau_max '
+                             f'({self.tau_max})')
+        if self.gain <= 0.0:
+            raise ValueError(f'tension guard gain must be > 0, got {self.gain!r}')
+
+    def limit(self, cmd: Sequence[float], tau: Sequence[float]) -> tuple[list[float], bool]:
+        """Return the command limited to the envelope (rad/s) and whether it was limited."""
+        out = []
+        limited = False
+        for v, t in zip(cmd, tau, strict=True):
+            v = float(v)
+            t = float(t)
+            if not math.isfinite(t):
+                # No usable tension reading: nothing may move the motor.
+                out.append(0.0)
+                limited = limited or v != 0.0
+                continue
+            hi = max(0.0, self.gain * (self.tau_max - t))
+            lo = -max(0.0, self.gain * (t - self.tau_min))
+            w = min(max(v, lo), hi)
+            limited = limited or w != v
+            out.append(w)
+        return out, limited

@@ -40,6 +40,7 @@ from rcl_interfaces.msg import (
     SetParametersResult,
 )
 import rclpy
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -496,11 +497,16 @@ class DropCounter:
         """Count one dropped input of kind ``what`` and why."""
         self.count += 1
         self.last_reason = f'{what}: {reason}'
+        self.warn_throttled(f'dropped {what} ({reason}); {self.count} dropped so far')
+
+    def warn_throttled(self, text: str) -> bool:
+        """Log ``text`` as a warning unless one was logged in the last period; return if so."""
         now = time.monotonic()
-        if now - self._last_log >= self._period:
-            self._last_log = now
-            self._node.get_logger().warning(
-                f'dropped {what} ({reason}); {self.count} dropped so far')
+        if now - self._last_log < self._period:
+            return False
+        self._last_log = now
+        self._node.get_logger().warning(text)
+        return True
 
 
 # --- process entry point --------------------------------------------------------------------
@@ -533,7 +539,8 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> int:
     SIGTERM into a context shutdown, so bringup can stop its children with SIGTERM and they
     still destroy their nodes. A node with a ``done`` future (the experiment) ends the spin
     when it completes; its ``exit_code`` attribute becomes the return value. A ConfigError
-    while building the node is reported on one line and returns 2.
+    while building the node, or a parameter value rclpy refuses (out of its range, wrong
+    type), is reported on one line and returns 2.
     """
     rclpy.init(args=args if args is not None else sys.argv)
     node = None
@@ -555,7 +562,9 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> int:
                 break
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except ConfigError as exc:
+    except (ConfigError, ParameterException) as exc:
+        # A parameter file or -p value the node refuses (range, type, cross-check): one line
+        # naming the value, no traceback.
         print(f'configuration error: {exc}', file=sys.stderr)
         return 2
     finally:

@@ -9,6 +9,10 @@ and counted as a late set-point. After ``setpoint_timeout_cycles`` measurements 
 set-point, the node stops commanding (diagnostics ERROR) so that the actuator side's watchdog
 stops the motors; it resumes, with a reset integrator, when set-points return.
 
+A set-point outside the tension limits ``[limits.tau_min, limits.tau_max]`` is clamped into
+them (counted as ``clamped_setpoints``, diagnostics WARN), so whatever the MPC publishes, the
+tension this loop commands stays within the limits.
+
 It measures sensor-stamp -> motor-command latency (ROS time at publish minus the measurement's
 stamp) and reports median/p99 in diagnostics.
 """
@@ -58,6 +62,10 @@ class TensionLoop(Node):
         self._timeout = int(params['setpoint_timeout_cycles'])
         self.add_post_set_parameters_callback(self._post_set)
         self._tc = TensionController(TensionControlConfig.from_params(params), self._ts)
+        from tensegrity_mpc.config import mechanism_from_params
+        _, limits, _ = mechanism_from_params(params)
+        self._tau_lo, self._tau_hi = limits.tau_min, limits.tau_max
+        self._clamped = 0
 
         self._pub = self.create_publisher(Float64MultiArray, io.TOPIC_MOTOR_VELOCITY,
                                           io.COMMAND_QOS)
@@ -79,6 +87,7 @@ class TensionLoop(Node):
         self._step_stats = io.TimingStats(self._ts)
         self._latency: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self._diag_drops = 0
+        self._diag_clamped = 0
         self.create_timer(1.0, self._publish_diagnostics,
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
 
@@ -117,6 +126,13 @@ class TensionLoop(Node):
         except io.MessageError as exc:
             self._drops.drop('tension_setpoint', str(exc))
             return
+        clamped = np.clip(sp, self._tau_lo, self._tau_hi)
+        if np.any(clamped != sp):
+            self._clamped += 1
+            self._drops.warn_throttled(
+                f'tension_setpoint {sp.tolist()} outside [{self._tau_lo:g}, {self._tau_hi:g}] '
+                f'N: clamped; {self._clamped} clamped so far')
+        sp = clamped
         self._setpoint = sp
         self._since_setpoint = 0
         if self._stopped:
@@ -155,8 +171,9 @@ class TensionLoop(Node):
                                      'measurements: not commanding')
         elif self._setpoint is None:
             level, text = io.WARN, 'waiting for tension set-points'
-        elif self._drops.count != self._diag_drops:
-            level, text = io.WARN, 'running; dropped inputs in the last second'
+        elif self._drops.count != self._diag_drops or self._clamped != self._diag_clamped:
+            level, text = io.WARN, ('running; dropped inputs or clamped set-points in the last '
+                                    'second')
         else:
             level, text = io.OK, 'running'
         values = {'steps': self._steps, 'late_setpoints': self._late,
@@ -165,9 +182,12 @@ class TensionLoop(Node):
                   'step_ms_max': self._step_stats.max * 1e3,
                   'setpoint': [] if self._setpoint is None else self._setpoint.tolist(),
                   'command': self._cmd.tolist(),
-                  'dropped_inputs': self._drops.count, 'last_drop': self._drops.last_reason}
+                  'dropped_inputs': self._drops.count, 'last_drop': self._drops.last_reason,
+                  'clamped_setpoints': self._clamped,
+                  'tension_limits': [self._tau_lo, self._tau_hi]}
         values.update(self.latency_summary())
         self._diag_drops = self._drops.count
+        self._diag_clamped = self._clamped
         st = io.diagnostic_status(f'{self.get_name()}: tension loop', 'controller', level, text,
                                   values)
         self._pub_diag.publish(io.diagnostic_array(self, [st]))

@@ -12,7 +12,11 @@ Actuator-side safety, independent of the controller:
 * command watchdog: a command is held for at most ``watchdog_cycles`` periods; after that the
   motors get zero velocity and diagnostics say ERROR until commands return;
 * velocity clamp: commands beyond ``max_motor_velocity`` are clamped (and counted);
-* malformed commands (wrong length, NaN/inf) are dropped and counted.
+* malformed commands (wrong length, NaN/inf) are dropped and counted;
+* tension guard (:class:`tensegrity_hw.safety.TensionGuard`): a command that would wind a cable
+  beyond ``tension_guard.tau_max`` or pay it out below ``tension_guard.tau_min`` (measured
+  tensions) is cut to an envelope that only approaches the band edge, so a misbehaving
+  controller can neither overload nor slacken a cable (counted, diagnostics WARN).
 
 It also measures the loop latency it sees: time from publishing sample k to receiving the
 first motor command after it (steady clock, one process), reported in diagnostics and logged
@@ -50,6 +54,7 @@ NODE_DEFAULTS = {
     'max_motor_velocity': 50.0,
     'publish_ground_truth': True,
     'catch_up_max': 5,
+    'tension_guard': {'tau_min': 2.0, 'tau_max': 15.0, 'gain': 10.0},
 }
 
 SCHEMA = {
@@ -69,6 +74,12 @@ SCHEMA = {
     'catch_up_max': io.ParamSpec('at most this many missed periods are simulated after a '
                                  'late tick (the rest are dropped and counted)',
                                  lo=0, hi=100),
+    'tension_guard.tau_min': io.ParamSpec('tension guard: no paying out below (N)', lo=0.0,
+                                          hi=1000.0),
+    'tension_guard.tau_max': io.ParamSpec('tension guard: no winding in above (N)', lo=0.0,
+                                          hi=1000.0),
+    'tension_guard.gain': io.ParamSpec('tension guard: allowed velocity per N of margin '
+                                       '(rad/s per N)', lo=1e-3, hi=1e4),
 }
 
 LATENCY_WINDOW = 20000
@@ -90,6 +101,13 @@ class PlantSim(Node):
         self._watchdog_cycles = int(params['watchdog_cycles'])
         self._vmax = float(params['max_motor_velocity'])
         self._catch_up_max = int(params['catch_up_max'])
+        from tensegrity_hw.safety import TensionGuard
+        try:
+            self._guard = TensionGuard(**{k: float(v)
+                                          for k, v in params['tension_guard'].items()})
+        except ValueError as exc:
+            raise M.ConfigError(f'plant_sim.{exc}') from None
+        self._guard_limited = 0
         self.add_on_set_parameters_callback(self._on_set)
         self.add_post_set_parameters_callback(self._post_set)
 
@@ -114,6 +132,7 @@ class PlantSim(Node):
         self._watchdog_trips = 0
         self._clamped = 0
         self._ext_torque = 0.0
+        self._tau_meas = (math.nan, math.nan)   # tensions of the last published sample
         self._k = 0                    # samples published
         self._late_ticks = 0
         self._dropped_periods = 0
@@ -121,7 +140,7 @@ class PlantSim(Node):
         self._latency: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self._last_pub_steady: float | None = None
         self._latency_pending = False
-        self._diag_counts = (0, 0)          # (late ticks, drops) at the last report
+        self._diag_counts = (0, 0, 0)       # (late ticks, drops, guard) at the last report
 
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         # Anchor: sample k is stamped t0 + k Ts (ROS time), due at s0 + k Ts (steady).
@@ -152,6 +171,7 @@ class PlantSim(Node):
         return plant
 
     def _on_set(self, parameters):
+        guard = {}
         for prm in parameters:
             if prm.name == 'watchdog_cycles' and int(prm.value) < 1:
                 return io.rejected(f'watchdog_cycles must be >= 1, got {prm.value!r}')
@@ -159,14 +179,33 @@ class PlantSim(Node):
                                                          and prm.value >= 0.0):
                 return io.rejected(f'max_motor_velocity must be finite and >= 0, got '
                                    f'{prm.value!r}')
+            if prm.name.startswith('tension_guard.'):
+                guard[prm.name.split('.', 1)[1]] = prm.value
+        if guard:
+            try:
+                self._guard_with(guard)
+            except ValueError as exc:
+                return io.rejected(str(exc))
         return io.accepted()
 
+    def _guard_with(self, changes: dict):
+        from tensegrity_hw.safety import TensionGuard
+        cur = {'tau_min': self._guard.tau_min, 'tau_max': self._guard.tau_max,
+               'gain': self._guard.gain}
+        cur.update({k: float(v) for k, v in changes.items()})
+        return TensionGuard(**cur)
+
     def _post_set(self, parameters) -> None:
+        guard = {}
         for prm in parameters:
             if prm.name == 'watchdog_cycles':
                 self._watchdog_cycles = int(prm.value)
             elif prm.name == 'max_motor_velocity':
                 self._vmax = float(prm.value)
+            elif prm.name.startswith('tension_guard.'):
+                guard[prm.name.split('.', 1)[1]] = prm.value
+        if guard:
+            self._guard = self._guard_with(guard)
 
     # --- inputs -----------------------------------------------------------------------------
 
@@ -216,7 +255,10 @@ class PlantSim(Node):
                     f'no motor command for {self._cycles_without_cmd} periods '
                     f'({self._cycles_without_cmd * self._ts * 1e3:.0f} ms): motors stopped')
             return np.zeros(2)
-        return self._cmd
+        cmd, limited = self._guard.limit(self._cmd, self._tau_meas)
+        if limited:
+            self._guard_limited += 1
+        return np.asarray(cmd)
 
     def _tick(self) -> None:
         start = time.monotonic()
@@ -241,6 +283,7 @@ class PlantSim(Node):
         stamp_ns = self._t0_ns + int(round(self._k * self._ts * 1e9))
         t = stamp_ns * 1e-9
         m = self._plant.measure()
+        self._tau_meas = (float(m.tau[0]), float(m.tau[1]))
         msg = io.joint_state_msg(t, m.theta, m.rho, m.theta_dot, m.rho_dot, m.tau, 0.0)
         msg.header.stamp = io.ns_to_stamp(stamp_ns)
         self._pub_js.publish(msg)
@@ -267,7 +310,10 @@ class PlantSim(Node):
                                      f'{self._cycles_without_cmd} periods, motors stopped')
         elif not self._have_cmd:
             level, text = io.WARN, 'waiting for motor commands (motors stopped)'
-        elif (self._late_ticks, self._drops.count) != self._diag_counts:
+        elif self._guard_limited != self._diag_counts[2]:
+            level, text = io.WARN, ('tension guard limited motor commands in the last second '
+                                    f'(band [{self._guard.tau_min:g}, {self._guard.tau_max:g}] N)')
+        elif (self._late_ticks, self._drops.count) != self._diag_counts[:2]:
             level, text = io.WARN, 'running; late ticks or dropped inputs in the last second'
         else:
             level, text = io.OK, 'running'
@@ -281,9 +327,10 @@ class PlantSim(Node):
             'deadline_misses': self._tick_stats.misses,
             'tick_ms_last': self._tick_stats.last * 1e3, 'tick_ms_max': self._tick_stats.max * 1e3,
             'external_torque': self._ext_torque,
+            'tension_guard_limited': self._guard_limited,
         }
         values.update(self.latency_summary())
-        self._diag_counts = (self._late_ticks, self._drops.count)
+        self._diag_counts = (self._late_ticks, self._drops.count, self._guard_limited)
         st = io.diagnostic_status(f'{self.get_name()}: simulated rig', 'plant_sim', level, text,
                                   values)
         self._pub_diag.publish(io.diagnostic_array(self, [st]))
