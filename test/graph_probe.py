@@ -15,6 +15,7 @@ import threading
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray
+import numpy as np
 import rclpy
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
@@ -141,3 +142,96 @@ class Probe:
 def _as_param_msg(name, value):
     from rcl_interfaces.msg import Parameter as ParameterMsg
     return ParameterMsg(name=name, value=value)
+
+
+class InProcessLoop:
+    """plant_sim, mpc_controller and tension_loop in one process, wired by direct calls.
+
+    No DDS and no executor: each :meth:`tick` runs one plant period (``PlantSim._tick``),
+    hands its ``joint_states`` to the controller and the tension loop, the set-point to the
+    tension loop and the motor command back to the plant, in the order the graph runs them.
+    Hooks let a test drop, replace or add messages on any hop (fault injection), and every
+    message published on each topic is kept in ``self.sent[topic]``.
+    """
+
+    def __init__(self, ctx, plant_overrides=(), mpc_overrides=(), loop_overrides=()) -> None:
+        from tensegrity_mpc.mpc_controller import MPCController
+        from tensegrity_mpc.tension_loop import TensionLoop
+        from tensegrity_sim.plant_sim import PlantSim
+        self.sent: dict[str, list] = defaultdict(list)
+        self.applied: list[np.ndarray] = []    # motor command the plant applied, per step
+        self.tau_true: list[np.ndarray] = []   # true tensions after each step (N)
+        self.drop_measurements = False     # joint_states never reach the controller side
+        self.mpc_enabled = True            # False: the controller is dead
+        self.loop_enabled = True           # False: the tension loop is dead
+        self.extra_commands: list = []     # rogue motor_velocity_command messages, one a tick
+        self.plant = PlantSim(context=ctx, parameter_overrides=list(plant_overrides))
+        self.mpc = MPCController(context=ctx, parameter_overrides=list(mpc_overrides))
+        self.loop = TensionLoop(context=ctx, parameter_overrides=list(loop_overrides))
+        self._wire()
+
+    def _wire(self) -> None:
+        def hop(topic, *targets):
+            def publish(msg) -> None:
+                self.sent[topic].append(msg)
+                for enabled, fn in targets:
+                    if enabled():
+                        fn(msg)
+            return publish
+
+        self.plant._pub_js.publish = hop(
+            io.TOPIC_JOINT_STATES,
+            (lambda: self.mpc_enabled and not self.drop_measurements, self.mpc._on_measurement),
+            (lambda: self.loop_enabled and not self.drop_measurements,
+             self.loop._on_measurement))
+        if self.plant._pub_gt is not None:
+            self.plant._pub_gt.publish = hop(io.TOPIC_GROUND_TRUTH)
+        self.mpc._pub_cmd.publish = hop(io.TOPIC_TENSION_SETPOINT,
+                                        (lambda: self.loop_enabled, self.loop._on_setpoint))
+        self.loop._pub.publish = hop(io.TOPIC_MOTOR_VELOCITY,
+                                     (lambda: True, self.plant._on_command))
+        for node, topic in ((self.mpc, io.TOPIC_STEP_INFO),):
+            node._pub_info.publish = hop(topic)
+        self.mpc._pub_k.publish = hop(io.TOPIC_STIFFNESS)
+        self.mpc._pub_mode.publish = hop(io.TOPIC_MODE)
+        for node in (self.plant, self.mpc, self.loop):
+            node._pub_diag.publish = hop(f'{io.TOPIC_DIAGNOSTICS}/{node.get_name()}')
+        plant = self.plant._plant
+        step = plant.step
+
+        def recorded_step(cmd) -> None:
+            self.applied.append(np.array(cmd, dtype=float))
+            step(cmd)
+            self.tau_true.append(np.array(plant.true_tensions, dtype=float))
+        plant.step = recorded_step
+
+    def tick(self) -> None:
+        """Run one period: rogue commands, plant step + sample, controller, tension loop."""
+        for msg in self.extra_commands:
+            self.plant._on_command(msg)
+        p = self.plant
+        # Exactly one plant step per call, however fast or slow the machine is.
+        p._s0 = time.monotonic() - (p._k + 1.5) * p._ts
+        p._tick()
+
+    def run(self, n: int, each=None) -> None:
+        """Run ``n`` periods, calling ``each(k)`` before each one."""
+        for k in range(n):
+            if each is not None:
+                each(k)
+            self.tick()
+
+    def diagnostics(self, node) -> tuple[int, str, dict]:
+        """Publish the node's diagnostics now; return (level, message, values)."""
+        node._publish_diagnostics()
+        st = self.sent[f'{io.TOPIC_DIAGNOSTICS}/{node.get_name()}'][-1].status[0]
+        return io.status_level(st), st.message, {kv.key: kv.value for kv in st.values}
+
+    def true_tensions(self) -> np.ndarray:
+        """Return the plant's true tensions (N) (2,)."""
+        return np.asarray(self.plant._plant.true_tensions, dtype=float)
+
+    def destroy(self) -> None:
+        """Destroy the three nodes."""
+        for node in (self.loop, self.mpc, self.plant):
+            node.destroy_node()
