@@ -394,6 +394,9 @@ class ExperimentNode(Node):
             log.deadline_misses = int(sum(ms > self._ts * 1e3 for ms in self._step_ms))
             log.meta.update({
                 'lost_samples': lost,
+                # which ones: a sample plant_sim never published (late tick, caught up) is
+                # missing in a bag too; one lost on this node's subscription is not
+                'lost_indices': np.flatnonzero(~self._received)[:2000].tolist(),
                 'received_samples': int(np.count_nonzero(self._received)),
                 'start_stamp_ns': self._t_start_ns,
                 'ext_torque_mismatch': mismatch,

@@ -7,6 +7,7 @@ typestore, carries the run information, and the metrics computed from it equal t
 runner computed from the experiment node's RunLog.
 """
 
+import copy
 import json
 
 from graph_probe import fresh_domain_id
@@ -39,8 +40,9 @@ def _window(bag_log, live):
     exited), bag_to_runlogs does not end the run at run_info['duration'] yet (see
     test_bag_io_ends_the_run_at_its_duration).
     """
-    if len(bag_log) > len(live):
-        bag_log.truncate(len(live))
+    n = len(live) - len(live.meta['lost_indices'])
+    if len(bag_log) > n:
+        bag_log.truncate(n)
     return bag_log
 
 
@@ -70,18 +72,25 @@ def test_the_bag_is_closed_and_holds_every_sample_of_the_run(run):
     js = np.asarray(js_stamps, dtype=np.int64)
     assert np.all(np.diff(js) > 0)                        # sample stamps strictly increasing
 
-    # The run: n samples from the start stamp, one every sample_time, none missing in the bag.
+    # The run: n samples from the start stamp, one every sample_time.
     n, ts_ns = len(live), int(round(live.sample_time * 1e9))
     start = live.meta['start_stamp_ns']
     in_run = js[(js >= start) & (js < start + n * ts_ns)]
-    assert in_run.size == n, f'bag has {in_run.size} of the {n} samples of the run'
-    assert np.all(np.diff(in_run) == ts_ns)
-    # ... and the experiment node logged the same samples; samples it lost on its own
-    # best-effort subscription (none on an idle machine) are counted and held-filled.
+    assert np.all((in_run - start) % ts_ns == 0)
+    in_bag = set(((in_run - start) // ts_ns).tolist())
+    missing_in_bag = sorted(set(range(n)) - in_bag)
+    lost_live = live.meta['lost_indices']
     assert live.meta['received_samples'] + live.meta['lost_samples'] == n
-    assert live.meta['lost_samples'] <= 0.01 * n
-    print(f'{NAME}: {n} samples in the bag, experiment node logged '
-          f'{live.meta["received_samples"]} (lost {live.meta["lost_samples"]})')
+    assert len(lost_live) == live.meta['lost_samples']
+    # The bag and the experiment node have the same samples: what is missing in one is
+    # missing in the other, i.e. it was never published. plant_sim publishes one sample per
+    # timer tick; after a late tick (load on the 2 shared cores) it simulates the missed
+    # periods and publishes only the latest sample (counted as late_ticks in its
+    # diagnostics). Nothing was lost on the way to either subscriber.
+    assert missing_in_bag == lost_live, (missing_in_bag, lost_live)
+    assert len(missing_in_bag) <= 0.1 * n   # 0 idle; 19 of 571 seen with a load average of 4
+    print(f'{NAME}: {n - len(missing_in_bag)} of {n} samples in the bag and in the experiment '
+          f'node; not published (plant_sim late ticks): {missing_in_bag}')
 
 
 def test_the_bag_carries_the_run_information(run):
@@ -106,29 +115,49 @@ def test_the_bag_carries_the_run_information(run):
     assert log.meta['node_parameters']['/tensegrity/plant_sim']['seed'] == 0
 
 
+def _published(live):
+    """Return a copy of the live RunLog without the rows plant_sim never published."""
+    log = copy.deepcopy(live)
+    keep = np.setdiff1d(np.arange(len(live)), live.meta['lost_indices'])
+    log.data = {k: v[keep] for k, v in log.data.items()}
+    return log
+
+
 def test_metrics_from_the_bag_equal_the_live_metrics(run):
     out, live = run
     bag_log = _window(bag_io.bag_to_runlogs(out / 'bags' / NAME)[NAME], live)
-    assert len(bag_log) == len(live)
-    assert np.allclose(bag_log['t'], live['t'], atol=1e-9)
-    assert np.array_equal(bag_log['theta_meas'], live['theta_meas'], equal_nan=True) or \
-        live.meta['lost_samples']
-    live_m, bag_m = metrics.compute(live), metrics.compute(bag_log)
-    diff = metrics_differences(live_m, bag_m)
+    lost = live.meta['lost_indices']
+    assert len(bag_log) + len(lost) == len(live)
+    # the bag's samples are the live ones that were published (the live log holds the
+    # previous sample over the unpublished ones)
+    got = np.setdiff1d(np.arange(len(live)), lost)
+    assert np.allclose(bag_log['t'], live['t'][got], atol=1e-9)
+    assert np.array_equal(bag_log['theta_meas'], live['theta_meas'][got])
     allowed = set()
     if not np.any(np.isfinite(bag_log['solve_ms'])):
         # bag_io matches step_info on round(stamp_s * 1e9), which a float of ~1.8e9 s misses
         # by up to ~0.2 us (see test_bag_io_matches_step_info_on_the_stamp)
         allowed |= STEP_INFO_KEYS
-    print('differ:', {k: v for k, v in diff.items()})
-    assert set(diff) <= allowed, {k: v for k, v in diff.items() if k not in allowed}
+    live_m, bag_m = metrics.compute(live), metrics.compute(bag_log)
+    # What the runner computed live: equal, unless plant_sim skipped samples; then the live
+    # log has one row per period (held over the skipped ones) and the bag one per sample.
+    diff = metrics_differences(live_m, bag_m)
+    print(f'{len(lost)} unpublished samples; live vs bag differ in:', diff)
+    if not lost:
+        assert set(diff) <= allowed, {k: v for k, v in diff.items() if k not in allowed}
+    else:
+        assert live_m['n_samples'] - bag_m['n_samples'] == len(lost)
+        # ... and over the same samples they are equal
+        diff = metrics_differences(metrics.compute(_published(live)), bag_m)
+        assert set(diff) <= allowed, {k: v for k, v in diff.items() if k not in allowed}
 
 
 @pytest.mark.xfail(strict=True, reason='bag_io.bag_to_runlogs keeps the samples after the '
                    "run's end (run_info duration); fix proposed to bag_io's owner")
 def test_bag_io_ends_the_run_at_its_duration(run):
     out, live = run
-    assert len(bag_io.bag_to_runlogs(out / 'bags' / NAME)[NAME]) == len(live)
+    assert len(bag_io.bag_to_runlogs(out / 'bags' / NAME)[NAME]) == \
+        len(live) - len(live.meta['lost_indices'])
 
 
 @pytest.mark.xfail(strict=True, reason='bag_io matches step_info on a float stamp rounded to '
