@@ -1,0 +1,255 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Fault suite, solver: limit-violating states, failed solves, singular points -> safe output.
+
+Against the MPC core (tensegrity_mpc/mpc.py) with crafted states and a sabotaged QP, and the
+node's reporting of fallbacks. Extends test_mpc.py (solver basics).
+"""
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+import rclpy
+from rclpy.context import Context
+
+from tensegrity_mpc import model as M
+from tensegrity_mpc import ros_io as io
+from tensegrity_mpc.closed_loop import build_stack
+from tensegrity_mpc.mpc import MPCStatus
+from tensegrity_mpc.qp import QPSolution, QPStatus
+
+FORMULATIONS = ('torque', 'velocity')
+
+
+@pytest.fixture(scope='module', params=FORMULATIONS)
+def stack(request):
+    return build_stack(formulation=request.param)
+
+
+def _state(p, theta, tau, vel=(0.0, 0.0, 0.0)):
+    rho = M.rho_for_tensions(p, theta, np.asarray(tau, dtype=float))
+    return np.array([rho[0], rho[1], theta, *vel])
+
+
+def _ref(s, theta=math.pi / 2, tau=(7.0, 7.0)):
+    return np.tile(_state(s.p, theta, tau), (s.mpc.hp, 1))
+
+
+def _check_output(s, res):
+    """Check that the output is finite and inside the limits, whatever the status."""
+    if s.mpc.cfg.formulation == 'torque':
+        sp = res.tension_setpoint
+        assert sp is not None and np.all(np.isfinite(sp))
+        assert np.all((sp >= s.limits.tau_min) & (sp <= s.limits.tau_max)), sp
+    else:
+        v = res.motor_velocity_command
+        assert v is not None and np.all(np.isfinite(v))
+        assert np.all(np.abs(v) <= s.mpc.cfg.velocity.max_motor_velocity + 1e-9), v
+
+
+VIOLATING = [
+    ('tau 2 N (below tau_min)', math.pi / 2, (2.0, 2.0), (0, 0, 0)),
+    ('tau 12 N (above tau_max)', math.pi / 2, (12.0, 12.0), (0, 0, 0)),
+    ('one slack, one overloaded', math.pi / 2, (0.5, 14.0), (0, 0, 0)),
+    ('angle outside the feasible range', math.radians(30.0), (7.0, 7.0), (0, 0, 0)),
+    ('fast end effector', math.pi / 2, (7.0, 7.0), (0.3, -0.3, 20.0)),
+    ('singular geometry theta = 0', 0.0, (7.0, 7.0), (0, 0, 0)),
+    ('singular geometry theta = pi', math.pi, (7.0, 7.0), (0, 0, 0)),
+]
+
+
+@pytest.mark.parametrize('label, theta, tau, vel', VIOLATING, ids=[v[0] for v in VIOLATING])
+def test_a_state_violating_a_limit_keeps_the_qp_feasible_and_the_output_inside(
+        stack, label, theta, tau, vel):
+    s = stack
+    s.mpc.reset()
+    res = s.mpc.step(_state(s.p, theta, tau, vel), _ref(s))
+    # Torque formulation: no state constraints, the input limits are always feasible.
+    # Velocity formulation: one slack softens every tension row (heavy exact penalty).
+    assert res.status == MPCStatus.OK, (label, res.status)
+    _check_output(s, res)
+    if s.mpc.cfg.formulation == 'velocity' and 'tau' in label:
+        assert res.plan.slack > 0.0         # says so: the plan needed the slack
+
+
+_STACKS = {}
+
+
+def _stack(form):
+    if form not in _STACKS:
+        _STACKS[form] = build_stack(formulation=form)
+    return _STACKS[form]
+
+
+_XFAIL_BUDGET = pytest.mark.xfail(strict=True, reason=(
+    'a measured state far outside the physical range makes proxsuite iterate up to '
+    'max_iter x (max_iter_in + 1) = 40200 times (1-100 s on this machine) before the '
+    'fallback: the iteration budget is not bounded and implausible states are not refused. '
+    'Fix in mpc.py (plausibility -> BAD_INPUT, finite H/G check) and qp.py (total iteration '
+    'budget); diff in doc/faults.md.'))
+
+FAR_OUTSIDE = [
+    # formulation, label, state entries, offset, fails today
+    ('torque', 'cables 0.1 m too short (tau ~ +48 N)', (0, 1), 0.1, False),
+    ('torque', 'angle 4 rad (beyond the geometry)', (2,), 4.0 - math.pi / 2, False),
+    ('torque', 'cables 1 km (sensor garbage)', (0, 1), 1e3, True),
+    ('torque', 'values near overflow', (0, 1, 2, 3, 4, 5), 1e150, True),
+    ('velocity', 'cables 0.1 m too short (tau ~ +48 N)', (0, 1), 0.1, True),
+    ('velocity', 'angle 4 rad (beyond the geometry)', (2,), 4.0 - math.pi / 2, True),
+    ('velocity', 'cables 1 km (sensor garbage)', (0, 1), 1e3, True),
+    ('velocity', 'values near overflow', (0, 1, 2, 3, 4, 5), 1e150, True),
+]
+
+
+@pytest.mark.parametrize('form, label, idx, delta', [
+    pytest.param(*f[:4], marks=[_XFAIL_BUDGET] if f[4] else [], id=f'{f[0]}: {f[1]}')
+    for f in FAR_OUTSIDE])
+def test_an_implausible_state_falls_back_within_the_iteration_budget(form, label, idx, delta):
+    s = _stack(form)
+    x = _state(s.p, math.pi / 2, (7.0, 7.0))
+    x[list(idx)] += delta
+    s.mpc.reset()
+    budget = s.mpc.cfg.solver.max_iter
+    # Inner iterations capped at 1 so that today's failure costs < 1 s instead of minutes;
+    # the assertion is on the total count, which a fixed core keeps within max_iter.
+    s.mpc._qp._solver.settings.max_iter_in = 1
+    with warnings.catch_warnings():
+        warnings.simplefilter('ignore', RuntimeWarning)
+        res = s.mpc.step(x, _ref(s))
+    s.mpc.reset()
+    assert res.iterations <= budget, f'{label}: {res.iterations} QP iterations'
+    _check_output(s, res)
+
+
+def _sabotage(s, status, x_value=None):
+    qp = s.mpc._qp
+
+    def solve(H, g, C, l, u, x0=None, z0=None):  # noqa: E741
+        x = np.full(qp.n, np.nan if x_value is None else x_value)
+        return QPSolution(x, np.zeros(qp.n_in), status, 7)
+    qp.solve = solve
+
+
+@pytest.mark.parametrize('status, expect', [
+    (QPStatus.MAX_ITER, MPCStatus.MAX_ITER),
+    (QPStatus.PRIMAL_INFEASIBLE, MPCStatus.INFEASIBLE),
+    (QPStatus.DUAL_INFEASIBLE, MPCStatus.INFEASIBLE),
+    (QPStatus.NOT_FINITE, MPCStatus.NOT_FINITE),
+    (QPStatus.ERROR, MPCStatus.SOLVER_ERROR),
+])
+def test_a_failed_solve_replays_the_shifted_plan_then_holds_never_nan(status, expect):
+    for form in FORMULATIONS:
+        s = build_stack(formulation=form)
+        x = _state(s.p, math.pi / 2, (6.0, 6.0))
+        ref = _ref(s, math.radians(100.0))
+        for _ in range(3):
+            ok = s.mpc.step(x, ref)
+            assert ok.status == MPCStatus.OK
+        _sabotage(s, status)
+        kinds = []
+        for _ in range(s.mpc.hp + 3):
+            res = s.mpc.step(x, ref)
+            assert res.status == expect
+            _check_output(s, res)
+            kinds.append(res.fallback)
+        # The previous plan while it lasts (Hp - 1 steps), then hold.
+        assert kinds[0] == 'shifted' and kinds[s.mpc.hp - 2] == 'shifted', (form, kinds)
+        assert kinds[-1] == 'hold'
+        if form == 'velocity':
+            assert not np.any(res.motor_velocity_command)   # holding still = zero velocity
+        else:
+            np.testing.assert_allclose(res.tension_setpoint, s.mpc._last_tau_sp)
+
+
+def test_solved_but_not_finite_is_caught(stack):
+    s = build_stack(formulation=stack.mpc.cfg.formulation)
+    x = _state(s.p, math.pi / 2, (6.0, 6.0))
+    _sabotage(s, QPStatus.SOLVED, x_value=math.inf)
+    res = s.mpc.step(x, _ref(s))
+    # proxsuite said solved but x is inf: the plan must not be used.
+    assert res.status != MPCStatus.OK or np.all(np.isfinite(res.u))
+    _check_output(s, res)
+
+
+@pytest.mark.parametrize('what', ['nan state', 'inf state', 'nan reference', 'short reference'])
+def test_bad_inputs_to_the_core_hold_safely(stack, what):
+    s = stack
+    s.mpc.reset()
+    x = _state(s.p, math.pi / 2, (6.0, 6.0))
+    ref = _ref(s)
+    if what == 'nan state':
+        x[2] = math.nan
+    elif what == 'inf state':
+        x[3] = math.inf
+    elif what == 'nan reference':
+        ref[5, 2] = math.nan
+    else:
+        ref = ref[:-1]
+    res = s.mpc.step(x, ref)
+    assert res.status == MPCStatus.BAD_INPUT and res.fallback == 'hold'
+    _check_output(s, res)
+
+
+@pytest.fixture
+def ctx():
+    c = Context()
+    rclpy.init(context=c, args=['--ros-args', '-r', '__ns:=/faults_solver'])
+    yield c
+    rclpy.try_shutdown(context=c)
+
+
+def test_the_node_counts_fallbacks_in_diagnostics_and_publishes_no_nan(ctx):
+    from tensegrity_mpc.mpc_controller import MPCController
+    node = MPCController(context=ctx)
+    sent, info, diags = [], [], []
+    node._pub_cmd.publish = lambda m: sent.append(list(m.data))
+    node._pub_info.publish = lambda m: info.append(list(m.data))
+    node._pub_diag.publish = diags.append
+    try:
+        def js(k):
+            return io.joint_state_msg(1.0 + 0.007 * k, math.pi / 2, [0.0, 0.0], 0.0,
+                                      [0.0, 0.0], [6.0, 6.0])
+        for k in range(3):
+            node._on_measurement(js(k))
+        qp = node._mpc._qp
+        qp.solve = lambda *a, **kw: QPSolution(np.full(qp.n, np.nan), np.zeros(qp.n_in),
+                                               QPStatus.PRIMAL_INFEASIBLE, 3)
+        for k in range(3, 60):
+            node._on_measurement(js(k))
+        assert len(sent) == 60 and np.all(np.isfinite(sent))
+        assert all(4.0 <= v <= 10.0 for s in sent for v in s)
+        assert [row[4] for row in info[3:]] == [float(MPCStatus.INFEASIBLE)] * 57
+        node._publish_diagnostics()
+        st = diags[-1].status[0]
+        values = {kv.key: kv.value for kv in st.values}
+        assert values['fallbacks'] == '57' and values['status'] == str(int(MPCStatus.INFEASIBLE))
+        assert io.status_level(st) == io.WARN and 'fallback' in st.message
+    finally:
+        node.destroy_node()
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    'an exception inside the MPC step (a numerical error in linearise/condense/proxsuite) '
+    'propagates out of the joint_states callback: the EventsExecutor stops and the '
+    'controller process dies (the actuator side then goes safe via its watchdog). Fix in '
+    'mpc_controller._step: catch, count as a fallback, publish the hold output; diff in '
+    'doc/faults.md.'))
+def test_an_exception_in_the_mpc_step_is_a_counted_fallback_not_a_crash(ctx):
+    from tensegrity_mpc.mpc_controller import MPCController
+    node = MPCController(context=ctx)
+    sent = []
+    node._pub_cmd.publish = lambda m: sent.append(list(m.data))
+    try:
+        js = io.joint_state_msg(1.0, math.pi / 2, [0.0, 0.0], 0.0, [0.0, 0.0], [6.0, 6.0])
+        node._on_measurement(js)
+
+        def boom(*a, **kw):
+            raise np.linalg.LinAlgError('singular matrix')
+        node._mpc._pred.build = boom
+        js2 = io.joint_state_msg(1.007, math.pi / 2, [0.0, 0.0], 0.0, [0.0, 0.0], [6.0, 6.0])
+        node._on_measurement(js2)
+        assert node._fallbacks == 1
+        assert len(sent) == 2 and all(4.0 <= v <= 10.0 for v in sent[-1])
+    finally:
+        node.destroy_node()
