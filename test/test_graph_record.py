@@ -134,9 +134,9 @@ def test_metrics_from_the_bag_equal_the_live_metrics(run):
     assert np.allclose(bag_log['t'], live['t'][got], atol=1e-9)
     assert np.array_equal(bag_log['theta_meas'], live['theta_meas'][got])
     allowed = set()
-    if not np.any(np.isfinite(bag_log['solve_ms'])):
+    if np.count_nonzero(np.isfinite(bag_log['solve_ms'])) < 0.5 * len(bag_log):
         # bag_io matches step_info on round(stamp_s * 1e9), which a float of ~1.8e9 s misses
-        # by up to ~0.2 us (see test_bag_io_matches_step_info_on_the_stamp)
+        # by up to ~0.2 us, all but by chance (see test_bag_io_matches_step_info_on_the_stamp)
         allowed |= STEP_INFO_KEYS
     live_m, bag_m = metrics.compute(live), metrics.compute(bag_log)
     # What the runner computed live: equal, unless plant_sim skipped samples; then the live
