@@ -208,23 +208,27 @@ class SafetyMonitor:
 
 @dataclass(frozen=True)
 class TensionGuard:
-    """Actuator-side tension envelope: motor velocities that would leave a tension band.
+    """Actuator-side tension envelope around the motor velocity commands.
 
-    Independent of the controller. With the end effector still, winding a cable in at
-    ``v`` rad/s raises its tension at ``k R v`` N/s, so a command that winds cable ``i`` in is
-    limited to ``gain (tau_max - tau_i)`` and one that pays it out to ``gain (tau_i - tau_min)``
-    (rad/s, ``gain`` in rad/s per N): a misbehaving controller drives the tensions towards the
-    band edges exponentially, never across them, and commands back into the band are never
-    limited. The band lies outside the controller's own limits, so it never acts in normal
-    operation. ``tau`` is the measured tension (N).
+    Independent of the controller. With the end effector still, winding a cable in at ``v``
+    rad/s raises its tension at ``k R v`` N/s. The command of cable ``i`` is limited to
+    ``[gain (tau_min - tau_i), gain (tau_max - tau_i)]`` (rad/s, ``gain`` in rad/s per N,
+    ``tau`` the measured tension): inside the band a command towards its edge is cut so that
+    the tension only approaches the edge (exponentially, time constant ``1 / (gain k R)``);
+    outside the band (the end effector swinging, a rogue command that got there first) the
+    motor is driven back into it (a proportional tension servo at the edges), which also takes
+    energy out of the barely damped angle mode. Commands that keep the tension inside the
+    band are never changed: the band lies outside the controller's own limits.
     """
 
-    tau_min: float = 2.0
-    tau_max: float = 15.0
+    tau_min: float = 3.0
+    tau_max: float = 12.0
     gain: float = 10.0
+    theta_min: float = math.radians(30.0)
+    theta_max: float = math.radians(150.0)
 
     def __post_init__(self) -> None:
-        for name in ('tau_min', 'tau_max', 'gain'):
+        for name in ('tau_min', 'tau_max', 'gain', 'theta_min', 'theta_max'):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ValueError(f'tension guard {name} must be a finite number, got {v!r}')
@@ -233,12 +237,26 @@ class TensionGuard:
                              f'({self.tau_max})')
         if self.gain <= 0.0:
             raise ValueError(f'tension guard gain must be > 0, got {self.gain!r}')
+        if not 0.0 < self.theta_min < self.theta_max < math.pi:
+            raise ValueError(f'tension guard: need 0 < theta_min ({self.theta_min}) < '
+                             f'theta_max ({self.theta_max}) < pi')
 
-    def limit(self, cmd: Sequence[float], tau: Sequence[float]) -> tuple[list[float], bool]:
-        """Return the command limited to the envelope (rad/s) and whether it was limited."""
+    def limit(self, cmd: Sequence[float], tau: Sequence[float],
+              theta: float = math.pi / 2) -> tuple[list[float], bool]:
+        """Return the command limited to the envelope (rad/s) and whether it was limited.
+
+        ``theta`` is the measured angle (rad). At equilibrium tan(theta / 2) = tau_2 / tau_1,
+        so winding cable 1 in or paying cable 2 out turns the end effector towards 0: below
+        ``theta_min`` those motions are refused (zero), above ``theta_max`` the mirror ones.
+        Two tensions each inside the band can still ask for an angle the geometry cannot
+        hold (their ratio), and the angle mode is barely damped, so the band alone is not
+        enough.
+        """
         out = []
         limited = False
-        for v, t in zip(cmd, tau, strict=True):
+        if not math.isfinite(theta):
+            return [0.0 for _ in cmd], any(float(v) != 0.0 for v in cmd)
+        for i, (v, t) in enumerate(zip(cmd, tau, strict=True)):
             v = float(v)
             t = float(t)
             if not math.isfinite(t):
@@ -247,7 +265,11 @@ class TensionGuard:
                 limited = limited or v != 0.0
                 continue
             hi = max(0.0, self.gain * (self.tau_max - t))
-            lo = -max(0.0, self.gain * (t - self.tau_min))
+            lo = min(0.0, self.gain * (self.tau_min - t))
+            towards_zero = v > 0.0 if i == 0 else v < 0.0     # turns theta towards 0
+            if (theta < self.theta_min and towards_zero) or (
+                    theta > self.theta_max and not towards_zero and v != 0.0):
+                hi, lo = min(hi, 0.0), max(lo, 0.0)
             w = min(max(v, lo), hi)
             limited = limited or w != v
             out.append(w)

@@ -54,7 +54,8 @@ NODE_DEFAULTS = {
     'max_motor_velocity': 50.0,
     'publish_ground_truth': True,
     'catch_up_max': 5,
-    'tension_guard': {'tau_min': 2.0, 'tau_max': 15.0, 'gain': 10.0},
+    'tension_guard': {'tau_min': 3.0, 'tau_max': 12.0, 'gain': 10.0,
+                      'theta_min': math.radians(30.0), 'theta_max': math.radians(150.0)},
 }
 
 SCHEMA = {
@@ -80,6 +81,10 @@ SCHEMA = {
                                           hi=1000.0),
     'tension_guard.gain': io.ParamSpec('tension guard: allowed velocity per N of margin '
                                        '(rad/s per N)', lo=1e-3, hi=1e4),
+    'tension_guard.theta_min': io.ParamSpec('tension guard: no turning below (rad)', lo=0.0,
+                                            hi=math.pi),
+    'tension_guard.theta_max': io.ParamSpec('tension guard: no turning above (rad)', lo=0.0,
+                                            hi=math.pi),
 }
 
 LATENCY_WINDOW = 20000
@@ -133,6 +138,7 @@ class PlantSim(Node):
         self._clamped = 0
         self._ext_torque = 0.0
         self._tau_meas = (math.nan, math.nan)   # tensions of the last published sample
+        self._theta_meas = math.nan
         self._k = 0                    # samples published
         self._late_ticks = 0
         self._dropped_periods = 0
@@ -190,8 +196,9 @@ class PlantSim(Node):
 
     def _guard_with(self, changes: dict):
         from tensegrity_hw.safety import TensionGuard
-        cur = {'tau_min': self._guard.tau_min, 'tau_max': self._guard.tau_max,
-               'gain': self._guard.gain}
+        g = self._guard
+        cur = {'tau_min': g.tau_min, 'tau_max': g.tau_max, 'gain': g.gain,
+               'theta_min': g.theta_min, 'theta_max': g.theta_max}
         cur.update({k: float(v) for k, v in changes.items()})
         return TensionGuard(**cur)
 
@@ -255,7 +262,7 @@ class PlantSim(Node):
                     f'no motor command for {self._cycles_without_cmd} periods '
                     f'({self._cycles_without_cmd * self._ts * 1e3:.0f} ms): motors stopped')
             return np.zeros(2)
-        cmd, limited = self._guard.limit(self._cmd, self._tau_meas)
+        cmd, limited = self._guard.limit(self._cmd, self._tau_meas, self._theta_meas)
         if limited:
             self._guard_limited += 1
         return np.asarray(cmd)
@@ -284,6 +291,7 @@ class PlantSim(Node):
         t = stamp_ns * 1e-9
         m = self._plant.measure()
         self._tau_meas = (float(m.tau[0]), float(m.tau[1]))
+        self._theta_meas = float(m.theta)
         msg = io.joint_state_msg(t, m.theta, m.rho, m.theta_dot, m.rho_dot, m.tau, 0.0)
         msg.header.stamp = io.ns_to_stamp(stamp_ns)
         self._pub_js.publish(msg)
