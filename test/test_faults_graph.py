@@ -1,0 +1,238 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Fault suite on the real graph (separate processes over DDS, loopback): params, load, kills.
+
+One graph (plant_sim, mpc_controller, tension_loop, recorder) serves the tests in order:
+hundreds of parameter sets through the SetParameters service while running, a CPU hog plus a
+flood of malformed input messages, then kill -9 of each node with a restart. Extends
+test_graph_sim.py (controller killed, refused values) and test_recorder.py (SIGKILL of a
+lone recorder).
+"""
+
+import math
+import signal
+import subprocess
+import sys
+import time
+
+from graph_probe import fresh_domain_id, Probe
+import numpy as np
+import pytest
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from tensegrity_mpc import bag_io
+from tensegrity_mpc import ros_io as io
+from tensegrity_mpc.config import load_params
+from tensegrity_mpc.graph_runner import Graph, start_sim_graph, write_params_file
+
+pytestmark = pytest.mark.graph
+
+TS = 0.007
+
+
+@pytest.fixture(scope='module')
+def graph(tmp_path_factory):
+    work = tmp_path_factory.mktemp('faults_graph')
+    domain = fresh_domain_id()
+    g = Graph(work, domain_id=domain)
+    probe = None
+    try:
+        start_sim_graph(g, work, mode='tracking')
+        g.start('recorder', params={'output': str(work / 'bag1'), 'flush_period': 0.2})
+        probe = Probe(domain)
+        probe.wait_count(io.TOPIC_STEP_INFO, 50, timeout=60.0)
+        for topic in (io.TOPIC_GROUND_TRUTH, io.TOPIC_MOTOR_VELOCITY):
+            probe.wait_count(topic, 20, timeout=30.0)
+        probe.wait_for(probe.params.services_are_ready, 30.0, 'parameter services')
+        yield g, probe, work
+    finally:
+        if probe is not None:
+            probe.close()
+        g.stop()
+
+
+def _diag(probe, prefix, after=0.0):
+    st = [s for s in probe.diagnostics(prefix) if s[0] > after]
+    return st[-1] if st else None
+
+
+def _standstill_time(probe, t0, limit=3.0):
+    """Return s from t0 until ground-truth cable velocities stay below 1 mm/s (or None)."""
+    deadline = t0 + limit
+    while time.monotonic() < deadline:
+        time.sleep(0.05)
+    gt = [(t, m) for t, m in probe.get(io.TOPIC_GROUND_TRUTH) if t > t0]
+    for i, (t, _m) in enumerate(gt):
+        rest = gt[i:i + 20]
+        if len(rest) == 20 and all(max(abs(v) for v in mm.velocity[1:]) < 1e-3
+                                   for _, mm in rest):
+            return t - t0
+    return None
+
+
+def test_hundreds_of_sets_through_the_service_while_running_are_never_half_applied(graph):
+    g, probe, _ = graph
+    presets = {m: (list(map(float, w['q_diag'])), list(map(float, w['r_diag'])))
+               for m, w in load_params('mpc_controller')['presets'].items()}
+    probe.clear()
+    modes = ['stiffness', 'tracking_fast', 'tracking', 'bogus']
+    refused = 0
+    t0 = time.monotonic()
+    for i in range(200):
+        mode = modes[i % len(modes)]
+        res = probe.set_params([Parameter('mode', Parameter.Type.STRING, mode)])[0]
+        if mode == 'bogus':
+            assert not res.successful and 'bogus' in res.reason
+            refused += 1
+        else:
+            assert res.successful, res.reason
+        if i % 20 == 0:
+            bad = probe.set_params([Parameter('q_diag', Parameter.Type.DOUBLE_ARRAY,
+                                              [1.0, math.nan, 1.0, 1.0, 1.0, 1.0])])[0]
+            assert not bad.successful
+        if i % 25 == 3:
+            got = probe.get_params(['mode', 'q_diag', 'r_diag'])
+            assert (list(got['q_diag']), list(got['r_diag'])) == presets[got['mode']], i
+    elapsed = time.monotonic() - t0
+    got = probe.get_params(['mode', 'q_diag', 'r_diag'])
+    assert got['mode'] == 'tracking'
+    assert (list(got['q_diag']), list(got['r_diag'])) == presets['tracking']
+    probe.wait_for(lambda: probe.get(io.TOPIC_MODE)[-1][1].data == 'tracking', 2.0, 'mode')
+    info = np.array([m.data for _, m in probe.get(io.TOPIC_STEP_INFO)])
+    # The loop kept stepping at its period while the sets went on, never falling back.
+    assert np.all(info[:, 4] == 0)
+    assert len(info) >= 0.6 * elapsed / TS
+    print(f'{200 + 10} sets in {elapsed:.1f} s, {refused + 10} refused; {len(info)} steps '
+          f'({len(info) * TS / elapsed:.0%} of the periods)')
+
+
+def test_a_cpu_hog_and_a_message_flood_degrade_visibly_never_silently(graph):
+    g, probe, _ = graph
+    hog = subprocess.Popen([sys.executable, '-c',
+                            'import time\nt = time.monotonic() + 4.0\n'
+                            'while time.monotonic() < t: pass'])
+    pub_js = probe.node.create_publisher(JointState, io.TOPIC_JOINT_STATES, io.SENSOR_QOS)
+    pub_cmd = probe.node.create_publisher(Float64MultiArray, io.TOPIC_MOTOR_VELOCITY,
+                                          io.COMMAND_QOS)
+    time.sleep(1.0)                                  # discovery of the new publishers
+    before = {n: _diag(probe, n) for n in ('plant_sim', 'mpc_controller', 'tension_loop')}
+    probe.clear(io.TOPIC_JOINT_STATES)
+    t0 = time.monotonic()
+    bad = io.joint_state_msg(0.0, math.pi / 2, [0, 0], 0, [0, 0], [6, 6])
+    bad.position = [math.nan, 0.0, 0.0]
+    n_flood = 0
+    while time.monotonic() - t0 < 3.0:
+        for _ in range(20):
+            pub_js.publish(bad)
+            pub_cmd.publish(io.array_msg([math.nan, math.inf]))
+            n_flood += 2
+        time.sleep(0.002)
+    elapsed = time.monotonic() - t0
+    hog.wait(10.0)
+    time.sleep(1.2)
+    js = [m for t, m in probe.get(io.TOPIC_JOINT_STATES) if t < t0 + elapsed
+          and math.isfinite(m.position[0])]
+    rate = len(js) / elapsed
+    after = {n: _diag(probe, n) for n in ('plant_sim', 'mpc_controller', 'tension_loop')}
+    for n in ('mpc_controller', 'tension_loop', 'plant_sim'):
+        assert int(after[n][3]['dropped_inputs']) > int(before[n][3]['dropped_inputs']), n
+    plant_v = after['plant_sim'][3]
+    late = int(plant_v['late_ticks']) - int(before['plant_sim'][3]['late_ticks'])
+    misses = int(after['mpc_controller'][3]['deadline_misses']) - int(
+        before['mpc_controller'][3]['deadline_misses'])
+    # Either the 7 ms clock held, or the slip shows in the counters.
+    assert rate >= 0.9 / TS or late > 0 or misses > 0, (rate, late, misses)
+    g.check_alive()
+    print(f'hog + flood of {n_flood} bad messages in {elapsed:.1f} s: samples at '
+          f'{rate * TS:.0%} of 1/7 ms, plant late ticks +{late}, MPC deadline misses '
+          f'+{misses}, drops mpc {after["mpc_controller"][3]["dropped_inputs"]}')
+    probe.node.destroy_publisher(pub_js)
+    probe.node.destroy_publisher(pub_cmd)
+
+
+def _kill(g, name):
+    g.procs[name].signal(signal.SIGKILL)
+    t = time.monotonic()
+    assert g.procs[name].wait(5.0) is not None
+    return t
+
+
+def _restart(g, work, name):
+    f = write_params_file(work / f'{name}_restart.yaml', name, None)
+    return g.start(name, [f], label=name)
+
+
+def test_kill_9_of_the_tension_loop_stops_the_motors_and_a_restart_resumes(graph):
+    g, probe, work = graph
+    probe.clear()
+    time.sleep(0.3)
+    t_kill = _kill(g, 'tension_loop')
+    t_zero = _standstill_time(probe, t_kill)
+    assert t_zero is not None and t_zero < 0.5, t_zero
+    st = probe.wait_for(lambda: _diag(probe, 'plant_sim', t_kill + 0.05)
+                        and _diag(probe, 'plant_sim', t_kill + 0.05)[1] == io.ERROR, 3.0,
+                        'plant watchdog ERROR')
+    assert st
+    _restart(g, work, 'tension_loop')
+    t_re = time.monotonic()
+    probe.wait_for(lambda: len([t for t, _ in probe.get(io.TOPIC_MOTOR_VELOCITY)
+                                if t > t_re]) > 50, 30.0, 'commands after restart')
+    probe.wait_for(lambda: _diag(probe, 'plant_sim', time.monotonic() - 0.1)
+                   and _diag(probe, 'plant_sim', time.monotonic() - 1.5)[1] != io.ERROR,
+                   5.0, 'plant watchdog cleared')
+    print(f'tension_loop kill -9 -> cables at rest after {t_zero * 1e3:.0f} ms')
+
+
+def test_kill_9_of_the_recorder_leaves_a_readable_bag_and_a_restart_records_again(graph):
+    g, probe, work = graph
+    time.sleep(1.0)
+    _kill(g, 'recorder')
+    bag = work / 'bag1'
+    fixed = bag_io.recover(bag)
+    counts = bag_io.topic_counts(fixed)
+    assert counts.get('/tensegrity/joint_states', 0) > 100, counts
+    for n in ('plant_sim', 'mpc_controller', 'tension_loop'):
+        assert g.procs[n].poll() is None, n
+    g.start('recorder', params={'output': str(work / 'bag2'), 'flush_period': 0.2},
+            label='recorder')
+    time.sleep(4.0)
+    g.stop(['recorder'])
+    counts2 = bag_io.topic_counts(work / 'bag2')
+    assert counts2.get('/tensegrity/joint_states', 0) > 50, counts2
+
+
+def test_kill_9_of_the_plant_makes_the_controller_hold_and_a_restart_resumes(graph):
+    g, probe, work = graph
+    t_kill = _kill(g, 'plant_sim')
+    probe.wait_for(lambda: _diag(probe, 'mpc_controller', t_kill)
+                   and _diag(probe, 'mpc_controller', t_kill)[1] == io.ERROR, 4.0,
+                   'mpc_controller stale ERROR')
+    time.sleep(0.3)
+    assert not [t for t, _ in probe.get(io.TOPIC_TENSION_SETPOINT) if t > t_kill + 0.2]
+    assert not [t for t, _ in probe.get(io.TOPIC_MOTOR_VELOCITY) if t > t_kill + 0.2]
+    _restart(g, work, 'plant_sim')
+    t_re = time.monotonic()
+    probe.wait_for(lambda: len([t for t, _ in probe.get(io.TOPIC_STEP_INFO)
+                                if t > t_re]) > 50, 30.0, 'steps after restart')
+    info = [m.data for t, m in probe.get(io.TOPIC_STEP_INFO) if t > t_re]
+    assert all(d[4] == 0 for d in info[5:])
+
+
+def test_kill_9_of_the_controller_stops_the_motors_and_a_restart_resumes(graph):
+    g, probe, work = graph
+    time.sleep(1.0)
+    probe.clear()
+    time.sleep(0.3)
+    t_kill = _kill(g, 'mpc_controller')
+    t_zero = _standstill_time(probe, t_kill)
+    assert t_zero is not None and t_zero < 0.5, t_zero
+    f = write_params_file(work / 'mpc_restart.yaml', 'mpc_controller', None,
+                          {'mode': 'tracking'})
+    g.start('mpc_controller', [f], label='mpc_controller')
+    t_re = time.monotonic()
+    probe.wait_for(lambda: len([t for t, _ in probe.get(io.TOPIC_MOTOR_VELOCITY)
+                                if t > t_re]) > 50, 40.0, 'commands after restart')
+    sp = np.array([m.data for t, m in probe.get(io.TOPIC_TENSION_SETPOINT) if t > t_re])
+    assert np.all((sp >= 4.0) & (sp <= 10.0))
+    print(f'mpc_controller kill -9 -> cables at rest after {t_zero * 1e3:.0f} ms')
