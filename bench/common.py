@@ -29,6 +29,7 @@ RESULTS_DIR = REPO / 'bench' / 'results'
 # Load (1-minute average) above which a result on this machine is marked contaminated: the
 # benchmark itself keeps about one core busy, anything beyond half another core is someone else.
 CONTAMINATION_LOAD_EXTRA = 0.5
+MIN_SHARE_INTERVAL = 2.0   # s
 
 
 def parser(name: str, description: str) -> argparse.ArgumentParser:
@@ -99,22 +100,41 @@ def _own_cpu() -> float:
     return t.user + t.system + t.children_user + t.children_system
 
 
+def proc_cpu_seconds(pid: int) -> float:
+    """Return user + system CPU seconds of a running process (and its waited children)."""
+    try:
+        with open(f'/proc/{pid}/stat', encoding='utf-8') as fh:
+            fields = fh.read().rsplit(')', 1)[1].split()
+    except (OSError, IndexError):
+        return math.nan
+    hz = os.sysconf('SC_CLK_TCK')
+    # fields[0] is the state (field 3): utime, stime, cutime, cstime are fields 14..17.
+    return sum(float(v) for v in fields[11:15]) / hz
+
+
 class LoadMonitor:
     """Measure how much of the machine other processes used while a benchmark ran.
 
     ``others_cpu_share`` is the busy CPU time of the whole machine minus this process (and its
-    waited-for children), over ``cores x wall time``: 0 = the machine was ours, 0.5 = on two
-    cores somebody else kept one core busy.
+    waited-for children, and the running processes ``pids`` the benchmark started), over
+    ``cores x wall time``: 0 = the machine was ours, 0.5 = on two cores somebody else kept one
+    core busy.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, pids: Sequence[int] = ()) -> None:
+        self.pids = list(pids)
         self.start()
+
+    def _pids_cpu(self) -> float:
+        vals = [proc_cpu_seconds(p) for p in self.pids]
+        return float(sum(v for v in vals if math.isfinite(v)))
 
     def start(self) -> None:
         """(Re)start the interval."""
         self._t0 = time.monotonic()
         self._busy0, _ = _proc_stat_busy()
         self._own0 = _own_cpu()
+        self._pids0 = self._pids_cpu()
         self._load0 = load_average()
 
     def snapshot(self) -> dict[str, Any]:
@@ -122,9 +142,13 @@ class LoadMonitor:
         wall = time.monotonic() - self._t0
         busy, _ = _proc_stat_busy()
         own = _own_cpu() - self._own0
+        # Processes of the benchmark itself that are not (yet) waited-for children.
+        own += self._pids_cpu() - self._pids0
         cores = os.cpu_count() or 1
         share = math.nan
-        if wall > 0.05 and math.isfinite(busy):
+        # /proc/stat counts in clock ticks (10 ms): below a few seconds the share is noise,
+        # and the load-average rule decides.
+        if wall >= MIN_SHARE_INTERVAL and math.isfinite(busy):
             share = max(0.0, (busy - self._busy0 - own) / (cores * wall))
         load1 = load_average()
         return {

@@ -224,6 +224,11 @@ def _analyse(probe: Probe, ts: float) -> dict[str, Any]:
     return out
 
 
+def _own_cpu() -> float:
+    t = os.times()
+    return t.user + t.system
+
+
 def run_config(executor: str, hog: bool, duration: float, domain_id: int,
                work: Path) -> dict[str, Any]:
     """Start the graph, warm up, measure ``duration`` s, stop; return the figures."""
@@ -265,7 +270,10 @@ def run_config(executor: str, hog: bool, duration: float, domain_id: int,
         time.sleep(1.5)                     # reference in force, hog running
         graph.check_alive()
         before = {f'{n}.{k}': probe.diag_value(n, k) for n, k in _COUNTERS}
-        load = common.LoadMonitor()
+        pids = [pr.pid for pr in graph.procs.values()]
+        load = common.LoadMonitor(pids + ([hog_proc.pid] if hog_proc is not None else []))
+        graph_cpu0 = sum(common.proc_cpu_seconds(p) for p in pids) + _own_cpu()
+        hog_cpu0 = common.proc_cpu_seconds(hog_proc.pid) if hog_proc is not None else 0.0
         probe.recording = True
         t_end = time.monotonic() + duration
         while time.monotonic() < t_end:
@@ -273,6 +281,13 @@ def run_config(executor: str, hog: bool, duration: float, domain_id: int,
             graph.check_alive()
         probe.recording = False
         ld = load.snapshot()
+        # What the graph (three nodes + this probe) and the hog used of the machine.
+        machine = (os.cpu_count() or 1) * max(ld['wall_s'], 1e-9)
+        graph_cpu = sum(common.proc_cpu_seconds(p) for p in pids) + _own_cpu() - graph_cpu0
+        ld['graph_and_probe_cpu_share'] = round(graph_cpu / machine, 3)
+        if hog_proc is not None:
+            ld['cpu_hog_share'] = round(
+                (common.proc_cpu_seconds(hog_proc.pid) - hog_cpu0) / machine, 3)
         time.sleep(1.1)                     # one more diagnostics period
         after = {f'{n}.{k}': probe.diag_value(n, k) for n, k in _COUNTERS}
         out.update(_analyse(probe, ts))
