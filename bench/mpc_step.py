@@ -72,6 +72,7 @@ def record_sequence(experiments: tuple[str, ...]) -> dict[str, Any]:
     from tensegrity_mpc.reference import StateReferenceBuilder
 
     xs, xrefs, uprevs, modes, exps, wall = [], [], [], [], [], {}
+    extras: list[dict[str, Any]] = []
     mode_names: list[str] = []
     for ei, name in enumerate(experiments):
         stack = build_stack(seed=0, formulation='torque')
@@ -88,7 +89,9 @@ def record_sequence(experiments: tuple[str, ...]) -> dict[str, Any]:
             _stash['x_ref'] = _long.build(ref, t_k).x_ref
             return _orig(ref, t_k)
 
-        def step(x, x_ref, _orig=orig_step, _mpc=mpc, _stash=stash, _ei=ei):
+        def step(x, x_ref, *extra, _orig=orig_step, _mpc=mpc, _stash=stash, _ei=ei, **kw):
+            # Whatever else the loop passes (tau_measured, disturbance, ...) is replayed too.
+            extras.append(_extra_args(_orig, extra, kw))
             xs.append(np.array(x, dtype=float))
             xrefs.append(_stash['x_ref'])
             u = _mpc.u_prev
@@ -98,7 +101,7 @@ def record_sequence(experiments: tuple[str, ...]) -> dict[str, Any]:
                 mode_names.append(mode)
             modes.append(mode_names.index(mode))
             exps.append(_ei)
-            return _orig(x, x_ref)
+            return _orig(x, x_ref, *extra, **kw)
 
         b.build = build
         mpc.step = step
@@ -106,10 +109,25 @@ def record_sequence(experiments: tuple[str, ...]) -> dict[str, Any]:
         t0 = time.perf_counter()
         ClosedLoop(stack).run(exp)
         wall[name] = time.perf_counter() - t0
-    return {'x': np.array(xs), 'x_ref': np.array(xrefs), 'u_prev': np.array(uprevs),
+    seq = {}
+    for name in sorted({k for e in extras for k in e}):
+        vals = [e.get(name) for e in extras]
+        shape = np.shape(next(v for v in vals if v is not None))
+        seq[f'arg_{name}'] = np.array([np.full(shape, np.nan) if v is None else v
+                                       for v in vals], dtype=float)
+    return seq | {'x': np.array(xs), 'x_ref': np.array(xrefs), 'u_prev': np.array(uprevs),
             'mode': np.array(modes), 'experiment': np.array(exps),
             'mode_names': np.array(mode_names), 'experiments': np.array(experiments),
             'record_wall_s': np.array([wall[n] for n in experiments])}
+
+
+def _extra_args(fn, args: tuple, kwargs: dict) -> dict[str, Any]:
+    """Name the arguments of ``fn(x, x_ref, *args, **kwargs)`` beyond x and x_ref."""
+    import inspect
+    names = [n for n in inspect.signature(fn).parameters][2:]
+    out = {n: v for n, v in zip(names, args, strict=False)}
+    out.update(kwargs)
+    return {k: (None if v is None else np.asarray(v, dtype=float)) for k, v in out.items()}
 
 
 def load_sequence(experiments: tuple[str, ...], out_dir: Path, force: bool = False,
@@ -189,6 +207,9 @@ class Replay:
         self.formulation = formulation
         self.hp, self.hu = int(hp), int(hu if hu is not None else hp)
         self.mpc = make_mpc(formulation, self.hp, self.hu)
+        import inspect
+        accepted = set(list(inspect.signature(self.mpc.step).parameters)[2:])
+        self._extra_keys = [k for k in seq if k.startswith('arg_') and k[4:] in accepted]
         self.mode_names = [str(m) for m in seq['mode_names']]
         self.t: dict[str, list[float]] = {k: [] for k in ('linearise', 'condense', 'qp',
                                                           'total')}
@@ -223,6 +244,15 @@ class Replay:
         form.model = timed_model
         qp.solve = timed_solve
 
+    def _extra(self, k: int) -> dict[str, Any]:
+        """Return the recorded extra arguments of step k that this MPC accepts."""
+        out = {}
+        for key in self._extra_keys:
+            v = self.seq[key][k]
+            if not np.all(np.isnan(v)):
+                out[key[4:]] = v if v.ndim else float(v)
+        return out
+
     def run_window(self, start: int, end: int, deadline: float = math.inf) -> bool:
         """Replay steps start..end-1 (from a reset); False if the deadline stopped it."""
         seq, mpc = self.seq, self.mpc
@@ -235,7 +265,7 @@ class Replay:
             x, x_ref = seq['x'][k], seq['x_ref'][k, :self.hp]
             self._marks.clear()
             c0 = time.thread_time()
-            res = mpc.step(x, x_ref)
+            res = mpc.step(x, x_ref, **self._extra(k))
             c3 = time.thread_time()
             for key in self.t:
                 self.t[key].append(res.timings.get(key, math.nan))
