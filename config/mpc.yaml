@@ -38,6 +38,11 @@
       stiffness:
         q_diag: [7.2e+5, 7.2e+5, 8.0e+4, 1.0, 1.0, 1.0e-3]
         r_diag: [7.0e+7, 7.0e+7]
+      # Cables held where the reference puts them, the angle left free: the mechanism then
+      # shows its own stiffness, eq. (5), to an external torque (stiffness_probe).
+      hold_cables:
+        q_diag: [7.2e+5, 7.2e+5, 0.0, 1.0, 1.0, 50.0]
+        r_diag: [7.0e+7, 7.0e+7]
     velocity:
       max_motor_velocity: 30.0       # rad/s (motor shaft)
       max_motor_acceleration: 3000.0 # rad/s^2
@@ -52,6 +57,9 @@
           r_diag: [1.0e+6, 1.0e+6]
         stiffness:
           q_diag: [7.2e+5, 7.2e+5, 8.0e+4, 1.0e-3]
+          r_diag: [1.0e+6, 1.0e+6]
+        hold_cables:
+          q_diag: [7.2e+5, 7.2e+5, 0.0, 50.0]
           r_diag: [1.0e+6, 1.0e+6]
 
 /**/tension_loop:

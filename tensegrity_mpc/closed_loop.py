@@ -137,7 +137,7 @@ class ClosedLoop:
             t0 = time.perf_counter()
             x_hat = s.estimator.update(meas.t, meas.theta, meas.rho, meas.rho_dot, meas.tau)
             preview = s.builder.build(ref, t - seg.start)
-            res = s.mpc.step(x_hat, preview.x_ref)
+            res = s.mpc.step(x_hat, preview.x_ref, meas.tau, s.estimator.bias_torque)
             if res.motor_velocity_command is None:
                 cmd = s.tension.step(res.tension_setpoint, meas.tau)
             else:

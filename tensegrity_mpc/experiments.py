@@ -168,21 +168,32 @@ def stiffness_experiment(p: M.MechanismParams, limits: M.TensionLimits,
 
 def stiffness_probe_experiment(p: M.MechanismParams, limits: M.TensionLimits,
                                theta_deg: float = 70.0, levels: int = 5,
-                               torque: float = 0.03, torque_margin: float = 0.7,
+                               torque: float = 0.02, tension_margin: float = 0.3,
                                ramp: float = 1.0, settle: float = 1.5,
-                               step_time: float = 1.2) -> Experiment:
+                               step_time: float = 3.0) -> Experiment:
     """Measure K_theta = dGamma/dtheta with external torque steps at several lambda.
 
-    At each pretension level the controller (stiffness mode) holds the cables at the rho of
-    that lambda while the end effector receives torque steps 0, +G, -G, +G/2, -G/2 (N m);
-    the stiffness is the slope of the torque against the steady deflection. The lambda
-    range is the band of eq. (22) shrunk by ``torque_margin`` N of |tau| at both ends, so the
-    tensions stay inside the limits while the torque deflects the mechanism.
+    At each pretension level the controller (mode ``hold_cables``: cables held, angle free, as
+    with the motors locked) holds the cables at the rho of that lambda while the end effector
+    receives torque steps 0, +G, -G, +G/2, -G/2 (N m); the stiffness is the slope of the
+    torque against the steady angle. The levels span the part of the band of eq. (22) where
+    the deflection G / K_theta keeps both tensions ``tension_margin`` inside the limits
+    (with the cables held, dtau/dtheta = k L [-sin, cos](theta / 2)).
     """
     th = theta_deg * DEG
     b = M.lambda_bounds(p, th, limits)
-    lams = np.linspace(b.lam_min + torque_margin / p.L, b.lam_max - torque_margin / p.L,
-                       levels)
+    grid = np.linspace(b.lam_min, b.lam_max, 2001)
+    tau = np.outer(grid, M.null_space(p, th))
+    k_theta = p.k * p.L ** 2 - 0.5 * p.L * (tau @ np.array([math.cos(th / 2),
+                                                              math.sin(th / 2)]))
+    swing = np.outer(torque / k_theta, p.k * p.L * np.array([math.sin(th / 2),
+                                                              math.cos(th / 2)]))
+    ok = np.all((tau - swing >= limits.tau_min + tension_margin)
+                & (tau + swing <= limits.tau_max - tension_margin), axis=1)
+    if not np.any(ok):
+        raise ValueError(f'a torque of {torque} N m deflects the cables out of the limits at '
+                         f'every pretension at {theta_deg} deg; use a smaller torque')
+    lams = np.linspace(grid[ok][0], grid[ok][-1], levels)
     steps = (0.0, torque, -torque, 0.5 * torque, -0.5 * torque)
     per_level = settle + step_time * len(steps)
     rho = [M.rho_for_tensions(p, th, M.tensions_for_lambda(p, th, lam)) for lam in lams]
@@ -207,7 +218,7 @@ def stiffness_probe_experiment(p: M.MechanismParams, limits: M.TensionLimits,
     return Experiment(
         name='stiffness_probe', duration=total, theta0=th,
         tau0=M.tensions_for_lambda(p, th, lams[0]), segments=tuple(segments),
-        phases=(Phase(PHASE_HOLD, 0.0, total, 'stiffness'),),
+        phases=(Phase(PHASE_HOLD, 0.0, total, 'hold_cables'),),
         description=f'K_theta by torque steps of +-{torque:g} N m at {theta_deg:g} deg, '
                     f'{levels} pretension levels',
         extra={'torque_schedule': schedule, 'probe_windows': windows,

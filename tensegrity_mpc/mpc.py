@@ -119,6 +119,8 @@ class MPCConfig:
     tension_lookahead: int = 1
     tension_constraints: bool = False
     tension_margin: float = 0.0
+    offset_free: bool = True           # correct the model with measured tensions + bias torque
+    offset_filter_time: float = 0.1    # s, low-pass on the tension correction (sensor noise)
     velocity: VelocityLimits = VelocityLimits()
     solver: QPSettings = QPSettings()
 
@@ -180,6 +182,13 @@ class MPCConfig:
         margin = _number(f'{pre}.tension_margin', p.get('tension_margin', cls.tension_margin))
         if margin < 0.0:
             raise ConfigError(f'{pre}.tension_margin must be >= 0, got {margin!r}')
+        of = p.get('offset_free', cls.offset_free)
+        if not isinstance(of, bool):
+            raise ConfigError(f'{pre}.offset_free must be true or false, got {of!r}')
+        oft = _number(f'{pre}.offset_filter_time',
+                      p.get('offset_filter_time', cls.offset_filter_time))
+        if oft < 0.0:
+            raise ConfigError(f'{pre}.offset_filter_time must be >= 0 (s), got {oft!r}')
         vl = VelocityLimits(
             _positive(f'{pre}.velocity.max_motor_velocity',
                       vel.get('max_motor_velocity', VelocityLimits.max_motor_velocity)),
@@ -202,7 +211,8 @@ class MPCConfig:
             warm_start=ws, update_preconditioner=up)
         return cls(sample_time=ts, formulation=form, horizon_p=hp, horizon_u=hu, mode=mode,
                    presets=presets, tension_conversion=conv, tension_lookahead=look,
-                   tension_constraints=tc, tension_margin=margin, velocity=vl, solver=solver)
+                   tension_constraints=tc, tension_margin=margin, offset_free=of,
+                   offset_filter_time=oft, velocity=vl, solver=solver)
 
 
 # --- formulations ----------------------------------------------------------------------------
@@ -244,8 +254,28 @@ class Formulation(abc.ABC):
         return x_ref[:, self._idx]
 
     @abc.abstractmethod
-    def model(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Discrete affine model (A, B, d) linearised at the full state x."""
+    def model(self, x: np.ndarray, tau_measured: np.ndarray | None = None,
+              disturbance: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Discrete affine model (A, B, d) linearised at the full state x.
+
+        With ``tau_measured`` the model's tensions at x are replaced by the measured ones, and
+        ``disturbance`` (N m) adds an estimated unmodelled torque on the end effector: the
+        affine model then reproduces the estimator's accelerations at x, which removes the
+        static error that spring-constant, sensor-gain and offset mismatch leave otherwise
+        (offset-free MPC).
+        """
+
+    def _corrected(self, x: np.ndarray, tau_measured: np.ndarray | None,
+                   disturbance: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """Return (A_c, B_c, d_c, theta_ddot correction) of eq. (13)-(14) at x."""
+        A_c, B_c, d_c = M.linearize(self.p, x)
+        acc = disturbance / self.p.J
+        if tau_measured is not None:
+            dtau = np.asarray(tau_measured, dtype=float) - M.cable_tensions(self.p, x[:2], x[2])
+            d_c[3:5] -= self.p.R ** 2 / self.p.I_m * dtau
+            acc += M.cable_torque(self.p, dtau, x[2]) / self.p.J
+        d_c[5] += acc
+        return A_c, B_c, d_c, acc
 
     @abc.abstractmethod
     def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -276,9 +306,11 @@ class TorqueFormulation(Formulation):
         super().__init__(p, limits, cfg)
         self.tension_constraints = cfg.tension_constraints
 
-    def model(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """ZOH discretisation of eq. (13)-(14) at x."""
-        return M.discretize(*M.linearize(self.p, x), self.ts)
+    def model(self, x: np.ndarray, tau_measured: np.ndarray | None = None,
+              disturbance: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """ZOH discretisation of eq. (13)-(14) at x (see Formulation.model)."""
+        A_c, B_c, d_c, _ = self._corrected(x, tau_measured, disturbance)
+        return M.discretize(A_c, B_c, d_c, self.ts)
 
     def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Torque limits from the tension limits: at rest R C_i = R^2 tau_i (eq. 9)."""
@@ -305,9 +337,10 @@ class VelocityFormulation(Formulation):
     state_index = (0, 1, 2, 5)
     tension_constraints = True
 
-    def model(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def model(self, x: np.ndarray, tau_measured: np.ndarray | None = None,
+              disturbance: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """ZOH discretisation of rho_dot = u and the theta row of eq. (13)-(14) at x."""
-        A6, _, d6 = M.linearize(self.p, x)
+        A6, _, d6, _ = self._corrected(x, tau_measured, disturbance)
         A = np.zeros((4, 4))
         A[2, 3] = 1.0
         A[3, :3] = A6[5, :3]
@@ -452,6 +485,7 @@ class MPC:
         self._last_du: np.ndarray | None = None
         self._last_z: np.ndarray | None = None
         self._last_tau_sp: np.ndarray | None = None
+        self._tau_err: np.ndarray | None = None   # filtered measured-minus-model tension (N)
         self.steps = 0
 
     # --- weights and modes ---------------------------------------------------------------
@@ -519,10 +553,16 @@ class MPC:
         self._last_du = None
         self._last_z = None
         self._last_tau_sp = None
+        self._tau_err = None
         self._qp.reset()
 
-    def step(self, x: np.ndarray, x_ref: np.ndarray) -> MPCResult:
-        """One MPC step from the full state x (6,) to desired full states x_ref (Hp, 6)."""
+    def step(self, x: np.ndarray, x_ref: np.ndarray, tau_measured: np.ndarray | None = None,
+             disturbance: float = 0.0) -> MPCResult:
+        """One MPC step from the full state x (6,) to desired full states x_ref (Hp, 6).
+
+        ``tau_measured`` (N, 2) and ``disturbance`` (estimated external torque, N m) make the
+        model offset-free (see :meth:`Formulation.model`); without them it is the paper's.
+        """
         t0 = time.perf_counter()
         if self._pending is not None:
             # Committed here, never half-way through a step.
@@ -535,13 +575,34 @@ class MPC:
         if (x.shape != (M.NX,) or x_ref.shape != (self.hp, M.NX)
                 or not math.isfinite(float(x.sum() + x_ref.sum()))):
             return self._fallback(MPCStatus.BAD_INPUT, 0, timings, t0)
+        if not self._plausible(x, tau_measured):
+            return self._fallback(MPCStatus.BAD_INPUT, 0, timings, t0)
+        try:
+            return self._solve(x, x_ref, tau_measured, disturbance, timings, t0)
+        except (ArithmeticError, ValueError, np.linalg.LinAlgError, RuntimeError):
+            # A numerical failure anywhere in linearise/condense/solve is a fallback, never
+            # an exception out of the control loop.
+            return self._fallback(MPCStatus.SOLVER_ERROR, 0, timings, t0)
+
+    def _plausible(self, x: np.ndarray, tau_measured: np.ndarray | None) -> bool:
+        """Refuse states no rig can be in: the QP on them only burns the period."""
+        if not 0.0 < x[2] < math.pi:
+            return False
+        bound = 3.0 * self.limits.tau_max
+        if np.any(np.abs(M.cable_tensions(self.p, x[:2], x[2])) > bound):
+            return False
+        return tau_measured is None or not np.any(np.abs(np.asarray(tau_measured)) > bound)
+
+    def _solve(self, x: np.ndarray, x_ref: np.ndarray, tau_measured: np.ndarray | None,
+               disturbance: float, timings: dict[str, float], t0: float) -> MPCResult:
         f = self.form
         if self._u_prev is None:
             self._u_prev = f.initial_input(x)
         u_prev = self._u_prev
         xs = f.state(x)
 
-        A, B, d = f.model(x)
+        tau_measured, disturbance = self._offset_correction(x, tau_measured, disturbance)
+        A, B, d = f.model(x, tau_measured, disturbance)
         t1 = time.perf_counter()
         pr = self._pred.build(A, B, d)
         T = f.reference(x_ref).reshape(-1)
@@ -587,6 +648,8 @@ class MPC:
         else:
             H, G = Huu, Guu
         t2 = time.perf_counter()
+        if not (np.all(np.isfinite(H)) and np.all(np.isfinite(G))):
+            return self._fallback(MPCStatus.NOT_FINITE, 0, timings, t0)
         x0, z0 = self._warm_start()
         # proxsuite minimises 1/2 x' H x + g' x: pass 2H for the paper's dU' H dU.
         # The input-limit rows never change; only tension rows follow the linearisation.
@@ -615,6 +678,20 @@ class MPC:
         timings['total'] = time.perf_counter() - t0
         return MPCResult(self._u_prev.copy(), tau_sp, self._motor_velocity(self._u_prev), plan,
                          MPCStatus.OK, '', sol.iterations, timings)
+
+    def _offset_correction(self, x: np.ndarray, tau_measured: np.ndarray | None,
+                           disturbance: float) -> tuple[np.ndarray | None, float]:
+        """Low-pass the model's tension error so load-cell noise does not reach the plan."""
+        if not self.cfg.offset_free or tau_measured is None:
+            return None, 0.0
+        tau_measured = np.asarray(tau_measured, dtype=float)
+        if not np.all(np.isfinite(tau_measured)):
+            return None, 0.0
+        tau_model = M.cable_tensions(self.p, x[:2], x[2])
+        err = tau_measured - tau_model
+        a = self.cfg.sample_time / (self.cfg.sample_time + self.cfg.offset_filter_time)
+        self._tau_err = err if self._tau_err is None else self._tau_err + a * (err - self._tau_err)
+        return tau_model + self._tau_err, (disturbance if math.isfinite(disturbance) else 0.0)
 
     def _warm_start(self) -> tuple[np.ndarray | None, np.ndarray | None]:
         if self._last_du is None or not np.any(self._last_z):

@@ -134,6 +134,7 @@ class MPCController(Node):
         self._last_t = -math.inf
         self._last_rx = None              # steady time of the last accepted sample
         self._stale = False
+        self._resume_t: float | None = None   # stamp of the first sample after a stale hold
         self._stale_events = 0
         self._initialised = False
         self._step_stats = io.TimingStats(self._ts)
@@ -266,12 +267,20 @@ class MPCController(Node):
 
     # --- the step ---------------------------------------------------------------------------
 
+    def _resume_ok(self, s: io.JointSample) -> bool:
+        """After a stale hold, resume only on two consecutive samples one period apart."""
+        prev, self._resume_t = self._resume_t, s.t
+        return prev is not None and 0.0 < s.t - prev <= 1.5 * self._ts
+
     def _step(self, s: io.JointSample) -> None:
         from tensegrity_mpc.reference import ReferenceTrajectory
         t0 = time.perf_counter()
+        if self._stale and not self._resume_ok(s):
+            return      # a lone or out-of-rhythm sample does not restart the motors
         if self._stale or not self._initialised:
             if self._stale:
                 self.get_logger().info('measurements are back: estimator restarted')
+                self._resume_t = None
             self._stale = False
             self._initialised = True
             self._est.reset()
@@ -286,7 +295,7 @@ class MPCController(Node):
             self._ref_start = s.t
         x_hat = np.asarray(self._est.update(s), dtype=float)
         preview = self._builder.build(self._ref, s.t - self._ref_start)
-        res = self._mpc.step(x_hat, preview.x_ref)
+        res = self._mpc.step(x_hat, preview.x_ref, s.tau, self._est.bias_torque)
         out = res.motor_velocity_command if self._velocity_out else res.tension_setpoint
         self._pub_cmd.publish(io.array_msg(out, 'motor_velocity' if self._velocity_out
                                            else 'tension'))

@@ -90,8 +90,12 @@ class DenseQP:
         qp = proxsuite.proxqp.dense.QP(self.n, 0, self.n_in)
         qp.settings.eps_abs = self.settings.eps_abs
         qp.settings.eps_rel = self.settings.eps_rel
-        qp.settings.max_iter = self.settings.max_iter
-        qp.settings.max_iter_in = self.settings.max_iter
+        # proxsuite runs up to max_iter outer (ALM) iterations of up to max_iter_in inner ones
+        # each. Split the budget so the total stays bounded (about 5 x max_iter) instead of
+        # max_iter^2: one implausible state once took 40200 iterations, over a minute.
+        inner = min(self.settings.max_iter, 50)
+        qp.settings.max_iter_in = inner
+        qp.settings.max_iter = max(1, self.settings.max_iter // 10)
         qp.settings.verbose = False
         qp.settings.primal_infeasibility_solving = self.settings.closest_feasible
         # Our QPs are feasible by construction (inputs: dU = 0; tension rows: the slack);

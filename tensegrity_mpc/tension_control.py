@@ -44,6 +44,9 @@ class TensionControlConfig:
     antiwindup_gain: float = 1.0          # back-calculation gain, in units of ki / kp
     cable_stiffness: float = 480.0        # k (N/m), for the feedforward
     pulley_radius: float = 0.01           # R (m), for the feedforward
+    tau_min: float = 4.0                  # N, tension limits (from the limits section)
+    tau_max: float = 10.0
+    yield_at_limits: bool = True          # hold the motor when the set-point sits on a limit
 
     def __post_init__(self) -> None:
         for name, lo, strict in (('kp', 0.0, True), ('ki', 0.0, False),
@@ -51,8 +54,15 @@ class TensionControlConfig:
                                  ('max_motor_velocity', 0.0, True),
                                  ('max_motor_acceleration', 0.0, True),
                                  ('antiwindup_gain', 0.0, False),
-                                 ('cable_stiffness', 0.0, True), ('pulley_radius', 0.0, True)):
+                                 ('cable_stiffness', 0.0, True), ('pulley_radius', 0.0, True),
+                                 ('tau_min', 0.0, True), ('tau_max', 0.0, True)):
             object.__setattr__(self, name, _num(name, getattr(self, name), lo, strict))
+        if self.tau_min >= self.tau_max:
+            raise ConfigError(f'tension_loop: tau_min ({self.tau_min}) must be < tau_max '
+                              f'({self.tau_max})')
+        if not isinstance(self.yield_at_limits, bool):
+            raise ConfigError('tension_loop.yield_at_limits must be true or false, got '
+                              f'{self.yield_at_limits!r}')
         if self.feedforward > 1.0:
             raise ConfigError(f'tension_loop.feedforward must be <= 1, got {self.feedforward}')
 
@@ -60,9 +70,11 @@ class TensionControlConfig:
     def from_params(cls, params: Mapping[str, Any]) -> TensionControlConfig:
         """Build from ``load_params('tension_loop')``; k and R come from ``mechanism``."""
         known = ('kp', 'ki', 'feedforward', 'max_motor_velocity', 'max_motor_acceleration',
-                 'antiwindup_gain')
+                 'antiwindup_gain', 'yield_at_limits')
         kw = {k: params[k] for k in known if k in params}
         mech = MechanismParams.from_dict(params.get('mechanism') or {})
+        lim = params.get('limits') or {}
+        kw.update({k: lim[k] for k in ('tau_min', 'tau_max') if k in lim})
         return cls(cable_stiffness=mech.k, pulley_radius=mech.R, **kw)
 
     def bandwidth(self) -> float:
@@ -120,6 +132,18 @@ class TensionController:
         self._prev_sp = sp
         e = sp - meas
         raw = cfg.kp * e + self._integral + ff
+        if cfg.yield_at_limits:
+            # A set-point on a limit means the MPC asks for more than the cables may give.
+            # Servoing the tension back onto the limit would then cancel the springs'
+            # restoring stiffness (a tension-servoed cable has none) and, where the band is
+            # narrow (45 deg) and the load cells a little off, the mechanism falls away.
+            # Hold the motor instead and let the spring carry the excursion.
+            eps = 1e-6 * cfg.tau_max
+            yield_max = (sp >= cfg.tau_max - eps) & (meas > sp)    # would unwind
+            yield_min = (sp <= cfg.tau_min + eps) & (meas < sp)    # would wind in
+            raw = np.where(yield_max, np.maximum(raw, 0.0), raw)
+            raw = np.where(yield_min, np.minimum(raw, 0.0), raw)
+            e = np.where(yield_max | yield_min, 0.0, e)
         out = self._limit(raw)
         # Back-calculation: while a limit cuts the output, bleed the integrator towards
         # what the limit allows instead of letting it wind up.

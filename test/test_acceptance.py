@@ -16,7 +16,7 @@ import pytest
 from tensegrity_mpc import metrics
 from tensegrity_mpc import model as M
 from tensegrity_mpc.closed_loop import run_lockstep
-from tensegrity_mpc.experiments import EXPERIMENTS
+from tensegrity_mpc.experiments import GROUPS
 
 REFERENCE = Path(__file__).parent / 'data' / 'paper_lockstep_metrics.json'
 PAPER_RMSE = {'track_30s': 0.47, 'track_5s': 1.28, 'track_1s': 4.36}
@@ -25,7 +25,8 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture(scope='module')
 def runs():
-    logs = {name: run_lockstep(name, seed=0, plant_profile='realistic') for name in EXPERIMENTS}
+    logs = {name: run_lockstep(name, seed=0, plant_profile='realistic')
+            for name in GROUPS['paper']}
     return logs, {name: metrics.compute(log) for name, log in logs.items()}
 
 
@@ -36,7 +37,7 @@ def test_tracking_is_at_least_as_good_as_the_papers_hardware(runs, name):
     assert m['static_err_deg'] <= 0.225
 
 
-@pytest.mark.parametrize('name', EXPERIMENTS)
+@pytest.mark.parametrize('name', GROUPS['paper'])
 def test_commanded_tensions_stay_in_the_limits_and_cables_never_slacken(runs, name):
     log = runs[0][name]
     cmd = log['tau_cmd'][np.isfinite(log['tau_cmd'][:, 0])]
@@ -85,7 +86,7 @@ if __name__ == '__main__':
     from tensegrity_mpc._threads import limit_blas_threads
     limit_blas_threads()
     out = {}
-    for name in EXPERIMENTS:
+    for name in GROUPS['paper']:
         m = metrics.compute(run_lockstep(name, seed=0, plant_profile='realistic'))
         out[name] = {k: m[k] for k in KEYS if m.get(k) is not None}
     REFERENCE.write_text(json.dumps(out, indent=2, sort_keys=True) + '\n')

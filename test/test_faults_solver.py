@@ -54,9 +54,8 @@ VIOLATING = [
     ('one slack, one overloaded', math.pi / 2, (0.5, 14.0), (0, 0, 0)),
     ('angle outside the feasible range', math.radians(30.0), (7.0, 7.0), (0, 0, 0)),
     ('fast end effector', math.pi / 2, (7.0, 7.0), (0.3, -0.3, 20.0)),
-    ('singular geometry theta = 0', 0.0, (7.0, 7.0), (0, 0, 0)),
-    ('singular geometry theta = pi', math.pi, (7.0, 7.0), (0, 0, 0)),
 ]
+SINGULAR = [('singular geometry theta = 0', 0.0), ('singular geometry theta = pi', math.pi)]
 
 
 @pytest.mark.parametrize('label, theta, tau, vel', VIOLATING, ids=[v[0] for v in VIOLATING])
@@ -73,6 +72,18 @@ def test_a_state_violating_a_limit_keeps_the_qp_feasible_and_the_output_inside(
         assert res.plan.slack > 0.0         # says so: the plan needed the slack
 
 
+@pytest.mark.parametrize('label, theta', SINGULAR, ids=[v[0] for v in SINGULAR])
+def test_a_state_at_a_singular_angle_is_refused_as_bad_input_with_a_safe_output(
+        stack, label, theta):
+    # The bars fold at 0 and pi: no rig is there, so the step refuses the state (BAD_INPUT)
+    # instead of solving a QP on a degenerate linearisation, and still outputs a hold.
+    s = stack
+    s.mpc.reset()
+    res = s.mpc.step(_state(s.p, theta, (7.0, 7.0), (0, 0, 0)), _ref(s))
+    assert res.status == MPCStatus.BAD_INPUT, (label, res.status)
+    _check_output(s, res)
+
+
 _STACKS = {}
 
 
@@ -82,15 +93,8 @@ def _stack(form):
     return _STACKS[form]
 
 
-_XFAIL_BUDGET = pytest.mark.xfail(strict=True, reason=(
-    'a measured state far outside the physical range makes proxsuite iterate up to '
-    'max_iter x (max_iter_in + 1) = 40200 times (1-100 s on this machine) before the '
-    'fallback: the iteration budget is not bounded and implausible states are not refused. '
-    'Fix in mpc.py (plausibility -> BAD_INPUT, finite H/G check) and qp.py (total iteration '
-    'budget); diff in doc/faults.md.'))
-
 FAR_OUTSIDE = [
-    # formulation, label, state entries, offset, fails today
+    # formulation, label, state entries, offset, failed before plausibility + budget fixes
     ('torque', 'cables 0.1 m too short (tau ~ +48 N)', (0, 1), 0.1, False),
     ('torque', 'angle 4 rad (beyond the geometry)', (2,), 4.0 - math.pi / 2, False),
     ('torque', 'cables 1 km (sensor garbage)', (0, 1), 1e3, True),
@@ -103,7 +107,7 @@ FAR_OUTSIDE = [
 
 
 @pytest.mark.parametrize('form, label, idx, delta', [
-    pytest.param(*f[:4], marks=[_XFAIL_BUDGET] if f[4] else [], id=f'{f[0]}: {f[1]}')
+    pytest.param(*f[:4], id=f'{f[0]}: {f[1]}')
     for f in FAR_OUTSIDE])
 def test_an_implausible_state_falls_back_within_the_iteration_budget(form, label, idx, delta):
     s = _stack(form)
@@ -229,12 +233,6 @@ def test_the_node_counts_fallbacks_in_diagnostics_and_publishes_no_nan(ctx):
         node.destroy_node()
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    'an exception inside the MPC step (a numerical error in linearise/condense/proxsuite) '
-    'propagates out of the joint_states callback: the EventsExecutor stops and the '
-    'controller process dies (the actuator side then goes safe via its watchdog). Fix in '
-    'mpc_controller._step: catch, count as a fallback, publish the hold output; diff in '
-    'doc/faults.md.'))
 def test_an_exception_in_the_mpc_step_is_a_counted_fallback_not_a_crash(ctx):
     from tensegrity_mpc.mpc_controller import MPCController
     node = MPCController(context=ctx)

@@ -83,10 +83,6 @@ def test_stale_measurements_hold_the_motors_then_resume_with_consistent_data(loo
           f'({zero_after * TS * 1e3:.0f} ms) after the last sample')
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    'mpc_controller resumes on the first sample after a stale hold, whatever its timing: '
-    'a lone sample (or one whose stamp jumps) restarts the motors. Fix (mpc_controller.py, '
-    'see doc/faults.md): resume only after 2 consecutive samples one period apart.'))
 def test_after_a_stale_hold_a_lone_sample_does_not_restart_the_controller(ctx):
     from tensegrity_mpc.mpc_controller import MPCController
     node = MPCController(context=ctx)

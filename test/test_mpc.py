@@ -431,3 +431,42 @@ def test_an_unavoidable_tension_violation_is_softened_not_a_failure():
     assert res.status == MPCStatus.OK and 0.0 < res.plan.slack < 3.0
     assert np.all(np.isfinite(res.u))
     assert np.all(res.plan.tau >= LIM.tau_min - res.plan.slack - 1e-6)
+
+
+@pytest.mark.parametrize('formulation', ['torque', 'velocity'])
+def test_offset_free_model_reproduces_measured_tensions_and_estimated_torque_at_x(formulation):
+    # The corrected affine model must give, at the linearisation point, the accelerations
+    # the measurements imply: motors driven against the measured tensions, and the end
+    # effector by their torque plus the estimated disturbance (independent of f1..f6).
+    mpc = MPC(P, LIM, config(formulation=formulation))
+    x = equilibrium(math.radians(63)) + np.array([2e-4, -1e-4, 0.01, 0.0, 0.0, 0.2])
+    tau_meas = M.cable_tensions(P, x[:2], x[2]) + np.array([0.3, -0.2])
+    gamma = 4e-3
+    A_c, B_c, d_c, _ = mpc.form._corrected(x, tau_meas, gamma)
+    u = np.array([0.07, 0.05])
+    xdot = A_c @ x + B_c @ u + d_c
+    J = P.J
+    assert xdot[5] == pytest.approx((M.cable_torque(P, tau_meas, x[2]) + gamma) / J, rel=1e-9)
+    np.testing.assert_allclose(
+        xdot[3:5], (P.R * u - P.C_v * x[3:5] - P.R ** 2 * tau_meas) / P.I_m, rtol=1e-9)
+    # the Jacobian is the paper's: only the affine term moves
+    np.testing.assert_array_equal(A_c, M.linearize(P, x)[0])
+
+
+def test_offset_correction_is_low_passed_and_can_be_switched_off():
+    x = equilibrium(math.radians(70))
+    tau = M.cable_tensions(P, x[:2], x[2])
+    mpc = MPC(P, LIM, config(offset_filter_time=0.07))
+    seen = []
+    for _ in range(10):
+        tau_eff, _ = mpc._offset_correction(x, tau + 1.0, 0.0)
+        seen.append(tau_eff[0] - tau[0])
+    a = 0.007 / (0.007 + 0.07)
+    # first sample taken as is, then a first-order lag towards the constant error
+    np.testing.assert_allclose(seen, [1.0] * 10)
+    mpc.reset()
+    mpc._offset_correction(x, tau, 0.0)
+    tau_eff, _ = mpc._offset_correction(x, tau + 1.0, 0.0)
+    assert tau_eff[0] - tau[0] == pytest.approx(a)
+    off = MPC(P, LIM, config(offset_free=False))
+    assert off._offset_correction(x, tau + 1.0, 0.5) == (None, 0.0)

@@ -70,13 +70,33 @@ def test_velocity_and_acceleration_limits_hold():
 def test_anti_windup_keeps_the_integrator_bounded_and_the_overshoot_small():
     limited = TensionControlConfig(max_motor_velocity=2.0)
     no_aw = TensionControlConfig(max_motor_velocity=2.0, antiwindup_gain=0.0)
-    t_aw, _, tc_aw = cable(limited, [10.0, 4.0], 300)
-    t_no, _, _ = cable(no_aw, [10.0, 4.0], 300)
-    over_aw = np.max(t_aw[:, 0]) - 10.0
-    over_no = np.max(t_no[:, 0]) - 10.0
+    t_aw, _, tc_aw = cable(limited, [9.5, 4.5], 300)
+    t_no, _, _ = cable(no_aw, [9.5, 4.5], 300)
+    over_aw = np.max(t_aw[:, 0]) - 9.5
+    over_no = np.max(t_no[:, 0]) - 9.5
     assert over_aw < 0.5 * over_no
     assert over_aw < 0.3
-    np.testing.assert_allclose(t_aw[-1], [10.0, 4.0], atol=1e-2)
+    np.testing.assert_allclose(t_aw[-1], [9.5, 4.5], atol=1e-2)
+
+
+@pytest.mark.parametrize(('sp', 'meas', 'sign'), [
+    ([10.0, 6.0], [10.3, 6.0], +1),    # on tau_max, spring above it: may wind, never unwind
+    ([6.0, 4.0], [6.0, 3.7], -1),      # on tau_min, spring below it: may unwind, never wind
+])
+def test_a_set_point_on_a_limit_holds_the_motor_instead_of_servoing_against_the_spring(
+        sp, meas, sign):
+    i = 0 if sign > 0 else 1
+    yielding = TensionController(TensionControlConfig(), TS)
+    servo = TensionController(TensionControlConfig(yield_at_limits=False), TS)
+    for _ in range(20):
+        v_y = yielding.step(sp, meas)
+        v_s = servo.step(sp, meas)
+    assert sign * v_s[i] < -0.1           # a plain servo pulls the tension back to the limit
+    assert v_y[i] == 0.0                  # the yielding loop holds the cable where it is
+    assert yielding.integral[i] == 0.0    # and does not wind up meanwhile
+    # inside the limits both are the same PI loop
+    a, b = (TensionController(TensionControlConfig(yield_at_limits=y), TS) for y in (True, False))
+    np.testing.assert_array_equal(a.step([9.0, 5.0], [9.3, 4.7]), b.step([9.0, 5.0], [9.3, 4.7]))
 
 
 def test_setpoint_feedforward_follows_a_ramp_with_less_lag():
