@@ -36,7 +36,7 @@ from rclpy.lifecycle import Node as LifecycleNode
 from rclpy.lifecycle import State as LcState
 from rclpy.lifecycle import TransitionCallbackReturn
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray
+from std_msgs.msg import Float64, Float64MultiArray
 from std_srvs.srv import Trigger
 
 from tensegrity_hw.errors import HwError
@@ -76,8 +76,14 @@ class HwInterface(LifecycleNode):
                          ('tare', self._srv_tare)):
             self.create_service(Trigger, f'~/{name}', fn)
         self.create_timer(1.0, self._publish_diagnostics)
+        self._pub_gt = None
         if self._params['emulate_devices']:
             self._start_emulation()
+            # the emulated rig's truth, as plant_sim publishes it, and its external torque
+            self._pub_gt = self.create_publisher(JointState, io.TOPIC_GROUND_TRUTH,
+                                                 io.SENSOR_QOS)
+            self.create_subscription(Float64, io.TOPIC_EXTERNAL_TORQUE, self._on_torque,
+                                     io.COMMAND_QOS)
         if self._params['autostart']:
             self._autostart_timer = self.create_timer(0.05, self._autostart)
 
@@ -210,10 +216,22 @@ class HwInterface(LifecycleNode):
         if rig is None or rig.phase is not Phase.ACTIVE or not self.context.ok():
             return
         try:
-            self._pub_js.publish(io.joint_state_msg(s.t + self._stamp_offset, s.theta, s.rho,
-                                                    s.theta_dot, s.rho_dot, s.tau))
+            msg = io.joint_state_msg(s.t + self._stamp_offset, s.theta, s.rho, s.theta_dot,
+                                     s.rho_dot, s.tau)
+            self._pub_js.publish(msg)
+            truth = self._emu.truth_at(s.t) if self._pub_gt is not None else None
+            if truth is not None:
+                gt = io.state_to_joint_state(0.0, truth[0], truth[1], truth[2])
+                gt.header.stamp = msg.header.stamp
+                self._pub_gt.publish(gt)
         except RCLError:
             pass        # context shut down under the cycle thread (Ctrl-C): destroy follows
+
+    def _on_torque(self, msg: Float64) -> None:
+        if self._emu is None or not math.isfinite(msg.data):
+            self._drops += 1
+            return
+        self._emu.set_external_torque(float(msg.data))
 
     def _on_command(self, msg: Float64MultiArray) -> None:
         v = list(msg.data)

@@ -420,7 +420,7 @@ class _Series:
     refs: list[_Reference] = field(default_factory=list)
     held: dict[str, tuple[list[int], list[Any]]] = field(
         default_factory=lambda: defaultdict(lambda: ([], [])))
-    step: dict[int, tuple[float, float, float, float]] = field(default_factory=dict)
+    step: dict[float, tuple[float, float, float, float]] = field(default_factory=dict)
     modes: list[tuple[int, str]] = field(default_factory=list)
     run_info: list[tuple[int, dict[str, Any]]] = field(default_factory=list)
     param_events: list[dict[str, Any]] = field(default_factory=list)
@@ -499,13 +499,15 @@ def _decode(path: Path) -> _Series:
             if len(msg.data) == 2:
                 s.held[k][0].append(m.log_ns)
                 s.held[k][1].append(np.asarray(msg.data, dtype=float))
-        elif k == '/stiffness':
+        elif k in ('/stiffness', '/external_torque'):
             s.held[k][0].append(m.log_ns)
             s.held[k][1].append(float(msg.data))
         elif k == '/mpc_controller/step_info':
             d = np.asarray(msg.data, dtype=float)
             if d.size >= 4:
-                s.step[int(round(d[0] * 1e9))] = (d[1], d[2], d[3], d[4] if d.size > 4 else 0.0)
+                # d[0] is a float of ~1e9 s (0.2 us resolution): matched to the nearest
+                # sample stamp later, not on exact ns
+                s.step[float(d[0])] = (d[1], d[2], d[3], d[4] if d.size > 4 else 0.0)
         elif k == '/mpc_controller/mode':
             s.modes.append((m.log_ns, str(msg.data)))
         elif k == '/run_info':
@@ -652,6 +654,13 @@ def _build_runlog(s: _Series, sel: np.ndarray, start_ns: int, name: str,
     # the experiment starts with its first reference
     t0 = refs[0].start_ns
     keep = stamp >= t0
+    duration = info.get('duration')
+    if isinstance(duration, (int, float)) and duration > 0:
+        # the recorder outlives the run: end it where the experiment ended (sample
+        # round(duration / Ts) is the first one after the run, as in the live RunLog)
+        ts_nom = float(info.get('sample_time') or 0.007)
+        n_run = int(round(duration / ts_nom))
+        keep &= stamp < t0 + int(round((n_run - 0.5) * ts_nom * 1e9))
     if not np.any(keep):
         return None
     stamp, logt, pos, tau = stamp[keep], logt[keep], pos[keep], tau[keep]
@@ -714,13 +723,34 @@ def _build_runlog(s: _Series, sel: np.ndarray, start_ns: int, name: str,
     if '/stiffness' in s.held:
         ev, vals = s.held['/stiffness']
         d['k_theta'][:] = _held(logt, ev, vals, 1)
+    if '/external_torque' in s.held:
+        ev, vals = s.held['/external_torque']
+        d['ext_torque'][:] = _held(logt, ev, vals, 1)
     if s.step:
-        st = np.array([s.step.get(int(x), (np.nan,) * 4) for x in stamp])
+        st = _match_stamps(stamp, s.step, 0.5 * sample_time)
         d['solve_ms'][:] = st[:, 0]
         d['qp_iter'][:] = st[:, 2]
         ok = np.isfinite(st[:, 0])
         log.deadline_misses = int(np.count_nonzero(st[ok, 0] > 1000.0 * sample_time))
     return log
+
+
+def _match_stamps(stamp_ns: np.ndarray, rows: Mapping[float, tuple], tol_s: float,
+                  ) -> np.ndarray:
+    """Rows keyed by a float stamp (s), one per sample stamp (ns): the nearest within tol_s."""
+    keys = np.array(sorted(rows), dtype=float)
+    vals = np.array([rows[k] for k in keys], dtype=float)
+    out = np.full((stamp_ns.size, vals.shape[1]), np.nan)
+    # relative to the first sample, so that the float differences keep sub-us resolution
+    base = int(stamp_ns[0])
+    t = (stamp_ns - base) * 1e-9
+    k = keys - base * 1e-9
+    j = np.clip(np.searchsorted(k, t), 1, max(len(k) - 1, 1))
+    cand = np.stack([j - 1, np.minimum(j, len(k) - 1)])
+    best = cand[np.argmin(np.abs(k[cand] - t), axis=0), np.arange(t.size)]
+    ok = np.abs(k[best] - t) <= tol_s
+    out[ok] = vals[best[ok]]
+    return out
 
 
 def write_csv(log: RunLog, path: str | Path) -> Path:

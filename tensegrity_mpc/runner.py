@@ -39,6 +39,9 @@ def _parser() -> argparse.ArgumentParser:
                     help='ROS 2 parameter file(s) replacing the shipped config (repeatable)')
     ap.add_argument('--out', type=Path, default=None,
                     help='output directory (default runs/<timestamp>, runs/latest -> it)')
+    ap.add_argument('--hw-emulated', action='store_true',
+                    help='graph mode: hw_interface with emulated CANopen drives and sensor '
+                         'board (same plant, seed, profile) in place of plant_sim')
     ap.add_argument('--record', action='store_true',
                     help='graph mode: record one rosbag per experiment under OUT/bags/')
     ap.add_argument('--quiet', action='store_true', help='no progress output')
@@ -131,9 +134,15 @@ def main(argv: list[str] | None = None) -> int:
     out = _out_dir(args.out)
     progress = _Progress(args.quiet)
     mode = 'lockstep' if args.lockstep else 'graph'
+    if args.lockstep and (args.hw_emulated or args.record):
+        print('tensegrity-experiment: --hw-emulated and --record need graph mode (no '
+              '--lockstep)', file=sys.stderr)
+        return 2
+    plant = 'hw-emulated' if args.hw_emulated else 'sim'
     if not args.quiet:
-        print(f'tensegrity-experiment: {", ".join(names)} ({mode}, plant '
-              f'{args.plant_profile}, seed {args.seed}) -> {out}', file=sys.stderr)
+        print(f'tensegrity-experiment: {", ".join(names)} ({mode}'
+              f'{", " + plant if mode == "graph" else ""}, plant {args.plant_profile}, seed '
+              f'{args.seed}) -> {out}', file=sys.stderr)
     logs = {}
     t0 = time.monotonic()
     for name in names:
@@ -148,13 +157,14 @@ def main(argv: list[str] | None = None) -> int:
                                        plant_profile=args.plant_profile,
                                        formulation=args.formulation,
                                        params_files=args.params_file, record=args.record,
-                                       progress=progress)
+                                       progress=progress, plant=plant)
         log.meta['runner'] = mode
         log.save_npz(str(out / f'{name}.npz'))
         logs[name] = log
     wall = time.monotonic() - t0
     metrics = metrics_mod.summarise(logs)
     metrics['runner'] = {'mode': mode, 'seed': args.seed, 'plant_profile': args.plant_profile,
+                         'plant': None if args.lockstep else plant,
                          'wall_time_s': wall,
                          'simulated_time_s': sum(len(lg) * lg.sample_time for lg in logs.values())}
     metrics_mod.write_json(metrics, out / 'metrics.json')

@@ -15,6 +15,7 @@ energised (the plant has one enable for both drives).
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 import math
 import os
@@ -84,6 +85,9 @@ class EmulatedRig:
         self._thread: Optional[threading.Thread] = None
         self.free_steps = 0
         self.history: list[tuple[float, np.ndarray, tuple[float, float]]] = []
+        # what the devices sampled at each SYNC: (monotonic time, true state, true tensions,
+        # external torque), for the ground truth of the emulated rig
+        self.truths: deque[tuple[float, np.ndarray, np.ndarray, float]] = deque(maxlen=64)
 
     def start(self) -> EmulatedRig:
         """Power on every device not listed as missing, start housekeeping."""
@@ -122,6 +126,8 @@ class EmulatedRig:
             self.sync_times.append(now)
             x = self.plant.true_state
             m = self.plant.measure()
+            self.truths.append((now, x.copy(), self.plant.true_tensions.copy(),
+                                self.plant.external_torque))
             r = self.plant.true_params.R
             for i, d in enumerate(self.drives):
                 d.sync_sample((x[i] - self._rho_boot[i]) / r, x[3 + i] / r)
@@ -162,6 +168,22 @@ class EmulatedRig:
             msg = can.Message(arbitration_id=0x004, is_error_frame=True,
                               data=bytes([0, 0x30, 0, 0, 0, 0, 0, 0]), is_extended_id=False)
         self.bus.send(msg)
+
+    def truth_at(self, sync_time: float):
+        """Return (true state, true tensions, external torque) sampled at a SYNC.
+
+        ``sync_time`` is when the PC sent it (monotonic s); None if it was not seen (yet).
+        """
+        with self._lock:
+            for t, x, tau, g in reversed(self.truths):
+                if sync_time - 1e-4 <= t < sync_time + 0.5 * self.cfg.period:
+                    return x, tau, g
+        return None
+
+    def set_external_torque(self, torque_nm: float) -> None:
+        """Apply an external torque (N m) on the end effector from the next SYNC."""
+        with self._lock:
+            self.plant.set_external_torque(torque_nm)
 
     def demands(self) -> tuple[float, float]:
         """Velocity demands the drives apply now (rad/s)."""

@@ -152,16 +152,12 @@ def test_metrics_from_the_bag_equal_the_live_metrics(run):
         assert set(diff) <= allowed, {k: v for k, v in diff.items() if k not in allowed}
 
 
-@pytest.mark.xfail(strict=True, reason='bag_io.bag_to_runlogs keeps the samples after the '
-                   "run's end (run_info duration); fix proposed to bag_io's owner")
 def test_bag_io_ends_the_run_at_its_duration(run):
     out, live = run
     assert len(bag_io.bag_to_runlogs(out / 'bags' / NAME)[NAME]) == \
         len(live) - len(live.meta['lost_indices'])
 
 
-@pytest.mark.xfail(strict=True, reason='bag_io matches step_info on a float stamp rounded to '
-                   "ns; fix proposed to bag_io's owner")
 def test_bag_io_matches_step_info_on_the_stamp(run):
     out, live = run
     log = _window(bag_io.bag_to_runlogs(out / 'bags' / NAME)[NAME], live)
