@@ -86,13 +86,125 @@ def summary_rows(out_dir: Path) -> list[list[Any]]:
     return rows
 
 
+def _md_table(header: list[str], rows: list[list[Any]]) -> str:
+    lines = ['| ' + ' | '.join(header) + ' |', '|' + '---|' * len(header)]
+    lines += ['| ' + ' | '.join(common.fmt(c) for c in r) + ' |' for r in rows]
+    return '\n'.join(lines)
+
+
+def markdown(out_dir: Path) -> str:
+    """Return the tables of doc/performance.md rendered from the JSON results."""
+    parts = []
+
+    def load(name: str) -> dict[str, Any] | None:
+        try:
+            return json.loads((out_dir / f'{name}.json').read_text(encoding='utf-8'))
+        except (OSError, ValueError):
+            return None
+
+    def ld(load_: dict[str, Any]) -> str:
+        share = load_.get('others_cpu_share')
+        return (f'load average {load_["load_average_start"][0]} -> '
+                f'{load_["load_average_end"][0]}, other processes '
+                f'{"-" if share is None else f"{100 * share:.0f} %"} of the CPUs'
+                + (' (**contaminated**)' if load_.get('contaminated') else ''))
+
+    m = load('mpc_step')
+    if m:
+        mach = m['machine']
+        parts.append(f'Machine: {mach["cpu_model"]}, {mach["cores"]} cores, Python '
+                     f'{mach["python"]}, numpy {mach["numpy"]}, '
+                     + ', '.join(f'{b["internal_api"]} {b.get("version")} '
+                                 f'({b["num_threads"]} thread)' for b in mach['blas'])
+                     + f'; commit {mach["git_commit"]}, {mach["date"]}.')
+        rows = []
+        for form in ('torque', 'velocity'):
+            r = m['results'].get(form, {})
+            if r.get('absent'):
+                rows.append([form, 'absent', r.get('reason', '')] + [''] * 7)
+                continue
+            for hp, e in r.items():
+                rows.append([form, hp[2:], e['steps'], e['linearise_ms']['p50'],
+                             e['condense_ms']['p50'], e['qp_ms']['p50'], e['total_ms']['p50'],
+                             e['total_ms']['p99'], e['cpu']['total_ms']['p99'],
+                             e['cpu']['qp_ms']['p99'],
+                             'yes' if e['truncated'] else ''])
+        parts.append('### MPC step (ms), `bench.mpc_step`\n\n' + _md_table(
+            ['formulation', 'Hp=Hu', 'steps', 'linearise p50', 'condense p50', 'QP p50',
+             'total p50', 'total p99', 'total p99 (CPU)', 'QP p99 (CPU)', 'truncated'], rows)
+            + f'\n\n{ld(m["results"]["load"])}.')
+        b = m['results']['blas_threads']
+        parts.append(_md_table(
+            ['BLAS threads (torque, Hp=40)', 'total p50', 'total p99'],
+            [['1 (limit_blas_threads)', b['threads_one']['total_ms']['p50'],
+              b['threads_one']['total_ms']['p99']],
+             [f'default {b["default_num_threads"]}', b['threads_default']['total_ms']['p50'],
+              b['threads_default']['total_ms']['p99']],
+             ['ratio default / 1', b['ratio_default_over_one']['total_p50'],
+              b['ratio_default_over_one']['total_p99']]]))
+    q = load('qp_solvers')
+    if q:
+        r = q['results']
+        rows = [[n, v['time_ms']['p50'], v['time_ms']['p99'], v['cpu_ms']['p99'],
+                 v['p50_ratio_vs_proxsuite_warm'], v['iterations']['p50'],
+                 v['iterations']['max'], v['failed'],
+                 f'{v["max_deviation_vs_quadprog"]:.1e}'] for n, v in r['solvers'].items()]
+        parts.append(f'### QP solvers, `bench.qp_solvers` ({r["qps"]} QPs, '
+                     f'{r["n_variables"]} variables, {r["n_constraints"]} rows, active '
+                     f'constraints in {100 * r["active_constraint_share"]:.0f} %)\n\n'
+                     + _md_table(['solver', 'p50 ms', 'p99 ms', 'p99 CPU ms',
+                                  'p50 / proxsuite warm', 'iter p50', 'iter max', 'failed',
+                                  'max dev. vs quadprog'], rows)
+                     + f'\n\n{ld(r["load"])}.')
+    s = load('sim_speed')
+    if s:
+        ls = s['results']['lockstep']
+        rows = [[k, v['simulated_s'], v['wall_s'], v['real_time_factor'],
+                 v.get('cpu_real_time_factor')] for k, v in ls.items()
+                if isinstance(v, dict) and 'real_time_factor' in v]
+        pl = s['results']['plant']
+        rows.append(['plant alone', round(pl['samples'] * 0.007, 1), pl['wall_s'],
+                     pl['real_time_factor'], ''])
+        parts.append('### Lockstep speed, `bench.sim_speed`\n\n' + _md_table(
+            ['run', 'simulated s', 'wall s', 'x real time', 'x real time (CPU)'], rows)
+            + f'\n\n{ld(ls["load"])}.')
+        bd = s['results']['breakdown']
+        parts.append(_md_table(
+            [f'stage ({bd["experiment"]})', 'ms per loop step', 'share', 'p50 ms', 'p99 ms'],
+            [[k, v['ms_per_loop_step'], v['share'], (v['ms'] or {}).get('p50'),
+              (v['ms'] or {}).get('p99')] for k, v in bd['stages'].items()]))
+    lat = load('loop_latency')
+    if lat:
+        rows = []
+        for label, c in lat['results']['configs'].items():
+            if 'error' in c:
+                rows.append([label, 'error: ' + c['error'][:80]] + [''] * 8)
+                continue
+            rows.append([label, c['latency_ms']['p50'], c['latency_ms']['p99'],
+                         c['latency_ms']['max'], c['jitter_ms']['p99'],
+                         c['deadline_misses'], c.get('late_setpoints'), c['samples'],
+                         c['mpc_step_ms']['p99'], c['load'].get('others_cpu_share')])
+        parts.append(f'### ROS graph, `bench.loop_latency` '
+                     f'({lat["args"].get("duration") or 60:g} s per configuration)\n\n'
+                     + _md_table(['config', 'latency p50', 'latency p99', 'latency max',
+                                  'jitter p99', 'misses', 'late set-points', 'samples',
+                                  'MPC step p99', 'others CPU share'], rows)
+                     + f'\n\n{ld(lat["results"]["load"])}.')
+    return '\n\n'.join(parts) + '\n'
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = common.parser('', 'Run all benchmarks (make bench).')
     ap.prog = 'python -m bench'
     ap.add_argument('--only', nargs='+', choices=BENCHMARKS, default=list(BENCHMARKS))
     ap.add_argument('--duration', type=float, default=None,
                     help='loop_latency seconds per configuration (default 60, quick 5)')
+    ap.add_argument('--markdown', action='store_true',
+                    help='only print the doc/performance.md tables from existing results')
     args = ap.parse_args(argv)
+    if args.markdown:
+        print(markdown(args.out_dir))
+        return 0
     env = dict(os.environ)
     env.update(OPENBLAS_NUM_THREADS='1', OMP_NUM_THREADS='1', MKL_NUM_THREADS='1',
                ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', MPLBACKEND='Agg')
