@@ -117,6 +117,8 @@ class ClosedLoop:
         mode = None
         seg = None
         ref = None
+        hp = s.mpc.hp
+        self._clamped = 0
         # reference state at the current sample: the first preview point of the step before
         x_ref_now = np.concatenate([M.rho_for_tensions(s.p, exp.theta0, exp.tau0),
                                     [exp.theta0, 0.0, 0.0, 0.0]])
@@ -131,13 +133,14 @@ class ClosedLoop:
             new_seg = exp.segment_at(t)
             if new_seg is not seg:
                 seg, ref = new_seg, reference_of(new_seg)
+                previews, k_seg = self._segment_previews(ref, seg, exp, k), k
             torque = exp.external_torque_at(t)
             s.plant.set_external_torque(torque)
             meas = s.plant.measure()
             t0 = time.perf_counter()
             x_hat = s.estimator.update(meas.t, meas.theta, meas.rho, meas.rho_dot, meas.tau)
-            preview = s.builder.build(ref, t - seg.start)
-            res = s.mpc.step(x_hat, preview.x_ref, meas.tau, s.estimator.bias_torque)
+            x_ref = previews[k - k_seg + 1:k - k_seg + 1 + hp]
+            res = s.mpc.step(x_hat, x_ref, meas.tau, s.estimator.bias_torque)
             if res.motor_velocity_command is None:
                 cmd = s.tension.step(res.tension_setpoint, meas.tau)
             else:
@@ -148,7 +151,7 @@ class ClosedLoop:
             d['t'][k] = t
             d['theta_ref'][k] = x_ref_now[2]
             d['rho_ref'][k] = x_ref_now[:2]
-            x_ref_now = preview.x_ref[0]
+            x_ref_now = x_ref[0]
             d['theta_meas'][k] = meas.theta
             d['theta_true'][k] = s.plant.true_state[2]
             d['rho_meas'][k] = meas.rho
@@ -167,8 +170,31 @@ class ClosedLoop:
             if progress is not None and (k % 200 == 0 or k == n - 1):
                 progress(exp.name, (k + 1) * s.ts, exp.duration)
         log.deadline_misses = int(misses)
-        log.meta['reference_clamped'] = int(s.builder.clamped_total)
+        log.meta['reference_clamped'] = int(self._clamped)
         return log
+
+
+    def _segment_previews(self, ref: ReferenceTrajectory, seg: Segment, exp: Experiment,
+                          k0: int) -> np.ndarray:
+        """Desired states at every sample of a segment's reign (+ a horizon), in one call.
+
+        Row m is the desired state at sample k0 + m; the preview of step k is rows
+        k - k0 + 1 .. k - k0 + Hp, exactly what ``builder.build(ref, t_k)`` returns (the
+        central differences are local), at a fraction of the cost of one call per step.
+        """
+        s = self.s
+        ends = [g.start for g in exp.segments if g.start > seg.start + 1e-12]
+        end = min(ends) if ends else exp.duration
+        n = int(round((end - k0 * s.ts) / s.ts)) + s.mpc.hp + 2
+        b = self._long_builder(n)
+        pv = b.build(ref, k0 * s.ts - seg.start - s.ts)
+        self._clamped += pv.clamped
+        return pv.x_ref
+
+    def _long_builder(self, horizon: int) -> StateReferenceBuilder:
+        b = self.s.builder
+        return StateReferenceBuilder(b.p, b.limits, b.ts, horizon, b.pretension,
+                                     b.margin_fraction, b.max_margin)
 
 
 def run_lockstep(name: str, seed: int = 0, plant_profile: str = 'realistic',

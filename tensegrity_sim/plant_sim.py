@@ -51,7 +51,7 @@ NODE_DEFAULTS = {
     'initial_theta': math.pi / 2,
     'initial_tau': [0.0, 0.0],        # [0, 0]: nominal pretension at initial_theta
     'watchdog_cycles': 5,
-    'max_motor_velocity': 50.0,
+    'max_motor_velocity': 30.0,
     'publish_ground_truth': True,
     'catch_up_max': 5,
     'tension_guard': {'tau_min': 3.0, 'tau_max': 12.0, 'gain': 10.0,

@@ -124,6 +124,10 @@ def test_track_5s_through_hw_interface_is_within_twice_the_plant_sim_rmse(tmp_pa
     assert hw.meta['lost_samples'] < 0.05 * len(hw)
     assert np.all(np.isfinite(hw['theta_meas'])) and np.all(np.isfinite(hw['tau_cmd']))
     assert np.all((hw['tau_cmd'] >= 4.0 - 1e-9) & (hw['tau_cmd'] <= 10.0 + 1e-9))
-    # hw_interface publishes no ground truth
-    assert np.all(np.isnan(hw['theta_true']))
+    # in emulation hw_interface publishes the emulated plant's truth at each SYNC: the
+    # encoder reading is within half a count of it
+    ok = np.isfinite(hw['theta_true'])
+    assert np.count_nonzero(ok) > 0.9 * len(hw)
+    assert np.all(np.abs(hw['theta_meas'][ok] - hw['theta_true'][ok])
+                  <= 0.5 * 2 * np.pi / 1600 + 1e-9)
     assert rmse_hw <= 2.0 * rmse_sim, _overloaded(hw)
