@@ -25,8 +25,10 @@ $(STAMP): requirements.txt setup.py package.xml
 	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e . 2>&1 | grep -v '^WARNING: Location' ; test $${PIPESTATUS[0]} -eq 0
 	@touch $(STAMP)
 
+# The paper's four experiments on the ROS 2 graph (separate processes over DDS, real time,
+# about 2 minutes), one rosbag per experiment; DEMO_ARGS=--lockstep runs them in-process.
 demo: $(STAMP)
-	ROS_DOMAIN_ID=$${ROS_DOMAIN_ID:-$$(( RANDOM % 200 + 10 ))} $(VENV)/bin/tensegrity-experiment paper $(DEMO_ARGS)
+	ROS_DOMAIN_ID=$${ROS_DOMAIN_ID:-$$(( RANDOM % 200 + 10 ))} $(VENV)/bin/tensegrity-experiment paper $(if $(findstring --lockstep,$(DEMO_ARGS)),,--record) $(DEMO_ARGS)
 
 test: $(STAMP)
 	$(PY) -m pytest $(TEST_ARGS)
