@@ -26,6 +26,8 @@
       max_iter: 200
       warm_start: true         # from the shifted previous solution
       update_preconditioner: false
+      backend: proxsuite       # torque formulation: proxsuite | daqp
+      velocity_backend: daqp   # velocity formulation: proxsuite | daqp (doc/mpc.md, step time)
     # Torque formulation presets: Q over [rho1, rho2, theta, rho1_dot, rho2_dot, theta_dot],
     # R over [dC1, dC2]. Start values: paper section 4.
     presets:

@@ -33,7 +33,7 @@ import scipy.linalg.blas
 from tensegrity_mpc import model as M
 from tensegrity_mpc.model import ConfigError
 from tensegrity_mpc.prediction import input_integrator, Predictor
-from tensegrity_mpc.qp import DenseQP, QPSettings, QPStatus
+from tensegrity_mpc.qp import BACKENDS, DenseQP, QPSettings, QPStatus
 
 FORMULATIONS = ('torque', 'velocity')
 _FAR = 1.0e4            # far bound of one-sided tension rows (N)
@@ -204,11 +204,21 @@ class MPCConfig:
         eps_rel = _number(f'{pre}.solver.eps_rel', s.get('eps_rel', d.eps_rel))
         if eps_rel < 0.0:
             raise ConfigError(f'{pre}.solver.eps_rel must be >= 0, got {eps_rel!r}')
+        # One backend per formulation: the velocity formulation's QP (more rows, tension
+        # constraints) is solved far faster by DAQP's active set (doc/mpc.md).
+        backends = {}
+        for nm, dflt in (('backend', d.backend), ('velocity_backend', 'daqp')):
+            v = s.get(nm, dflt)
+            if v not in BACKENDS:
+                raise ConfigError(f'{pre}.solver.{nm} must be one of {list(BACKENDS)}, '
+                                  f'got {v!r}')
+            backends[nm] = v
         solver = QPSettings(
             eps_abs=_positive(f'{pre}.solver.eps_abs', s.get('eps_abs', d.eps_abs)),
             eps_rel=eps_rel,
             max_iter=_integer(f'{pre}.solver.max_iter', s.get('max_iter', d.max_iter), 1),
-            warm_start=ws, update_preconditioner=up)
+            warm_start=ws, update_preconditioner=up,
+            backend=backends['velocity_backend' if form == 'velocity' else 'backend'])
         return cls(sample_time=ts, formulation=form, horizon_p=hp, horizon_u=hu, mode=mode,
                    presets=presets, tension_conversion=conv, tension_lookahead=look,
                    tension_constraints=tc, tension_margin=margin, offset_free=of,
@@ -605,6 +615,12 @@ class MPC:
         A, B, d = f.model(x, tau_measured, disturbance)
         t1 = time.perf_counter()
         pr = self._pred.build(A, B, d)
+        if self._tau_err is not None and tau_measured is not None:
+            # Cable references come from tensions through eq. (2) with the nominal k: shift
+            # them by the measured tension error so the rig reaches the tensions (and so the
+            # stiffness) they stand for, not just the nominal cable lengths.
+            x_ref = x_ref.copy()
+            x_ref[:, :2] -= self._tau_err / self.p.k
         T = f.reference(x_ref).reshape(-1)
         free = pr.Psi @ xs + pr.gamma @ u_prev + pr.D      # prediction with dU = 0
         eps = T - free

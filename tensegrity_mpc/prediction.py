@@ -2,7 +2,10 @@
 """Condensed prediction of eq. (17) for a linear time-invariant model over the horizon.
 
 ``Y = Psi x_k + gamma u_{k-1} + D + Theta dU`` with ``x+ = A x + B u + d``, input held
-after the control horizon Hu (``du_{k+j} = 0`` for j >= Hu).
+after the control horizon Hu (``du_{k+j} = 0`` for j >= Hu). Move blocking generalises Hu:
+the input may change only at given steps ``starts`` (``0 = s_0 < s_1 < ... < Hp``) and is
+held in between and after the last one; ``dU`` then holds one increment per start (Hu = n
+is ``starts = 0..n-1``).
 
 Everything is built from the matrix powers ``A^0..A^Hp``, obtained by repeated doubling
 (about log2(Hp) batched products), and cumulative sums; Theta is gathered from the cumulative
@@ -50,17 +53,25 @@ class Predictor:
     Args:
         nx, nu: state and input dimensions.
         hp: prediction horizon (steps), >= 1.
-        hu: control horizon (steps), 1 <= hu <= hp.
+        hu: control horizon (steps), 1 <= hu <= hp; the number of increments.
+        starts: optional move blocking, the steps (hu of them, increasing, first 0, < hp)
+            at which the input may change; default ``0..hu-1``.
 
     """
 
-    def __init__(self, nx: int, nu: int, hp: int, hu: int) -> None:
+    def __init__(self, nx: int, nu: int, hp: int, hu: int,
+                 starts: np.ndarray | None = None) -> None:
         if not 1 <= hu <= hp:
             raise ValueError(f'need 1 <= Hu <= Hp, got Hp = {hp}, Hu = {hu}')
+        s = np.arange(hu) if starts is None else np.asarray(starts, dtype=int).reshape(-1)
+        if (s.size != hu or s[0] != 0 or s[-1] >= hp or np.any(np.diff(s) <= 0)):
+            raise ValueError(f'move-blocking starts must be {hu} increasing steps from 0 to '
+                             f'< Hp = {hp}, got {s.tolist()}')
         self.nx, self.nu, self.hp, self.hu = nx, nu, hp, hu
+        self.starts = s
         j = np.arange(hp)[:, None]
-        i = np.arange(hu)[None, :]
-        # Block (j, i) of Theta is S_{j-i+1} = sum_{l=0}^{j-i} A^l B for j >= i, else 0;
+        i = s[None, :]
+        # Block (j, i) of Theta is S_{j-s_i+1} = sum_{l=0}^{j-s_i} A^l B for j >= s_i, else 0;
         # index 0 of the padded table below is the zero block.
         self._theta_index = np.where(j >= i, j - i + 1, 0)
 

@@ -1,11 +1,20 @@
 # SPDX-License-Identifier: Apache-2.0
-"""A reusable dense QP ``min 1/2 x' H x + g' x  s.t.  l <= C x <= u`` on proxsuite's ProxQP.
+"""A reusable dense QP ``min 1/2 x' H x + g' x  s.t.  l <= C x <= u``: ProxQP or DAQP.
 
-The solver object is created once and updated every control step (``QP.update``), so its
-workspace and preconditioner are reused. Two things make the MPC's QP well posed for an
-absolute-tolerance solver whatever the weights' magnitudes (the paper's R is 9e8):
-variables are scaled by a fixed vector (``x = s * z``) and the cost is normalised by its
-largest diagonal entry, which changes neither the minimiser nor the feasible set.
+Two backends behind one interface (``QPSettings.backend``):
+
+* ``proxsuite``: ProxQP's dense augmented-Lagrangian solver. The solver object is created
+  once and updated every control step (``QP.update``), so its workspace and preconditioner
+  are reused.
+* ``daqp``: DAQP's dual active-set solver (one ``daqp.Model`` reused; each solve starts from
+  the previous working set). On small dense QPs with few active constraints it needs a
+  handful of iterations where ProxQP needs tens (see doc/mpc.md). Rows of C with a single
+  non-zero entry become DAQP's simple bounds (cheaper than general rows).
+
+Two things make the MPC's QP well posed for an absolute-tolerance solver whatever the
+weights' magnitudes (the paper's R is 9e8): variables are scaled by a fixed vector
+(``x = s * z``) and the cost is normalised by its largest diagonal entry, which changes
+neither the minimiser nor the feasible set.
 """
 
 from __future__ import annotations
@@ -13,10 +22,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 import enum
 import math
+from types import SimpleNamespace
 from typing import NamedTuple
 
+import daqp
 import numpy as np
 import proxsuite
+
+BACKENDS = ('proxsuite', 'daqp')
+_DAQP_INF = 1.0e30      # DAQP's infinity (no bound)
 
 
 class QPStatus(enum.IntEnum):
@@ -37,6 +51,10 @@ _PROXQP_STATUS = {
     proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE: QPStatus.SOLVED,
     proxsuite.proxqp.QPSolverOutput.PROXQP_DUAL_INFEASIBLE: QPStatus.DUAL_INFEASIBLE,
 }
+# DAQP exit flags: 1 optimal, 2 soft optimal, -1 infeasible, -2 cycling, -3 unbounded,
+# -4 iteration limit, -5 non-convex, -6 overdetermined initial working set.
+_DAQP_STATUS = {1: QPStatus.SOLVED, 2: QPStatus.SOLVED, -1: QPStatus.PRIMAL_INFEASIBLE,
+                -3: QPStatus.DUAL_INFEASIBLE, -4: QPStatus.MAX_ITER}
 
 
 @dataclass(frozen=True)
@@ -49,6 +67,7 @@ class QPSettings:
     warm_start: bool = True
     update_preconditioner: bool = False
     closest_feasible: bool = False   # if infeasible, return the closest feasible solution
+    backend: str = 'proxsuite'       # one of BACKENDS
 
 
 class QPSolution(NamedTuple):
@@ -62,7 +81,7 @@ class QPSolution(NamedTuple):
 
 
 class DenseQP:
-    """Dense inequality-constrained QP with a persistent proxsuite solver.
+    """Dense inequality-constrained QP with a persistent solver (proxsuite or DAQP).
 
     Args:
         n: number of variables.
@@ -82,11 +101,17 @@ class DenseQP:
         self._s = s
         self._ss = np.outer(s, s)
         self._diag = np.diag_indices(self.n)
+        if self.settings.backend not in BACKENDS:
+            raise ValueError(f'backend must be one of {list(BACKENDS)}, '
+                             f'got {self.settings.backend!r}')
+        self._daqp = self.settings.backend == 'daqp'
         self._Cs: np.ndarray | None = None
         self._solver = self._new_solver()
         self._initialised = False
 
-    def _new_solver(self) -> proxsuite.proxqp.dense.QP:
+    def _new_solver(self) -> proxsuite.proxqp.dense.QP | SimpleNamespace:
+        if self._daqp:
+            return self._new_daqp()
         qp = proxsuite.proxqp.dense.QP(self.n, 0, self.n_in)
         qp.settings.eps_abs = self.settings.eps_abs
         qp.settings.eps_rel = self.settings.eps_rel
@@ -103,6 +128,11 @@ class DenseQP:
         qp.settings.eps_primal_inf = 1e-14
         qp.settings.eps_dual_inf = 1e-14
         return qp
+
+    def _new_daqp(self) -> SimpleNamespace:
+        # The model plus the arrays it was set up with (kept alive, and reused in place).
+        return SimpleNamespace(model=daqp.Model(), settings=SimpleNamespace(), layout=None,
+                               data=None)
 
     def reset(self) -> None:
         """Forget the previous problem (next solve re-initialises and cold-starts)."""
@@ -129,6 +159,8 @@ class DenseQP:
             self._Cs = C * s
         elif self._Cs is None:
             raise ValueError('the first solve needs the constraint matrix C')
+        if self._daqp:
+            return self._solve_daqp(Hs, gs, C is not None, l, u, c)
         qp = self._solver
         try:
             if not self._initialised:
@@ -163,3 +195,74 @@ class DenseQP:
             # A failed solve leaves proxsuite's internal state unreliable as a warm start.
             self.reset()
         return QPSolution(x, z, status, int(res.info.iter), closest)
+
+    # --- DAQP ----------------------------------------------------------------------------
+
+    def _daqp_layout(self, Cs: np.ndarray) -> SimpleNamespace:
+        """Split C into simple bounds (rows with one non-zero, one per variable) and rows."""
+        nz = Cs != 0.0
+        single = np.flatnonzero(nz.sum(axis=1) == 1)
+        var = np.argmax(nz[single], axis=1)
+        # One bound row per variable at most; the first wins, others stay general rows.
+        var, first = np.unique(var, return_index=True)
+        brow = single[first]
+        general = np.setdiff1d(np.arange(self.n_in), brow)
+        nb = int(var[-1]) + 1 if var.size else 0    # DAQP bounds the first nb variables
+        return SimpleNamespace(nb=nb, brow=brow, bcol=var, general=general, coef=Cs[brow, var])
+
+    def _solve_daqp(self, Hs: np.ndarray, gs: np.ndarray, new_c: bool, l: np.ndarray,  # noqa: E741
+                    u: np.ndarray, c: float) -> QPSolution:
+        sv = self._solver
+        if new_c or sv.layout is None:
+            lay = self._daqp_layout(self._Cs)
+            structural = sv.layout is None or not (
+                np.array_equal(lay.brow, sv.layout.brow) and np.array_equal(lay.bcol,
+                                                                            sv.layout.bcol))
+            sv.layout = lay
+            A = np.ascontiguousarray(self._Cs[lay.general])
+        else:
+            lay, structural, A = sv.layout, False, None
+        # Bounds of the first nb variables (from their single-entry rows), then the rows.
+        nb = lay.nb
+        bu = np.empty(nb + lay.general.size)
+        bl = np.empty_like(bu)
+        bu[:nb], bl[:nb] = _DAQP_INF, -_DAQP_INF
+        a = lay.coef
+        lo, hi = l[lay.brow] / a, u[lay.brow] / a
+        neg = a < 0.0
+        lo[neg], hi[neg] = hi[neg], lo[neg]
+        bu[lay.bcol], bl[lay.bcol] = np.minimum(hi, _DAQP_INF), np.maximum(lo, -_DAQP_INF)
+        bu[nb:] = np.minimum(u[lay.general], _DAQP_INF)
+        bl[nb:] = np.maximum(l[lay.general], -_DAQP_INF)
+        Hs = np.ascontiguousarray(Hs)
+        m = sv.model
+        try:
+            if structural or not self._initialised:
+                sv.model = m = daqp.Model()
+                flag, _ = m.setup(Hs, gs, A, bu, bl)
+                st = self.settings
+                m.settings = {'iter_limit': int(st.max_iter),
+                              'primal_tol': min(1e-6, float(st.eps_abs))}
+                self._initialised = True
+            else:
+                flag = m.update(H=Hs, f=gs, A=A, bupper=bu, blower=bl)
+            # Keep what DAQP was given alive until the next call (A only when re-sent).
+            sv.data = (Hs, gs, A if A is not None else sv.data[2], bu, bl)
+            if flag < 0:
+                raise RuntimeError(f'DAQP setup failed ({flag})')
+            xs, _, exitflag, info = m.solve()
+        except (RuntimeError, ValueError, TypeError):
+            self.reset()
+            return QPSolution(np.full(self.n, np.nan), np.zeros(self.n_in), QPStatus.ERROR, 0)
+        status = _DAQP_STATUS.get(int(exitflag), QPStatus.ERROR)
+        x = np.asarray(xs, dtype=float) * self._s
+        lam = np.asarray(info['lam'], dtype=float)
+        z = np.zeros(self.n_in)
+        z[lay.general] = lam[nb:]
+        z[lay.brow] = lam[lay.bcol] / a
+        z *= c
+        if status == QPStatus.SOLVED and not math.isfinite(float(x.sum() + z.sum())):
+            status = QPStatus.NOT_FINITE
+        if status != QPStatus.SOLVED:
+            self.reset()
+        return QPSolution(x, z, status, int(info['iterations']))
