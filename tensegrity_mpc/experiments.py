@@ -144,22 +144,26 @@ def stiffness_experiment(p: M.MechanismParams, limits: M.TensionLimits,
     tau_i = M.tensions_for_lambda(p, thf, pretension_lambda(p, thf, limits, pretension))
     tau_f = M.tensions_for_lambda(p, thf, M.lambda_bounds(p, thf, limits).lam_max)
     rho_i, rho_f = M.rho_for_tensions(p, thf, tau_i), M.rho_for_tensions(p, thf, tau_f)
-    times = np.arange(0.0, modulation_time + 1e-9, REFERENCE_PERIOD)
-    s = (times / modulation_time)[:, None]
+    # The modulation segment starts with the hold: the controller switches to the stiffness
+    # weights as tracking ends and settles the cables at rho^i before they start to move,
+    # so the ramp starts from rest instead of from wherever the tracking weights left them.
+    times = np.arange(0.0, hold_time + modulation_time + 1e-9, REFERENCE_PERIOD)
+    s = np.clip((times - hold_time) / modulation_time, 0.0, 1.0)[:, None]
     rho = rho_i + s * (rho_f - rho_i)
-    rho_dot = np.broadcast_to((rho_f - rho_i) / modulation_time, rho.shape)
+    rho_dot = np.where((times > hold_time)[:, None], (rho_f - rho_i) / modulation_time, 0.0)
     mod_pos = np.column_stack([np.full(times.size, thf), rho])
     mod_vel = np.column_stack([np.zeros(times.size), rho_dot])
-    track = _tracking_segment(track_time, t_mod, th0, thf)
-    modulation = Segment(t_mod, ('theta', 'cable_1', 'cable_2'), times, mod_pos, mod_vel)
+    track = _tracking_segment(track_time, track_time, th0, thf)
+    modulation = Segment(track_time, ('theta', 'cable_1', 'cable_2'), times, mod_pos, mod_vel)
     return Experiment(
         name='stiffness_70deg', duration=total, theta0=th0, tau0=tau0,
         segments=(track, modulation),
         phases=(Phase(PHASE_TRACKING, 0.0, track_time, 'tracking'),
-                Phase(PHASE_HOLD, track_time, t_mod, 'tracking'),
+                Phase(PHASE_HOLD, track_time, t_mod, 'stiffness'),
                 Phase(PHASE_STIFFNESS, t_mod, total, 'stiffness')),
-        description=f'90 -> {theta_deg:g} deg in {track_time:g} s, {hold_time:g} s hold, '
-                    f'{modulation_time:g} s stiffness modulation to lambda_max',
+        description=f'90 -> {theta_deg:g} deg in {track_time:g} s, {hold_time:g} s hold at '
+                    f'rho^i (stiffness weights), {modulation_time:g} s stiffness modulation '
+                    'to lambda_max',
         extra={'tau_i': tau_i.tolist(), 'tau_f': tau_f.tolist(),
                'k_theta_i': M.angular_stiffness(p, thf, tau_i),
                'k_theta_f': M.angular_stiffness(p, thf, tau_f)},

@@ -9,6 +9,8 @@ stored reference (test/data/paper_lockstep_metrics.json) catches silent regressi
 import json
 import math
 from pathlib import Path
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -17,6 +19,7 @@ from tensegrity_mpc import metrics
 from tensegrity_mpc import model as M
 from tensegrity_mpc.closed_loop import run_lockstep
 from tensegrity_mpc.experiments import GROUPS
+from tensegrity_mpc.runlog import RunLog
 
 REFERENCE = Path(__file__).parent / 'data' / 'paper_lockstep_metrics.json'
 PAPER_RMSE = {'track_30s': 0.47, 'track_5s': 1.28, 'track_1s': 4.36}
@@ -70,10 +73,20 @@ def test_metrics_match_the_stored_reference_run(runs):
             assert got == pytest.approx(value, rel=0.05, abs=0.01), (name, key)
 
 
-def test_lockstep_is_deterministic_for_a_seed():
-    a = run_lockstep('track_1s', seed=5)
-    b = run_lockstep('track_1s', seed=5)
-    c = run_lockstep('track_1s', seed=6)
+def _lockstep_in_a_fresh_process(tmp_path, seed, name='track_1s'):
+    out = tmp_path / f'{name}-{seed}-{len(list(tmp_path.iterdir()))}'
+    proc = subprocess.run(
+        [sys.executable, '-m', 'tensegrity_mpc.runner', name, '--lockstep', '--seed',
+         str(seed), '--out', str(out), '--quiet'], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    return RunLog.load_npz(str(out / f'{name}.npz'))
+
+
+def test_lockstep_is_deterministic_for_a_seed(tmp_path):
+    # The contract is the CLI's: the same --seed gives the same run, process after process.
+    a = _lockstep_in_a_fresh_process(tmp_path, 5)
+    b = _lockstep_in_a_fresh_process(tmp_path, 5)
+    c = _lockstep_in_a_fresh_process(tmp_path, 6)
     for key in ('theta_meas', 'tau_meas', 'motor_vel_cmd'):
         np.testing.assert_array_equal(a[key], b[key])
     assert not np.array_equal(a['tau_meas'], c['tau_meas'])
