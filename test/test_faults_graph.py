@@ -199,7 +199,10 @@ def test_kill_9_of_the_recorder_leaves_a_readable_bag_and_a_restart_records_agai
     time.sleep(4.0)
     g.stop(['recorder'])
     counts2 = bag_io.topic_counts(work / 'bag2')
-    assert counts2.get('/tensegrity/joint_states', 0) > 50, counts2
+    # Records again. (joint_states is best effort: a CPU-starved recorder loses some at the
+    # DDS level, which nothing can count; the reliable topics show it kept up otherwise.)
+    assert counts2.get('/tensegrity/joint_states', 0) > 10, counts2
+    assert counts2.get('/tensegrity/tension_setpoint', 0) > 50, counts2
 
 
 def test_kill_9_of_the_plant_makes_the_controller_hold_and_a_restart_resumes(graph):

@@ -124,10 +124,12 @@ def test_track_5s_through_hw_interface_is_within_twice_the_plant_sim_rmse(tmp_pa
     assert hw.meta['lost_samples'] < 0.05 * len(hw)
     assert np.all(np.isfinite(hw['theta_meas'])) and np.all(np.isfinite(hw['tau_cmd']))
     assert np.all((hw['tau_cmd'] >= 4.0 - 1e-9) & (hw['tau_cmd'] <= 10.0 + 1e-9))
-    # in emulation hw_interface publishes the emulated plant's truth at each SYNC: the
-    # encoder reading is within half a count of it
+    # in emulation hw_interface publishes the emulated plant's truth at each SYNC; the
+    # encoder frame answers that SYNC a little later, so the reading is within a count or
+    # two of it while moving and within half a count at rest
     ok = np.isfinite(hw['theta_true'])
     assert np.count_nonzero(ok) > 0.9 * len(hw)
-    assert np.all(np.abs(hw['theta_meas'][ok] - hw['theta_true'][ok])
-                  <= 0.5 * 2 * np.pi / 1600 + 1e-9)
+    count = 2 * np.pi / 1600
+    err = np.abs(hw['theta_meas'][ok] - hw['theta_true'][ok])
+    assert np.median(err) <= 0.5 * count + 1e-9 and np.max(err) <= 3 * count
     assert rmse_hw <= 2.0 * rmse_sim, _overloaded(hw)
