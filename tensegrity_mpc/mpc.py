@@ -481,6 +481,7 @@ class MPC:
             scale = np.append(scale, _SLACK_SCALE)
         self._scale = scale
         self._qp = DenseQP(n_var, n_in, cfg.solver, scale)
+        self._H = np.zeros((n_var, n_var))
         self._n_u, self._n_var = n_u, n_var
         self._c_sent = False
         self._tril = np.tril_indices(n_u, -1)
@@ -640,7 +641,7 @@ class MPC:
             self._u[row:row + n_u] = np.tile(self._rate, hu)
             row += n_u
         if self._state_rows:
-            H = np.zeros((self._n_var, self._n_var))
+            H = self._H          # slack row/column stay zero but for the diagonal
             H[:n_u, :n_u] = Huu
             G = np.append(Guu, 0.0)
             # Slack weights relative to the problem's own curvature, so that the scaled QP
@@ -649,14 +650,19 @@ class MPC:
             H[-1, -1] = w
             G[-1] = _SLACK_PENALTY * w * _SLACK_SCALE
             K, k0 = tension_map(self.p, x)
-            # Tensions of all predicted states: blockdiag(K) (free + Theta dU) + k0.
-            Kt = np.zeros((2, self.nx))
-            Kt[:, :3] = K
-            tau_free = (free.reshape(self.hp, self.nx) @ Kt.T + k0).reshape(-1)
-            KTh = (Kt @ pr.Theta.reshape(self.hp, self.nx, n_u)).reshape(-1, n_u)
+            # Tensions of all predicted states: blockdiag(K) (free + Theta dU) + k0. K acts
+            # on (rho1, rho2, theta) with K = [[k, 0, -f1], [0, k, f2]]: elementwise on the
+            # state rows of Theta instead of Hp small products.
             nt = 2 * self.hp
-            self._C[row:row + nt, :n_u] = KTh
-            self._C[row + nt:row + 2 * nt, :n_u] = KTh
+            Y3 = free.reshape(self.hp, self.nx)[:, :3]
+            tau_free = (Y3 @ K.T + k0).reshape(-1)
+            T3 = pr.Theta.reshape(self.hp, self.nx, n_u)
+            KTh = self._C[row:row + nt, :n_u].reshape(self.hp, 2, n_u)
+            np.multiply(T3[:, 0], K[0, 0], out=KTh[:, 0])
+            KTh[:, 0] += K[0, 2] * T3[:, 2]
+            np.multiply(T3[:, 1], K[1, 1], out=KTh[:, 1])
+            KTh[:, 1] += K[1, 2] * T3[:, 2]
+            self._C[row + nt:row + 2 * nt, :n_u] = self._C[row:row + nt, :n_u]
             # A hair inside, so that the solver's tolerance cannot put the plan outside.
             m = self.cfg.tension_margin + 1e-6
             self._l[row:row + nt] = self.limits.tau_min + m - tau_free

@@ -213,15 +213,19 @@ class DenseQP:
     def _solve_daqp(self, Hs: np.ndarray, gs: np.ndarray, new_c: bool, l: np.ndarray,  # noqa: E741
                     u: np.ndarray, c: float) -> QPSolution:
         sv = self._solver
-        if new_c or sv.layout is None:
-            lay = self._daqp_layout(self._Cs)
-            structural = sv.layout is None or not (
-                np.array_equal(lay.brow, sv.layout.brow) and np.array_equal(lay.bcol,
-                                                                            sv.layout.bcol))
-            sv.layout = lay
-            A = np.ascontiguousarray(self._Cs[lay.general])
-        else:
-            lay, structural, A = sv.layout, False, None
+        lay, structural, A = sv.layout, False, None
+        if new_c or lay is None:
+            Cs = self._Cs
+            # The bound rows found once stay bound rows while they keep their single entry
+            # (the MPC's constant input rows); otherwise split again and set up anew.
+            if lay is None or np.count_nonzero(Cs[lay.brow]) != lay.brow.size or not np.all(
+                    Cs[lay.brow, lay.bcol]):
+                lay = self._daqp_layout(Cs)
+                structural = True
+                sv.layout = lay
+            else:
+                lay.coef = Cs[lay.brow, lay.bcol]
+            A = np.ascontiguousarray(Cs[lay.general])
         # Bounds of the first nb variables (from their single-entry rows), then the rows.
         nb = lay.nb
         bu = np.empty(nb + lay.general.size)
