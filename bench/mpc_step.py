@@ -67,7 +67,7 @@ def _source_key(experiments: tuple[str, ...]) -> str:
 
 def record_sequence(experiments: tuple[str, ...]) -> dict[str, Any]:
     """Run the experiments in lockstep (torque, seed 0) and record every MPC step's inputs."""
-    from tensegrity_mpc.closed_loop import _exp_kwargs, build_stack, ClosedLoop
+    from tensegrity_mpc.closed_loop import _exp_kwargs, build_stack, ClosedLoop, reference_of
     from tensegrity_mpc.experiments import get_experiment
     from tensegrity_mpc.reference import StateReferenceBuilder
 
@@ -81,19 +81,22 @@ def record_sequence(experiments: tuple[str, ...]) -> dict[str, Any]:
                                              pretension=b.pretension,
                                              margin_fraction=b.margin_fraction,
                                              max_margin=b.max_margin)
-        stash: dict[str, np.ndarray] = {}
-        orig_build, mpc = b.build, stack.mpc
+        mpc = stack.mpc
         orig_step = mpc.step
+        exp = get_experiment(name, stack.p, stack.limits, **_exp_kwargs(stack))
+        counter = [0]
 
-        def build(ref, t_k, _orig=orig_build, _long=long_builder, _stash=stash):
-            _stash['x_ref'] = _long.build(ref, t_k).x_ref
-            return _orig(ref, t_k)
-
-        def step(x, x_ref, *extra, _orig=orig_step, _mpc=mpc, _stash=stash, _ei=ei, **kw):
+        def step(x, x_ref, *extra, _orig=orig_step, _mpc=mpc, _ei=ei, _exp=exp, _k=counter,
+                 _long=long_builder, _ts=stack.ts, **kw):
             # Whatever else the loop passes (tau_measured, disturbance, ...) is replayed too.
             extras.append(_extra_args(_orig, extra, kw))
             xs.append(np.array(x, dtype=float))
-            xrefs.append(_stash['x_ref'])
+            # A preview long enough for every horizon the benchmark replays (the loop's own
+            # is Hp long), from the reference segment in force at this step.
+            t = _k[0] * _ts
+            _k[0] += 1
+            seg = _exp.segment_at(t)
+            xrefs.append(_long.build(reference_of(seg), t - seg.start).x_ref)
             u = _mpc.u_prev
             uprevs.append(np.full(2, np.nan) if u is None else u)
             mode = _mpc.pending or _mpc.mode
@@ -103,9 +106,7 @@ def record_sequence(experiments: tuple[str, ...]) -> dict[str, Any]:
             exps.append(_ei)
             return _orig(x, x_ref, *extra, **kw)
 
-        b.build = build
         mpc.step = step
-        exp = get_experiment(name, stack.p, stack.limits, **_exp_kwargs(stack))
         t0 = time.perf_counter()
         ClosedLoop(stack).run(exp)
         wall[name] = time.perf_counter() - t0
