@@ -48,6 +48,11 @@
     velocity:
       max_motor_velocity: 30.0       # rad/s (motor shaft)
       max_motor_acceleration: 3000.0 # rad/s^2
+      # Move blocking: the cable velocity may change only at the start of each block (steps
+      # of sample_time, summing to horizon_p) and is held within it: 16 increments instead
+      # of 40, fine steps first. Tracks like Hu = 40 (track_1s 0.09 vs 0.08 deg), half the
+      # step time (doc/mpc.md). [] = horizon_u single steps.
+      move_blocks: [1, 1, 1, 1, 1, 1, 2, 2, 2, 3, 3, 4, 4, 5, 5, 4]
       # Velocity formulation presets: Q over [rho1, rho2, theta, theta_dot], R over
       # [d rho1_dot, d rho2_dot] (m/s).
       presets:

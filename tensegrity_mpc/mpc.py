@@ -123,6 +123,9 @@ class MPCConfig:
     offset_filter_time: float = 0.1    # s, low-pass on the tension correction (sensor noise)
     velocity: VelocityLimits = VelocityLimits()
     solver: QPSettings = QPSettings()
+    #: velocity formulation: move blocking, block lengths in steps (one increment per block,
+    #: input held within it and after the last); empty = Hu single steps
+    move_blocks: tuple[int, ...] = ()
 
     @property
     def nx(self) -> int:
@@ -194,6 +197,17 @@ class MPCConfig:
                       vel.get('max_motor_velocity', VelocityLimits.max_motor_velocity)),
             _positive(f'{pre}.velocity.max_motor_acceleration',
                       vel.get('max_motor_acceleration', VelocityLimits.max_motor_acceleration)))
+        blocks: tuple[int, ...] = ()
+        raw_blocks = vel.get('move_blocks') or []
+        if form == 'velocity' and raw_blocks:
+            where_b = f'{pre}.velocity.move_blocks'
+            if not isinstance(raw_blocks, (list, tuple)):
+                raise ConfigError(f'{where_b} must be a list of block lengths, got '
+                                  f'{raw_blocks!r}')
+            blocks = tuple(_integer(f'{where_b}[{i}]', b, 1) for i, b in enumerate(raw_blocks))
+            if sum(blocks) > hp:
+                raise ConfigError(f'{where_b} covers {sum(blocks)} steps, more than horizon_p '
+                                  f'({hp})')
         s = dict(p.get('solver') or {})
         d = QPSettings()
         ws = s.get('warm_start', d.warm_start)
@@ -222,7 +236,7 @@ class MPCConfig:
         return cls(sample_time=ts, formulation=form, horizon_p=hp, horizon_u=hu, mode=mode,
                    presets=presets, tension_conversion=conv, tension_lookahead=look,
                    tension_constraints=tc, tension_margin=margin, offset_free=of,
-                   offset_filter_time=oft, velocity=vl, solver=solver)
+                   offset_filter_time=oft, velocity=vl, solver=solver, move_blocks=blocks)
 
 
 # --- formulations ----------------------------------------------------------------------------
@@ -439,8 +453,18 @@ class MPC:
         self.form = make_formulation(p, limits, cfg)
         f = self.form
         nx, nu, hp, hu = f.nx, f.nu, cfg.horizon_p, cfg.horizon_u
+        # Move blocking (velocity formulation): one increment per block; hu then counts the
+        # increments (decision steps ``_starts``), not steps.
+        blocks = cfg.move_blocks if f.name == 'velocity' else ()
+        self._starts = (np.concatenate([[0], np.cumsum(blocks[:-1])]).astype(int) if blocks
+                        else None)
+        if blocks:
+            hu = len(blocks)
         self.nx, self.nu, self.hp, self.hu = nx, nu, hp, hu
-        self._pred = Predictor(nx, nu, hp, hu)
+        self._pred = Predictor(nx, nu, hp, hu, self._starts)
+        # plan.u row j = absolute input of the last decision step <= j
+        starts = np.arange(hu) if self._starts is None else self._starts
+        self._hold = np.searchsorted(starts, np.arange(hp), side='right') - 1
         self._u_lo, self._u_hi = f.input_bounds()
         n_u = hu * nu
         # Constraint rows: absolute inputs; optionally |du| per step; optionally tensions.
@@ -686,7 +710,7 @@ class MPC:
         # Solver tolerance may leave inputs a hair outside; clipping keeps the plan feasible.
         u_abs = np.clip(u_prev + np.cumsum(du, axis=0), self._u_lo, self._u_hi)
         du = np.diff(np.vstack([u_prev, u_abs]), axis=0)
-        u_plan = np.vstack([u_abs, np.repeat(u_abs[-1:], self.hp - hu, axis=0)])
+        u_plan = u_abs[self._hold]
         y = (free + pr.Theta @ du.reshape(-1)).reshape(self.hp, self.nx)
         K, k0 = tension_map(self.p, x)
         tau_plan = y[:, :3] @ K.T + k0
@@ -716,6 +740,10 @@ class MPC:
         return tau_model + self._tau_err, (disturbance if math.isfinite(disturbance) else 0.0)
 
     def _warm_start(self) -> tuple[np.ndarray | None, np.ndarray | None]:
+        if self.cfg.solver.backend == 'daqp' or self._starts is not None:
+            # DAQP starts from its previous working set by itself; a blocked plan has no
+            # one-step shift.
+            return None, None
         if self._last_du is None or not np.any(self._last_z):
             # Nothing was binding: proxsuite's cold guess (the equality-constrained, here the
             # unconstrained, optimum) is then most likely the answer and beats any shift.

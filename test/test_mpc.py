@@ -90,7 +90,9 @@ def closed_form_and_rollout_solutions(mpc, x, x_ref, u_prev):
     hp, hu = mpc.hp, mpc.hu
     x_ref = mpc.form.reference(x_ref)
     x = mpc.form.state(x)
-    pr = Predictor(x.size, 2, hp, hu).build(A, B, d)
+    starts = getattr(mpc, '_starts', None)          # move blocking (velocity formulation)
+    steps = np.arange(hu) if starts is None else starts
+    pr = Predictor(x.size, 2, hp, hu, starts).build(A, B, d)
     Q = np.diag(np.tile(q, hp))
     R = np.diag(np.tile(r, hu))
     eps = x_ref.reshape(-1) - pr.Psi @ x - pr.gamma @ u_prev - pr.D
@@ -99,8 +101,14 @@ def closed_form_and_rollout_solutions(mpc, x, x_ref, u_prev):
     # Cost (16) written as a least-squares problem over an explicit rollout: linear in dU,
     # so its Jacobian columns are rollouts of unit increments.
     n = hu * 2
+
+    def per_step(e):
+        """Increments at their decision steps, zero in between (input held in a block)."""
+        out = np.zeros((steps[-1] + 1, 2))
+        out[steps] = e.reshape(hu, 2)
+        return out
     Y0 = rollout(A, B, d, x, u_prev, np.zeros((hu, 2)), hp).reshape(-1)
-    J = np.column_stack([rollout(A, B, d, x, u_prev, e.reshape(hu, 2), hp).reshape(-1) - Y0
+    J = np.column_stack([rollout(A, B, d, x, u_prev, per_step(e), hp).reshape(-1) - Y0
                          for e in np.eye(n)])
     lhs = np.vstack([np.sqrt(Q) @ J, np.sqrt(R)])
     rhs = np.concatenate([np.sqrt(Q) @ (x_ref.reshape(-1) - Y0), np.zeros(n)])
@@ -470,3 +478,127 @@ def test_offset_correction_is_low_passed_and_can_be_switched_off():
     assert tau_eff[0] - tau[0] == pytest.approx(a)
     off = MPC(P, LIM, config(offset_free=False))
     assert off._offset_correction(x, tau + 1.0, 0.5) == (None, 0.0)
+
+
+# --- solver backends and move blocking (velocity formulation) --------------------------------
+
+def _random_qp(rng, n=12, m=20):
+    L = rng.standard_normal((n, n))
+    H = L @ L.T + n * np.eye(n)
+    g = rng.standard_normal(n) * 10.0
+    # Unit rows (become DAQP's simple bounds, one of them with a negative coefficient) and
+    # dense rows, some one-sided.
+    C = np.vstack([np.eye(n)[:n // 2], -2.0 * np.eye(n)[n // 2:n // 2 + 1],
+                   rng.standard_normal((m, n))])
+    lo = np.concatenate([-np.full(n // 2, 0.3), [-0.4], -rng.uniform(0.5, 2.0, m)])
+    hi = np.concatenate([np.full(n // 2, 0.3), [0.8], rng.uniform(0.5, 2.0, m)])
+    hi[-3:] = 1e4
+    return H, g, C, lo, hi
+
+
+def test_daqp_and_proxsuite_agree_on_the_same_qp():
+    from tensegrity_mpc.qp import DenseQP, QPSettings
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        H, g, C, lo, hi = _random_qp(rng)
+        scale = rng.uniform(0.5, 2.0, H.shape[0])
+        sols = [DenseQP(H.shape[0], C.shape[0], QPSettings(eps_abs=1e-10, backend=b),
+                        scale).solve(H, g, C, lo, hi) for b in ('proxsuite', 'daqp')]
+        for sol in sols:
+            assert sol.status == QPStatus.SOLVED
+            r = C @ sol.x
+            assert np.all(r >= lo - 1e-7) and np.all(r <= hi + 1e-7)
+        prox, dq = sols
+        np.testing.assert_allclose(dq.x, prox.x, atol=1e-6 * max(1.0, np.abs(prox.x).max()))
+        # the same multipliers, in the caller's rows and sign convention (+ upper, - lower)
+        np.testing.assert_allclose(dq.z, prox.z, atol=1e-5 * max(1.0, np.abs(prox.z).max()))
+        assert np.any(np.abs(dq.z) > 1e-6)       # something was binding
+
+
+def test_daqp_reuses_its_model_and_a_changed_layout_is_set_up_anew():
+    from tensegrity_mpc.qp import DenseQP, QPSettings
+    rng = np.random.default_rng(4)
+    H, g, C, lo, hi = _random_qp(rng)
+    qp = DenseQP(H.shape[0], C.shape[0], QPSettings(backend='daqp'))
+    ref = DenseQP(H.shape[0], C.shape[0], QPSettings(eps_abs=1e-10))
+    for k in range(4):
+        g2 = g * (1.0 + 0.1 * k)
+        C2 = C.copy()
+        if k == 3:
+            C2[0, 1] = 0.5        # a bound row becomes a general row
+        a, b = qp.solve(H, g2, C2 if k != 1 else None, lo, hi), ref.solve(H, g2, C2, lo, hi)
+        np.testing.assert_allclose(a.x, b.x, atol=1e-6)
+
+
+def test_shipped_velocity_config_uses_daqp_and_move_blocking_torque_stays_on_proxsuite():
+    vel, tq = velocity_config(), config()
+    assert vel.solver.backend == 'daqp' and tq.solver.backend == 'proxsuite'
+    assert sum(vel.move_blocks) == vel.horizon_p and len(vel.move_blocks) < vel.horizon_p
+    assert tq.move_blocks == ()
+    mpc = MPC(P, LIM, vel)
+    assert mpc.hu == len(vel.move_blocks) and mpc._qp.n == 2 * mpc.hu + 1
+
+
+@pytest.mark.parametrize('field, value', [
+    ('velocity.move_blocks', [20, 21]), ('velocity.move_blocks', [1, 0, 3]),
+    ('velocity.move_blocks', 'fine'), ('solver.velocity_backend', 'cvxopt'),
+    ('solver.backend', 'osqp')])
+def test_bad_blocking_or_backend_fails_naming_the_field(field, value):
+    params = _bad(**{field: value})
+    params['formulation'] = 'velocity'
+    with pytest.raises(ConfigError, match=field.split('.')[-1]):
+        MPCConfig.from_params(params)
+
+
+def test_a_blocked_plan_holds_the_input_within_blocks_and_changes_it_only_at_their_starts():
+    cfg = velocity_config(mode='tracking_fast')
+    mpc = MPC(P, LIM, cfg)
+    x = equilibrium(80 * DEG)
+    res = mpc.step(x, preview(cfg, 60.0))
+    assert res.status == MPCStatus.OK
+    starts = np.concatenate([[0], np.cumsum(cfg.move_blocks[:-1])])
+    u_prev = mpc.form.initial_input(x)
+    np.testing.assert_allclose(u_prev + np.cumsum(res.plan.du, axis=0), res.plan.u[starts])
+    steps = np.diff(np.vstack([u_prev, res.plan.u]), axis=0)
+    inside = np.setdiff1d(np.arange(cfg.horizon_p), starts)
+    assert np.all(steps[inside] == 0.0) and np.abs(steps[starts]).max() > 1e-4
+
+
+@pytest.mark.parametrize('backend', ['daqp', 'proxsuite'])
+def test_velocity_backends_agree_and_keep_tensions_inside_on_a_binding_state(backend):
+    cfg = velocity_config(mode='tracking_fast', solver=dict(PARAMS['solver'],
+                                                            velocity_backend=backend))
+    mpc = MPC(P, LIM, cfg)
+    x = equilibrium(50 * DEG, 10.0)
+    x_ref = np.repeat(equilibrium(30 * DEG, 9.0)[None], cfg.horizon_p, axis=0)
+    plans = []
+    for _ in range(5):       # warm-started steps from the same state
+        res = mpc.step(x, x_ref)
+        assert res.status == MPCStatus.OK and res.plan.slack == 0.0
+        tau = res.plan.tau
+        assert np.all(tau >= LIM.tau_min) and np.all(tau <= LIM.tau_max)
+        plans.append(res.plan.u)
+    other = MPC(P, LIM, velocity_config(mode='tracking_fast', solver=dict(
+        PARAMS['solver'], velocity_backend='proxsuite' if backend == 'daqp' else 'daqp')))
+    np.testing.assert_allclose(other.step(x, x_ref).plan.u, plans[0], atol=1e-6)
+
+
+def test_velocity_closed_loop_plans_and_plant_stay_inside_the_tension_limits():
+    from tensegrity_mpc.closed_loop import build_stack, ClosedLoop
+    from tensegrity_mpc.experiments import get_experiment
+    s = build_stack(formulation='velocity')
+    worst = []
+    step = s.mpc.step
+
+    def checked(*a, **kw):
+        res = step(*a, **kw)
+        if res.plan is not None:
+            tau, sl = res.plan.tau, res.plan.slack
+            worst.append(max(float(np.max(s.limits.tau_min - sl - tau)),
+                             float(np.max(tau - s.limits.tau_max - sl))))
+        return res
+    s.mpc.step = checked
+    log = ClosedLoop(s).run(get_experiment('track_1s', s.p, s.limits))
+    assert len(worst) > 500 and max(worst) <= 1e-6
+    assert log['tau_meas'].min() >= s.limits.tau_min - 0.5
+    assert log['tau_meas'].max() <= s.limits.tau_max + 0.5
