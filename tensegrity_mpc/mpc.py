@@ -124,7 +124,8 @@ class MPCConfig:
     velocity: VelocityLimits = VelocityLimits()
     solver: QPSettings = QPSettings()
     #: velocity formulation: move blocking, block lengths in steps (one increment per block,
-    #: input held within it and after the last); empty = Hu single steps
+    #: input held within it and after the last; cut at horizon_p); empty = Hu single steps.
+    #: Replaces horizon_u when given.
     move_blocks: tuple[int, ...] = ()
 
     @property
@@ -205,9 +206,12 @@ class MPCConfig:
                 raise ConfigError(f'{where_b} must be a list of block lengths, got '
                                   f'{raw_blocks!r}')
             blocks = tuple(_integer(f'{where_b}[{i}]', b, 1) for i, b in enumerate(raw_blocks))
-            if sum(blocks) > hp:
-                raise ConfigError(f'{where_b} covers {sum(blocks)} steps, more than horizon_p '
-                                  f'({hp})')
+            # A shorter horizon keeps the blocks that start inside it, the last one cut.
+            ends = np.cumsum(blocks)
+            n = int(np.searchsorted(ends, hp, side='left')) + 1
+            blocks = blocks[:n]
+            if ends[min(n, len(ends)) - 1] > hp:
+                blocks = blocks[:-1] + (hp - int(sum(blocks[:-1])),)
         s = dict(p.get('solver') or {})
         d = QPSettings()
         ws = s.get('warm_start', d.warm_start)

@@ -540,7 +540,7 @@ def test_shipped_velocity_config_uses_daqp_and_move_blocking_torque_stays_on_pro
 
 
 @pytest.mark.parametrize('field, value', [
-    ('velocity.move_blocks', [20, 21]), ('velocity.move_blocks', [1, 0, 3]),
+    ('velocity.move_blocks', [1, 0, 3]), ('velocity.move_blocks', [2, 1.5]),
     ('velocity.move_blocks', 'fine'), ('solver.velocity_backend', 'cvxopt'),
     ('solver.backend', 'osqp')])
 def test_bad_blocking_or_backend_fails_naming_the_field(field, value):
@@ -602,3 +602,15 @@ def test_velocity_closed_loop_plans_and_plant_stay_inside_the_tension_limits():
     assert len(worst) > 500 and max(worst) <= 1e-6
     assert log['tau_meas'].min() >= s.limits.tau_min - 0.5
     assert log['tau_meas'].max() <= s.limits.tau_max + 0.5
+
+
+@pytest.mark.parametrize('hp, expect', [(40, (1, 2, 3, 34)), (10, (1, 2, 3, 4)), (6, (1, 2, 3)),
+                                        (5, (1, 2, 2)), (80, (1, 2, 3, 34))])
+def test_move_blocks_are_cut_at_a_shorter_horizon(hp, expect):
+    params = _bad(**{'velocity.move_blocks': [1, 2, 3, 34]})
+    params.update(formulation='velocity', horizon_p=hp, horizon_u=min(hp, 40))
+    cfg = MPCConfig.from_params(params)
+    assert cfg.move_blocks == expect
+    mpc = MPC(P, LIM, cfg)
+    res = mpc.step(equilibrium(80 * DEG), preview(cfg, 70.0))
+    assert res.status == MPCStatus.OK and res.plan.u.shape == (hp, 2)
