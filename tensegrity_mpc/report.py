@@ -181,6 +181,29 @@ def markdown(runs: list[Run], figures: Sequence[str] = ()) -> str:
                 rows.append(row)
             lines += [f'### {e}', ''] + _table(header, rows) + ['']
 
+    for e in [e for e in exps if _kind(runs, e) == 'probe']:
+        lines += ['## Measured stiffness (stiffness_probe)', '',
+                  'K_theta = dGamma/dtheta from external torque steps with the cables held, '
+                  'against eq. (5) from the measured tensions (N m/rad).', '']
+        header = ['lambda', 'norm of tau (N)', 'eq. (5)']
+        for r in runs:
+            header += [f'{r.label} measured', f'{r.label} error']
+        base = next(r for r in runs if _get(r, e, 'probe'))
+        rows = []
+        for i, ref in enumerate(_get(base, e, 'probe')):
+            row = [_fmt(ref['lambda'], 1), _fmt(ref['tau_norm_n']), _fmt(ref['k_eq5'], 3)]
+            for r in runs:
+                pr = _get(r, e, 'probe') or []
+                k = pr[i]['k_measured'] if i < len(pr) else None
+                err = (None if k is None or not pr[i]['k_eq5']
+                       else f'{100 * (k / pr[i]["k_eq5"] - 1):+.1f} %')
+                row += [_fmt(k, 3), err or '-']
+            rows.append(row)
+        lines += _table(header, rows)
+        lines += ['', 'Decreases with tension: ' + ', '.join(
+            f"{r.label} {'yes' if _get(r, e, 'k_probe_decreases_with_tension') else 'no'}"
+            for r in runs), '']
+
     lines += ['## Tensions and MPC timing', '']
     header = ['experiment', 'run', 'tau meas min/max (N)', 'tau cmd min/max (N)',
               'solve median / p99 / max (ms)', 'deadline (ms)', 'misses']

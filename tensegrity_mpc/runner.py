@@ -33,8 +33,9 @@ def _parser() -> argparse.ArgumentParser:
                          'instead of on the ROS 2 graph')
     ap.add_argument('--seed', type=int, default=0, help='plant seed (default 0)')
     ap.add_argument('--plant-profile', choices=('realistic', 'ideal'), default='realistic')
-    ap.add_argument('--formulation', choices=('torque', 'velocity'), default=None,
-                    help='MPC formulation (default: as in config/mpc.yaml)')
+    ap.add_argument('--formulation', choices=('torque', 'velocity', 'both'), default=None,
+                    help='MPC formulation (default: as in config/mpc.yaml); both: run each '
+                         'into OUT/<formulation>/ and write a side-by-side report in OUT')
     ap.add_argument('--params-file', action='append', default=None, metavar='YAML',
                     help='ROS 2 parameter file(s) replacing the shipped config (repeatable)')
     ap.add_argument('--out', type=Path, default=None,
@@ -107,7 +108,12 @@ def table(metrics: dict) -> str:
     for name, m in metrics['experiments'].items():
         tau = f'{f(m.get("tension_min_n"))}..{f(m.get("tension_max_n"))}'
         p99 = f(m.get('solve_ms_p99'), 3)
-        if 'k_theta_start' in m:
+        if m.get('kind') == 'probe':
+            pts = ', '.join(f'{f(r["k_measured"], 3)}/{f(r["k_eq5"], 3)}'
+                            for r in m.get('probe') or [])
+            lines.append(f'{name:<16} K_theta measured/eq.(5): {pts} N m/rad (max error '
+                         f'{f(100 * (m.get("k_probe_max_rel_err") or 0), 1)} %)')
+        elif 'k_theta_start' in m:
             lines.append(f'{name:<16} K_theta {f(m["k_theta_start"], 3)} -> '
                          f'{f(m["k_theta_end"], 3)} N m/rad (paper {PAPER_K_THETA[0]} -> '
                          f'{PAPER_K_THETA[1]}), max dev {f(m.get("theta_max_dev_deg"), 3)} deg'
@@ -119,11 +125,49 @@ def table(metrics: dict) -> str:
     return '\n'.join(lines)
 
 
+def _run_all(args: argparse.Namespace, names: list[str], formulation: str | None, out: Path,
+             mode: str, plant: str, progress: _Progress) -> tuple[dict, dict]:
+    """Run the experiments with one formulation; write metrics, report and RunLogs to out."""
+    from tensegrity_mpc import metrics as metrics_mod
+    from tensegrity_mpc import report
+    logs = {}
+    t0 = time.monotonic()
+    for name in names:
+        if args.lockstep:
+            from tensegrity_mpc.closed_loop import run_lockstep
+            log = run_lockstep(name, seed=args.seed, plant_profile=args.plant_profile,
+                               formulation=formulation, params_files=args.params_file,
+                               progress=progress)
+        else:
+            from tensegrity_mpc.graph_runner import run_graph_experiment
+            log = run_graph_experiment(name, out_dir=out, seed=args.seed,
+                                       plant_profile=args.plant_profile,
+                                       formulation=formulation,
+                                       params_files=args.params_file, record=args.record,
+                                       progress=progress, plant=plant)
+        log.meta['runner'] = mode
+        log.save_npz(str(out / f'{name}.npz'))
+        logs[name] = log
+    wall = time.monotonic() - t0
+    metrics = metrics_mod.summarise(logs)
+    metrics['runner'] = {'mode': mode, 'seed': args.seed, 'plant_profile': args.plant_profile,
+                         'plant': None if args.lockstep else plant,
+                         'wall_time_s': wall,
+                         'simulated_time_s': sum(len(lg) * lg.sample_time for lg in logs.values())}
+    metrics_mod.write_json(metrics, out / 'metrics.json')
+    report.write_report(metrics, logs, out)
+    print(table(metrics))
+    rtf = metrics['runner']['simulated_time_s'] / max(wall, 1e-9)
+    print(f'wrote {out}/metrics.json, report.md and figures '
+          f'({metrics["runner"]["simulated_time_s"]:.0f} s simulated in {wall:.1f} s, '
+          f'{rtf:.1f}x real time)')
+    return metrics, logs
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the experiments named on the command line; return the exit code."""
     limit_blas_threads()
     args = _parser().parse_args(argv)
-    from tensegrity_mpc import metrics as metrics_mod
     from tensegrity_mpc import report
     from tensegrity_mpc.experiments import expand
     try:
@@ -143,37 +187,18 @@ def main(argv: list[str] | None = None) -> int:
         print(f'tensegrity-experiment: {", ".join(names)} ({mode}'
               f'{", " + plant if mode == "graph" else ""}, plant {args.plant_profile}, seed '
               f'{args.seed}) -> {out}', file=sys.stderr)
-    logs = {}
-    t0 = time.monotonic()
-    for name in names:
-        if args.lockstep:
-            from tensegrity_mpc.closed_loop import run_lockstep
-            log = run_lockstep(name, seed=args.seed, plant_profile=args.plant_profile,
-                               formulation=args.formulation, params_files=args.params_file,
-                               progress=progress)
-        else:
-            from tensegrity_mpc.graph_runner import run_graph_experiment
-            log = run_graph_experiment(name, out_dir=out, seed=args.seed,
-                                       plant_profile=args.plant_profile,
-                                       formulation=args.formulation,
-                                       params_files=args.params_file, record=args.record,
-                                       progress=progress, plant=plant)
-        log.meta['runner'] = mode
-        log.save_npz(str(out / f'{name}.npz'))
-        logs[name] = log
-    wall = time.monotonic() - t0
-    metrics = metrics_mod.summarise(logs)
-    metrics['runner'] = {'mode': mode, 'seed': args.seed, 'plant_profile': args.plant_profile,
-                         'plant': None if args.lockstep else plant,
-                         'wall_time_s': wall,
-                         'simulated_time_s': sum(len(lg) * lg.sample_time for lg in logs.values())}
-    metrics_mod.write_json(metrics, out / 'metrics.json')
-    report.write_report(metrics, logs, out)
-    print(table(metrics))
-    rtf = metrics['runner']['simulated_time_s'] / max(wall, 1e-9)
-    print(f'wrote {out}/metrics.json, report.md and figures '
-          f'({metrics["runner"]["simulated_time_s"]:.0f} s simulated in {wall:.1f} s, '
-          f'{rtf:.1f}x real time)')
+    if args.formulation == 'both':
+        runs = []
+        for form in ('torque', 'velocity'):
+            sub = out / form
+            sub.mkdir(parents=True, exist_ok=True)
+            metrics, logs = _run_all(args, names, form, sub, mode, plant, progress)
+            runs.append((form, metrics, logs))
+        report.write_report([(f, m) for f, m, _ in runs], {f: lg for f, _, lg in runs}, out)
+        print(f'wrote {out}/report.md (torque and velocity side by side) and '
+              f'{out}/<formulation>/metrics.json')
+        return 0
+    metrics, logs = _run_all(args, names, args.formulation, out, mode, plant, progress)
     if os.environ.get('TENSEGRITY_PRINT_METRICS'):
         print(json.dumps(metrics, indent=2))
     return 0

@@ -70,3 +70,16 @@ def test_a_comparison_document_and_run_tuples_are_accepted(logs):
         report.as_runs([('a', doc), ('a', doc)])
     with pytest.raises(TypeError, match='metrics.json'):
         report.as_runs(42)
+
+
+def test_a_probe_run_gets_its_measured_stiffness_table_side_by_side(tmp_path):
+    probe = {'kind': 'probe', 'k_probe_decreases_with_tension': True,
+             'probe': [{'lambda': 170.0, 'tau_norm_n': 8.5, 'k_eq5': 0.98, 'k_measured': 0.95},
+                       {'lambda': 220.0, 'tau_norm_n': 11.0, 'k_eq5': 0.92, 'k_measured': 0.9}]}
+    doc = {'source': 'simulation', 'formulation': 'torque',
+           'experiments': {'stiffness_probe': probe}}
+    report.write_report([('a', doc), ('b', doc)], None, tmp_path)
+    text = (tmp_path / 'report.md').read_text()
+    assert '## Measured stiffness (stiffness_probe)' in text
+    assert '| 170.0 | 8.50 | 0.980 | 0.950 | -3.1 % | 0.950 | -3.1 % |' in text
+    assert 'Decreases with tension: a yes, b yes' in text
