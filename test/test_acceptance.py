@@ -92,8 +92,10 @@ def test_lockstep_is_deterministic_for_a_seed(tmp_path):
     assert not np.array_equal(a['tau_meas'], c['tau_meas'])
 
 
-KEYS = ('rmse_deg', 'rmse_true_deg', 'static_err_deg', 'max_abs_err_deg', 'tension_min_n',
-        'tension_max_n', 'k_theta_start', 'k_theta_end', 'theta_max_dev_deg')
+# Quantised metrics (static error, max error, angle deviation) move by whole encoder counts
+# and are bounded above instead; these vary smoothly with the controller.
+KEYS = ('rmse_deg', 'rmse_true_deg', 'tension_min_n', 'tension_max_n', 'k_theta_start',
+        'k_theta_end')
 
 if __name__ == '__main__':
     from tensegrity_mpc._threads import limit_blas_threads
