@@ -64,9 +64,9 @@ class QPSettings:
     eps_abs: float = 1e-8
     eps_rel: float = 0.0
     max_iter: int = 200
-    warm_start: bool = True
-    update_preconditioner: bool = False
-    closest_feasible: bool = False   # if infeasible, return the closest feasible solution
+    warm_start: bool = True          # proxsuite: use x0/z0 (DAQP: its previous working set)
+    update_preconditioner: bool = False   # proxsuite only
+    closest_feasible: bool = False   # proxsuite only: if infeasible, the closest feasible x
     backend: str = 'proxsuite'       # one of BACKENDS
 
 
