@@ -195,15 +195,15 @@ def test_killing_the_controller_stops_the_motors_and_diagnostics_say_so(graph):
     g.procs['mpc_controller'].wait(5.0)
     # The tension loop stops commanding a few periods later ...
     probe.wait_for(lambda: probe.diagnostics('tension_loop')
-                   and probe.diagnostics('tension_loop')[-1][1] == io.ERROR, 3.0,
-                   'tension_loop diagnostics ERROR')
+                   and probe.diagnostics('tension_loop')[-1][1] == io.ERROR, 6.0,
+                   'tension_loop diagnostics ERROR')   # 1 Hz diagnostics on a busy machine
     cmds = [t for t, _ in probe.get(io.TOPIC_MOTOR_VELOCITY)]
     last_cmd = max(cmds) - t_kill if cmds else 0.0
     assert last_cmd < 0.1, f'motor commands went on for {last_cmd:.3f} s'
     # ... and the plant's watchdog stops the motors and says so.
     st = probe.wait_for(
         lambda: [s for s in probe.diagnostics('plant_sim') if s[0] > t_kill
-                 and s[1] == io.ERROR], 3.0, 'plant_sim diagnostics ERROR')
+                 and s[1] == io.ERROR], 6.0, 'plant_sim diagnostics ERROR')
     _, _, message, values = st[-1]
     assert 'watchdog' in message and values['watchdog_tripped'] == 'True'
     # Motors at rest: the cables stop moving (ground truth rho_dot).

@@ -150,9 +150,12 @@ def _publish_for(context, proc, n, bag=None):
                         timeout=20.0), 'recorder subprocess did not subscribe'
         for k in range(n):
             pub.publish(k)
-            ex.spin_once(timeout_sec=0.003)
+            ex.spin_once(timeout_sec=0.0)
+            # the graph's rate: keep-last publishers on a starved machine otherwise overwrite
+            # samples the recorder has not taken yet, which no recorder could save
+            time.sleep(0.007)
         # let the last messages arrive and a flush happen
-        time.sleep(0.8)
+        time.sleep(1.5)
     finally:
         ex.shutdown()
         pub.node.destroy_node()
