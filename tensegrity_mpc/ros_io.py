@@ -509,6 +509,17 @@ class DropCounter:
         return True
 
 
+def latency_summary(samples: Any) -> dict[str, Any]:
+    """Return median / p99 / max (ms) of latencies given in s, for diagnostics and logs."""
+    lat = np.asarray(list(samples), dtype=float)
+    if lat.size == 0:
+        return {'latency_n': 0}
+    return {'latency_n': int(lat.size),
+            'latency_median_ms': float(np.median(lat) * 1e3),
+            'latency_p99_ms': float(np.percentile(lat, 99) * 1e3),
+            'latency_max_ms': float(lat.max() * 1e3)}
+
+
 # --- process entry point --------------------------------------------------------------------
 
 EXECUTORS = ('single', 'events')

@@ -157,13 +157,7 @@ class TensionLoop(Node):
 
     def latency_summary(self) -> dict:
         """Return measurement-stamp -> command latency statistics (ms)."""
-        lat = np.asarray(self._latency)
-        if lat.size == 0:
-            return {'latency_n': 0}
-        return {'latency_n': int(lat.size),
-                'latency_median_ms': float(np.median(lat) * 1e3),
-                'latency_p99_ms': float(np.percentile(lat, 99) * 1e3),
-                'latency_max_ms': float(lat.max() * 1e3)}
+        return io.latency_summary(self._latency)
 
     def _publish_diagnostics(self) -> None:
         if self._stopped:

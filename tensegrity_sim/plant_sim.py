@@ -90,11 +90,6 @@ SCHEMA = {
 LATENCY_WINDOW = 20000
 
 
-def percentile_ms(values, q: float) -> float:
-    """Return the q-th percentile of durations (s) in ms (NaN when empty)."""
-    return float(np.percentile(np.asarray(values), q) * 1e3) if len(values) else math.nan
-
-
 class PlantSim(Node):
     """Simulated rig: steps the Plant every period and publishes its sensors."""
 
@@ -307,10 +302,7 @@ class PlantSim(Node):
 
     def latency_summary(self) -> dict:
         """Return sample -> command latency statistics (ms) seen by the plant."""
-        lat = list(self._latency)
-        return {'latency_n': len(lat), 'latency_median_ms': percentile_ms(lat, 50),
-                'latency_p99_ms': percentile_ms(lat, 99),
-                'latency_max_ms': max(lat) * 1e3 if lat else math.nan}
+        return io.latency_summary(self._latency)
 
     def _publish_diagnostics(self) -> None:
         if self._watchdog_tripped:
