@@ -100,11 +100,11 @@ ROGUES = {
 
 
 _XFAIL_SWING = pytest.mark.xfail(strict=True, reason=(
-    'open: a rogue that winds one cable in and pays the other out at the 50 rad/s clamp '
-    '(0.5 m/s of cable on a 50 mm mechanism) swings the barely damped end effector so fast '
+    'open: a rogue that winds one cable in and pays the other out at the 30 rad/s clamp '
+    '(0.3 m/s of cable on a 50 mm mechanism) swings the barely damped end effector so fast '
     'that a cable goes slack within ~12 samples, before the measured tension or angle leave '
     'the TensionGuard bands; needs a lower actuator-side velocity clamp or a guard on the '
-    'predicted state (plant_sim.py / tensegrity_hw/safety.py, mine, not done)'))
+    'predicted state (plant_sim.py / tensegrity_hw/safety.py, not done)'))
 
 
 @pytest.mark.parametrize('name', [
