@@ -42,6 +42,7 @@ from rcl_interfaces.msg import (
 import rclpy
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+import rclpy.logging
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -518,6 +519,17 @@ def latency_summary(samples: Any) -> dict[str, Any]:
             'latency_median_ms': float(np.median(lat) * 1e3),
             'latency_p99_ms': float(np.percentile(lat, 99) * 1e3),
             'latency_max_ms': float(lat.max() * 1e3)}
+
+
+def log_latency_at_exit(node: Node, what: str, summary: dict[str, Any], extra: str) -> None:
+    """Log a node's latency summary as it is destroyed (nothing if it measured none)."""
+    if not summary.get('latency_n'):
+        return
+    # A plain logger: the node's own would try to publish to /rosout after shutdown.
+    rclpy.logging.get_logger(node.get_name()).info(
+        f'{what} latency over {summary["latency_n"]} steps: median '
+        f'{summary["latency_median_ms"]:.3f} ms, p99 {summary["latency_p99_ms"]:.3f} ms, max '
+        f'{summary["latency_max_ms"]:.3f} ms; {extra}')
 
 
 # --- process entry point --------------------------------------------------------------------

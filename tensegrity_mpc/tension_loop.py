@@ -26,7 +26,6 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 from rclpy.clock import Clock, ClockType
-import rclpy.logging
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
@@ -188,13 +187,8 @@ class TensionLoop(Node):
 
     def destroy_node(self) -> None:
         """Log the latency summary, then destroy the node."""
-        s = self.latency_summary()
-        if s['latency_n']:
-            # A plain logger: the node's would try to publish to /rosout after shutdown.
-            rclpy.logging.get_logger(self.get_name()).info(
-                f'measurement stamp -> motor command latency over {s["latency_n"]} steps: '
-                f'median {s["latency_median_ms"]:.3f} ms, p99 {s["latency_p99_ms"]:.3f} ms; '
-                f'late set-points {self._late}')
+        io.log_latency_at_exit(self, 'measurement stamp -> motor command',
+                               self.latency_summary(), f'late set-points {self._late}')
         super().destroy_node()
 
 

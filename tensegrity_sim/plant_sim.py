@@ -32,7 +32,6 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 from rclpy.clock import Clock, ClockType
-import rclpy.logging
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
@@ -337,14 +336,9 @@ class PlantSim(Node):
 
     def destroy_node(self) -> None:
         """Log the latency summary, then destroy the node."""
-        s = self.latency_summary()
-        if s['latency_n']:
-            # A plain logger: the node's would try to publish to /rosout after shutdown.
-            rclpy.logging.get_logger(self.get_name()).info(
-                f'sample -> motor command latency over {s["latency_n"]} samples: median '
-                f'{s["latency_median_ms"]:.3f} ms, p99 {s["latency_p99_ms"]:.3f} ms, max '
-                f'{s["latency_max_ms"]:.3f} ms; late ticks {self._late_ticks}, watchdog trips '
-                f'{self._watchdog_trips}')
+        io.log_latency_at_exit(self, 'sample -> motor command', self.latency_summary(),
+                               f'late ticks {self._late_ticks}, watchdog trips '
+                               f'{self._watchdog_trips}')
         super().destroy_node()
 
 
