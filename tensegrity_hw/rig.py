@@ -378,7 +378,9 @@ class Rig:
             with self._lock:
                 self._target = State.SWITCH_ON_DISABLED
             try:
-                self._wait_states(State.SWITCH_ON_DISABLED, timeout=0.3)
+                # FAULT is as off as SWITCH ON DISABLED (power stage disabled): a drive that
+                # faulted on the PC's vanishing heartbeat during shutdown is done too.
+                self._wait_states(State.SWITCH_ON_DISABLED, State.FAULT, timeout=0.3)
             except HwError as exc:
                 logger.warning('cleanup: %s', exc)
         self.stop_cycle()
