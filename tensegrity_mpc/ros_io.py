@@ -28,6 +28,7 @@ import math
 import os
 import sys
 import time
+import traceback
 from typing import Any, NamedTuple
 
 from builtin_interfaces.msg import Time as TimeMsg
@@ -591,9 +592,16 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> int:
         print(f'configuration error: {exc}', file=sys.stderr)
         return 2
     finally:
-        if executor is not None:
-            executor.shutdown()
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+        # Teardown after a requested stop: a failure here (seen once in ~20 loaded runs, at
+        # the executor's shutdown) must not skip the remaining steps or turn a clean run into
+        # exit 1; it is printed with its traceback for the log.
+        for step in (getattr(executor, 'shutdown', None), getattr(node, 'destroy_node', None),
+                     rclpy.try_shutdown):
+            if step is None:
+                continue
+            try:
+                step()
+            except Exception:  # noqa: BLE001 - teardown goes on, the traceback is printed
+                print('teardown error (ignored):', file=sys.stderr)
+                traceback.print_exc()
     return int(getattr(node, 'exit_code', 0))
