@@ -26,7 +26,7 @@
       max_iter: 200
       warm_start: true         # from the shifted previous solution
       update_preconditioner: false
-      backend: proxsuite       # torque formulation: proxsuite | daqp
+      backend: daqp            # torque formulation: daqp | proxsuite (doc/mpc.md)
       velocity_backend: daqp   # velocity formulation: proxsuite | daqp (doc/mpc.md, step time)
     # Torque formulation presets: Q over [rho1, rho2, theta, rho1_dot, rho2_dot, theta_dot],
     # R over [dC1, dC2]. Start values: paper section 4.

@@ -28,11 +28,10 @@ import time
 from typing import Any, NamedTuple
 
 import numpy as np
-import scipy.linalg.blas
 
 from tensegrity_mpc import model as M
 from tensegrity_mpc.model import ConfigError
-from tensegrity_mpc.prediction import input_integrator, Predictor
+from tensegrity_mpc.prediction import AbsoluteInputPredictor, input_integrator, Predictor
 from tensegrity_mpc.qp import BACKENDS, DenseQP, QPSettings, QPStatus
 
 FORMULATIONS = ('torque', 'velocity')
@@ -465,7 +464,6 @@ class MPC:
         if blocks:
             hu = len(blocks)
         self.nx, self.nu, self.hp, self.hu = nx, nu, hp, hu
-        self._pred = Predictor(nx, nu, hp, hu, self._starts)
         # plan.u row j = absolute input of the last decision step <= j
         starts = np.arange(hu) if self._starts is None else self._starts
         self._hold = np.searchsorted(starts, np.arange(hp), side='right') - 1
@@ -480,8 +478,17 @@ class MPC:
             rows.append(np.eye(n_u))
             self._blocks.append((nu, n_u))
         self._rate = rate
-        self._n_fixed = sum(r.shape[0] for r in rows)
         self._state_rows = bool(f.tension_constraints)
+        # Without rate or state rows (the torque formulation) the QP is posed in the absolute
+        # inputs U instead of dU: the input limits are then simple bounds, constant from step
+        # to step, which an active-set solver handles without general rows (doc/mpc.md).
+        self._absolute = rate is None and not self._state_rows and self._starts is None
+        if self._absolute:
+            rows = [np.eye(n_u)]
+            self._pred = AbsoluteInputPredictor(nx, nu, hp, hu)
+        else:
+            self._pred = Predictor(nx, nu, hp, hu, self._starts)
+        self._n_fixed = sum(r.shape[0] for r in rows)
         # With state constraints a state may already violate a limit that the plan cannot
         # restore at once. One slack s >= 0 (N) softens all tension rows,
         # tau_min - s <= tau <= tau_max + s, so the QP stays feasible; an exact (linear)
@@ -505,14 +512,20 @@ class MPC:
             self._l[r0 + nt:r0 + 2 * nt] = -_FAR
             self._l[-1], self._u[-1] = 0.0, _FAR
         scale = np.tile(f.input_scale(), hu)
+        if self._absolute:
+            # Absolute inputs are O(limits), not O(increments).
+            scale = np.tile(0.5 * (self._u_hi - self._u_lo), hu)
+            self._l[:n_u] = np.tile(self._u_lo, hu)
+            self._u[:n_u] = np.tile(self._u_hi, hu)
         if self._state_rows:
             scale = np.append(scale, _SLACK_SCALE)
         self._scale = scale
-        self._qp = DenseQP(n_var, n_in, cfg.solver, scale)
+        # Posed in U, most steps' optimum is inside the limits (one Cholesky solve, exact).
+        self._qp = DenseQP(n_var, n_in, replace(cfg.solver, unconstrained_first=self._absolute),
+                           scale)
         self._H = np.zeros((n_var, n_var))
         self._n_u, self._n_var = n_u, n_var
         self._c_sent = False
-        self._tril = np.tril_indices(n_u, -1)
         self._diag = np.diag_indices(n_u)
         self._weights = cfg.presets[cfg.mode]
         self._mode = cfg.mode
@@ -576,6 +589,10 @@ class MPC:
         self._qv = np.tile(np.asarray(w.q), self.hp)
         self._sqrt_qv = np.sqrt(self._qv)
         self._rv = np.tile(np.asarray(w.r), self.hu)
+        if self._absolute:
+            # dU = Dm U - [u_prev; 0...]: dU' R dU = U' (Dm' R Dm) U - 2 r_0 u_prev' U_0 + c.
+            Dm = np.eye(self._n_u) - np.eye(self._n_u, k=-self.nu)
+            self._RD = Dm.T @ (self._rv[:, None] * Dm)
 
     # --- the step ------------------------------------------------------------------------
 
@@ -643,7 +660,10 @@ class MPC:
         tau_measured, disturbance = self._offset_correction(x, tau_measured, disturbance)
         A, B, d = f.model(x, tau_measured, disturbance)
         t1 = time.perf_counter()
-        pr = self._pred.build(A, B, d)
+        if self._absolute:
+            pr = self._pred.build(A, B, d, xs)
+        else:
+            pr = self._pred.build(A, B, d)
         if self._tau_err is not None and tau_measured is not None:
             # Cable references come from tensions through eq. (2) with the nominal k: shift
             # them by the measured tension error so the rig reaches the tensions (and so the
@@ -651,18 +671,22 @@ class MPC:
             x_ref = x_ref.copy()
             x_ref[:, :2] -= self._tau_err / self.p.k
         T = f.reference(x_ref).reshape(-1)
-        free = pr.Psi @ xs + pr.gamma @ u_prev + pr.D      # prediction with dU = 0
-        eps = T - free
-        # H = Theta' Q Theta + R as a symmetric rank-k update of sqrt(Q) Theta (half the
-        # flops of a general product); BLAS fills the upper triangle only.
-        Wt = (pr.Theta * self._sqrt_qv[:, None]).T
         hu, nu, n_u = self.hu, self.nu, self._n_u
-        Huu = scipy.linalg.blas.dsyrk(1.0, Wt, trans=0)
-        Huu[self._tril] = Huu[self._tril[1], self._tril[0]]
-        Huu[self._diag] += self._rv
-        Guu = -2.0 * (Wt @ (self._sqrt_qv * eps))
-        self._l[:n_u] = np.tile(self._u_lo - u_prev, hu)
-        self._u[:n_u] = np.tile(self._u_hi - u_prev, hu)
+        W = pr.Theta * self._sqrt_qv[:, None]
+        Wt = W.T
+        Huu = Wt @ W
+        if self._absolute:
+            # Y = free + Theta_U U; dU' R dU in U (see _apply_weights).
+            free = pr.free
+            Huu += self._RD
+            Guu = -2.0 * (Wt @ (self._sqrt_qv * (T - free)))
+            Guu[:nu] -= 2.0 * self._rv[:nu] * u_prev
+        else:
+            free = pr.Psi @ xs + pr.gamma @ u_prev + pr.D      # prediction with dU = 0
+            Huu[self._diag] += self._rv
+            Guu = -2.0 * (Wt @ (self._sqrt_qv * (T - free)))
+            self._l[:n_u] = np.tile(self._u_lo - u_prev, hu)
+            self._u[:n_u] = np.tile(self._u_hi - u_prev, hu)
         row = n_u
         if self._rate is not None:
             self._l[row:row + n_u] = -np.tile(self._rate, hu)
@@ -710,12 +734,14 @@ class MPC:
         timings.update(linearise=t1 - t0, condense=t2 - t1, qp=t3 - t2)
         if sol.status != QPStatus.SOLVED:
             return self._fallback(_FROM_QP[sol.status], sol.iterations, timings, t0)
-        du = sol.x[:n_u].reshape(hu, nu)
+        v = sol.x[:n_u].reshape(hu, nu)
         # Solver tolerance may leave inputs a hair outside; clipping keeps the plan feasible.
-        u_abs = np.clip(u_prev + np.cumsum(du, axis=0), self._u_lo, self._u_hi)
+        u_abs = np.clip(v if self._absolute else u_prev + np.cumsum(v, axis=0),
+                        self._u_lo, self._u_hi)
         du = np.diff(np.vstack([u_prev, u_abs]), axis=0)
         u_plan = u_abs[self._hold]
-        y = (free + pr.Theta @ du.reshape(-1)).reshape(self.hp, self.nx)
+        y = (free + pr.Theta @ (u_abs if self._absolute else du).reshape(-1)).reshape(
+            self.hp, self.nx)
         K, k0 = tension_map(self.p, x)
         tau_plan = y[:, :3] @ K.T + k0
         slack = float(sol.x[-1]) if self._state_rows else 0.0
@@ -752,10 +778,13 @@ class MPC:
             # Nothing was binding: proxsuite's cold guess (the equality-constrained, here the
             # unconstrained, optimum) is then most likely the answer and beats any shift.
             return None, None
-        # The previous plan shifted by one step: du_{k+j} ~ du_{(k-1)+(j+1)}, last one zero.
+        # The previous plan shifted by one step: du_{k+j} ~ du_{(k-1)+(j+1)}, last one zero
+        # (absolute inputs: the last one held).
         x0 = np.zeros(self._n_var)
         x0[:self._n_u - self.nu] = self._last_du[self.nu:self._n_u]
         x0[self._n_u:] = self._last_du[self._n_u:]
+        if self._absolute:
+            x0[self._n_u - self.nu:self._n_u] = self._last_du[self._n_u - self.nu:self._n_u]
         z0 = np.empty_like(self._last_z)
         start = 0
         for width, size in self._blocks:

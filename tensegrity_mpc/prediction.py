@@ -94,3 +94,64 @@ class Predictor:
 def input_integrator(hu: int, nu: int) -> np.ndarray:
     """Block lower-triangular ones: absolute inputs ``u_{k+j} = u_{k-1} + (this @ dU)_j``."""
     return np.kron(np.tril(np.ones((hu, hu))), np.eye(nu))
+
+
+
+class AbsolutePrediction(NamedTuple):
+    """Prediction ``Y = free + Theta_U U`` in the absolute inputs, row blocks k+1..k+Hp."""
+
+    free: np.ndarray     # (Hp nx,) states with U = 0: A^{j+1} x + sum_{l<=j} A^l d
+    Theta: np.ndarray    # (Hp nx, Hu nu) Theta_U
+
+
+class AbsoluteInputPredictor:
+    """Condensed prediction in absolute inputs ``U = (u_k, ..., u_{k+Hu-1})``, held after Hu.
+
+    Block (j, i) of Theta_U is the impulse response ``A^{j-i} B`` (j >= i) for i < Hu - 1 and
+    the step response ``S_{j-Hu+1} = sum_{l <= j-Hu+1} A^l B`` for the held last input, so
+    Theta_U is one gather from a table of both; the powers of A only ever act on the
+    columns [B d x] (repeated doubling, about log2(Hp) batched products).
+
+    Args:
+        nx, nu: state and input dimensions.
+        hp: prediction horizon (steps), >= 1.
+        hu: control horizon (steps), 1 <= hu <= hp.
+
+    """
+
+    def __init__(self, nx: int, nu: int, hp: int, hu: int) -> None:
+        if not 1 <= hu <= hp:
+            raise ValueError(f'need 1 <= Hu <= Hp, got Hp = {hp}, Hu = {hu}')
+        self.nx, self.nu, self.hp, self.hu = nx, nu, hp, hu
+        # Table rows: 0 = zero block, 1..Hp = G_0..G_{Hp-1}, Hp+1..2Hp = S_0..S_{Hp-1}.
+        j = np.arange(hp)[:, None]
+        i = np.arange(hu)[None, :]
+        blk = np.where(j >= i, j - i + 1, 0)
+        blk[:, hu - 1] = np.where(j[:, 0] >= hu - 1, hp + 1 + j[:, 0] - (hu - 1), 0)
+        r = np.arange(nx)[None, :, None, None]
+        c = np.arange(nu)[None, None, None, :]
+        idx = blk[:, None, :, None] * (nx * nu) + r * nu + c      # (Hp, nx, Hu, nu)
+        self._index = np.ascontiguousarray(idx.reshape(hp * nx, hu * nu))
+        self._table = np.zeros((2 * hp + 1, nx, nu))
+
+    def build(self, A: np.ndarray, B: np.ndarray, d: np.ndarray,
+              x: np.ndarray) -> AbsolutePrediction:
+        """Return the prediction from x for x+ = A x + B u + d."""
+        nx, nu, hp = self.nx, self.nu, self.hp
+        # Z[m] = A^m [B d x], m = 0..Hp.
+        Z = np.empty((hp + 1, nx, nu + 2))
+        Z[0, :, :nu] = B
+        Z[0, :, nu] = d
+        Z[0, :, nu + 1] = x
+        have, Ak = 1, A
+        while have <= hp:
+            take = min(have, hp + 1 - have)
+            np.matmul(Ak, Z[:take], out=Z[have:have + take])
+            have += take
+            if have <= hp:
+                Ak = Ak @ Ak
+        tab = self._table
+        tab[1:hp + 1] = Z[:hp, :, :nu]
+        np.cumsum(Z[:hp, :, :nu], axis=0, out=tab[hp + 1:])
+        free = Z[1:, :, nu + 1] + np.cumsum(Z[:hp, :, nu], axis=0)
+        return AbsolutePrediction(free.reshape(hp * nx), np.take(tab, self._index))

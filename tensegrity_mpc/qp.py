@@ -28,6 +28,7 @@ from typing import NamedTuple
 import daqp
 import numpy as np
 import proxsuite
+import scipy.linalg
 
 BACKENDS = ('proxsuite', 'daqp')
 _DAQP_INF = 1.0e30      # DAQP's infinity (no bound)
@@ -68,6 +69,9 @@ class QPSettings:
     update_preconditioner: bool = False   # proxsuite only
     closest_feasible: bool = False   # proxsuite only: if infeasible, the closest feasible x
     backend: str = 'proxsuite'       # one of BACKENDS
+    # Try the unconstrained minimiser (one Cholesky solve) first and return it when it meets
+    # every constraint: then it is the constrained optimum too, and the solver is skipped.
+    unconstrained_first: bool = False
 
 
 class QPSolution(NamedTuple):
@@ -159,6 +163,10 @@ class DenseQP:
             self._Cs = C * s
         elif self._Cs is None:
             raise ValueError('the first solve needs the constraint matrix C')
+        if self.settings.unconstrained_first:
+            sol = self._unconstrained(Hs, gs, l, u)
+            if sol is not None:
+                return sol
         if self._daqp:
             return self._solve_daqp(Hs, gs, C is not None, l, u, c)
         qp = self._solver
@@ -195,6 +203,22 @@ class DenseQP:
             # A failed solve leaves proxsuite's internal state unreliable as a warm start.
             self.reset()
         return QPSolution(x, z, status, int(res.info.iter), closest)
+
+    def _unconstrained(self, Hs: np.ndarray, gs: np.ndarray, l: np.ndarray,  # noqa: E741
+                       u: np.ndarray) -> QPSolution | None:
+        """Return the unconstrained minimiser if it is feasible (and finite), else None."""
+        try:
+            factor = scipy.linalg.cho_factor(Hs, check_finite=False)
+        except np.linalg.LinAlgError:
+            return None             # not positive definite: leave it to the solver
+        xs = scipy.linalg.cho_solve(factor, -gs, check_finite=False)
+        r = self._Cs @ xs
+        if not (np.all(r >= l) and np.all(r <= u)):
+            return None
+        x = xs * self._s
+        if not math.isfinite(float(x.sum())):
+            return None
+        return QPSolution(x, np.zeros(self.n_in), QPStatus.SOLVED, 0)
 
     # --- DAQP ----------------------------------------------------------------------------
 
@@ -241,7 +265,10 @@ class DenseQP:
         Hs = np.ascontiguousarray(Hs)
         m = sv.model
         try:
-            if structural or not self._initialised:
+            # Without warm start every solve starts from an empty working set (a new model).
+            if structural or not self._initialised or not self.settings.warm_start:
+                if A is None:
+                    A = sv.data[2]
                 sv.model = m = daqp.Model()
                 flag, _ = m.setup(Hs, gs, A, bu, bl)
                 st = self.settings

@@ -11,7 +11,7 @@ from tensegrity_mpc import model as M
 from tensegrity_mpc.config import load_params
 from tensegrity_mpc.model import ConfigError, MechanismParams, TensionLimits
 from tensegrity_mpc.mpc import MPC, MPCConfig, MPCStatus, tension_map
-from tensegrity_mpc.prediction import matrix_powers, Predictor
+from tensegrity_mpc.prediction import AbsoluteInputPredictor, matrix_powers, Predictor
 from tensegrity_mpc.qp import QPSolution, QPStatus
 from tensegrity_mpc.reference import ReferenceTrajectory, StateReferenceBuilder
 
@@ -74,6 +74,36 @@ def test_condensed_prediction_equals_a_step_by_step_simulation(hp, hu):
     Y = pr.Psi @ x0 + pr.gamma @ u_prev + pr.D + pr.Theta @ dU.reshape(-1)
     np.testing.assert_allclose(Y.reshape(hp, 6), rollout(A, B, d, x0, u_prev, dU, hp),
                                rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize('hp, hu', [(40, 40), (40, 10), (5, 1), (1, 1)])
+def test_absolute_input_prediction_equals_a_step_by_step_simulation(hp, hu):
+    rng = np.random.default_rng(hp * 10 + hu)
+    x_lin = equilibrium(110 * DEG) + rng.normal(scale=[1e-3, 1e-3, 0.05, 0.01, 0.01, 0.3])
+    A, B, d = M.discretize(*M.linearize(P, x_lin), 0.007)
+    x0 = x_lin + rng.normal(scale=1e-3, size=6)
+    U = 0.06 + rng.normal(scale=1e-3, size=(hu, 2))
+    pr = AbsoluteInputPredictor(6, 2, hp, hu).build(A, B, d, x0)
+    Y = pr.free + pr.Theta @ U.reshape(-1)
+    # The same inputs as increments from u_prev = 0 for the explicit rollout.
+    dU = np.diff(np.vstack([np.zeros(2), U]), axis=0)
+    np.testing.assert_allclose(Y.reshape(hp, 6), rollout(A, B, d, x0, np.zeros(2), dU, hp),
+                               rtol=1e-9, atol=1e-12)
+
+
+def test_torque_plans_agree_between_backends_on_a_binding_state():
+    cfg = config(mode='tracking_fast')
+    x = equilibrium(90 * DEG)
+    x_ref = np.repeat(equilibrium(50 * DEG, 9.5)[None], cfg.horizon_p, axis=0)
+    plans = {}
+    for backend in ('daqp', 'proxsuite'):
+        c = config(mode='tracking_fast', solver={**PARAMS['solver'], 'backend': backend,
+                                                 'eps_abs': 1e-10})
+        res = MPC(P, LIM, c).step(x, x_ref)
+        assert res.status == MPCStatus.OK and res.iterations > 0     # the solver ran
+        plans[backend] = res.plan.u
+    span = P.R * (LIM.tau_max - LIM.tau_min)
+    np.testing.assert_allclose(plans['proxsuite'], plans['daqp'], atol=1e-6 * span)
 
 
 def test_control_horizon_longer_than_prediction_horizon_is_refused():
@@ -530,13 +560,16 @@ def test_daqp_reuses_its_model_and_a_changed_layout_is_set_up_anew():
         np.testing.assert_allclose(a.x, b.x, atol=1e-6)
 
 
-def test_shipped_velocity_config_uses_daqp_and_move_blocking_torque_stays_on_proxsuite():
+def test_shipped_configs_use_daqp_velocity_blocks_moves_torque_has_bounds_only():
     vel, tq = velocity_config(), config()
-    assert vel.solver.backend == 'daqp' and tq.solver.backend == 'proxsuite'
+    assert vel.solver.backend == 'daqp' and tq.solver.backend == 'daqp'
     assert sum(vel.move_blocks) == vel.horizon_p and len(vel.move_blocks) < vel.horizon_p
     assert tq.move_blocks == ()
     mpc = MPC(P, LIM, vel)
     assert mpc.hu == len(vel.move_blocks) and mpc._qp.n == 2 * mpc.hu + 1
+    # Torque: posed in the absolute inputs, its only constraints are the variables' bounds.
+    mpc = MPC(P, LIM, tq)
+    np.testing.assert_array_equal(mpc._C, np.eye(2 * tq.horizon_u))
 
 
 @pytest.mark.parametrize('field, value', [
