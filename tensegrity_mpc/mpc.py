@@ -645,9 +645,17 @@ class MPC:
         if not 0.0 < x[2] < math.pi:
             return False
         bound = 3.0 * self.limits.tau_max
-        if np.any(np.abs(M.cable_tensions(self.p, x[:2], x[2])) > bound):
+        t1, t2 = M.cable_tensions(self.p, x[:2], x[2])
+        if not (abs(t1) <= bound and abs(t2) <= bound):
             return False
-        return tau_measured is None or not np.any(np.abs(np.asarray(tau_measured)) > bound)
+        if tau_measured is None:
+            return True
+        try:
+            m1, m2 = (float(v) for v in tau_measured)
+        except (TypeError, ValueError):
+            return False
+        # NaN readings pass here on purpose: the offset correction ignores them.
+        return not (abs(m1) > bound or abs(m2) > bound)
 
     def _solve(self, x: np.ndarray, x_ref: np.ndarray, tau_measured: np.ndarray | None,
                disturbance: float, timings: dict[str, float], t0: float) -> MPCResult:
@@ -722,7 +730,8 @@ class MPC:
         else:
             H, G = Huu, Guu
         t2 = time.perf_counter()
-        if not (np.all(np.isfinite(H)) and np.all(np.isfinite(G))):
+        # One sum: NaN and inf propagate (an overflow to inf is a fallback too).
+        if not math.isfinite(float(H.sum() + G.sum())):
             return self._fallback(MPCStatus.NOT_FINITE, 0, timings, t0)
         x0, z0 = self._warm_start()
         # proxsuite minimises 1/2 x' H x + g' x: pass 2H for the paper's dU' H dU.
@@ -738,7 +747,9 @@ class MPC:
         # Solver tolerance may leave inputs a hair outside; clipping keeps the plan feasible.
         u_abs = np.clip(v if self._absolute else u_prev + np.cumsum(v, axis=0),
                         self._u_lo, self._u_hi)
-        du = np.diff(np.vstack([u_prev, u_abs]), axis=0)
+        du = np.empty_like(u_abs)
+        du[0] = u_abs[0] - u_prev
+        np.subtract(u_abs[1:], u_abs[:-1], out=du[1:])
         u_plan = u_abs[self._hold]
         y = (free + pr.Theta @ (u_abs if self._absolute else du).reshape(-1)).reshape(
             self.hp, self.nx)
@@ -761,7 +772,7 @@ class MPC:
         if not self.cfg.offset_free or tau_measured is None:
             return None, 0.0
         tau_measured = np.asarray(tau_measured, dtype=float)
-        if not np.all(np.isfinite(tau_measured)):
+        if not math.isfinite(float(tau_measured[0] + tau_measured[1])):
             return None, 0.0
         tau_model = M.cable_tensions(self.p, x[:2], x[2])
         err = tau_measured - tau_model
@@ -803,7 +814,7 @@ class MPC:
             tau = plan.u[min(shift, self.hp - 1)] / self.p.R
         else:
             tau = plan.tau[j]
-        tau = np.clip(tau, lo, hi)
+        tau = np.array([min(max(float(tau[0]), lo), hi), min(max(float(tau[1]), lo), hi)])
         self._last_tau_sp = tau
         return tau.copy()
 

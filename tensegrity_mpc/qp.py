@@ -28,7 +28,8 @@ from typing import NamedTuple
 import daqp
 import numpy as np
 import proxsuite
-import scipy.linalg
+from scipy.linalg.lapack import dpotrf as _dpotrf
+from scipy.linalg.lapack import dpotrs as _dpotrs
 
 BACKENDS = ('proxsuite', 'daqp')
 _DAQP_INF = 1.0e30      # DAQP's infinity (no bound)
@@ -110,6 +111,7 @@ class DenseQP:
                              f'got {self.settings.backend!r}')
         self._daqp = self.settings.backend == 'daqp'
         self._Cs: np.ndarray | None = None
+        self._C_raw: np.ndarray | None = None
         self._solver = self._new_solver()
         self._initialised = False
 
@@ -152,6 +154,15 @@ class DenseQP:
         copied nor rescaled). Raises nothing for solver trouble: the status says what happened
         and x may then be unusable (check ``status`` first).
         """
+        if C is not None:
+            self._C_raw = C
+            self._Cs = C * self._s
+        elif self._Cs is None:
+            raise ValueError('the first solve needs the constraint matrix C')
+        if self.settings.unconstrained_first and self._C_raw is not None:
+            sol = self._unconstrained(H, g, l, u)
+            if sol is not None:
+                return sol
         s = self._s
         Hs = H * self._ss
         c = float(np.max(np.abs(Hs[self._diag])))
@@ -159,14 +170,6 @@ class DenseQP:
             c = 1.0
         Hs *= 1.0 / c
         gs = g * (s / c)
-        if C is not None:
-            self._Cs = C * s
-        elif self._Cs is None:
-            raise ValueError('the first solve needs the constraint matrix C')
-        if self.settings.unconstrained_first:
-            sol = self._unconstrained(Hs, gs, l, u)
-            if sol is not None:
-                return sol
         if self._daqp:
             return self._solve_daqp(Hs, gs, C is not None, l, u, c)
         qp = self._solver
@@ -204,19 +207,18 @@ class DenseQP:
             self.reset()
         return QPSolution(x, z, status, int(res.info.iter), closest)
 
-    def _unconstrained(self, Hs: np.ndarray, gs: np.ndarray, l: np.ndarray,  # noqa: E741
+    def _unconstrained(self, H: np.ndarray, g: np.ndarray, l: np.ndarray,  # noqa: E741
                        u: np.ndarray) -> QPSolution | None:
         """Return the unconstrained minimiser if it is feasible (and finite), else None."""
-        try:
-            factor = scipy.linalg.cho_factor(Hs, check_finite=False)
-        except np.linalg.LinAlgError:
-            return None             # not positive definite: leave it to the solver
-        xs = scipy.linalg.cho_solve(factor, -gs, check_finite=False)
-        r = self._Cs @ xs
-        if not (np.all(r >= l) and np.all(r <= u)):
+        # LAPACK directly: scipy.linalg's wrappers cost as much as the 80 x 80 factorisation.
+        factor, info = _dpotrf(H, lower=False, clean=False)
+        if info != 0:
+            return None             # not positive definite (or not finite): the solver decides
+        x, info = _dpotrs(factor, -g, lower=False)
+        if info != 0:
             return None
-        x = xs * self._s
-        if not math.isfinite(float(x.sum())):
+        r = self._C_raw @ x
+        if not (math.isfinite(float(x.sum())) and np.all(r >= l) and np.all(r <= u)):
             return None
         return QPSolution(x, np.zeros(self.n_in), QPStatus.SOLVED, 0)
 

@@ -545,6 +545,26 @@ def test_daqp_and_proxsuite_agree_on_the_same_qp():
         assert np.any(np.abs(dq.z) > 1e-6)       # something was binding
 
 
+@pytest.mark.parametrize('backend', ['daqp', 'proxsuite'])
+def test_unconstrained_first_returns_the_same_optimum_and_leaves_binding_qps_to_the_solver(
+        backend):
+    from tensegrity_mpc.qp import DenseQP, QPSettings
+    rng = np.random.default_rng(5)
+    H, g, C, lo, hi = _random_qp(rng)
+    x_free = np.linalg.solve(H, -g)
+    wide_lo, wide_hi = C @ x_free - 1.0, C @ x_free + 1.0       # the free optimum inside
+    for lo_, hi_, binding in ((wide_lo, wide_hi, False), (lo, hi, True)):
+        fast, ref = (DenseQP(H.shape[0], C.shape[0], QPSettings(
+            eps_abs=1e-10, backend=backend, unconstrained_first=first)).solve(H, g, C, lo_, hi_)
+            for first in (True, False))
+        assert fast.status == ref.status == QPStatus.SOLVED
+        np.testing.assert_allclose(fast.x, ref.x, atol=1e-7 * max(1.0, np.abs(ref.x).max()))
+        # Solver iterations only when a constraint binds; no multipliers when none does.
+        assert (fast.iterations > 0) == binding
+        assert np.any(fast.z != 0.0) == binding
+    assert not np.all((C @ x_free >= lo) & (C @ x_free <= hi))    # the binding case binds
+
+
 def test_daqp_reuses_its_model_and_a_changed_layout_is_set_up_anew():
     from tensegrity_mpc.qp import DenseQP, QPSettings
     rng = np.random.default_rng(4)
