@@ -680,19 +680,19 @@ class MPC:
             x_ref[:, :2] -= self._tau_err / self.p.k
         T = f.reference(x_ref).reshape(-1)
         hu, nu, n_u = self.hu, self.nu, self._n_u
-        W = pr.Theta * self._sqrt_qv[:, None]
-        Wt = W.T
-        Huu = Wt @ W
         if self._absolute:
             # Y = free + Theta_U U; dU' R dU in U (see _apply_weights).
             free = pr.free
+            Huu = self._pred.weighted_gram(pr.Theta, self._sqrt_qv[:self.nx])
             Huu += self._RD
-            Guu = -2.0 * (Wt @ (self._sqrt_qv * (T - free)))
+            Guu = -2.0 * (pr.Theta.T @ (self._qv * (T - free)))
             Guu[:nu] -= 2.0 * self._rv[:nu] * u_prev
         else:
             free = pr.Psi @ xs + pr.gamma @ u_prev + pr.D      # prediction with dU = 0
+            W = pr.Theta * self._sqrt_qv[:, None]
+            Huu = W.T @ W
             Huu[self._diag] += self._rv
-            Guu = -2.0 * (Wt @ (self._sqrt_qv * (T - free)))
+            Guu = -2.0 * (W.T @ (self._sqrt_qv * (T - free)))
             self._l[:n_u] = np.tile(self._u_lo - u_prev, hu)
             self._u[:n_u] = np.tile(self._u_hi - u_prev, hu)
         row = n_u

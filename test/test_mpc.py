@@ -89,6 +89,13 @@ def test_absolute_input_prediction_equals_a_step_by_step_simulation(hp, hu):
     dU = np.diff(np.vstack([np.zeros(2), U]), axis=0)
     np.testing.assert_allclose(Y.reshape(hp, 6), rollout(A, B, d, x0, np.zeros(2), dU, hp),
                                rtol=1e-9, atol=1e-12)
+    # Theta_U' Q Theta_U (the Toeplitz shortcut when Hu = Hp) against the explicit product.
+    sq = rng.uniform(0.1, 3.0, 6)
+    W = pr.Theta * np.tile(sq, hp)[:, None]
+    ap = AbsoluteInputPredictor(6, 2, hp, hu)
+    ap.build(A, B, d, x0)
+    np.testing.assert_allclose(ap.weighted_gram(pr.Theta, sq), W.T @ W, rtol=1e-12,
+                               atol=1e-12 * np.abs(W.T @ W).max())
 
 
 def test_torque_plans_agree_between_backends_on_a_binding_state():
