@@ -112,6 +112,7 @@ class DenseQP:
         self._daqp = self.settings.backend == 'daqp'
         self._Cs: np.ndarray | None = None
         self._C_raw: np.ndarray | None = None
+        self._was_binding = False
         self._solver = self._new_solver()
         self._initialised = False
 
@@ -144,6 +145,7 @@ class DenseQP:
         """Forget the previous problem (next solve re-initialises and cold-starts)."""
         self._solver = self._new_solver()
         self._initialised = False
+        self._was_binding = False
 
     def solve(self, H: np.ndarray, g: np.ndarray, C: np.ndarray | None, l: np.ndarray,  # noqa: E741
               u: np.ndarray, x0: np.ndarray | None = None, z0: np.ndarray | None = None,
@@ -159,7 +161,9 @@ class DenseQP:
             self._Cs = C * self._s
         elif self._Cs is None:
             raise ValueError('the first solve needs the constraint matrix C')
-        if self.settings.unconstrained_first and self._C_raw is not None:
+        # Constraints that bound in the last solve most likely still do (the MPC's problems
+        # change little from step to step): then the check would only cost its Cholesky.
+        if self.settings.unconstrained_first and not self._was_binding:
             sol = self._unconstrained(H, g, l, u)
             if sol is not None:
                 return sol
@@ -205,6 +209,7 @@ class DenseQP:
         if status != QPStatus.SOLVED:
             # A failed solve leaves proxsuite's internal state unreliable as a warm start.
             self.reset()
+        self._was_binding = status == QPStatus.SOLVED and bool(np.any(z != 0.0))
         return QPSolution(x, z, status, int(res.info.iter), closest)
 
     def _unconstrained(self, H: np.ndarray, g: np.ndarray, l: np.ndarray,  # noqa: E741
@@ -298,4 +303,5 @@ class DenseQP:
             status = QPStatus.NOT_FINITE
         if status != QPStatus.SOLVED:
             self.reset()
+        self._was_binding = status == QPStatus.SOLVED and bool(np.any(z != 0.0))
         return QPSolution(x, z, status, int(info['iterations']))
