@@ -13,9 +13,12 @@ config/mpc.yaml where the solver has one; DAQP's ``primal_tol``; quadprog is exa
   previous solution exactly as the MPC does (cold guess when nothing was active);
 * ``proxsuite_cold``: the same object, always the equality-constrained initial guess;
 * ``proxsuite_warm_gap``: as ``proxsuite_warm`` with ``check_duality_gap`` (gap <= eps_abs);
-* ``proxsuite_densqp``: ``tensegrity_mpc.qp.DenseQP.solve`` as called by the MPC (scaling
-  included), i.e. what ``MPCResult.timings['qp']`` measures;
-* ``daqp``: dual active set, one call per QP (``daqp.solve``), cold;
+* ``proxsuite_densqp``: ``tensegrity_mpc.qp.DenseQP.solve`` with the proxsuite backend
+  (scaling included), as the MPC would call it with ``solver.backend: proxsuite``;
+* ``daqp``: dual active set, one call per QP (``daqp.solve``), cold, every row general;
+* ``densqp_mpc``: ``DenseQP.solve`` exactly as the shipped MPC calls it (DAQP backend, one
+  persistent model, the rows of C that are bounds passed as bounds, the unconstrained
+  minimiser tried first), i.e. what ``MPCResult.timings['qp']`` measures;
 * ``osqp``: one OSQP workspace, ``update`` of P, A, q, l, u, OSQP's own warm start, polish on;
 * ``quadprog``: Goldfarb-Idnani dual active set (exact), cold; the reference solution.
 
@@ -25,6 +28,7 @@ the largest relative objective gap.
 
 from __future__ import annotations
 
+from dataclasses import replace
 import math
 import sys
 import time
@@ -40,7 +44,7 @@ from bench import common, mpc_step  # noqa: E402
 
 NAME = 'qp_solvers'
 SOLVERS = ('proxsuite_warm', 'proxsuite_cold', 'proxsuite_warm_gap', 'proxsuite_densqp', 'daqp',
-           'osqp', 'quadprog')
+           'densqp_mpc', 'osqp', 'quadprog')
 
 
 class CapturedQP(NamedTuple):
@@ -88,7 +92,7 @@ def capture(seq, wins, hp: int = 40, limit: int | None = None) -> tuple[list[Cap
         rep.run_window(a, b)
         if limit is not None and len(out) >= limit:
             break
-    return out, rep.mpc.cfg.solver
+    return out, qp.settings
 
 
 def _objective(q: CapturedQP, xs: np.ndarray) -> float:
@@ -298,7 +302,9 @@ def main(argv: list[str] | None = None) -> int:
         'proxsuite_warm': lambda: run_proxsuite(qps, settings, True),
         'proxsuite_cold': lambda: run_proxsuite(qps, settings, False),
         'proxsuite_warm_gap': lambda: run_proxsuite(qps, settings, True, gap=True),
-        'proxsuite_densqp': lambda: run_densqp(qps, settings),
+        'proxsuite_densqp': lambda: run_densqp(qps, replace(settings, backend='proxsuite',
+                                                            unconstrained_first=False)),
+        'densqp_mpc': lambda: run_densqp(qps, settings),
         'daqp': lambda: run_daqp(qps, settings),
         'osqp': lambda: _quiet_fd1(run_osqp, qps, settings),
         'quadprog': lambda: run_quadprog(qps),
