@@ -24,6 +24,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
+import gc
 import math
 import os
 import sys
@@ -511,14 +512,75 @@ class DropCounter:
         return True
 
 
+class LatencyWindow:
+    """The last ``maxlen`` latencies (s) with median / p99 / max in O(bins), not O(n log n).
+
+    A node reports its latency statistics from a 1 Hz timer in the executor thread that also
+    runs the control callbacks; sorting 20000 samples there (1-5 ms) delayed the next sample
+    about once a second, which is 1 % of the samples: the p99. Here every sample also goes into
+    a histogram of ``resolution`` s bins (samples are evicted from both), so a summary is a
+    cumulative sum over the bins. Median and p99 are bin centres (within ``resolution`` / 2
+    of the exact order statistic; past ``top`` s the maximum, an upper bound), the maximum is
+    exact.
+    """
+
+    def __init__(self, maxlen: int = 20000, resolution: float = 1e-6, top: float = 0.05,
+                 ) -> None:
+        self._values = np.zeros(int(maxlen))
+        self._bins = np.zeros(int(round(top / resolution)) + 1, dtype=np.int64)
+        self._bin_of = np.zeros(int(maxlen), dtype=np.int64)
+        self._scale = 1.0 / resolution
+        self._resolution = resolution
+        self._n = 0          # samples held
+        self._i = 0          # next slot
+
+    def __len__(self) -> int:
+        return self._n
+
+    def append(self, latency: float) -> None:
+        """Add one latency (s); the oldest one goes when the window is full."""
+        i = self._i
+        if self._n == len(self._values):
+            self._bins[self._bin_of[i]] -= 1
+        else:
+            self._n += 1
+        b = min(max(int(latency * self._scale), 0), len(self._bins) - 1)
+        self._bins[b] += 1
+        self._bin_of[i] = b
+        self._values[i] = latency
+        self._i = (i + 1) % len(self._values)
+
+    def values(self) -> np.ndarray:
+        """Return the latencies held (s), in no particular order."""
+        return self._values[:self._n].copy()
+
+    def summary(self, prefix: str = 'latency') -> dict[str, Any]:
+        """Return ``{prefix}_n``, ``_median_ms``, ``_p99_ms``, ``_max_ms``."""
+        n = self._n
+        if n == 0:
+            return {f'{prefix}_n': 0}
+        mx = float(self._values[:n].max())
+        cum = np.cumsum(self._bins)
+        # the first bin whose cumulative count reaches the rank (np.percentile's 'lower')
+        ranks = (int(np.floor(0.5 * (n - 1))) + 1, int(np.floor(0.99 * (n - 1))) + 1)
+        last = len(self._bins) - 1
+        med, p99 = (mx if b == last else min((b + 0.5) * self._resolution, mx)
+                    for b in (int(np.searchsorted(cum, r)) for r in ranks))
+        return {f'{prefix}_n': n, f'{prefix}_median_ms': med * 1e3,
+                f'{prefix}_p99_ms': p99 * 1e3, f'{prefix}_max_ms': mx * 1e3}
+
+
 def latency_summary(samples: Any) -> dict[str, Any]:
     """Return median / p99 / max (ms) of latencies given in s, for diagnostics and logs."""
-    lat = np.asarray(list(samples), dtype=float)
+    if isinstance(samples, LatencyWindow):
+        return samples.summary()
+    lat = np.fromiter(samples, dtype=float)
     if lat.size == 0:
         return {'latency_n': 0}
+    med, p99 = np.percentile(lat, [50, 99])
     return {'latency_n': int(lat.size),
-            'latency_median_ms': float(np.median(lat) * 1e3),
-            'latency_p99_ms': float(np.percentile(lat, 99) * 1e3),
+            'latency_median_ms': float(med * 1e3),
+            'latency_p99_ms': float(p99 * 1e3),
             'latency_max_ms': float(lat.max() * 1e3)}
 
 
@@ -556,6 +618,17 @@ def executor_kind() -> str:
 DEFAULT_EXECUTOR = 'events'   # measured in doc/ros.md
 
 
+def freeze_startup_objects() -> None:
+    """Collect once, then exclude everything alive now from the cyclic garbage collector.
+
+    After start-up a node holds ~50k long-lived objects (numpy, scipy, rclpy, the MPC); every
+    full collection walks all of them (~10-20 ms, in the middle of a period). Frozen, a full
+    collection sees only what was allocated since, and the per-message garbage is young.
+    """
+    gc.collect()
+    gc.freeze()
+
+
 def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> int:
     """Init rclpy, build the node, spin until Ctrl-C/SIGTERM/shutdown, clean up; return 0.
 
@@ -566,17 +639,29 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> int:
     while building the node, or a parameter value rclpy refuses (out of its range, wrong
     type), is reported on one line and returns 2.
     """
+    return run_nodes([factory], args)
+
+
+def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = None) -> int:
+    """Run several nodes in one process on one executor (composition); see :func:`run_node`.
+
+    The nodes are built in order and destroyed in reverse order. The spin ends when any
+    node's ``done`` future completes; the exit code is the first non-zero ``exit_code``.
+    """
     rclpy.init(args=args if args is not None else sys.argv)
-    node = None
+    nodes: list[Node] = []
     executor = None
     try:
-        node = factory()
+        for factory in factories:
+            nodes.append(factory())
         executor = make_executor(executor_kind())
-        executor.add_node(node)
-        done = getattr(node, 'done', None)
+        for node in nodes:
+            executor.add_node(node)
+        dones = [d for d in (getattr(n, 'done', None) for n in nodes) if d is not None]
+        freeze_startup_objects()
         # spin_once in a loop rather than spin(): rclpy's EventsExecutor.spin() (Jazzy) does
         # not return on SIGINT/SIGTERM; spin_once does, for both executors.
-        while rclpy.ok() and not (done is not None and done.done()):
+        while rclpy.ok() and not any(d.done() for d in dones):
             try:
                 executor.spin_once(timeout_sec=0.1)
             except RuntimeError:
@@ -595,8 +680,9 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> int:
         # Teardown after a requested stop: a failure here (seen once in ~20 loaded runs, at
         # the executor's shutdown) must not skip the remaining steps or turn a clean run into
         # exit 1; it is printed with its traceback for the log.
-        for step in (getattr(executor, 'shutdown', None), getattr(node, 'destroy_node', None),
-                     rclpy.try_shutdown):
+        steps = [getattr(executor, 'shutdown', None)]
+        steps += [getattr(n, 'destroy_node', None) for n in reversed(nodes)]
+        for step in steps + [rclpy.try_shutdown]:
             if step is None:
                 continue
             try:
@@ -604,4 +690,5 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> int:
             except Exception:  # noqa: BLE001 - teardown goes on, the traceback is printed
                 print('teardown error (ignored):', file=sys.stderr)
                 traceback.print_exc()
-    return int(getattr(node, 'exit_code', 0))
+    codes = [int(getattr(n, 'exit_code', 0)) for n in nodes]
+    return next((c for c in codes if c != 0), 0)

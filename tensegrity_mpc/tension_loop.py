@@ -19,7 +19,6 @@ stamp) and reports median/p99 in diagnostics.
 
 from __future__ import annotations
 
-from collections import deque
 import math
 import time
 
@@ -84,7 +83,8 @@ class TensionLoop(Node):
         self._late = 0
         self._cmd = np.zeros(2)
         self._step_stats = io.TimingStats(self._ts)
-        self._latency: deque[float] = deque(maxlen=LATENCY_WINDOW)
+        self._latency = io.LatencyWindow(LATENCY_WINDOW)
+        self._clock = self.get_clock()
         self._diag_drops = 0
         self._diag_clamped = 0
         self.create_timer(1.0, self._publish_diagnostics,
@@ -150,7 +150,7 @@ class TensionLoop(Node):
             return
         self._pub.publish(io.array_msg(cmd, 'motor_velocity'))
         self._step_stats.add(time.perf_counter() - t0)
-        self._latency.append(self.get_clock().now().nanoseconds * 1e-9 - s.t)
+        self._latency.append(self._clock.now().nanoseconds * 1e-9 - s.t)
         self._cmd = cmd
         self._steps += 1
 

@@ -186,3 +186,39 @@ def test_timing_stats_count_deadline_misses():
         ts.add(dt)
     assert ts.misses == 1 and ts.max == 0.008 and ts.last == 0.002
     assert ts.mean == pytest.approx(0.011 / 3)
+
+
+def test_latency_window_keeps_the_last_samples_and_their_order_statistics():
+    rng = np.random.default_rng(1)
+    w = io.LatencyWindow(maxlen=500)
+    assert w.summary('x') == {'x_n': 0}
+    lat = rng.gamma(2.0, 1e-3, 1700)
+    lat[100] = 0.2                       # past the histogram's top, then evicted
+    lat[-3] = -1e-4                      # clock offsets can make one negative
+    for v in lat:
+        w.append(float(v))
+    last = lat[-500:]
+    s = w.summary()
+    assert len(w) == s['latency_n'] == 500
+    assert s['latency_max_ms'] == pytest.approx(last.max() * 1e3)
+    for key, q in (('latency_median_ms', 50), ('latency_p99_ms', 99)):
+        exact = np.percentile(last, q, method='lower') * 1e3
+        assert abs(s[key] - exact) <= 0.5e-3 + 1e-12, key      # half a 1 us bin
+    assert io.latency_summary(w) == s
+    assert sorted(w.values()) == sorted(last)
+
+
+def test_latency_window_reports_the_maximum_for_quantiles_past_its_top():
+    w = io.LatencyWindow(maxlen=10, top=0.01)
+    for _ in range(10):
+        w.append(0.5)
+    s = w.summary()
+    assert s['latency_median_ms'] == s['latency_p99_ms'] == s['latency_max_ms'] == 500.0
+
+
+def test_latency_summary_of_a_plain_sequence_is_numpy_percentiles():
+    lat = [0.001, 0.002, 0.004, 0.003]
+    s = io.latency_summary(iter(lat))
+    assert s['latency_n'] == 4 and s['latency_max_ms'] == pytest.approx(4.0)
+    assert s['latency_median_ms'] == pytest.approx(2.5)
+    assert s['latency_p99_ms'] == pytest.approx(np.percentile(lat, 99) * 1e3)
