@@ -83,6 +83,7 @@ class MPCController(Node):
         super().__init__(NODE_NAME, **kwargs)
         from tensegrity_mpc.estimator import StateEstimator
         from tensegrity_mpc.mpc import MPC, MPCConfig
+        from tensegrity_mpc.preview_cache import PreviewCache
         from tensegrity_mpc.reference import StateReferenceBuilder
 
         defaults = io.merge_defaults(NODE_DEFAULTS, load_params(NODE_NAME))
@@ -100,10 +101,12 @@ class MPCController(Node):
         self._check_start_weights(weights)
         self._stale_cycles = int(params['stale_cycles'])
         self._velocity_out = self._cfg.formulation == 'velocity'
+        self._cmd_label = 'motor_velocity' if self._velocity_out else 'tension'
         ref_kw = {k: float(v) for k, v in (params.get('reference') or {}).items()
                   if k in ('pretension', 'margin_fraction', 'max_margin')}
         self._builder = StateReferenceBuilder(self._p, self._limits, self._ts,
                                               self._cfg.horizon_p, **ref_kw)
+        self._previews = PreviewCache(self._builder)
         self._est = StateEstimator(self._p, self._ts)
 
         self.add_pre_set_parameters_callback(self._pre_set)
@@ -139,12 +142,17 @@ class MPCController(Node):
         self._initialised = False
         self._step_stats = io.TimingStats(self._ts)
         self._qp_stats = io.TimingStats(self._ts)
+        # stamp -> callback and stamp -> set-point published (ROS time): what the timer and
+        # the DDS hop cost before the step, and the whole of it.
+        self._rx_latency = io.LatencyWindow()
+        self._tx_latency = io.LatencyWindow()
         self._iterations = 0
         self._status = 0
         self._fallbacks = 0
         self._mode_published = None
         self._rejected_sets = 0
         self._diag_drops = 0
+        self._clock = self.get_clock()
         self._publish_mode()
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(1.0, self._publish_diagnostics, clock=steady)
@@ -242,6 +250,7 @@ class MPCController(Node):
         self._new_ref = (ref, tr.start if tr.start > 0.0 else None)
 
     def _on_measurement(self, msg: JointState) -> None:
+        rx_ns = self._clock.now().nanoseconds
         try:
             s = io.joint_state_to_sample(msg)
         except io.MessageError as exc:
@@ -253,6 +262,7 @@ class MPCController(Node):
             return
         self._last_t = s.t
         self._last_rx = time.monotonic()
+        self._rx_latency.append(rx_ns * 1e-9 - s.t)
         self._step(s)
 
     def _check_stale(self) -> None:
@@ -288,18 +298,21 @@ class MPCController(Node):
             self._ref, start = self._new_ref
             self._ref_start = s.t if start is None else start
             self._new_ref = None
+            self._previews.set_reference(self._ref, self._ref_start)
         if self._ref is None:
             # No reference yet: hold the angle and cables where the rig is.
             self._ref = ReferenceTrajectory([0.0], list(io.JOINT_NAMES),
                                             [[s.theta, s.rho[0], s.rho[1]]])
             self._ref_start = s.t
+            self._previews.set_reference(self._ref, self._ref_start)
         x_hat = np.asarray(self._est.update(s), dtype=float)
-        preview = self._builder.build(self._ref, s.t - self._ref_start)
-        res = self._mpc.step(x_hat, preview.x_ref, s.tau, self._est.bias_torque)
+        x_ref = self._previews.preview(s.t)
+        res = self._mpc.step(x_hat, x_ref, s.tau, self._est.bias_torque)
         out = res.motor_velocity_command if self._velocity_out else res.tension_setpoint
-        self._pub_cmd.publish(io.array_msg(out, 'motor_velocity' if self._velocity_out
-                                           else 'tension'))
+        self._pub_cmd.publish(io.array_msg(out, self._cmd_label))
         step_s = time.perf_counter() - t0
+        # Everything below runs after the set-point is out, on the controller's own time.
+        self._tx_latency.append(self._clock.now().nanoseconds * 1e-9 - s.t)
         qp_s = float(res.timings.get('qp', 0.0))
         self._step_stats.add(step_s)
         self._qp_stats.add(qp_s)
@@ -313,6 +326,7 @@ class MPCController(Node):
         self._pub_k.publish(Float64(data=float(M.angular_stiffness(self._p, s.theta, s.tau))))
         if self._mpc.mode != self._mode_published:
             self._publish_mode()
+        self._previews.prefetch()
 
     def _publish_mode(self) -> None:
         self._mode_published = self._mpc.mode
@@ -344,6 +358,9 @@ class MPCController(Node):
             'stale_events': self._stale_events, 'rejected_parameter_sets': self._rejected_sets,
             'reference_clamped': self._builder.clamped_total,
             'q_diag': list(w.q), 'r_diag': list(w.r),
+            'preview_chunks': self._previews.chunks_built,
+            **self._rx_latency.summary('input_latency'),
+            **self._tx_latency.summary('setpoint_latency'),
         }
         self._diag_drops = self._drops.count
         st = io.diagnostic_status(f'{self.get_name()}: MPC', 'controller', level, text, values)
