@@ -34,6 +34,8 @@ setup(
             'experiment = tensegrity_mpc.experiment:main',
             'recorder = tensegrity_mpc.recorder:main',
             'hw_interface = tensegrity_hw.hw_interface:main',
+            # plant_sim, mpc_controller, tension_loop in one process (composition)
+            'composed = tensegrity_mpc.composed:main',
             # Tools
             'tensegrity-experiment = tensegrity_mpc.runner:main',
             'tensegrity-bringup = tensegrity_mpc.bringup:main',

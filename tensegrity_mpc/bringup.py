@@ -9,6 +9,7 @@ The console-script twin of ``launch/tensegrity_sim_launch.py`` for machines with
     tensegrity-bringup --hw-emulated              # hw_interface + emulated CANopen devices
     tensegrity-bringup --hw                       # hw_interface on the real rig (socketcan can0)
     tensegrity-bringup --sim --record             # + recorder: bags/<timestamp>/ (or --bag DIR)
+    tensegrity-bringup --sim --composed           # the three nodes in one process
 
 ``--hw-emulated`` runs ``hw_interface`` (autostart) against emulated drives and sensor board
 on a python-can ``virtual`` channel of its own (``--channel``, default a fresh ``hw_<hex>``),
@@ -16,9 +17,11 @@ driven by the plant model with ``--seed``/``--plant-profile``; ``--hw`` talks to
 ``--can-interface`` (socketcan) ``--channel`` (can0).
 
 Each node runs in its own process (own session) in the ``/tensegrity`` namespace with
-loopback-only discovery. Ctrl-C or SIGTERM stops all of them cleanly (SIGINT to each, in
-reverse start order, then SIGTERM/SIGKILL for stragglers); if one node dies, the others are
-stopped too and the exit code is 1.
+loopback-only discovery; ``--composed`` puts plant_sim, mpc_controller and tension_loop into
+one process on one executor instead (``tensegrity_mpc.composed``; same nodes, names, topics
+and parameters, see doc/ros.md for what it buys). Ctrl-C or SIGTERM stops all of them
+cleanly (SIGINT to each, in reverse start order, then SIGTERM/SIGKILL for stragglers); if one
+node dies, the others are stopped too and the exit code is 1.
 """
 
 from __future__ import annotations
@@ -49,6 +52,9 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument('--no-autostart', action='store_true',
                     help='--hw: leave hw_interface unconfigured (drive it through its '
                          'lifecycle services)')
+    ap.add_argument('--composed', action='store_true',
+                    help='--sim: run plant_sim, mpc_controller and tension_loop in one process '
+                         'on one executor')
     ap.add_argument('--record', action='store_true',
                     help='also start the recorder (bag under --bag, default '
                          'bags/<timestamp>)')
@@ -69,7 +75,10 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Start the graph and wait for Ctrl-C / SIGTERM; return the exit code."""
     limit_blas_threads()
-    args = _parser().parse_args(argv)
+    ap = _parser()
+    args = ap.parse_args(argv)
+    if args.composed and not args.sim:
+        ap.error('--composed needs --sim')
     from tensegrity_mpc import graph_runner as gr
     from tensegrity_mpc.config import load_params
 
@@ -95,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             gr.start_graph(graph, params_dir, plant, args.params_file, seed=args.seed,
                            plant_profile=args.plant_profile, formulation=args.formulation,
-                           mode=args.mode, channel=args.channel)
+                           mode=args.mode, channel=args.channel, composed=args.composed)
         if 'hw_interface' in graph.procs:
             print(f'tensegrity-bringup: CAN channel {graph.procs["hw_interface"].channel}',
                   file=sys.stderr)

@@ -47,7 +47,10 @@ _MODULES = {
     'experiment': 'tensegrity_mpc.experiment',
     'recorder': 'tensegrity_mpc.recorder',
     'hw_interface': 'tensegrity_hw.hw_interface',
+    'composed': 'tensegrity_mpc.composed',
 }
+# Label of the one process that runs the simulated graph's nodes with ``composed=True``.
+COMPOSED = 'composed'
 
 Progress = Callable[[str, float, float], None]
 
@@ -102,9 +105,8 @@ def _plain(value: Any) -> Any:
     return value
 
 
-def write_params_file(path: Path, node_name: str, files: Sequence[str | os.PathLike] | None,
-                      extra: Mapping[str, Any] | None = None) -> Path:
-    """Write the parameters ``node_name`` gets from ``files`` (+ ``extra``) under ``/**``."""
+def _node_params(node_name: str, files: Sequence[str | os.PathLike] | None,
+                 extra: Mapping[str, Any] | None) -> dict[str, Any]:
     params = load_params(node_name, list(files) if files else None)
     for key, value in (extra or {}).items():
         node = params
@@ -112,9 +114,31 @@ def write_params_file(path: Path, node_name: str, files: Sequence[str | os.PathL
         for part in parents:
             node = node.setdefault(part, {})
         node[leaf] = value
+    return _plain(params)
+
+
+def write_params_file(path: Path, node_name: str, files: Sequence[str | os.PathLike] | None,
+                      extra: Mapping[str, Any] | None = None) -> Path:
+    """Write the parameters ``node_name`` gets from ``files`` (+ ``extra``) under ``/**``."""
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, 'w', encoding='utf-8') as fh:
-        yaml.safe_dump({'/**': {'ros__parameters': _plain(params)}}, fh, sort_keys=False)
+        yaml.safe_dump({'/**': {'ros__parameters': _node_params(node_name, files, extra)}}, fh,
+                       sort_keys=False)
+    return path
+
+
+def write_composed_params_file(path: Path, namespace: str,
+                               nodes: Mapping[str, Mapping[str, Any] | None],
+                               files: Sequence[str | os.PathLike] | None) -> Path:
+    """Write one file for nodes sharing a process: a section per fully qualified node name.
+
+    ``nodes`` maps each node name to its ``extra`` settings (see :func:`write_params_file`).
+    """
+    doc = {f'{namespace.rstrip("/")}/{name}': {
+        'ros__parameters': _node_params(name, files, extra)} for name, extra in nodes.items()}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, 'w', encoding='utf-8') as fh:
+        yaml.safe_dump(doc, fh, sort_keys=False)
     return path
 
 
@@ -190,10 +214,14 @@ class Graph:
 
     def start(self, name: str, params_files: Sequence[str | os.PathLike] = (),
               params: Mapping[str, Any] | None = None, ros_args: Sequence[str] = (),
-              label: str | None = None) -> NodeProcess:
-        """Start node ``name`` with parameter files, ``-p`` parameters and extra ros args."""
+              label: str | None = None, args: Sequence[str] = ()) -> NodeProcess:
+        """Start node ``name`` with parameter files, ``-p`` parameters and extra ros args.
+
+        ``args`` are the executable's own arguments (before ``--ros-args``).
+        """
         label = label or name
-        argv = node_command(name) + ['--ros-args', '-r', f'__ns:={self.namespace}']
+        argv = node_command(name) + list(args) + ['--ros-args', '-r',
+                                                  f'__ns:={self.namespace}']
         for f in params_files:
             argv += ['--params-file', str(f)]
         for key, value in (params or {}).items():
@@ -251,13 +279,25 @@ def _yaml_value(value: Any) -> str:
 def start_sim_graph(graph: Graph, params_dir: Path, params_files=None, seed: int = 0,
                     plant_profile: str = 'realistic', formulation: str | None = None,
                     mode: str | None = None, initial_theta: float | None = None,
-                    initial_tau=None) -> dict[str, NodeProcess]:
-    """Start plant_sim, mpc_controller and (torque formulation) tension_loop."""
+                    initial_tau=None, composed: bool = False) -> dict[str, NodeProcess]:
+    """Start plant_sim, mpc_controller and (torque formulation) tension_loop.
+
+    One process per node, or with ``composed`` all of them in one process on one executor
+    (``tensegrity_mpc.composed``, labelled ``COMPOSED``).
+    """
     plant_extra: dict[str, Any] = {'seed': int(seed), 'profile': plant_profile}
     if initial_theta is not None:
         plant_extra['initial_theta'] = float(initial_theta)
     if initial_tau is not None:
         plant_extra['initial_tau'] = [float(v) for v in initial_tau]
+    if composed:
+        nodes: dict[str, Any] = {'plant_sim': plant_extra,
+                                 'mpc_controller': _controller_extra(formulation, mode)}
+        if _formulation(params_files, formulation) != 'velocity':
+            nodes['tension_loop'] = None
+        f = write_composed_params_file(params_dir / 'composed.yaml', graph.namespace, nodes,
+                                       params_files)
+        return {COMPOSED: graph.start(COMPOSED, [f], args=list(nodes))}
     procs = {'plant_sim': graph.start('plant_sim', [write_params_file(
         params_dir / 'plant_sim.yaml', 'plant_sim', params_files, plant_extra)])}
     procs.update(_start_controller(graph, params_dir, params_files, formulation, mode))
@@ -321,31 +361,44 @@ def start_hw_graph(graph: Graph, params_dir: Path, params_files=None, emulated: 
 def start_graph(graph: Graph, params_dir: Path, plant: str = 'sim', params_files=None,
                 seed: int = 0, plant_profile: str = 'realistic', formulation: str | None = None,
                 mode: str | None = None, initial_theta: float | None = None, initial_tau=None,
-                channel: str | None = None) -> dict[str, NodeProcess]:
-    """Start the rig side chosen by ``plant`` (one of PLANTS) and the controller."""
+                channel: str | None = None, composed: bool = False) -> dict[str, NodeProcess]:
+    """Start the rig side chosen by ``plant`` (one of PLANTS) and the controller.
+
+    ``composed`` (``plant='sim'`` only): all nodes in one process, see start_sim_graph.
+    """
     if plant not in PLANTS:
         raise ValueError(f'plant must be one of {PLANTS}, got {plant!r}')
     if plant == 'sim':
         return start_sim_graph(graph, params_dir, params_files, seed, plant_profile,
-                               formulation, mode, initial_theta, initial_tau)
+                               formulation, mode, initial_theta, initial_tau, composed)
+    if composed:
+        raise ValueError(f'composed runs the simulated graph only, not plant={plant!r}')
     return start_hw_graph(graph, params_dir, params_files, emulated=plant == 'hw-emulated',
                           seed=seed, plant_profile=plant_profile, formulation=formulation,
                           mode=mode, initial_theta=initial_theta, initial_tau=initial_tau,
                           channel=channel)
 
 
-def _start_controller(graph: Graph, params_dir: Path, params_files, formulation: str | None,
-                      mode: str | None) -> dict[str, NodeProcess]:
+def _controller_extra(formulation: str | None, mode: str | None) -> dict[str, Any]:
     ctrl_extra: dict[str, Any] = {}
     if formulation is not None:
         ctrl_extra['formulation'] = formulation
     if mode is not None:
         ctrl_extra['mode'] = mode
+    return ctrl_extra
+
+
+def _formulation(params_files, formulation: str | None) -> str:
     ctrl_params = load_params('mpc_controller', list(params_files) if params_files else None)
-    form = formulation or ctrl_params.get('formulation', 'torque')
+    return formulation or ctrl_params.get('formulation', 'torque')
+
+
+def _start_controller(graph: Graph, params_dir: Path, params_files, formulation: str | None,
+                      mode: str | None) -> dict[str, NodeProcess]:
+    ctrl_extra = _controller_extra(formulation, mode)
     procs = {'mpc_controller': graph.start('mpc_controller', [write_params_file(
         params_dir / 'mpc_controller.yaml', 'mpc_controller', params_files, ctrl_extra)])}
-    if form != 'velocity':
+    if _formulation(params_files, formulation) != 'velocity':
         procs['tension_loop'] = graph.start('tension_loop', [write_params_file(
             params_dir / 'tension_loop.yaml', 'tension_loop', params_files)])
     return procs

@@ -48,6 +48,36 @@ def test_bringup_starts_the_sim_graph_and_stops_it_cleanly(tmp_path, sig):
     assert re.search(r'stopped tension_loop \(0\), mpc_controller \(0\), plant_sim \(0\)', err)
 
 
+def test_bringup_composed_runs_the_three_nodes_in_one_process_and_stops_it(tmp_path):
+    domain = fresh_domain_id()
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    exe = Path(sys.executable).parent / 'tensegrity-bringup'
+    proc = subprocess.Popen([str(exe), '--sim', '--composed', '--log-dir', str(tmp_path)],
+                            env=env, stderr=subprocess.PIPE, text=True)
+    probe = Probe(domain)
+    try:
+        probe.wait_count(io.TOPIC_MOTOR_VELOCITY, 50, timeout=60.0)
+        probe.wait_count(io.TOPIC_STEP_INFO, 50, timeout=30.0)
+        names = set(probe.node.get_node_names_and_namespaces())
+    finally:
+        probe.close()
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err
+    assert {(n, '/tensegrity') for n in ('plant_sim', 'mpc_controller', 'tension_loop')} <= names
+    pids = [int(p) for p in re.findall(r'pid (\d+)', err)]
+    assert len(pids) == 1 and not _alive(pids[0]), err
+    assert re.search(r'stopped composed \(0\)', err), err
+    log = (tmp_path / 'composed.log').read_text()
+    assert 'tension_loop' in log and 'latency over' in log, log[-2000:]
+
+
+def test_bringup_composed_is_refused_for_the_real_rig():
+    proc = subprocess.run([str(Path(sys.executable).parent / 'tensegrity-bringup'), '--hw',
+                           '--composed'], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and '--composed needs --sim' in proc.stderr
+
+
 def test_bringup_record_closes_its_bag_on_sigint(tmp_path):
     import json
 
