@@ -7,7 +7,9 @@ uses) runs for ``--duration`` s (default 60) per configuration, tracking a refer
 swings theta 90 -> 45 -> 90 deg in 5 s quintics (``tracking_fast``, the QPs of track_5s).
 Configurations: executor ``single`` (SingleThreadedExecutor) and ``events`` (EventsExecutor),
 chosen through the nodes' ``TENSEGRITY_EXECUTOR`` variable (``tensegrity_mpc.ros_io``), each
-without and with a CPU hog (a bounded busy loop pinned to the last core).
+without and with a CPU hog (a bounded busy loop pinned to the last core). ``--layouts``
+``processes`` (default: one process per node, as deployed) and/or ``composed`` (the three
+nodes in one process on one executor, ``tensegrity_mpc.composed``; labels ``*_composed``).
 
 Every process runs with ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` in a ``ROS_DOMAIN_ID`` of
 its own (a fresh one per configuration), so no traffic leaves loopback.
@@ -52,6 +54,7 @@ from bench import common  # noqa: E402
 
 NAME = 'loop_latency'
 EXECUTORS = ('single', 'events')
+LAYOUTS = ('processes', 'composed')
 TARGET_P99_MS = 3.0
 STARTUP_TIMEOUT = 30.0    # s from starting the processes to the first MPC step
 _HOG = ('import time\n'
@@ -188,7 +191,11 @@ _COUNTERS = (('plant_sim', 'late_ticks'), ('plant_sim', 'dropped_periods'),
              ('mpc_controller', 'deadline_misses'), ('mpc_controller', 'fallbacks'))
 _NODE_LAT = (('tension_loop', 'latency_median_ms'), ('tension_loop', 'latency_p99_ms'),
              ('tension_loop', 'latency_max_ms'), ('plant_sim', 'latency_median_ms'),
-             ('plant_sim', 'latency_p99_ms'), ('plant_sim', 'latency_max_ms'))
+             ('plant_sim', 'latency_p99_ms'), ('plant_sim', 'latency_max_ms'),
+             ('mpc_controller', 'input_latency_median_ms'),
+             ('mpc_controller', 'input_latency_p99_ms'),
+             ('mpc_controller', 'setpoint_latency_median_ms'),
+             ('mpc_controller', 'setpoint_latency_p99_ms'))
 
 
 def _analyse(probe: Probe, ts: float) -> dict[str, Any]:
@@ -229,25 +236,31 @@ def _own_cpu() -> float:
     return t.user + t.system
 
 
+def config_label(executor: str, hog: bool, composed: bool = False) -> str:
+    """Return the name of a configuration in the results (``events_composed_hog``)."""
+    return f'{executor}{"_composed" if composed else ""}{"_hog" if hog else ""}'
+
+
 def run_config(executor: str, hog: bool, duration: float, domain_id: int,
-               work: Path) -> dict[str, Any]:
+               work: Path, composed: bool = False) -> dict[str, Any]:
     """Start the graph, warm up, measure ``duration`` s, stop; return the figures."""
     from tensegrity_mpc.config import load_params, mechanism_from_params
     from tensegrity_mpc.graph_runner import Graph, start_sim_graph
 
     _, _, ts = mechanism_from_params(load_params('mpc_controller'))
-    label = f'{executor}{"_hog" if hog else ""}'
+    label = config_label(executor, hog, composed)
     wdir = work / label
     hog_proc = None
     probe = None
     graph = Graph(wdir, domain_id=domain_id, env_extra={'TENSEGRITY_EXECUTOR': executor})
     assert graph.env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
-    out: dict[str, Any] = {'executor': executor, 'cpu_hog': hog, 'duration_s': duration,
-                           'ros_domain_id': domain_id}
+    out: dict[str, Any] = {'executor': executor, 'cpu_hog': hog, 'composed': composed,
+                           'duration_s': duration, 'ros_domain_id': domain_id}
     t_start = time.monotonic()
     try:
         os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-        start_sim_graph(graph, wdir, mode='tracking_fast', initial_theta=math.pi / 2)
+        start_sim_graph(graph, wdir, mode='tracking_fast', initial_theta=math.pi / 2,
+                        composed=composed)
         probe = Probe(domain_id)
         deadline = time.monotonic() + STARTUP_TIMEOUT
         while not probe.info_seen:
@@ -320,12 +333,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--executors', nargs='+', choices=EXECUTORS, default=list(EXECUTORS))
     ap.add_argument('--hog', choices=('both', 'off', 'on'), default='both',
                     help='run without and/or with the CPU hog (default both)')
+    ap.add_argument('--layouts', nargs='+', choices=LAYOUTS, default=['processes'],
+                    help='one process per node (default) and/or all three in one process')
     ap.add_argument('--keep-logs', type=Path, default=None,
                     help='keep the node logs in this directory (default: a temp dir)')
     args = ap.parse_args(argv)
     duration = args.duration or (5.0 if args.quick else 60.0)
     hogs = {'both': (False, True), 'off': (False,), 'on': (True,)}[args.hog]
-    configs = [(e, h) for h in hogs for e in args.executors]
+    configs = [(e, h, lay == 'composed') for h in hogs for lay in args.layouts
+               for e in args.executors]
     domains = _domain_ids(len(configs))
     results: dict[str, Any] = {'sample_time_ms': 7.0, 'target_latency_p99_ms': TARGET_P99_MS,
                                'reference': 'theta 90 -> 45 -> 90 deg, 5 s quintics, '
@@ -338,14 +354,14 @@ def main(argv: list[str] | None = None) -> int:
         work = args.keep_logs
     overall = common.LoadMonitor()
     try:
-        for (ex, hog), dom in zip(configs, domains, strict=True):
-            label = f'{ex}{"_hog" if hog else ""}'
+        for (ex, hog, comp), dom in zip(configs, domains, strict=True):
+            label = config_label(ex, hog, comp)
             print(f'  {label}: {duration:g} s in ROS_DOMAIN_ID {dom} ...', file=sys.stderr,
                   flush=True)
             try:
-                results['configs'][label] = run_config(ex, hog, duration, dom, work)
+                results['configs'][label] = run_config(ex, hog, duration, dom, work, comp)
             except Exception as exc:  # noqa: BLE001 - report and go on with the next
-                results['configs'][label] = {'executor': ex, 'cpu_hog': hog,
+                results['configs'][label] = {'executor': ex, 'cpu_hog': hog, 'composed': comp,
                                              'error': f'{type(exc).__name__}: {exc}'}
     finally:
         if tmp is not None:
