@@ -57,6 +57,13 @@
       theta_max: 2.792527     # rad (160 deg)
       heartbeat_factor: 3.0
       stale_cycles: 5         # consecutive cycles without new data -> trip
+      swing_guard: true       # scale back commands after which the end effector, the drives
+                              # then stopped, would swing out of the band below (doc/faults.md)
+      swing_tau_min: 3.0      # N, 2 N above tau_slack: the guard acts before the trip
+      swing_tau_max: 15.0     # N, below tau_overload
+      swing_angle_margin: 0.052     # rad (3 deg) beyond the feasible range of the limits
+      swing_deceleration: 500.0     # pulley rad/s^2 the drives surely reach (quick_stop_decel;
+                                    # PV mode: profile_accel)
     emulation:                # only with emulate_devices: true
       profile: realistic      # plant profile (config/plant.yaml)
       seed: 0

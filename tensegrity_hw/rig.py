@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import Enum
 import logging
 import math
@@ -36,10 +36,22 @@ from tensegrity_hw import cia402
 from tensegrity_hw.cia402 import State
 from tensegrity_hw.drive import Cia402Drive, DriveConfig
 from tensegrity_hw.errors import DeviceMissingError, HwConfigError, HwError, StateTransitionError
-from tensegrity_hw.safety import DeviceHealth, SafetyInputs, SafetyLimits, SafetyMonitor, Trip
+from tensegrity_hw.safety import (
+    DeviceHealth,
+    SafetyInputs,
+    SafetyLimits,
+    SafetyMonitor,
+    SwingState,
+    Trip,
+)
 from tensegrity_hw.sensor_board import sensor_board_od, SensorBoard
 from tensegrity_hw.units import DriveUnits, EncoderUnits, LoadCellCalibration
-from tensegrity_mpc.model import MechanismParams, rho_for_tensions
+from tensegrity_mpc.model import (
+    feasible_angle_range,
+    MechanismParams,
+    rho_for_tensions,
+    TensionLimits,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -151,6 +163,13 @@ class RigConfig:
         if len(off) != 2 or len(gain) != 2:
             raise HwConfigError(f'load_cells.offset and .gain need 2 entries, got {off}, {gain}')
         sf = dict(p.get('safety', {}))
+        margin = sf.pop('swing_angle_margin', None)
+        if margin is not None:
+            # The band the controller can bring the end effector back from: the feasible
+            # range of the tension limits (see tensegrity_sim/plant_sim.py), widened.
+            lo, hi = feasible_angle_range(TensionLimits(**p.get('limits', {})))
+            sf.setdefault('swing_theta_min', lo - float(margin))
+            sf.setdefault('swing_theta_max', hi + float(margin))
         kwargs: dict[str, Any] = {
             'drives': drives,
             'encoder': EncoderUnits(int(enc.get('counts_per_rev', 1600)),
@@ -160,6 +179,7 @@ class RigConfig:
                       LoadCellCalibration(float(off[1]), float(gain[1]))),
             'sync_period': period,
             'limits': SafetyLimits(**{k: (int(v) if k in ('watchdog_cycles', 'stale_cycles')
+                                          else v if k == 'swing_guard'
                                           else float(v)) for k, v in sf.items()}),
             'mechanism': mech,
         }
@@ -250,7 +270,7 @@ class Rig:
         self.bus = bus
         self.cfg = cfg
         self.phase = Phase.UNCONFIGURED
-        self.safety = SafetyMonitor(cfg.limits)
+        self.safety = SafetyMonitor(cfg.limits, cfg.limits.swing(cfg.mechanism, cfg.sync_period))
         self.sensors = SensorBoard(cfg.dbc_path, cfg.encoder, cfg.cells)
         self.network: Optional[canopen.Network] = None
         self.drives: list[Cia402Drive] = []
@@ -310,6 +330,11 @@ class Rig:
             net.nmt.send_command(0x82)          # reset communication, all nodes
             self._wait_boot()
             self.modes = [d.configure() for d in self.drives]
+            sw = self.safety.swing
+            if sw is not None and any(m != 9 for m in self.modes):
+                # Profile velocity ramps at profile_accel: slower to stop than CSV.
+                decel = min(d.cfg.profile_accel for d in self.drives)
+                self.safety.swing = replace(sw, deceleration=min(sw.deceleration, decel))
             for d in self.drives:
                 d.map_pdos()
             self._sensor_node.sdo[0x1017].raw = cfg.sensor_heartbeat_ms
@@ -566,7 +591,14 @@ class Rig:
         if tripped and target is State.OPERATION_ENABLED:
             target = State.QUICK_STOP_ACTIVE
         moving = self.phase is Phase.ACTIVE and target is State.OPERATION_ENABLED
-        v = self.safety.command(cmd, age) if moving else (0.0, 0.0)
+        state = None
+        if last is not None:
+            r = self.cfg.mechanism.R
+            # Sampled at the last SYNC; until this one the drives follow what was sent then.
+            state = SwingState(last.tau, last.theta, last.theta_dot,
+                               (last.rho_dot[0] / r, last.rho_dot[1] / r),
+                               max(0.0, time_ - last.t), self._sent)
+        v = self.safety.command(cmd, age, state) if moving else (0.0, 0.0)
         states = last.states if last is not None else (None, None)
         sent = [0.0, 0.0]
         try:
@@ -778,5 +810,6 @@ class Rig:
                                 else ('halted' if self.halted else self.phase.value)),
                     'values': {**bus, 'phase': self.phase.value,
                                'watchdog_zeroed': str(self.safety.watchdog_zeroed),
-                               'clamped': str(self.safety.clamped)}})
+                               'clamped': str(self.safety.clamped),
+                               'swing_limited': str(self.safety.swing_limited)}})
         return out

@@ -16,7 +16,14 @@ Actuator-side safety, independent of the controller:
 * tension guard (:class:`tensegrity_hw.safety.TensionGuard`): a command that would wind a cable
   beyond ``tension_guard.tau_max`` or pay it out below ``tension_guard.tau_min`` (measured
   tensions) is cut to an envelope that only approaches the band edge, so a misbehaving
-  controller can neither overload nor slacken a cable (counted, diagnostics WARN).
+  controller can neither overload nor slacken a cable (counted, diagnostics WARN);
+* swing guard (:class:`tensegrity_hw.safety.SwingGuard`): a command after which the end
+  effector, the motors then held, would swing so far that a tension leaves
+  [``swing_tau_min``, ``swing_tau_max``] or the angle leaves the feasible range of the
+  tension limits widened by ``swing_angle_margin`` is scaled back (predicted from the
+  measured tensions, angle, rate and motor velocities; counted, diagnostics WARN). The
+  per-cable band alone cannot stop a rogue that winds one cable in and pays the other out:
+  the barely damped angle mode slackens a cable before the measured values leave the band.
 
 It also measures the loop latency it sees: time from publishing sample k to receiving the
 first motor command after it (steady clock, one process), reported in diagnostics and logged
@@ -54,8 +61,13 @@ NODE_DEFAULTS = {
     'publish_ground_truth': True,
     'catch_up_max': 5,
     'tension_guard': {'tau_min': 3.0, 'tau_max': 12.0, 'gain': 10.0,
-                      'theta_min': math.radians(30.0), 'theta_max': math.radians(150.0)},
+                      'theta_min': math.radians(30.0), 'theta_max': math.radians(150.0),
+                      'swing': True, 'swing_tau_min': 1.0, 'swing_tau_max': 13.0,
+                      'swing_angle_margin': math.radians(3.0), 'swing_deceleration': 600.0},
 }
+
+_SWING_KEYS = ('swing', 'swing_tau_min', 'swing_tau_max', 'swing_angle_margin',
+               'swing_deceleration')
 
 SCHEMA = {
     'sample_time': io.ParamSpec('simulation and publishing period (s)', read_only=True,
@@ -84,6 +96,18 @@ SCHEMA = {
                                             hi=math.pi),
     'tension_guard.theta_max': io.ParamSpec('tension guard: no turning above (rad)', lo=0.0,
                                             hi=math.pi),
+    'tension_guard.swing': io.ParamSpec('swing guard on: scale back commands after which the '
+                                        'held end effector would swing out of the band'),
+    'tension_guard.swing_tau_min': io.ParamSpec('swing guard: lowest tension of the predicted '
+                                                'swing (N)', lo=0.0, hi=1000.0),
+    'tension_guard.swing_tau_max': io.ParamSpec('swing guard: highest tension of the '
+                                                'predicted swing (N)', lo=0.0, hi=1000.0),
+    'tension_guard.swing_angle_margin': io.ParamSpec(
+        'swing guard: the swing may leave the angle range where the tension limits hold the '
+        'end effector (model.feasible_angle_range) by this much (rad)', lo=0.0, hi=1.0),
+    'tension_guard.swing_deceleration': io.ParamSpec('swing guard: pulley acceleration the '
+                                                     'drives surely reach (rad/s^2)', lo=1.0,
+                                                     hi=1e6),
 }
 
 LATENCY_WINDOW = 20000
@@ -100,13 +124,17 @@ class PlantSim(Node):
         self._watchdog_cycles = int(params['watchdog_cycles'])
         self._vmax = float(params['max_motor_velocity'])
         self._catch_up_max = int(params['catch_up_max'])
-        from tensegrity_hw.safety import TensionGuard
+        self._mech = M.MechanismParams.from_dict(params['mechanism'])
+        self._limits = M.TensionLimits(**params['limits'])
+        # The measurement is this old when the command it answers starts to act.
+        self._delay = int(params.get('delay_samples', 0)) * self._ts
         try:
-            self._guard = TensionGuard(**{k: float(v)
-                                          for k, v in params['tension_guard'].items()})
+            self._guard, self._swing = self._make_guards(dict(params['tension_guard']))
         except ValueError as exc:
             raise M.ConfigError(f'plant_sim.{exc}') from None
+        self._guard_cfg = dict(params['tension_guard'])
         self._guard_limited = 0
+        self._swing_limited = 0
         self.add_on_set_parameters_callback(self._on_set)
         self.add_post_set_parameters_callback(self._post_set)
 
@@ -133,6 +161,8 @@ class PlantSim(Node):
         self._ext_torque = 0.0
         self._tau_meas = (math.nan, math.nan)   # tensions of the last published sample
         self._theta_meas = math.nan
+        self._theta_dot_meas = math.nan
+        self._motor_velocity_meas = (0.0, 0.0)
         self._k = 0                    # samples published
         self._late_ticks = 0
         self._dropped_periods = 0
@@ -140,7 +170,7 @@ class PlantSim(Node):
         self._latency: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self._last_pub_steady: float | None = None
         self._latency_pending = False
-        self._diag_counts = (0, 0, 0)       # (late ticks, drops, guard) at the last report
+        self._diag_counts = (0, 0, 0, 0)    # (late ticks, drops, guard, swing) at the last report
 
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         # Anchor: sample k is stamped t0 + k Ts (ROS time), due at s0 + k Ts (steady).
@@ -188,13 +218,26 @@ class PlantSim(Node):
                 return io.rejected(str(exc))
         return io.accepted()
 
+    def _make_guards(self, cfg: dict):
+        """Return (TensionGuard, SwingGuard or None) for a ``tension_guard`` section."""
+        from tensegrity_hw.safety import SwingGuard, TensionGuard
+        guard = TensionGuard(**{k: float(v) for k, v in cfg.items() if k not in _SWING_KEYS})
+        # Beyond the feasible range no set-point inside the limits has a restoring torque
+        # (it needs tau_2 / tau_1 beyond tan(theta / 2)): a rig let go there stays there, one
+        # cable low, and a push slackens it. The swing may only just leave the range.
+        lo, hi = M.feasible_angle_range(self._limits)
+        margin = float(cfg['swing_angle_margin'])
+        # Built (so validated) even when off, so switching it on cannot fail.
+        swing = SwingGuard.for_mechanism(
+            self._mech, self._ts, tau_min=float(cfg['swing_tau_min']),
+            tau_max=float(cfg['swing_tau_max']), theta_min=lo - margin, theta_max=hi + margin,
+            deceleration=float(cfg['swing_deceleration']))
+        return guard, (swing if cfg['swing'] else None)
+
     def _guard_with(self, changes: dict):
-        from tensegrity_hw.safety import TensionGuard
-        g = self._guard
-        cur = {'tau_min': g.tau_min, 'tau_max': g.tau_max, 'gain': g.gain,
-               'theta_min': g.theta_min, 'theta_max': g.theta_max}
-        cur.update({k: float(v) for k, v in changes.items()})
-        return TensionGuard(**cur)
+        cur = dict(self._guard_cfg)
+        cur.update(changes)
+        return self._make_guards(cur), cur
 
     def _post_set(self, parameters) -> None:
         guard = {}
@@ -206,7 +249,7 @@ class PlantSim(Node):
             elif prm.name.startswith('tension_guard.'):
                 guard[prm.name.split('.', 1)[1]] = prm.value
         if guard:
-            self._guard = self._guard_with(guard)
+            (self._guard, self._swing), self._guard_cfg = self._guard_with(guard)
 
     # --- inputs -----------------------------------------------------------------------------
 
@@ -259,6 +302,15 @@ class PlantSim(Node):
         cmd, limited = self._guard.limit(self._cmd, self._tau_meas, self._theta_meas)
         if limited:
             self._guard_limited += 1
+        if self._swing is not None:
+            from tensegrity_hw.safety import SwingState
+            box = [(max(lo, -self._vmax), min(hi, self._vmax))
+                   for lo, hi in self._guard.bounds(self._tau_meas, self._theta_meas)]
+            cmd, swung = self._swing.limit(
+                cmd, SwingState(self._tau_meas, self._theta_meas, self._theta_dot_meas,
+                                self._motor_velocity_meas, self._delay), box)
+            if swung:
+                self._swing_limited += 1
         return np.asarray(cmd)
 
     def _tick(self) -> None:
@@ -286,6 +338,9 @@ class PlantSim(Node):
         m = self._plant.measure()
         self._tau_meas = (float(m.tau[0]), float(m.tau[1]))
         self._theta_meas = float(m.theta)
+        self._theta_dot_meas = float(m.theta_dot)
+        self._motor_velocity_meas = (float(m.rho_dot[0]) / self._mech.R,
+                                     float(m.rho_dot[1]) / self._mech.R)
         msg = io.joint_state_msg(t, m.theta, m.rho, m.theta_dot, m.rho_dot, m.tau, 0.0)
         msg.header.stamp = io.ns_to_stamp(stamp_ns)
         self._pub_js.publish(msg)
@@ -309,9 +364,12 @@ class PlantSim(Node):
                                      f'{self._cycles_without_cmd} periods, motors stopped')
         elif not self._have_cmd:
             level, text = io.WARN, 'waiting for motor commands (motors stopped)'
-        elif self._guard_limited != self._diag_counts[2]:
+        elif (self._guard_limited, self._swing_limited) != self._diag_counts[2:]:
+            g = self._guard
+            swing = ('' if self._swing is None else
+                     f', swing [{self._swing.tau_min:g}, {self._swing.tau_max:g}] N')
             level, text = io.WARN, ('tension guard limited motor commands in the last second '
-                                    f'(band [{self._guard.tau_min:g}, {self._guard.tau_max:g}] N)')
+                                    f'(band [{g.tau_min:g}, {g.tau_max:g}] N{swing})')
         elif (self._late_ticks, self._drops.count) != self._diag_counts[:2]:
             level, text = io.WARN, 'running; late ticks or dropped inputs in the last second'
         else:
@@ -327,9 +385,12 @@ class PlantSim(Node):
             'tick_ms_last': self._tick_stats.last * 1e3, 'tick_ms_max': self._tick_stats.max * 1e3,
             'external_torque': self._ext_torque,
             'tension_guard_limited': self._guard_limited,
+            'swing_guard_limited': self._swing_limited,
+            'swing_guard': self._swing is not None,
         }
         values.update(self.latency_summary())
-        self._diag_counts = (self._late_ticks, self._drops.count, self._guard_limited)
+        self._diag_counts = (self._late_ticks, self._drops.count, self._guard_limited,
+                             self._swing_limited)
         st = io.diagnostic_status(f'{self.get_name()}: simulated rig', 'plant_sim', level, text,
                                   values)
         self._pub_diag.publish(io.diagnostic_array(self, [st]))

@@ -5,8 +5,9 @@
   the faults of the other modules, injected together into the in-process loop.
 * The actuator side enforces velocity and tension limits on its own: a rogue
   ``motor_velocity_command`` publisher (+inf, NaN, huge, bang-bang) against plant_sim
-  (TensionGuard + clamp + watchdog) and against hw_interface's SafetyMonitor.
-Extends test_hw_rig.py (clamp, slack/overload trips on the emulated rig).
+  (TensionGuard + SwingGuard + clamp + watchdog) and against hw_interface's SafetyMonitor.
+Extends test_hw_rig.py (clamp, slack/overload trips on the emulated rig); the swing guard's
+own tests are in test_swing_guard.py.
 """
 
 import math
@@ -31,17 +32,20 @@ def ctx():
     rclpy.try_shutdown(context=c)
 
 
-def _combined_faults_run(ctx):
-    lp = InProcessLoop(ctx)
-    rng = np.random.default_rng(8)
+def _combined_faults_run(ctx, seed=8, plant_overrides=()):
+    lp = InProcessLoop(ctx, plant_overrides=plant_overrides)
+    rng = np.random.default_rng(seed)
     qp = lp.mpc._qp = lp.mpc._mpc._qp
     real_solve = qp.solve
 
     def flaky_solve(*a, **kw):
+        # The solver runs (and keeps the matrices it was given, as one that ran out of
+        # iterations would); only its answer is replaced.
+        sol = real_solve(*a, **kw)
         if rng.random() < 0.2:
             return QPSolution(np.full(qp.n, np.nan), np.zeros(qp.n_in),
                               QPStatus.MAX_ITER, 200)
-        return real_solve(*a, **kw)
+        return sol
     qp.solve = flaky_solve
     lp.mpc._on_reference(io.trajectory_msg(
         [0.0, 0.5, 1.0, 1.5, 2.0], ['theta'],
@@ -61,13 +65,14 @@ def _combined_faults_run(ctx):
     try:
         lp.run(430, faults)
         sp = np.array([m.data for m in lp.sent[io.TOPIC_TENSION_SETPOINT]])
-        return sp, np.array(lp.tau_true), lp.loop._clamped, lp.mpc._fallbacks
+        lp.final_theta = float(lp.plant._plant.true_state[2])
+        return sp, np.array(lp.tau_true), lp.loop._clamped, lp.mpc._fallbacks, lp
     finally:
         lp.destroy()
 
 
 def test_commanded_tensions_stay_within_the_limits_under_combined_faults(ctx):
-    sp, tau, clamped, fallbacks = _combined_faults_run(ctx)
+    sp, tau, clamped, fallbacks, _ = _combined_faults_run(ctx)
     assert len(sp) > 380
     assert np.all(np.isfinite(sp))
     assert np.all((sp >= 4.0 - 1e-9) & (sp <= 10.0 + 1e-9)), (sp.min(), sp.max())
@@ -77,16 +82,22 @@ def test_commanded_tensions_stay_within_the_limits_under_combined_faults(ctx):
           f'tensions [{tau.min():.2f}, {tau.max():.2f}] N, {fallbacks} fallbacks')
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    'open (not diagnosed in this pass): with 20 % QP fallbacks, dropped samples, rogue '
-    'set-points (clamped), a push and a reference swinging 93 deg in 0.5 s (clamped to the '
-    'feasible range), a true cable tension reaches 0 N although every set-point is within '
-    '[4, 10] N; candidates: fallback hold of the torque plan during fast motion, tension '
-    'loop tracking error, the plant_sim tension guard acting only on measured tensions.'))
-def test_the_cables_never_go_slack_under_combined_faults(ctx):
-    _, tau, _, _ = _combined_faults_run(ctx)
+@pytest.mark.parametrize('seed', [8, 2, 4, 7])
+def test_the_cables_never_go_slack_under_combined_faults(ctx, seed):
+    """The swing guard keeps the rig where the controller can bring it back from.
+
+    Beyond 136.4 deg no set-point inside [4, 10] N has a restoring torque, so without the
+    plant's swing guard the rig stays there (one cable at 2-3 N) until the push slackens a
+    cable; with it the rig stays within 3 deg of the range and is back at 90 deg at the end.
+    """
+    _, tau, _, _, lp = _combined_faults_run(ctx, seed)
+    print(f'seed {seed}: true tensions [{tau.min():.2f}, {tau.max():.2f}] N, final angle '
+          f'{math.degrees(lp.final_theta):.1f} deg, {lp.plant._swing_limited} swing-limited')
     assert np.all(tau > 0.5), f'a cable went slack: min {tau.min():.2f} N'
     assert np.all(tau < 15.0), f'overload: max {tau.max():.2f} N'
+    # Not trapped outside the feasible range: the reference ends at 90 deg.
+    assert abs(math.degrees(lp.final_theta) - 90.0) < 5.0
+    assert lp.plant._swing_limited > 0
 
 
 ROGUES = {
@@ -99,19 +110,18 @@ ROGUES = {
 }
 
 
-_XFAIL_SWING = pytest.mark.xfail(strict=True, reason=(
-    'open: a rogue that winds one cable in and pays the other out at the 30 rad/s clamp '
-    '(0.3 m/s of cable on a 50 mm mechanism) swings the barely damped end effector so fast '
-    'that a cable goes slack within ~12 samples, before the measured tension or angle leave '
-    'the TensionGuard bands; needs a lower actuator-side velocity clamp or a guard on the '
-    'predicted state (plant_sim.py / tensegrity_hw/safety.py, not done)'))
+SWINGING = ('wind one, pay out the other', 'bang-bang')
 
 
-@pytest.mark.parametrize('name', [
-    pytest.param(n, marks=[_XFAIL_SWING] if n in ('wind one, pay out the other', 'bang-bang')
-                 else []) for n in ROGUES])
+@pytest.mark.parametrize('name', list(ROGUES))
 def test_plant_sim_enforces_velocity_and_tension_limits_against_a_rogue_publisher(ctx, name):
-    """No controller: only a rogue publisher of motor_velocity_command at 1 kHz-ish."""
+    """No controller: only a rogue publisher of motor_velocity_command at 1 kHz-ish.
+
+    Winding one cable in and paying the other out at the clamp moves the equilibrium faster
+    than the barely damped end effector follows: it swings past by as much again and, with
+    the per-cable band alone, a cable is slack within ~12 samples (the measured tensions
+    and angle still inside the band). The swing guard cuts such commands.
+    """
     lp = InProcessLoop(ctx)
     lp.mpc_enabled = lp.loop_enabled = False
     rogue = ROGUES[name]
@@ -132,8 +142,10 @@ def test_plant_sim_enforces_velocity_and_tension_limits_against_a_rogue_publishe
             assert int(values['dropped_inputs']) == 430 and not np.any(applied)
         else:
             assert int(values['clamped_commands']) > 0
-            assert int(values['tension_guard_limited']) > 0
+            assert int(values['tension_guard_limited']) + int(values['swing_guard_limited']) > 0
             assert level == io.WARN and 'tension guard' in message
+        if name in SWINGING:
+            assert int(values['swing_guard_limited']) > 0
         print(f'rogue {name}: true tensions [{tau.min():.2f}, {tau.max():.2f}] N')
     finally:
         lp.destroy()
@@ -147,10 +159,12 @@ def test_tension_guard_only_limits_commands_that_leave_the_band():
     # Beyond the band: no further, back is allowed.
     assert g.limit([100.0, -100.0], [16.0, 1.0])[0] == [0.0, 0.0]
     assert g.limit([-50.0, 50.0], [16.0, 1.0]) == ([-50.0, 50.0], False)
-    # Angle below theta_min: winding cable 1 in / paying cable 2 out would turn it further.
-    assert g.limit([5.0, -5.0], [8.0, 8.0], math.radians(20.0))[0] == [0.0, 0.0]
-    assert g.limit([-5.0, 5.0], [8.0, 8.0], math.radians(20.0))[0] == [-5.0, 5.0]
-    assert g.limit([-5.0, 5.0], [8.0, 8.0], math.radians(160.0))[0] == [0.0, 0.0]
+    # Angle below theta_min: paying cable 1 out / winding cable 2 in would turn it further
+    # (test_swing_guard checks the directions against eq. 4).
+    assert g.limit([-5.0, 5.0], [8.0, 8.0], math.radians(20.0))[0] == [0.0, 0.0]
+    assert g.limit([5.0, -5.0], [8.0, 8.0], math.radians(20.0))[0] == [5.0, -5.0]
+    assert g.limit([5.0, -5.0], [8.0, 8.0], math.radians(160.0))[0] == [0.0, 0.0]
+    assert g.limit([-5.0, 5.0], [8.0, 8.0], math.radians(160.0))[0] == [-5.0, 5.0]
     assert g.limit([1.0, 1.0], [math.nan, 8.0]) == ([0.0, 1.0], True)  # no reading: stop
     with pytest.raises(ValueError, match='tau_min'):
         TensionGuard(10.0, 5.0)
