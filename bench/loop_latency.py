@@ -57,6 +57,7 @@ EXECUTORS = ('single', 'events')
 LAYOUTS = ('processes', 'composed')
 TARGET_P99_MS = 3.0
 STARTUP_TIMEOUT = 30.0    # s from starting the processes to the first MPC step
+_START_NICE = os.getpriority(os.PRIO_PROCESS, 0)    # the hog's, whatever the probe's is
 _HOG = ('import time\n'
         'end = time.monotonic() + {seconds}\n'
         'x = 0\n'
@@ -231,31 +232,41 @@ def _analyse(probe: Probe, ts: float) -> dict[str, Any]:
     return out
 
 
+def _set_probe_nice(nice: int) -> None:
+    # every thread of this process (the probe spins in one of its own)
+    for tid in os.listdir('/proc/self/task'):
+        os.setpriority(os.PRIO_PROCESS, int(tid), nice)
+
+
 def _own_cpu() -> float:
     t = os.times()
     return t.user + t.system
 
 
-def config_label(executor: str, hog: bool, composed: bool = False) -> str:
-    """Return the name of a configuration in the results (``events_composed_hog``)."""
-    return f'{executor}{"_composed" if composed else ""}{"_hog" if hog else ""}'
+def config_label(executor: str, hog: bool, composed: bool = False, nice: int = 0) -> str:
+    """Return the name of a configuration in the results (``events_composed_nice_hog``)."""
+    return (f'{executor}{"_composed" if composed else ""}{"_nice" if nice else ""}'
+            f'{"_hog" if hog else ""}')
 
 
 def run_config(executor: str, hog: bool, duration: float, domain_id: int,
-               work: Path, composed: bool = False) -> dict[str, Any]:
+               work: Path, composed: bool = False, nice: int = 0) -> dict[str, Any]:
     """Start the graph, warm up, measure ``duration`` s, stop; return the figures."""
     from tensegrity_mpc.config import load_params, mechanism_from_params
     from tensegrity_mpc.graph_runner import Graph, start_sim_graph
 
     _, _, ts = mechanism_from_params(load_params('mpc_controller'))
-    label = config_label(executor, hog, composed)
+    label = config_label(executor, hog, composed, nice)
     wdir = work / label
     hog_proc = None
     probe = None
-    graph = Graph(wdir, domain_id=domain_id, env_extra={'TENSEGRITY_EXECUTOR': executor})
+    env_extra = {'TENSEGRITY_EXECUTOR': executor}
+    if nice:
+        env_extra['TENSEGRITY_NICE'] = str(nice)
+    graph = Graph(wdir, domain_id=domain_id, env_extra=env_extra)
     assert graph.env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
     out: dict[str, Any] = {'executor': executor, 'cpu_hog': hog, 'composed': composed,
-                           'duration_s': duration, 'ros_domain_id': domain_id}
+                           'nice': nice, 'duration_s': duration, 'ros_domain_id': domain_id}
     t_start = time.monotonic()
     try:
         os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
@@ -278,7 +289,8 @@ def run_config(executor: str, hog: bool, duration: float, domain_id: int,
             cpu = max(os.sched_getaffinity(0))
             hog_proc = subprocess.Popen(
                 [sys.executable, '-c', _HOG.format(seconds=duration + 15.0)],
-                preexec_fn=lambda: os.sched_setaffinity(0, {cpu}))
+                preexec_fn=lambda: (os.sched_setaffinity(0, {cpu}),
+                                    os.setpriority(os.PRIO_PROCESS, 0, _START_NICE)))
             out['cpu_hog_core'] = cpu
         time.sleep(1.5)                     # reference in force, hog running
         graph.check_alive()
@@ -335,13 +347,16 @@ def main(argv: list[str] | None = None) -> int:
                     help='run without and/or with the CPU hog (default both)')
     ap.add_argument('--layouts', nargs='+', choices=LAYOUTS, default=['processes'],
                     help='one process per node (default) and/or all three in one process')
+    ap.add_argument('--nice', type=int, nargs='+', default=[0], metavar='N',
+                    help='also run with the nodes (TENSEGRITY_NICE) and this probe at nice N '
+                         '(e.g. 0 -10; needs privileges; default 0 only)')
     ap.add_argument('--keep-logs', type=Path, default=None,
                     help='keep the node logs in this directory (default: a temp dir)')
     args = ap.parse_args(argv)
     duration = args.duration or (5.0 if args.quick else 60.0)
     hogs = {'both': (False, True), 'off': (False,), 'on': (True,)}[args.hog]
-    configs = [(e, h, lay == 'composed') for h in hogs for lay in args.layouts
-               for e in args.executors]
+    configs = [(e, h, lay == 'composed', n) for h in hogs for n in args.nice
+               for lay in args.layouts for e in args.executors]
     domains = _domain_ids(len(configs))
     results: dict[str, Any] = {'sample_time_ms': 7.0, 'target_latency_p99_ms': TARGET_P99_MS,
                                'reference': 'theta 90 -> 45 -> 90 deg, 5 s quintics, '
@@ -354,15 +369,25 @@ def main(argv: list[str] | None = None) -> int:
         work = args.keep_logs
     overall = common.LoadMonitor()
     try:
-        for (ex, hog, comp), dom in zip(configs, domains, strict=True):
-            label = config_label(ex, hog, comp)
+        for (ex, hog, comp, nice), dom in zip(configs, domains, strict=True):
+            label = config_label(ex, hog, comp, nice)
             print(f'  {label}: {duration:g} s in ROS_DOMAIN_ID {dom} ...', file=sys.stderr,
                   flush=True)
+            # The probe's receive time is part of the latency: it runs at the nodes' nice
+            # value (and back at the caller's afterwards).
+            own_nice = os.getpriority(os.PRIO_PROCESS, 0)
             try:
-                results['configs'][label] = run_config(ex, hog, duration, dom, work, comp)
+                if nice:
+                    _set_probe_nice(nice)
+                results['configs'][label] = run_config(ex, hog, duration, dom, work, comp,
+                                                       nice)
             except Exception as exc:  # noqa: BLE001 - report and go on with the next
                 results['configs'][label] = {'executor': ex, 'cpu_hog': hog, 'composed': comp,
+                                             'nice': nice,
                                              'error': f'{type(exc).__name__}: {exc}'}
+            finally:
+                if nice:
+                    _set_probe_nice(own_nice)
     finally:
         if tmp is not None:
             tmp.cleanup()

@@ -618,14 +618,44 @@ def executor_kind() -> str:
 DEFAULT_EXECUTOR = 'events'   # measured in doc/ros.md
 
 
+def raise_priority(env: Mapping[str, str] | None = None) -> str:
+    """Apply the optional scheduling of ``TENSEGRITY_NICE`` / ``TENSEGRITY_RT_PRIORITY``.
+
+    ``TENSEGRITY_NICE=-10``: a lower nice value (more CPU share under contention, nobody
+    starved); ``TENSEGRITY_RT_PRIORITY=N`` (1-99): SCHED_FIFO, what a real-time rig would use
+    (the kernel's RT throttling still leaves other processes 5 %). Both need privileges (root,
+    CAP_SYS_NICE or an rlimit); without them the node runs as before and says so. Call it
+    before ``rclpy.init``: Linux schedules threads, and the DDS threads inherit from the
+    thread that creates them. Return what was applied ('' for nothing).
+    """
+    env = os.environ if env is None else env
+    done = []
+    try:
+        nice = env.get('TENSEGRITY_NICE')
+        if nice:
+            os.setpriority(os.PRIO_PROCESS, 0, int(nice))
+            done.append(f'nice {int(nice)}')
+        rt = env.get('TENSEGRITY_RT_PRIORITY')
+        if rt:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(rt)))
+            done.append(f'SCHED_FIFO {int(rt)}')
+    except (OSError, ValueError) as exc:
+        print(f'scheduling unchanged after {", ".join(done) or "nothing"}: {exc}',
+              file=sys.stderr)
+    return ', '.join(done)
+
+
 def freeze_startup_objects() -> None:
-    """Collect once, then exclude everything alive now from the cyclic garbage collector.
+    """Exclude everything alive now from the cyclic garbage collector.
 
     After start-up a node holds ~50k long-lived objects (numpy, scipy, rclpy, the MPC); every
     full collection walks all of them (~10-20 ms, in the middle of a period). Frozen, a full
     collection sees only what was allocated since, and the per-message garbage is young.
+    No ``gc.collect()`` first: it would stall the executor for those 10-20 ms just after
+    plant_sim's timer started, and plant_sim's catch-up turns the burst of ticks after such a
+    stall into stamps that run a period ahead of the clock for good (the start-up garbage
+    frozen with the rest is a few kB).
     """
-    gc.collect()
     gc.freeze()
 
 
@@ -648,6 +678,7 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = 
     The nodes are built in order and destroyed in reverse order. The spin ends when any
     node's ``done`` future completes; the exit code is the first non-zero ``exit_code``.
     """
+    raise_priority()
     rclpy.init(args=args if args is not None else sys.argv)
     nodes: list[Node] = []
     executor = None
