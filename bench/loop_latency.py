@@ -221,6 +221,10 @@ def _analyse(probe: Probe, ts: float) -> dict[str, Any]:
     out['sample_period_ms'] = common.stats(period)
     out['jitter_ms'] = common.stats(np.abs(period - ts))
     out['publish_delay_ms'] = common.stats((rx - stamp) * 1e-9)
+    # A sample received before its own stamp: plant_sim's stamps ran ahead of the clock (it
+    # steps once per tick even when a tick comes early, as after a burst of queued timer
+    # events); its latencies are then too small by up to a period and the run is not valid.
+    out['samples_before_stamp'] = int(np.count_nonzero(rx < stamp))
     stamp_gaps = np.diff(stamp) * 1e-9
     out['samples_lost'] = int(np.sum(np.maximum(0, np.round(stamp_gaps / ts) - 1)))
     out['probe_missed_commands'] = int(missed)
@@ -398,7 +402,8 @@ def main(argv: list[str] | None = None) -> int:
         lat = r.get('latency_ms', {}).get('p99')
         r['latency_p99_ratio_vs_single'] = common.ratio(lat, base)
         r['target_met'] = (lat is not None and lat <= TARGET_P99_MS
-                           and r.get('deadline_misses', 1) == 0)
+                           and r.get('deadline_misses', 1) == 0
+                           and r.get('samples_before_stamp', 0) == 0)
     path = common.write_result(NAME, results, args.out_dir, args, ld)
     rows = []
     for label, r in results['configs'].items():
@@ -413,12 +418,17 @@ def main(argv: list[str] | None = None) -> int:
                      r.get('late_setpoints'), r['mpc_step_ms'].get('p99'),
                      r.get('latency_p99_ratio_vs_single'),
                      r['load'].get('others_cpu_share')])
+    bad = [label for label, r in results['configs'].items()
+           if r.get('samples_before_stamp', 0) > 0.01 * max(r.get('samples', 1), 1)]
     common.print_table(
         f'Sensor stamp -> motor command over DDS ({duration:g} s per config, Ts 7 ms, '
         f'target p99 <= {TARGET_P99_MS:g} ms, no misses)',
         ['config', 'samples', 'lat p50', 'lat p99', 'lat max', 'node p99', 'jitter p99',
          'jitter max', 'misses', 'late sp', 'mpc p99', 'p99/single', 'others cpu'], rows)
     print('  ' + common.load_line(ld))
+    if bad:
+        print(f'  NOT VALID: {", ".join(bad)}: over 1 % of the samples arrived before their '
+              'stamp (plant_sim stamps ahead of the clock, latencies too small)')
     print(f'  wrote {path}')
     return 0
 
