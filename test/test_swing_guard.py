@@ -285,3 +285,30 @@ def test_on_the_emulated_rig_without_the_swing_guard_only_the_slack_trip_is_left
     assert safety.trip is not None and safety.trip.reason in (TripReason.SLACK,
                                                               TripReason.ANGLE_RANGE)
     assert tau.min() < 0.2           # the trip comes when the cable is already slack
+
+
+def test_plant_sim_swing_parameters_are_cross_checked_and_switch_the_guard():
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.parameter import Parameter
+
+    from tensegrity_sim.plant_sim import PlantSim
+    ctx = Context()
+    rclpy.init(context=ctx, args=['--ros-args', '-r', '__ns:=/swing_guard'])
+    try:
+        node = PlantSim(context=ctx)
+        try:
+            g0, s0 = node._guard, node._swing
+            assert s0 is not None and s0.theta_max == pytest.approx(
+                M.feasible_angle_range(M.TensionLimits())[1] + math.radians(3.0))
+            res = node.set_parameters([Parameter('tension_guard.swing_tau_min', value=20.0)])[0]
+            assert not res.successful and 'tau_min' in res.reason, res.reason
+            assert (node._guard, node._swing) == (g0, s0)
+            def switch(on):
+                return node.set_parameters([Parameter('tension_guard.swing', value=on)])[0]
+            assert switch(False).successful and node._swing is None and node._guard == g0
+            assert switch(True).successful and node._swing == s0
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
