@@ -64,6 +64,7 @@
       swing_angle_margin: 0.052     # rad (3 deg) beyond the feasible range of the limits
       swing_deceleration: 500.0     # pulley rad/s^2 the drives surely reach (quick_stop_decel;
                                     # PV mode: profile_accel)
+      swing_hold_cycles: 2    # a command may act this many cycles (the next SYNC may be late)
     emulation:                # only with emulate_devices: true
       profile: realistic      # plant profile (config/plant.yaml)
       seed: 0

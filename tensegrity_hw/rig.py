@@ -178,7 +178,8 @@ class RigConfig:
             'cells': (LoadCellCalibration(float(off[0]), float(gain[0])),
                       LoadCellCalibration(float(off[1]), float(gain[1]))),
             'sync_period': period,
-            'limits': SafetyLimits(**{k: (int(v) if k in ('watchdog_cycles', 'stale_cycles')
+            'limits': SafetyLimits(**{k: (int(v) if k in ('watchdog_cycles', 'stale_cycles',
+                                                         'swing_hold_cycles')
                                           else v if k == 'swing_guard'
                                           else float(v)) for k, v in sf.items()}),
             'mechanism': mech,

@@ -77,6 +77,8 @@ class SafetyLimits:
     swing_theta_min: float = math.radians(40.6)
     swing_theta_max: float = math.radians(139.4)
     swing_deceleration: float = 500.0   # pulley rad/s^2 the drives surely reach
+    # The drives follow a command until the next SYNC; a stalled cycle thread sends it late.
+    swing_hold_cycles: int = 2
 
     def __post_init__(self) -> None:
         if not (self.max_velocity > 0 and math.isfinite(self.max_velocity)):
@@ -104,13 +106,17 @@ class SafetyLimits:
                              f'swing_theta_max ({self.swing_theta_max}) < pi')
         if self.swing_deceleration <= 0.0:
             raise ValueError(f'swing_deceleration must be > 0, got {self.swing_deceleration!r}')
+        if isinstance(self.swing_hold_cycles, bool) or not isinstance(
+                self.swing_hold_cycles, int) or self.swing_hold_cycles < 1:
+            raise ValueError(f'swing_hold_cycles must be an integer >= 1, got '
+                             f'{self.swing_hold_cycles!r}')
 
     def swing(self, mechanism, sample_time: float) -> Optional[SwingGuard]:
         """Return the swing guard of these limits (None if off)."""
         guard = SwingGuard.for_mechanism(
             mechanism, sample_time, tau_min=self.swing_tau_min, tau_max=self.swing_tau_max,
             theta_min=self.swing_theta_min, theta_max=self.swing_theta_max,
-            deceleration=self.swing_deceleration)
+            deceleration=self.swing_deceleration, hold_periods=self.swing_hold_cycles)
         return guard if self.swing_guard else None
 
 
@@ -391,6 +397,8 @@ class SwingGuard:
     pulley_radius: float          # R (m)
     sample_time: float            # period the command is held (s)
     deceleration: float = 600.0   # pulley rad/s^2 the drives surely reach (to stop, to follow)
+    # Periods the drives may follow one command: more than 1 if the next may come late.
+    hold_periods: int = 1
     tau_min: float = 1.0          # N
     tau_max: float = 13.0         # N
     theta_min: float = math.radians(30.0)
@@ -406,6 +414,10 @@ class SwingGuard:
                      'deceleration'):
             if getattr(self, name) <= 0.0:
                 raise ValueError(f'swing guard {name} must be > 0, got {getattr(self, name)!r}')
+        if isinstance(self.hold_periods, bool) or not isinstance(self.hold_periods, int) or (
+                self.hold_periods < 1):
+            raise ValueError(f'swing guard hold_periods must be an integer >= 1, got '
+                             f'{self.hold_periods!r}')
         if not 0.0 <= self.tau_min < self.tau_max:
             raise ValueError(f'swing guard: need 0 <= tau_min ({self.tau_min}) < tau_max '
                              f'({self.tau_max})')
@@ -417,14 +429,14 @@ class SwingGuard:
     def for_mechanism(cls, p, sample_time: float, **band: float) -> SwingGuard:
         """Build from ``tensegrity_mpc.model.MechanismParams`` (k, L, J, R)."""
         return cls(float(p.k), float(p.L), float(p.J), float(p.R), float(sample_time),
-                   **{k: float(v) for k, v in band.items()})
+                   **{k: (v if k == 'hold_periods' else float(v)) for k, v in band.items()})
 
     def cable_shift(self, s: SwingState, cmd: Sequence[float]) -> tuple[float, float]:
         """Return how far (m) each cable moves if the drives follow ``cmd`` and then stop.
 
         From the measured motor velocity the drive follows ``s.previous_command`` for
-        ``s.age`` (the measured velocity if None), then ``cmd`` for one period, each reached
-        at ``deceleration``, then brakes to rest at ``deceleration``.
+        ``s.age`` (the measured velocity if None), then ``cmd`` for ``hold_periods`` periods,
+        each reached at ``deceleration``, then brakes to rest at ``deceleration``.
         """
         a = self.deceleration
         prev = s.motor_velocity if s.previous_command is None else s.previous_command
@@ -433,7 +445,7 @@ class SwingGuard:
             w = float(w) if math.isfinite(w) else 0.0
             p = float(p) if math.isfinite(p) else 0.0
             w, d0 = _ramp(w, p, a, max(float(s.age), 0.0))
-            w, d1 = _ramp(w, float(v), a, self.sample_time)
+            w, d1 = _ramp(w, float(v), a, self.hold_periods * self.sample_time)
             out.append(self.pulley_radius * (d0 + d1 + w * abs(w) / (2.0 * a)))
         return out[0], out[1]
 
