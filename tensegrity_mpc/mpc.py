@@ -525,7 +525,6 @@ class MPC:
                            scale)
         self._H = np.zeros((n_var, n_var))
         self._n_u, self._n_var = n_u, n_var
-        self._c_sent = False
         self._diag = np.diag_indices(n_u)
         self._weights = cfg.presets[cfg.mode]
         self._mode = cfg.mode
@@ -736,8 +735,9 @@ class MPC:
         x0, z0 = self._warm_start()
         # proxsuite minimises 1/2 x' H x + g' x: pass 2H for the paper's dU' H dU.
         # The input-limit rows never change; only tension rows follow the linearisation.
-        C = self._C if (self._state_rows or not self._c_sent) else None
-        self._c_sent = True
+        # Asked of the QP, not remembered here: a solve that never reached it (a replaced or
+        # failing solver) must not leave it without C for good.
+        C = self._C if (self._state_rows or not self._qp.has_constraint_matrix) else None
         sol = self._qp.solve(2.0 * H, G, C, self._l, self._u, x0, z0)
         t3 = time.perf_counter()
         timings.update(linearise=t1 - t0, condense=t2 - t1, qp=t3 - t2)

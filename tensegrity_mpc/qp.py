@@ -141,6 +141,11 @@ class DenseQP:
         return SimpleNamespace(model=daqp.Model(), settings=SimpleNamespace(), layout=None,
                                data=None)
 
+    @property
+    def has_constraint_matrix(self) -> bool:
+        """Whether a previous call gave C (so that ``C = None`` may reuse it)."""
+        return self._Cs is not None
+
     def reset(self) -> None:
         """Forget the previous problem (next solve re-initialises and cold-starts)."""
         self._solver = self._new_solver()

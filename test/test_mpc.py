@@ -339,6 +339,19 @@ def test_solver_failure_falls_back_with_a_status_code(monkeypatch):
     np.testing.assert_array_equal(res.u, first.plan.u[1])
 
 
+def test_a_first_solve_that_never_reached_the_solver_does_not_cost_later_steps():
+    mpc = MPC(P, LIM, config())
+    x = equilibrium(90 * DEG)
+    x_ref = preview(mpc.cfg, 80.0)
+    real = mpc._qp.solve
+    mpc._qp.solve = lambda *a, **k: QPSolution(np.full(mpc._qp.n, np.nan),
+                                               np.zeros(mpc._qp.n_in), QPStatus.MAX_ITER, 9)
+    assert mpc.step(x, x_ref).status == MPCStatus.MAX_ITER
+    mpc._qp.solve = real
+    # The constraint matrix is sent again, since the QP never received it.
+    assert mpc.step(x, x_ref).status == MPCStatus.OK
+
+
 def test_first_step_failure_holds_the_static_torque():
     cfg = config()
     mpc = MPC(P, LIM, cfg)
