@@ -125,13 +125,20 @@ class TensionController:
         ff = np.zeros(2)
         if velocity_feedforward is not None:
             ff = np.asarray(velocity_feedforward, dtype=float).reshape(2)
-        if not (np.all(np.isfinite(sp)) and np.all(np.isfinite(meas)) and np.all(np.isfinite(ff))):
+        # Two cables: plain floats, a tenth of the cost of two-element numpy arithmetic in
+        # the lockstep loop.
+        s0, s1, m0, m1, f0, f1 = (float(sp[0]), float(sp[1]), float(meas[0]), float(meas[1]),
+                                  float(ff[0]), float(ff[1]))
+        if not math.isfinite(s0 + s1 + m0 + m1 + f0 + f1):
             return self._limit(np.zeros(2))
         if self._prev_sp is not None and cfg.feedforward > 0.0:
-            ff = ff + cfg.feedforward * (sp - self._prev_sp) / (self.ts * self._plant_gain)
+            gain = cfg.feedforward / (self.ts * self._plant_gain)
+            f0 += gain * (s0 - float(self._prev_sp[0]))
+            f1 += gain * (s1 - float(self._prev_sp[1]))
         self._prev_sp = sp
-        e = sp - meas
-        raw = cfg.kp * e + self._integral + ff
+        i0, i1 = float(self._integral[0]), float(self._integral[1])
+        e0, e1 = s0 - m0, s1 - m1
+        r0, r1 = cfg.kp * e0 + i0 + f0, cfg.kp * e1 + i1 + f1
         if cfg.yield_at_limits:
             # A set-point on a limit means the MPC asks for more than the cables may give.
             # Servoing the tension back onto the limit would then cancel the springs'
@@ -139,22 +146,31 @@ class TensionController:
             # narrow (45 deg) and the load cells a little off, the mechanism falls away.
             # Hold the motor instead and let the spring carry the excursion.
             eps = 1e-6 * cfg.tau_max
-            yield_max = (sp >= cfg.tau_max - eps) & (meas > sp)    # would unwind
-            yield_min = (sp <= cfg.tau_min + eps) & (meas < sp)    # would wind in
-            raw = np.where(yield_max, np.maximum(raw, 0.0), raw)
-            raw = np.where(yield_min, np.minimum(raw, 0.0), raw)
-            e = np.where(yield_max | yield_min, 0.0, e)
-        out = self._limit(raw)
+            hi, lo = cfg.tau_max - eps, cfg.tau_min + eps
+            if s0 >= hi and m0 > s0:            # would unwind
+                r0, e0 = max(r0, 0.0), 0.0
+            elif s0 <= lo and m0 < s0:          # would wind in
+                r0, e0 = min(r0, 0.0), 0.0
+            if s1 >= hi and m1 > s1:
+                r1, e1 = max(r1, 0.0), 0.0
+            elif s1 <= lo and m1 < s1:
+                r1, e1 = min(r1, 0.0), 0.0
+        out = self._limit(np.array([r0, r1]))
         # Back-calculation: while a limit cuts the output, bleed the integrator towards
         # what the limit allows instead of letting it wind up.
         aw = cfg.antiwindup_gain * cfg.ki / cfg.kp
-        self._integral += self.ts * (cfg.ki * e + aw * (out - raw))
+        self._integral[0] = i0 + self.ts * (cfg.ki * e0 + aw * (float(out[0]) - r0))
+        self._integral[1] = i1 + self.ts * (cfg.ki * e1 + aw * (float(out[1]) - r1))
         return out
 
     def _limit(self, v: np.ndarray) -> np.ndarray:
         cfg = self.cfg
-        v = np.clip(v, -cfg.max_motor_velocity, cfg.max_motor_velocity)
+        vmax = cfg.max_motor_velocity
         dv = cfg.max_motor_acceleration * self.ts
-        v = np.clip(v, self._prev_out - dv, self._prev_out + dv)
-        self._prev_out = v
-        return v.copy()
+        out = np.empty(2)
+        for i in (0, 1):
+            w = min(max(float(v[i]), -vmax), vmax)
+            p = float(self._prev_out[i])
+            out[i] = min(max(w, p - dv), p + dv)
+        self._prev_out = out
+        return out.copy()
