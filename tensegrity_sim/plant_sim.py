@@ -32,7 +32,6 @@ at shutdown.
 
 from __future__ import annotations
 
-from collections import deque
 import math
 import time
 
@@ -167,17 +166,18 @@ class PlantSim(Node):
         self._late_ticks = 0
         self._dropped_periods = 0
         self._tick_stats = io.TimingStats(self._ts)
-        self._latency: deque[float] = deque(maxlen=LATENCY_WINDOW)
+        self._latency = io.LatencyWindow(LATENCY_WINDOW)
         self._last_pub_steady: float | None = None
         self._latency_pending = False
         self._diag_counts = (0, 0, 0, 0)    # (late ticks, drops, guard, swing) at the last report
 
         steady = Clock(clock_type=ClockType.STEADY_TIME)
-        # Anchor: sample k is stamped t0 + k Ts (ROS time), due at s0 + k Ts (steady).
+        # Anchor: sample k is stamped t0 + k Ts (ROS time), due at s0 + k Ts (steady). The
+        # timer first: anchored before it, every tick started ~0.25 ms after its own stamp.
+        self._timer = self.create_timer(self._ts, self._tick, clock=steady)
         self._t0_ns = self.get_clock().now().nanoseconds
         self._s0 = time.monotonic()
         self._publish_sample()
-        self._timer = self.create_timer(self._ts, self._tick, clock=steady)
         self.create_timer(1.0, self._publish_diagnostics, clock=steady)
         self.get_logger().info(
             f'plant_sim: Ts {self._ts * 1e3:.1f} ms, profile {params["profile"]}, seed '
@@ -315,11 +315,17 @@ class PlantSim(Node):
 
     def _tick(self) -> None:
         start = time.monotonic()
-        due = int((start - self._s0) / self._ts)      # periods elapsed since the anchor
+        # Periods elapsed since the anchor; the tolerance covers the timer created a few
+        # microseconds before the anchor.
+        due = int((start - self._s0) / self._ts + 0.01)
         behind = due - self._k
+        if behind < 1:
+            # A queued tick after a stall, not due yet: stepping now would stamp a sample a
+            # period ahead of the clock.
+            return
         if behind > 1:
             self._late_ticks += 1
-        n_steps = max(1, min(behind, 1 + self._catch_up_max))
+        n_steps = min(behind, 1 + self._catch_up_max)
         self._dropped_periods += max(0, behind - n_steps)
         for _ in range(n_steps):
             cmd = self._applied_command()

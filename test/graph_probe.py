@@ -210,8 +210,9 @@ class InProcessLoop:
         for msg in self.extra_commands:
             self.plant._on_command(msg)
         p = self.plant
-        # Exactly one plant step per call, however fast or slow the machine is.
-        p._s0 = time.monotonic() - (p._k + 1.5) * p._ts
+        # Exactly one plant step per call, however fast or slow the machine is (until 5.5 ms
+        # pass between here and the clock reading in _tick).
+        p._s0 = time.monotonic() - (p._k + 1.2) * p._ts
         p._tick()
 
     def run(self, n: int, each=None) -> None:
