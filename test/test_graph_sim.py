@@ -116,9 +116,12 @@ def test_mode_switch_through_the_parameter_service_applies_within_one_step(graph
     probe.wait_for(lambda: probe.get(io.TOPIC_MODE)[-1][1].data == 'stiffness', 2.0,
                    'mode topic to say stiffness')
     # The mode is echoed after the step that applied it: the step after the request, or the
-    # one in flight while the reply travelled.
+    # one in flight while the reply travelled. The probe's view of both stamps can lag by a
+    # few samples on a loaded machine (it may handle the reply before queued step_info
+    # messages and the mode message after later ones), hence 6 periods, not 2; that the
+    # switch lands at the very next step is asserted in-process (test_mpc.py).
     applied_stamp = _step_stamps(probe)[-1]
-    assert applied_stamp - reply_stamp <= 2 * TS + 1e-6
+    assert applied_stamp - reply_stamp <= 6 * TS + 1e-6
     assert applied_stamp - last_before <= 0.1
     # ros2 param get shows the preset's weights now in use.
     got = probe.get_params(['mode', 'q_diag', 'r_diag'])
