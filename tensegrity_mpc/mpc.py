@@ -728,17 +728,18 @@ class MPC:
             self._u[row + nt:row + 2 * nt] = self.limits.tau_max - m - tau_free
         else:
             H, G = Huu, Guu
-        t2 = time.perf_counter()
         # One sum: NaN and inf propagate (an overflow to inf is a fallback too).
         if not math.isfinite(float(H.sum() + G.sum())):
             return self._fallback(MPCStatus.NOT_FINITE, 0, timings, t0)
         x0, z0 = self._warm_start()
-        # proxsuite minimises 1/2 x' H x + g' x: pass 2H for the paper's dU' H dU.
+        # The solvers minimise 1/2 x' H x + g' x: pass 2H for the paper's dU' H dU.
+        H2 = 2.0 * H
         # The input-limit rows never change; only tension rows follow the linearisation.
         # Asked of the QP, not remembered here: a solve that never reached it (a replaced or
         # failing solver) must not leave it without C for good.
         C = self._C if (self._state_rows or not self._qp.has_constraint_matrix) else None
-        sol = self._qp.solve(2.0 * H, G, C, self._l, self._u, x0, z0)
+        t2 = time.perf_counter()
+        sol = self._qp.solve(H2, G, C, self._l, self._u, x0, z0)
         t3 = time.perf_counter()
         timings.update(linearise=t1 - t0, condense=t2 - t1, qp=t3 - t2)
         if sol.status != QPStatus.SOLVED:

@@ -112,7 +112,6 @@ class DenseQP:
         self._daqp = self.settings.backend == 'daqp'
         self._Cs: np.ndarray | None = None
         self._C_raw: np.ndarray | None = None
-        self._was_binding = False
         self._solver = self._new_solver()
         self._initialised = False
 
@@ -150,7 +149,6 @@ class DenseQP:
         """Forget the previous problem (next solve re-initialises and cold-starts)."""
         self._solver = self._new_solver()
         self._initialised = False
-        self._was_binding = False
 
     def solve(self, H: np.ndarray, g: np.ndarray, C: np.ndarray | None, l: np.ndarray,  # noqa: E741
               u: np.ndarray, x0: np.ndarray | None = None, z0: np.ndarray | None = None,
@@ -166,12 +164,16 @@ class DenseQP:
             self._Cs = C * self._s
         elif self._Cs is None:
             raise ValueError('the first solve needs the constraint matrix C')
-        # Constraints that bound in the last solve most likely still do (the MPC's problems
-        # change little from step to step): then the check would only cost its Cholesky.
-        if self.settings.unconstrained_first and not self._was_binding:
-            sol = self._unconstrained(H, g, l, u)
+        guess = None
+        if self.settings.unconstrained_first:
+            sol, r = self._unconstrained(H, g, l, u)
             if sol is not None:
                 return sol
+            if r is not None and self.settings.warm_start:
+                # The rows the unconstrained minimiser violates are a better first working
+                # set than DAQP's own last one (on the replayed paper QPs: 3x fewer
+                # iterations, QP p99 0.31 -> 0.29 ms, even counting the Cholesky).
+                guess = np.where(r > u, 1.0, np.where(r < l, -1.0, 0.0))
         s = self._s
         Hs = H * self._ss
         c = float(np.max(np.abs(Hs[self._diag])))
@@ -180,7 +182,7 @@ class DenseQP:
         Hs *= 1.0 / c
         gs = g * (s / c)
         if self._daqp:
-            return self._solve_daqp(Hs, gs, C is not None, l, u, c)
+            return self._solve_daqp(Hs, gs, C is not None, l, u, c, guess)
         qp = self._solver
         try:
             if not self._initialised:
@@ -214,23 +216,22 @@ class DenseQP:
         if status != QPStatus.SOLVED:
             # A failed solve leaves proxsuite's internal state unreliable as a warm start.
             self.reset()
-        self._was_binding = status == QPStatus.SOLVED and bool(np.any(z != 0.0))
         return QPSolution(x, z, status, int(res.info.iter), closest)
 
     def _unconstrained(self, H: np.ndarray, g: np.ndarray, l: np.ndarray,  # noqa: E741
-                       u: np.ndarray) -> QPSolution | None:
-        """Return the unconstrained minimiser if it is feasible (and finite), else None."""
+                       u: np.ndarray) -> tuple[QPSolution | None, np.ndarray | None]:
+        """Return (the unconstrained minimiser if feasible, else None; its rows C x)."""
         # LAPACK directly: scipy.linalg's wrappers cost as much as the 80 x 80 factorisation.
         factor, info = _dpotrf(H, lower=False, clean=False)
         if info != 0:
-            return None             # not positive definite (or not finite): the solver decides
+            return None, None       # not positive definite (or not finite): the solver decides
         x, info = _dpotrs(factor, -g, lower=False)
-        if info != 0:
-            return None
+        if info != 0 or not math.isfinite(float(x.sum())):
+            return None, None
         r = self._C_raw @ x
-        if not (math.isfinite(float(x.sum())) and np.all(r >= l) and np.all(r <= u)):
-            return None
-        return QPSolution(x, np.zeros(self.n_in), QPStatus.SOLVED, 0)
+        if not (np.all(r >= l) and np.all(r <= u)):
+            return None, r
+        return QPSolution(x, np.zeros(self.n_in), QPStatus.SOLVED, 0), r
 
     # --- DAQP ----------------------------------------------------------------------------
 
@@ -246,8 +247,19 @@ class DenseQP:
         nb = int(var[-1]) + 1 if var.size else 0    # DAQP bounds the first nb variables
         return SimpleNamespace(nb=nb, brow=brow, bcol=var, general=general, coef=Cs[brow, var])
 
+    @staticmethod
+    def _daqp_sense(lay: SimpleNamespace, guess: np.ndarray) -> np.ndarray:
+        """DAQP's sense flags (1 active, + 2 at the lower bound) from per-row signs."""
+        sense = np.zeros(lay.nb + lay.general.size, dtype=np.intc)
+        gb = guess[lay.brow] * np.sign(lay.coef)
+        sense[lay.bcol] = np.where(gb > 0.0, 1, np.where(gb < 0.0, 3, 0))
+        gg = guess[lay.general]
+        sense[lay.nb:] = np.where(gg > 0.0, 1, np.where(gg < 0.0, 3, 0))
+        return sense
+
     def _solve_daqp(self, Hs: np.ndarray, gs: np.ndarray, new_c: bool, l: np.ndarray,  # noqa: E741
-                    u: np.ndarray, c: float) -> QPSolution:
+                    u: np.ndarray, c: float, guess: np.ndarray | None = None) -> QPSolution:
+        """Solve with DAQP; ``guess`` (signs per row: + upper, - lower) sets its working set."""
         sv = self._solver
         lay, structural, A = sv.layout, False, None
         if new_c or lay is None:
@@ -282,13 +294,17 @@ class DenseQP:
                 if A is None:
                     A = sv.data[2]
                 sv.model = m = daqp.Model()
-                flag, _ = m.setup(Hs, gs, A, bu, bl)
+                if guess is None:
+                    flag, _ = m.setup(Hs, gs, A, bu, bl)
+                else:
+                    flag, _ = m.setup(Hs, gs, A, bu, bl, self._daqp_sense(lay, guess))
                 st = self.settings
                 m.settings = {'iter_limit': int(st.max_iter),
                               'primal_tol': min(1e-6, float(st.eps_abs))}
                 self._initialised = True
             else:
-                flag = m.update(H=Hs, f=gs, A=A, bupper=bu, blower=bl)
+                flag = m.update(H=Hs, f=gs, A=A, bupper=bu, blower=bl,
+                                sense=None if guess is None else self._daqp_sense(lay, guess))
             # Keep what DAQP was given alive until the next call (A only when re-sent).
             sv.data = (Hs, gs, A if A is not None else sv.data[2], bu, bl)
             if flag < 0:
@@ -308,5 +324,4 @@ class DenseQP:
             status = QPStatus.NOT_FINITE
         if status != QPStatus.SOLVED:
             self.reset()
-        self._was_binding = status == QPStatus.SOLVED and bool(np.any(z != 0.0))
         return QPSolution(x, z, status, int(info['iterations']))

@@ -585,6 +585,23 @@ def test_unconstrained_first_returns_the_same_optimum_and_leaves_binding_qps_to_
     assert not np.all((C @ x_free >= lo) & (C @ x_free <= hi))    # the binding case binds
 
 
+def test_bounds_the_unconstrained_minimiser_violates_start_daqp_nearer_the_optimum():
+    from tensegrity_mpc.qp import DenseQP, QPSettings
+    rng = np.random.default_rng(1)
+    n = 40
+    L = rng.standard_normal((n, n))
+    H = L @ L.T + n * np.eye(n)
+    g = rng.standard_normal(n) * 200.0
+    C, lo, hi = np.eye(n), -np.ones(n), np.ones(n)
+    x_free = np.linalg.solve(H, -g)
+    assert np.sum((x_free > hi) | (x_free < lo)) > n // 2       # most bounds bind
+    guessed, plain = (DenseQP(n, n, QPSettings(backend='daqp', unconstrained_first=first))
+                      .solve(H, g, C, lo, hi) for first in (True, False))
+    assert guessed.status == plain.status == QPStatus.SOLVED
+    np.testing.assert_allclose(guessed.x, plain.x, atol=1e-9)
+    assert guessed.iterations < plain.iterations / 2
+
+
 def test_daqp_reuses_its_model_and_a_changed_layout_is_set_up_anew():
     from tensegrity_mpc.qp import DenseQP, QPSettings
     rng = np.random.default_rng(4)
