@@ -10,7 +10,10 @@ from __future__ import annotations
 
 from collections import defaultdict
 import os
+from pathlib import Path
 import random
+import subprocess
+import sys
 import threading
 import time
 
@@ -35,6 +38,19 @@ def fresh_domain_id() -> int:
         d = random.SystemRandom().randint(20, 200)
         if d != base:
             return d
+
+
+def start_bringup(log_dir: Path, *flags: str) -> tuple[subprocess.Popen, int]:
+    """Start ``tensegrity-bringup FLAGS --log-dir LOG_DIR`` in a fresh loopback-only domain.
+
+    Returns the process (stderr piped, text) and its ROS_DOMAIN_ID.
+    """
+    domain = fresh_domain_id()
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    exe = Path(sys.executable).parent / 'tensegrity-bringup'
+    proc = subprocess.Popen([str(exe), *flags, '--log-dir', str(log_dir)], env=env,
+                            stderr=subprocess.PIPE, text=True)
+    return proc, domain
 
 
 class Probe:

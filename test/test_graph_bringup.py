@@ -8,7 +8,7 @@ import signal
 import subprocess
 import sys
 
-from graph_probe import fresh_domain_id, Probe
+from graph_probe import Probe, start_bringup
 import pytest
 
 from tensegrity_mpc import ros_io as io
@@ -28,11 +28,7 @@ def _alive(pid: int) -> bool:
 
 @pytest.mark.parametrize('sig', [signal.SIGTERM, signal.SIGINT])
 def test_bringup_starts_the_sim_graph_and_stops_it_cleanly(tmp_path, sig):
-    domain = fresh_domain_id()
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
-    exe = Path(sys.executable).parent / 'tensegrity-bringup'
-    proc = subprocess.Popen([str(exe), '--sim', '--log-dir', str(tmp_path)], env=env,
-                            stderr=subprocess.PIPE, text=True)
+    proc, domain = start_bringup(tmp_path, '--sim')
     probe = Probe(domain)
     try:
         probe.wait_count(io.TOPIC_MOTOR_VELOCITY, 20, timeout=60.0)
@@ -49,11 +45,7 @@ def test_bringup_starts_the_sim_graph_and_stops_it_cleanly(tmp_path, sig):
 
 
 def test_bringup_composed_runs_the_three_nodes_in_one_process_and_stops_it(tmp_path):
-    domain = fresh_domain_id()
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
-    exe = Path(sys.executable).parent / 'tensegrity-bringup'
-    proc = subprocess.Popen([str(exe), '--sim', '--composed', '--log-dir', str(tmp_path)],
-                            env=env, stderr=subprocess.PIPE, text=True)
+    proc, domain = start_bringup(tmp_path, '--sim', '--composed')
     probe = Probe(domain)
     try:
         probe.wait_count(io.TOPIC_MOTOR_VELOCITY, 50, timeout=60.0)
@@ -82,13 +74,9 @@ def test_bringup_record_closes_its_bag_on_sigint(tmp_path):
     import json
 
     from tensegrity_mpc import bag_io
-    domain = fresh_domain_id()
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
-    exe = Path(sys.executable).parent / 'tensegrity-bringup'
     bag = tmp_path / 'bag'
-    proc = subprocess.Popen([str(exe), '--sim', '--seed', '3', '--record', '--bag', str(bag),
-                             '--log-dir', str(tmp_path / 'logs')], env=env,
-                            stderr=subprocess.PIPE, text=True)
+    proc, domain = start_bringup(tmp_path / 'logs', '--sim', '--seed', '3', '--record',
+                                 '--bag', str(bag))
     probe = Probe(domain)
     try:
         probe.wait_count(io.TOPIC_MOTOR_VELOCITY, 100, timeout=60.0)

@@ -11,11 +11,9 @@ import os
 from pathlib import Path
 import re
 import signal
-import subprocess
-import sys
 import time
 
-from graph_probe import fresh_domain_id, Probe
+from graph_probe import fresh_domain_id, Probe, start_bringup
 import numpy as np
 import pytest
 
@@ -41,11 +39,7 @@ def _rmse_deg(log):
 
 @pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
 def test_bringup_hw_emulated_runs_at_7ms_and_stops_cleanly(tmp_path, sig):
-    domain = fresh_domain_id()
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
-    exe = Path(sys.executable).parent / 'tensegrity-bringup'
-    proc = subprocess.Popen([str(exe), '--hw-emulated', '--log-dir', str(tmp_path)], env=env,
-                            stderr=subprocess.PIPE, text=True)
+    proc, domain = start_bringup(tmp_path, '--hw-emulated')
     probe = Probe(domain)
     try:
         probe.wait_count(io.TOPIC_MOTOR_VELOCITY, 20, timeout=60.0)
