@@ -58,16 +58,22 @@ def _diag(probe, prefix, after=0.0):
 
 
 def _standstill_time(probe, t0, limit=3.0):
-    """Return s from t0 until ground-truth cable velocities stay below 1 mm/s (or None)."""
+    """Return s from t0 until ground-truth cable velocities stay below 1 mm/s (or None).
+
+    Measured on the samples' own stamps (the plant's clock), not on when the probe received
+    them: a probe thread starved for a moment on a loaded machine must not count as motion.
+    """
+    t0_stamp = time.time() - (time.monotonic() - t0)     # t0 on the ROS (system) clock
     deadline = t0 + limit
     while time.monotonic() < deadline:
         time.sleep(0.05)
-    gt = [(t, m) for t, m in probe.get(io.TOPIC_GROUND_TRUTH) if t > t0]
+    gt = [(io.stamp_to_sec(m.header.stamp), m) for _, m in probe.get(io.TOPIC_GROUND_TRUTH)]
+    gt = [(t, m) for t, m in sorted(gt, key=lambda e: e[0]) if t > t0_stamp]
     for i, (t, _m) in enumerate(gt):
         rest = gt[i:i + 20]
         if len(rest) == 20 and all(max(abs(v) for v in mm.velocity[1:]) < 1e-3
                                    for _, mm in rest):
-            return t - t0
+            return t - t0_stamp
     return None
 
 
