@@ -57,11 +57,24 @@ def _diag(probe, prefix, after=0.0):
     return st[-1] if st else None
 
 
+def _watching(probe, timeout=15.0):
+    """Clear the probe, then wait until the plant's ground truth reaches it again.
+
+    After a node restart DDS discovery between the probe and the new participant takes its
+    own time (seconds on a loaded machine); a standstill measured before the probe sees the
+    plant would report the time of the first sample it got, not when the cables stopped.
+    """
+    probe.clear()
+    probe.wait_count(io.TOPIC_GROUND_TRUTH, 40, timeout)
+
+
 def _standstill_time(probe, t0, limit=3.0):
     """Return s from t0 until ground-truth cable velocities stay below 1 mm/s (or None).
 
     Measured on the samples' own stamps (the plant's clock), not on when the probe received
     them: a probe thread starved for a moment on a loaded machine must not count as motion.
+    Samples the probe lost (best effort) only make the figure an upper bound; the message
+    of a failed bound says how many it got and when the first one was stamped.
     """
     t0_stamp = time.time() - (time.monotonic() - t0)     # t0 on the ROS (system) clock
     deadline = t0 + limit
@@ -73,8 +86,16 @@ def _standstill_time(probe, t0, limit=3.0):
         rest = gt[i:i + 20]
         if len(rest) == 20 and all(max(abs(v) for v in mm.velocity[1:]) < 1e-3
                                    for _, mm in rest):
-            return t - t0_stamp
-    return None
+            return t - t0_stamp, len(gt), gt[0][0] - t0_stamp
+    return None, len(gt), (gt[0][0] - t0_stamp) if gt else None
+
+
+def _assert_standstill_within(probe, t_kill, bound=0.5):
+    t_zero, n, first = _standstill_time(probe, t_kill)
+    assert t_zero is not None and t_zero < bound, (
+        f'cables at rest after {t_zero} s (bound {bound} s); the probe got {n} ground-truth '
+        f'samples after the kill, the first stamped {first} s after it')
+    return t_zero
 
 
 def test_hundreds_of_sets_through_the_service_while_running_are_never_half_applied(graph):
@@ -171,11 +192,9 @@ def _restart(g, work, name):
 
 def test_kill_9_of_the_tension_loop_stops_the_motors_and_a_restart_resumes(graph):
     g, probe, work = graph
-    probe.clear()
-    time.sleep(0.3)
+    _watching(probe)
     t_kill = _kill(g, 'tension_loop')
-    t_zero = _standstill_time(probe, t_kill)
-    assert t_zero is not None and t_zero < 0.5, t_zero
+    t_zero = _assert_standstill_within(probe, t_kill)
     st = probe.wait_for(lambda: _diag(probe, 'plant_sim', t_kill + 0.05)
                         and _diag(probe, 'plant_sim', t_kill + 0.05)[1] == io.ERROR, 3.0,
                         'plant watchdog ERROR')
@@ -202,6 +221,11 @@ def test_kill_9_of_the_recorder_leaves_a_readable_bag_and_a_restart_records_agai
         assert g.procs[n].poll() is None, n
     g.start('recorder', params={'output': str(work / 'bag2'), 'flush_period': 0.2},
             label='recorder')
+    t_re = time.monotonic()
+    # Up (its 1 Hz diagnostics reach the probe), then 4 s of recording: a fixed wait from the
+    # start left the set-points' discovery (seconds on a loaded machine) inside the 4 s.
+    probe.wait_for(lambda: _diag(probe, '/tensegrity/recorder', t_re), 15.0,
+                   'diagnostics of the restarted recorder')
     time.sleep(4.0)
     g.stop(['recorder'])
     counts2 = bag_io.topic_counts(work / 'bag2')
@@ -218,24 +242,27 @@ def test_kill_9_of_the_plant_makes_the_controller_hold_and_a_restart_resumes(gra
                    and _diag(probe, 'mpc_controller', t_kill)[1] == io.ERROR, 4.0,
                    'mpc_controller stale ERROR')
     time.sleep(0.3)
-    assert not [t for t, _ in probe.get(io.TOPIC_TENSION_SETPOINT) if t > t_kill + 0.2]
-    assert not [t for t, _ in probe.get(io.TOPIC_MOTOR_VELOCITY) if t > t_kill + 0.2]
+    # Counted, not timed by arrival: a reliable writer keeps its last sample (depth 1) and
+    # may repair it to the probe at its next heartbeat, long after it was published; more
+    # than that one sample means the node went on publishing.
+    for topic in (io.TOPIC_TENSION_SETPOINT, io.TOPIC_MOTOR_VELOCITY):
+        late = [round(t - t_kill, 3) for t, _ in probe.get(topic) if t > t_kill + 0.2]
+        assert len(late) <= 1, f'{topic}: received {late} s after the plant was killed'
     _restart(g, work, 'plant_sim')
     t_re = time.monotonic()
     probe.wait_for(lambda: len([t for t, _ in probe.get(io.TOPIC_STEP_INFO)
                                 if t > t_re]) > 50, 30.0, 'steps after restart')
     info = [m.data for t, m in probe.get(io.TOPIC_STEP_INFO) if t > t_re]
     assert all(d[4] == 0 for d in info[5:])
+    probe.wait_for(lambda: [t for t, _ in probe.get(io.TOPIC_GROUND_TRUTH) if t > t_re], 15.0,
+                   'ground truth from the restarted plant')
 
 
 def test_kill_9_of_the_controller_stops_the_motors_and_a_restart_resumes(graph):
     g, probe, work = graph
-    time.sleep(1.0)
-    probe.clear()
-    time.sleep(0.3)
+    _watching(probe)
     t_kill = _kill(g, 'mpc_controller')
-    t_zero = _standstill_time(probe, t_kill)
-    assert t_zero is not None and t_zero < 0.5, t_zero
+    t_zero = _assert_standstill_within(probe, t_kill)
     f = write_params_file(work / 'mpc_restart.yaml', 'mpc_controller', None,
                           {'mode': 'tracking'})
     g.start('mpc_controller', [f], label='mpc_controller')

@@ -14,6 +14,7 @@ import pytest
 from rclpy.parameter import Parameter
 
 from tensegrity_mpc import ros_io as io
+from tensegrity_mpc import tension_loop
 from tensegrity_mpc.config import load_params
 from tensegrity_mpc.graph_runner import Graph, SIM_NODES, start_sim_graph
 
@@ -200,9 +201,15 @@ def test_killing_the_controller_stops_the_motors_and_diagnostics_say_so(graph):
     probe.wait_for(lambda: probe.diagnostics('tension_loop')
                    and probe.diagnostics('tension_loop')[-1][1] == io.ERROR, 6.0,
                    'tension_loop diagnostics ERROR')   # 1 Hz diagnostics on a busy machine
-    cmds = [t for t, _ in probe.get(io.TOPIC_MOTOR_VELOCITY)]
-    last_cmd = max(cmds) - t_kill if cmds else 0.0
-    assert last_cmd < 0.1, f'motor commands went on for {last_cmd:.3f} s'
+    # Counted, not timed by arrival: the probe may get a reliable sample long after it was
+    # published (repaired at the writer's next heartbeat), never more than were published.
+    # After the kill the loop may close the open period and hold the set-point for
+    # setpoint_timeout_cycles measurements; one more each for a set-point and a command
+    # already in flight.
+    timeout = int(load_params('tension_loop').get(
+        'setpoint_timeout_cycles', tension_loop.NODE_DEFAULTS['setpoint_timeout_cycles']))
+    after = [round(t - t_kill, 3) for t, _ in probe.get(io.TOPIC_MOTOR_VELOCITY) if t > t_kill]
+    assert len(after) <= timeout + 3, f'motor commands received {after} s after the kill'
     # ... and the plant's watchdog stops the motors and says so.
     st = probe.wait_for(
         lambda: [s for s in probe.diagnostics('plant_sim') if s[0] > t_kill
