@@ -247,30 +247,48 @@ def _own_cpu() -> float:
     return t.user + t.system
 
 
-def config_label(executor: str, hog: bool, composed: bool = False, nice: int = 0) -> str:
+def config_label(executor: str, hog: bool, composed: bool = False, nice: int = 0,
+                 cpus: str = '', rt: int = 0) -> str:
     """Return the name of a configuration in the results (``events_composed_nice_hog``)."""
+    pin = '' if cpus in ('', 'off') else '_split' if cpus == 'split' else '_pinned'
     return (f'{executor}{"_composed" if composed else ""}{"_nice" if nice else ""}'
-            f'{"_hog" if hog else ""}')
+            f'{"_rt" if rt else ""}{pin}{"_hog" if hog else ""}')
+
+
+def _set_probe_rt(priority: int) -> None:
+    # SCHED_FIFO for every thread of this process (0: back to SCHED_OTHER)
+    policy = os.SCHED_FIFO if priority else os.SCHED_OTHER
+    for tid in os.listdir('/proc/self/task'):
+        try:
+            os.sched_setscheduler(int(tid), policy, os.sched_param(priority))
+        except OSError as exc:
+            print(f'probe scheduling unchanged: {exc}', file=sys.stderr)
+            return
 
 
 def run_config(executor: str, hog: bool, duration: float, domain_id: int,
-               work: Path, composed: bool = False, nice: int = 0) -> dict[str, Any]:
+               work: Path, composed: bool = False, nice: int = 0, cpus: str = '',
+               rt: int = 0) -> dict[str, Any]:
     """Start the graph, warm up, measure ``duration`` s, stop; return the figures."""
     from tensegrity_mpc.config import load_params, mechanism_from_params
     from tensegrity_mpc.graph_runner import Graph, start_sim_graph
 
     _, _, ts = mechanism_from_params(load_params('mpc_controller'))
-    label = config_label(executor, hog, composed, nice)
+    label = config_label(executor, hog, composed, nice, cpus, rt)
     wdir = work / label
     hog_proc = None
     probe = None
     env_extra = {'TENSEGRITY_EXECUTOR': executor}
     if nice:
         env_extra['TENSEGRITY_NICE'] = str(nice)
+    if rt:
+        env_extra['TENSEGRITY_RT_PRIORITY'] = str(rt)
+    env_extra['TENSEGRITY_CPUS'] = cpus
     graph = Graph(wdir, domain_id=domain_id, env_extra=env_extra)
     assert graph.env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
     out: dict[str, Any] = {'executor': executor, 'cpu_hog': hog, 'composed': composed,
-                           'nice': nice, 'duration_s': duration, 'ros_domain_id': domain_id}
+                           'nice': nice, 'cpus': cpus, 'rt_priority': rt,
+                           'duration_s': duration, 'ros_domain_id': domain_id}
     t_start = time.monotonic()
     try:
         os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
@@ -293,7 +311,11 @@ def run_config(executor: str, hog: bool, duration: float, domain_id: int,
             cpu = max(os.sched_getaffinity(0))
             hog_proc = subprocess.Popen(
                 [sys.executable, '-c', _HOG.format(seconds=duration + 15.0)],
+                # a plain process whatever this one's scheduling is (a SCHED_FIFO busy loop
+                # would take its core from everyone)
                 preexec_fn=lambda: (os.sched_setaffinity(0, {cpu}),
+                                    os.sched_setscheduler(0, os.SCHED_OTHER,
+                                                          os.sched_param(0)),
                                     os.setpriority(os.PRIO_PROCESS, 0, _START_NICE)))
             out['cpu_hog_core'] = cpu
         time.sleep(1.5)                     # reference in force, hog running
@@ -354,13 +376,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--nice', type=int, nargs='+', default=[0], metavar='N',
                     help='also run with the nodes (TENSEGRITY_NICE) and this probe at nice N '
                          '(e.g. 0 -10; needs privileges; default 0 only)')
+    ap.add_argument('--cpus', nargs='+', default=[''], metavar='SPEC',
+                    help="also run with the nodes' TENSEGRITY_CPUS=SPEC (e.g. '' split; "
+                         "'' = unpinned, the default)")
+    ap.add_argument('--rt', type=int, nargs='+', default=[0], metavar='PRIO',
+                    help='also run with the nodes (TENSEGRITY_RT_PRIORITY) and this probe at '
+                         'SCHED_FIFO PRIO (e.g. 0 10; needs privileges; default 0 = off)')
     ap.add_argument('--keep-logs', type=Path, default=None,
                     help='keep the node logs in this directory (default: a temp dir)')
     args = ap.parse_args(argv)
     duration = args.duration or (5.0 if args.quick else 60.0)
     hogs = {'both': (False, True), 'off': (False,), 'on': (True,)}[args.hog]
-    configs = [(e, h, lay == 'composed', n) for h in hogs for n in args.nice
-               for lay in args.layouts for e in args.executors]
+    configs = [(e, h, lay == 'composed', n, c, r) for h in hogs for n in args.nice
+               for r in args.rt for c in args.cpus for lay in args.layouts
+               for e in args.executors]
     domains = _domain_ids(len(configs))
     results: dict[str, Any] = {'sample_time_ms': 7.0, 'target_latency_p99_ms': TARGET_P99_MS,
                                'reference': 'theta 90 -> 45 -> 90 deg, 5 s quintics, '
@@ -373,8 +402,8 @@ def main(argv: list[str] | None = None) -> int:
         work = args.keep_logs
     overall = common.LoadMonitor()
     try:
-        for (ex, hog, comp, nice), dom in zip(configs, domains, strict=True):
-            label = config_label(ex, hog, comp, nice)
+        for (ex, hog, comp, nice, cpus, rt), dom in zip(configs, domains, strict=True):
+            label = config_label(ex, hog, comp, nice, cpus, rt)
             print(f'  {label}: {duration:g} s in ROS_DOMAIN_ID {dom} ...', file=sys.stderr,
                   flush=True)
             # The probe's receive time is part of the latency: it runs at the nodes' nice
@@ -383,8 +412,10 @@ def main(argv: list[str] | None = None) -> int:
             try:
                 if nice:
                     _set_probe_nice(nice)
+                if rt:
+                    _set_probe_rt(rt)
                 results['configs'][label] = run_config(ex, hog, duration, dom, work, comp,
-                                                       nice)
+                                                       nice, cpus, rt)
             except Exception as exc:  # noqa: BLE001 - report and go on with the next
                 results['configs'][label] = {'executor': ex, 'cpu_hog': hog, 'composed': comp,
                                              'nice': nice,
@@ -392,6 +423,8 @@ def main(argv: list[str] | None = None) -> int:
             finally:
                 if nice:
                     _set_probe_nice(own_nice)
+                if rt:
+                    _set_probe_rt(0)
     finally:
         if tmp is not None:
             tmp.cleanup()

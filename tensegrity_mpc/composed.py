@@ -49,12 +49,13 @@ def main(args: list[str] | None = None) -> int:
 
     from tensegrity_mpc import ros_io as io
     argv = list(sys.argv if args is None else args)
+    names = remove_ros_args(argv)[1:]
     try:
-        classes = node_classes(remove_ros_args(argv)[1:])
+        classes = node_classes(names)
     except ValueError as exc:
         print(f'composed: {exc}', file=sys.stderr)
         return 2
-    return io.run_nodes(classes, argv)
+    return io.run_nodes(classes, argv, names)
 
 
 if __name__ == '__main__':

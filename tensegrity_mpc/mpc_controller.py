@@ -370,7 +370,7 @@ class MPCController(Node):
 def main(args: list[str] | None = None) -> int:
     """Run the mpc_controller node (``ros2 run tensegrity_mpc mpc_controller``)."""
     limit_blas_threads()
-    return io.run_node(MPCController, args)
+    return io.run_node(MPCController, args, NODE_NAME)
 
 
 if __name__ == '__main__':

@@ -276,6 +276,8 @@ class Recorder(Node):
 def main(args: list[str] | None = None) -> None:
     """Run the recorder until Ctrl-C / SIGTERM, then close the bag."""
     limit_blas_threads()
+    from tensegrity_mpc.ros_io import pin_cpus
+    pin_cpus(['recorder'])      # before rclpy.init: the DDS threads inherit it
     rclpy.init(args=args)
     node = None
     try:

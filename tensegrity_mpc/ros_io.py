@@ -645,6 +645,94 @@ def raise_priority(env: Mapping[str, str] | None = None) -> str:
     return ', '.join(done)
 
 
+CONTROLLER_NODES = frozenset({'mpc_controller'})
+
+
+def _parse_cpu_list(text: str) -> set[int]:
+    """Return the CPUs of a list like ``0``, ``0,2`` or ``0-3`` (raise ValueError if not one)."""
+    cpus: set[int] = set()
+    for part in text.split(','):
+        part = part.strip()
+        lo, sep, hi = part.partition('-')
+        if not lo.strip().isdigit() or (sep and not hi.strip().isdigit()):
+            raise ValueError(f'not a CPU list: {text!r} (give e.g. 0, 0,2 or 0-3)')
+        a, b = int(lo), int(hi) if sep else int(lo)
+        if b < a:
+            raise ValueError(f'not a CPU list: {text!r} ({part} runs backwards)')
+        cpus.update(range(a, b + 1))
+    return cpus
+
+
+def affinity_for(spec: str, nodes: Sequence[str], allowed: Iterable[int]) -> set[int] | None:
+    """Return the CPUs a process running ``nodes`` is pinned to by ``spec`` (None: unpinned).
+
+    ``spec`` (``TENSEGRITY_CPUS``):
+
+    * ``''`` or ``off``: no pinning;
+    * ``split``: the MPC on a core of its own (the highest allowed CPU), every other process
+      (plant, tension loop, recorder, hardware interface, unnamed ones) on the other allowed
+      CPUs; a process holding both kinds (composed) stays unpinned, and so does everything
+      on a single CPU;
+    * a CPU list (``1``, ``0-1``): this process on those CPUs;
+    * ``node=CPUS;node=CPUS;...`` (e.g. ``mpc_controller=1;plant_sim=0;tension_loop=0``):
+      per node; a process runs on the union of its nodes' CPUs, unpinned if none is named.
+
+    Only CPUs in ``allowed`` (the process's current affinity) are used; a spec that leaves
+    none raises ValueError, as does a malformed one.
+    """
+    spec = spec.strip()
+    allowed_set = set(allowed)
+    if spec in ('', 'off'):
+        return None
+    if spec == 'split':
+        if len(allowed_set) < 2:
+            return None
+        ctrl = {max(allowed_set)}
+        kinds = {n in CONTROLLER_NODES for n in nodes} or {False}
+        if len(kinds) > 1:
+            return None
+        return ctrl if kinds == {True} else allowed_set - ctrl
+    if '=' in spec:
+        want: set[int] = set()
+        for item in filter(None, (i.strip() for i in spec.split(';'))):
+            name, sep, cpus = item.partition('=')
+            if not sep or not name.strip():
+                raise ValueError(f'TENSEGRITY_CPUS item {item!r} is not node=CPUS')
+            if name.strip() in nodes:
+                want |= _parse_cpu_list(cpus)
+        if not want:
+            return None
+    else:
+        want = _parse_cpu_list(spec)
+    got = want & allowed_set
+    if not got:
+        raise ValueError(f'TENSEGRITY_CPUS={spec!r} leaves no CPU of the allowed '
+                         f'{sorted(allowed_set)}')
+    return got
+
+
+def pin_cpus(nodes: Sequence[str], env: Mapping[str, str] | None = None) -> str:
+    """Pin this process to the CPUs ``TENSEGRITY_CPUS`` gives ``nodes`` (see affinity_for).
+
+    Call it before ``rclpy.init`` so that the DDS threads inherit it. A malformed spec or
+    one this machine cannot follow is reported on stderr and changes nothing (a node is
+    better unpinned than not running). Return what was applied ('' for nothing).
+    """
+    env = os.environ if env is None else env
+    spec = env.get('TENSEGRITY_CPUS', '')
+    if not spec or not hasattr(os, 'sched_setaffinity'):
+        return ''
+    try:
+        cpus = affinity_for(spec, nodes, os.sched_getaffinity(0))
+        if cpus is None:
+            return ''
+        os.sched_setaffinity(0, cpus)
+    except (OSError, ValueError) as exc:
+        print(f'CPU affinity unchanged: {exc}', file=sys.stderr)
+        return ''
+    return 'CPUs ' + ','.join(str(c) for c in sorted(cpus))
+
+
 def freeze_startup_objects() -> None:
     """Exclude everything alive now from the cyclic garbage collector.
 
@@ -659,7 +747,8 @@ def freeze_startup_objects() -> None:
     gc.freeze()
 
 
-def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> int:
+def run_node(factory: Callable[[], Node], args: list[str] | None = None,
+             name: str | None = None) -> int:
     """Init rclpy, build the node, spin until Ctrl-C/SIGTERM/shutdown, clean up; return 0.
 
     The shape of ``demo_nodes_py`` talker's main. rclpy's own signal handlers turn SIGINT and
@@ -669,15 +758,18 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> int:
     while building the node, or a parameter value rclpy refuses (out of its range, wrong
     type), is reported on one line and returns 2.
     """
-    return run_nodes([factory], args)
+    return run_nodes([factory], args, None if name is None else [name])
 
 
-def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = None) -> int:
+def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = None,
+              names: Sequence[str] | None = None) -> int:
     """Run several nodes in one process on one executor (composition); see :func:`run_node`.
 
     The nodes are built in order and destroyed in reverse order. The spin ends when any
     node's ``done`` future completes; the exit code is the first non-zero ``exit_code``.
+    ``names`` (the nodes' names) select the CPUs of ``TENSEGRITY_CPUS`` (:func:`pin_cpus`).
     """
+    pin_cpus(list(names or ()))
     raise_priority()
     rclpy.init(args=args if args is not None else sys.argv)
     nodes: list[Node] = []

@@ -195,7 +195,7 @@ class TensionLoop(Node):
 def main(args: list[str] | None = None) -> int:
     """Run the tension_loop node (``ros2 run tensegrity_mpc tension_loop``)."""
     limit_blas_threads()
-    return io.run_node(TensionLoop, args)
+    return io.run_node(TensionLoop, args, NODE_NAME)
 
 
 if __name__ == '__main__':

@@ -412,7 +412,7 @@ class PlantSim(Node):
 def main(args: list[str] | None = None) -> int:
     """Run the plant_sim node (``ros2 run tensegrity_mpc plant_sim``)."""
     limit_blas_threads()
-    return io.run_node(PlantSim, args)
+    return io.run_node(PlantSim, args, NODE_NAME)
 
 
 if __name__ == '__main__':

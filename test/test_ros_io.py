@@ -222,3 +222,49 @@ def test_latency_summary_of_a_plain_sequence_is_numpy_percentiles():
     assert s['latency_n'] == 4 and s['latency_max_ms'] == pytest.approx(4.0)
     assert s['latency_median_ms'] == pytest.approx(2.5)
     assert s['latency_p99_ms'] == pytest.approx(np.percentile(lat, 99) * 1e3)
+
+
+@pytest.mark.parametrize('spec, nodes, allowed, want', [
+    ('', ['mpc_controller'], {0, 1}, None),
+    ('off', ['plant_sim'], {0, 1}, None),
+    ('split', ['mpc_controller'], {0, 1}, {1}),
+    ('split', ['plant_sim'], {0, 1}, {0}),
+    ('split', ['tension_loop'], {0, 1, 2, 3}, {0, 1, 2}),
+    ('split', [], {0, 1}, {0}),                                   # unnamed: not the MPC
+    ('split', ['plant_sim', 'mpc_controller'], {0, 1}, None),     # composed: unpinned
+    ('split', ['mpc_controller'], {3}, None),                     # one CPU: nothing to split
+    ('1', ['plant_sim'], {0, 1}, {1}),
+    ('0-3', ['plant_sim'], {0, 1}, {0, 1}),                       # only the allowed ones
+    ('0,2', ['plant_sim'], {0, 1, 2}, {0, 2}),
+    ('mpc_controller=1; plant_sim=0;tension_loop=0', ['tension_loop'], {0, 1}, {0}),
+    ('mpc_controller=1;plant_sim=0', ['plant_sim', 'mpc_controller'], {0, 1}, {0, 1}),
+    ('mpc_controller=1', ['recorder'], {0, 1}, None),             # not named: unpinned
+])
+def test_affinity_spec(spec, nodes, allowed, want):
+    assert io.affinity_for(spec, nodes, allowed) == want
+
+
+@pytest.mark.parametrize('spec, match', [
+    ('x', 'not a CPU list'), ('1-0', 'backwards'), ('0,', 'not a CPU list'),
+    ('5', 'leaves no CPU'), ('mpc_controller', 'not a CPU list'),
+    ('=1', 'not node=CPUS'), ('mpc_controller=a', 'not a CPU list'),
+])
+def test_bad_affinity_specs_are_refused(spec, match):
+    with pytest.raises(ValueError, match=match):
+        io.affinity_for(spec, ['mpc_controller'], {0, 1})
+
+
+def test_pin_cpus_applies_the_spec_and_leaves_a_bad_one_alone(capfd):
+    import os
+    before = os.sched_getaffinity(0)
+    try:
+        one = min(before)
+        assert io.pin_cpus(['plant_sim'], {'TENSEGRITY_CPUS': str(one)}) == f'CPUs {one}'
+        assert os.sched_getaffinity(0) == {one}
+        os.sched_setaffinity(0, before)
+        assert io.pin_cpus(['plant_sim'], {'TENSEGRITY_CPUS': 'nonsense'}) == ''
+        assert 'CPU affinity unchanged' in capfd.readouterr().err
+        assert os.sched_getaffinity(0) == before
+        assert io.pin_cpus(['plant_sim'], {}) == ''
+    finally:
+        os.sched_setaffinity(0, before)
