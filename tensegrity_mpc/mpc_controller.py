@@ -119,6 +119,7 @@ class MPCController(Node):
         else:
             self._pub_cmd = self.create_publisher(Float64MultiArray, io.TOPIC_TENSION_SETPOINT,
                                                   io.COMMAND_QOS)
+        self._cmd_msg = io.ArrayMsg(self._nu, self._cmd_label)
         self._pub_info = self.create_publisher(Float64MultiArray, io.TOPIC_STEP_INFO,
                                                io.INFO_QOS)
         self._pub_k = self.create_publisher(Float64, io.TOPIC_STIFFNESS, io.COMMAND_QOS)
@@ -309,7 +310,7 @@ class MPCController(Node):
         x_ref = self._previews.preview(s.t)
         res = self._mpc.step(x_hat, x_ref, s.tau, self._est.bias_torque)
         out = res.motor_velocity_command if self._velocity_out else res.tension_setpoint
-        self._pub_cmd.publish(io.array_msg(out, self._cmd_label))
+        self._pub_cmd.publish(self._cmd_msg.fill(out))
         step_s = time.perf_counter() - t0
         # Everything below runs after the set-point is out, on the controller's own time.
         self._tx_latency.append(self._clock.now().nanoseconds * 1e-9 - s.t)

@@ -168,6 +168,22 @@ def state_to_joint_state(t: float, x: Sequence[float], tau: Sequence[float],
 
 def joint_state_to_sample(msg: JointState) -> JointSample:
     """Parse a ``joint_states`` message (names in any order); raise MessageError if malformed."""
+    # The common case (names in the published order, three finite values each) in scalar
+    # Python: it runs on the loop's critical path in two nodes, where numpy's per-call
+    # overhead was most of the parse (15 us warm, 3-5x that after a period asleep). Anything
+    # else, including a sum that overflows, takes the checked path below.
+    if len(msg.name) == 3 and tuple(msg.name) == JOINT_NAMES:
+        pos, vel, eff = msg.position, msg.velocity, msg.effort
+        if len(pos) == 3 and len(vel) == 3 and len(eff) == 3:
+            p0, p1, p2 = pos
+            v0, v1, v2 = vel
+            e0, e1, e2 = eff
+            if math.isfinite(p0 + p1 + p2 + v0 + v1 + v2 + e0 + e1 + e2):
+                st = msg.header.stamp
+                return JointSample(t=float(st.sec) + 1e-9 * float(st.nanosec),
+                                   theta=float(p0), rho=np.array((p1, p2), dtype=float),
+                                   theta_dot=float(v0), rho_dot=np.array((v1, v2), dtype=float),
+                                   tau=np.array((e1, e2), dtype=float), ext_torque=float(e0))
     names = list(msg.name)
     if sorted(names) != sorted(JOINT_NAMES):
         raise MessageError(f'joint names must be {list(JOINT_NAMES)} (any order), got {names}')
@@ -203,8 +219,34 @@ def array_msg(values: Iterable[float], label: str = '') -> Float64MultiArray:
     return msg
 
 
+class ArrayMsg:
+    """A reusable 1-D Float64MultiArray of fixed length, for the messages of the loop.
+
+    ``array_msg`` builds the layout (a MultiArrayDimension) for every message; on the loop's
+    critical path only ``data`` changes. rclpy converts a message when it is published, so
+    one instance can be filled and published again and again from one thread.
+    """
+
+    def __init__(self, n: int, label: str = '') -> None:
+        self.msg = array_msg([0.0] * n, label)
+        self._n = n
+
+    def fill(self, values: Iterable[float]) -> Float64MultiArray:
+        """Return the message holding ``values`` (exactly n of them)."""
+        data = [float(v) for v in values]
+        if len(data) != self._n:
+            raise ValueError(f'{self._n} values expected, got {len(data)}')
+        self.msg.data = data
+        return self.msg
+
+
 def array_from_msg(msg: Float64MultiArray, n: int, what: str = 'array') -> np.ndarray:
     """Return the data of a Float64MultiArray as (n,); raise MessageError if malformed."""
+    if n == 2 and len(msg.data) == 2:
+        # the set-points and commands on the loop's critical path, without numpy's checks
+        a, b = msg.data
+        if math.isfinite(a + b):
+            return np.array((a, b), dtype=float)
     data = np.asarray(msg.data, dtype=float)
     if data.shape != (n,):
         raise MessageError(f'{what} must have {n} values, got {data.size}')

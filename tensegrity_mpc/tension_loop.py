@@ -67,6 +67,7 @@ class TensionLoop(Node):
 
         self._pub = self.create_publisher(Float64MultiArray, io.TOPIC_MOTOR_VELOCITY,
                                           io.COMMAND_QOS)
+        self._cmd_msg = io.ArrayMsg(2, 'motor_velocity')
         self._pub_diag = self.create_publisher(DiagnosticArray, io.TOPIC_DIAGNOSTICS,
                                                io.DIAGNOSTICS_QOS)
         self.create_subscription(JointState, io.TOPIC_JOINT_STATES, self._on_measurement,
@@ -125,8 +126,11 @@ class TensionLoop(Node):
         except io.MessageError as exc:
             self._drops.drop('tension_setpoint', str(exc))
             return
-        clamped = np.clip(sp, self._tau_lo, self._tau_hi)
-        if np.any(clamped != sp):
+        # scalar: this runs between the set-point's arrival and the motor command
+        lo, hi = self._tau_lo, self._tau_hi
+        a, b = float(sp[0]), float(sp[1])
+        clamped = np.array((min(max(a, lo), hi), min(max(b, lo), hi)))
+        if clamped[0] != a or clamped[1] != b:
             self._clamped += 1
             self._drops.warn_throttled(
                 f'tension_setpoint {sp.tolist()} outside [{self._tau_lo:g}, {self._tau_hi:g}] '
@@ -145,10 +149,10 @@ class TensionLoop(Node):
     def _step(self, s: io.JointSample, sp: np.ndarray) -> None:
         t0 = time.perf_counter()
         cmd = np.asarray(self._tc.step(sp, s.tau), dtype=float)
-        if not np.all(np.isfinite(cmd)):
+        if not (math.isfinite(float(cmd[0])) and math.isfinite(float(cmd[1]))):
             self._drops.drop('tension controller output', f'not finite: {cmd.tolist()}')
             return
-        self._pub.publish(io.array_msg(cmd, 'motor_velocity'))
+        self._pub.publish(self._cmd_msg.fill(cmd))
         self._step_stats.add(time.perf_counter() - t0)
         self._latency.append(self._clock.now().nanoseconds * 1e-9 - s.t)
         self._cmd = cmd

@@ -268,3 +268,35 @@ def test_pin_cpus_applies_the_spec_and_leaves_a_bad_one_alone(capfd):
         assert io.pin_cpus(['plant_sim'], {}) == ''
     finally:
         os.sched_setaffinity(0, before)
+
+
+def test_joint_state_fast_path_agrees_with_the_checked_one():
+    msg = io.joint_state_msg(3.5, 1.1, [0.01, -0.02], -0.4, [0.1, 0.2], [5.0, 9.0], 0.25)
+    fast = io.joint_state_to_sample(msg)
+    msg.name = ['cable_1', 'theta', 'cable_2']          # other order: the checked path
+    msg.position = [0.01, 1.1, -0.02]
+    msg.velocity = [0.1, -0.4, 0.2]
+    msg.effort = [5.0, 0.25, 9.0]
+    slow = io.joint_state_to_sample(msg)
+    for a, b in zip(fast, slow, strict=True):
+        np.testing.assert_array_equal(a, b)
+    # values whose sum overflows are still finite, and accepted
+    big = io.joint_state_msg(1.0, 1e308, [1e308, 0.0], 0.0, [0.0, 0.0], [6.0, 7.0])
+    assert io.joint_state_to_sample(big).theta == 1e308
+    with pytest.raises(io.MessageError, match='effort is not finite'):
+        io.joint_state_to_sample(io.joint_state_msg(1.0, 1.0, [0, 0], 0, [0, 0], [6.0, np.inf]))
+
+
+def test_array_msg_reuse_and_two_value_fast_path():
+    a = io.ArrayMsg(2, 'tension')
+    msg = a.fill(np.array([6.5, 7.5]))
+    assert list(msg.data) == [6.5, 7.5] and msg.layout.dim[0].label == 'tension'
+    assert a.fill([1.0, 2.0]) is msg and list(msg.data) == [1.0, 2.0]
+    with pytest.raises(ValueError, match='2 values expected'):
+        a.fill([1.0])
+    np.testing.assert_array_equal(io.array_from_msg(msg, 2), [1.0, 2.0])
+    msg.data = [1e308, 1e308]
+    np.testing.assert_array_equal(io.array_from_msg(msg, 2), [1e308, 1e308])
+    msg.data = [1.0, math.nan]
+    with pytest.raises(io.MessageError, match='not finite'):
+        io.array_from_msg(msg, 2)
