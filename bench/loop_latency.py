@@ -95,7 +95,7 @@ def reference_msg(duration: float):
 class Probe:
     """An rclpy node in its own context, recording (receive ns, stamp ns) per topic."""
 
-    def __init__(self, domain_id: int) -> None:
+    def __init__(self, domain_id: int, executor: str = 'single') -> None:
         from diagnostic_msgs.msg import DiagnosticArray
         import rclpy
         from rclpy.context import Context
@@ -130,8 +130,13 @@ class Probe:
                                  io.DIAGNOSTICS_QOS)
         self.ref_pub = node.create_publisher(JointTrajectory, io.TOPIC_REFERENCE,
                                              io.LATCHED_QOS)
-        self.executor = SingleThreadedExecutor(context=self.ctx)
+        if executor == 'events':
+            from rclpy.experimental import EventsExecutor
+            self.executor = EventsExecutor(context=self.ctx)
+        else:
+            self.executor = SingleThreadedExecutor(context=self.ctx)
         self.executor.add_node(node)
+        self._closing = False
         self._thread = threading.Thread(target=self._spin, daemon=True)
         self._thread.start()
 
@@ -161,8 +166,10 @@ class Probe:
                 self.diag[st.name] = {kv.key: kv.value for kv in st.values}
 
     def _spin(self) -> None:
+        # spin_once in a loop: Jazzy's EventsExecutor.spin() does not return on shutdown
         try:
-            self.executor.spin()
+            while not self._closing and self.ctx.ok():
+                self.executor.spin_once(timeout_sec=0.1)
         except Exception:  # noqa: BLE001 - context shut down while spinning
             pass
 
@@ -180,6 +187,8 @@ class Probe:
     def close(self) -> None:
         """Stop spinning and shut the context down."""
         import rclpy
+        self._closing = True
+        self._thread.join(timeout=2.0)
         self.executor.shutdown()
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.ctx)
@@ -248,11 +257,12 @@ def _own_cpu() -> float:
 
 
 def config_label(executor: str, hog: bool, composed: bool = False, nice: int = 0,
-                 cpus: str = '', rt: int = 0) -> str:
+                 cpus: str = '', rt: int = 0, probe: str = 'single') -> str:
     """Return the name of a configuration in the results (``events_composed_nice_hog``)."""
     pin = '' if cpus in ('', 'off') else '_split' if cpus == 'split' else '_pinned'
     return (f'{executor}{"_composed" if composed else ""}{"_nice" if nice else ""}'
-            f'{"_rt" if rt else ""}{pin}{"_hog" if hog else ""}')
+            f'{"_rt" if rt else ""}{pin}{"_probe-events" if probe == "events" else ""}'
+            f'{"_hog" if hog else ""}')
 
 
 def _set_probe_rt(priority: int) -> None:
@@ -268,13 +278,13 @@ def _set_probe_rt(priority: int) -> None:
 
 def run_config(executor: str, hog: bool, duration: float, domain_id: int,
                work: Path, composed: bool = False, nice: int = 0, cpus: str = '',
-               rt: int = 0) -> dict[str, Any]:
+               rt: int = 0, probe_executor: str = 'single') -> dict[str, Any]:
     """Start the graph, warm up, measure ``duration`` s, stop; return the figures."""
     from tensegrity_mpc.config import load_params, mechanism_from_params
     from tensegrity_mpc.graph_runner import Graph, start_sim_graph
 
     _, _, ts = mechanism_from_params(load_params('mpc_controller'))
-    label = config_label(executor, hog, composed, nice, cpus, rt)
+    label = config_label(executor, hog, composed, nice, cpus, rt, probe_executor)
     wdir = work / label
     hog_proc = None
     probe = None
@@ -288,13 +298,14 @@ def run_config(executor: str, hog: bool, duration: float, domain_id: int,
     assert graph.env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
     out: dict[str, Any] = {'executor': executor, 'cpu_hog': hog, 'composed': composed,
                            'nice': nice, 'cpus': cpus, 'rt_priority': rt,
+                           'probe_executor': probe_executor,
                            'duration_s': duration, 'ros_domain_id': domain_id}
     t_start = time.monotonic()
     try:
         os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
         start_sim_graph(graph, wdir, mode='tracking_fast', initial_theta=math.pi / 2,
                         composed=composed)
-        probe = Probe(domain_id)
+        probe = Probe(domain_id, probe_executor)
         deadline = time.monotonic() + STARTUP_TIMEOUT
         while not probe.info_seen:
             graph.check_alive()
@@ -382,14 +393,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--rt', type=int, nargs='+', default=[0], metavar='PRIO',
                     help='also run with the nodes (TENSEGRITY_RT_PRIORITY) and this probe at '
                          'SCHED_FIFO PRIO (e.g. 0 10; needs privileges; default 0 = off)')
+    ap.add_argument('--probe-executor', nargs='+', choices=EXECUTORS, default=['single'],
+                    help="the probe's executor (default single; events: cheaper dispatch, "
+                         'less of the probe in the latency)')
     ap.add_argument('--keep-logs', type=Path, default=None,
                     help='keep the node logs in this directory (default: a temp dir)')
     args = ap.parse_args(argv)
     duration = args.duration or (5.0 if args.quick else 60.0)
     hogs = {'both': (False, True), 'off': (False,), 'on': (True,)}[args.hog]
-    configs = [(e, h, lay == 'composed', n, c, r) for h in hogs for n in args.nice
-               for r in args.rt for c in args.cpus for lay in args.layouts
-               for e in args.executors]
+    configs = [(e, h, lay == 'composed', n, c, r, pe) for h in hogs for n in args.nice
+               for r in args.rt for c in args.cpus for pe in args.probe_executor
+               for lay in args.layouts for e in args.executors]
     domains = _domain_ids(len(configs))
     results: dict[str, Any] = {'sample_time_ms': 7.0, 'target_latency_p99_ms': TARGET_P99_MS,
                                'reference': 'theta 90 -> 45 -> 90 deg, 5 s quintics, '
@@ -402,8 +416,8 @@ def main(argv: list[str] | None = None) -> int:
         work = args.keep_logs
     overall = common.LoadMonitor()
     try:
-        for (ex, hog, comp, nice, cpus, rt), dom in zip(configs, domains, strict=True):
-            label = config_label(ex, hog, comp, nice, cpus, rt)
+        for (ex, hog, comp, nice, cpus, rt, pe), dom in zip(configs, domains, strict=True):
+            label = config_label(ex, hog, comp, nice, cpus, rt, pe)
             print(f'  {label}: {duration:g} s in ROS_DOMAIN_ID {dom} ...', file=sys.stderr,
                   flush=True)
             # The probe's receive time is part of the latency: it runs at the nodes' nice
@@ -415,7 +429,7 @@ def main(argv: list[str] | None = None) -> int:
                 if rt:
                     _set_probe_rt(rt)
                 results['configs'][label] = run_config(ex, hog, duration, dom, work, comp,
-                                                       nice, cpus, rt)
+                                                       nice, cpus, rt, pe)
             except Exception as exc:  # noqa: BLE001 - report and go on with the next
                 results['configs'][label] = {'executor': ex, 'cpu_hog': hog, 'composed': comp,
                                              'nice': nice,

@@ -10,6 +10,7 @@ The console-script twin of ``launch/tensegrity_sim_launch.py`` for machines with
     tensegrity-bringup --hw                       # hw_interface on the real rig (socketcan can0)
     tensegrity-bringup --sim --record             # + recorder: bags/<timestamp>/ (or --bag DIR)
     tensegrity-bringup --sim --composed           # the three nodes in one process
+    tensegrity-bringup --sim --rt-priority 10 --cpus split    # SCHED_FIFO, MPC on its own core
 
 ``--hw-emulated`` runs ``hw_interface`` (autostart) against emulated drives and sensor board
 on a python-can ``virtual`` channel of its own (``--channel``, default a fresh ``hw_<hex>``),
@@ -22,6 +23,11 @@ one process on one executor instead (``tensegrity_mpc.composed``; same nodes, na
 and parameters, see doc/ros.md for what it buys). Ctrl-C or SIGTERM stops all of them
 cleanly (SIGINT to each, in reverse start order, then SIGTERM/SIGKILL for stragglers); if one
 node dies, the others are stopped too and the exit code is 1.
+
+``--rt-priority N`` (SCHED_FIFO N for every node and its DDS threads; needs root or
+CAP_SYS_NICE, else the nodes say so and run as before) and ``--cpus SPEC`` (CPU affinity:
+``split`` puts the MPC on a core of its own, see ``ros_io.affinity_for``) set
+``TENSEGRITY_RT_PRIORITY`` / ``TENSEGRITY_CPUS`` for the nodes; doc/ros.md has what they buy.
 """
 
 from __future__ import annotations
@@ -69,7 +75,28 @@ def _parser() -> argparse.ArgumentParser:
                     help='write one log per node here instead of to the terminal')
     ap.add_argument('--domain-id', type=int, default=None,
                     help='ROS_DOMAIN_ID (default: the environment, else random)')
+    ap.add_argument('--rt-priority', type=int, default=None, metavar='N',
+                    help='run every node SCHED_FIFO at priority N (1-99; needs privileges; '
+                         'default: TENSEGRITY_RT_PRIORITY of the environment, else none)')
+    ap.add_argument('--cpus', default=None, metavar='SPEC',
+                    help="CPU affinity of the nodes: 'split' (the MPC on a core of its own, "
+                         "the rest on the others), a CPU list, or 'node=CPUS;...' (default: "
+                         'TENSEGRITY_CPUS of the environment, else unpinned)')
     return ap
+
+
+def node_env(args: argparse.Namespace) -> dict[str, str]:
+    """Return the environment variables the scheduling flags set for the nodes."""
+    from tensegrity_mpc.ros_io import affinity_for
+    env = {}
+    if args.rt_priority is not None:
+        if not 0 <= args.rt_priority <= 99:
+            raise ValueError(f'--rt-priority must be 0-99, got {args.rt_priority}')
+        env['TENSEGRITY_RT_PRIORITY'] = str(args.rt_priority) if args.rt_priority else ''
+    if args.cpus is not None:
+        affinity_for(args.cpus, ['mpc_controller'], range(1024))   # malformed -> ValueError
+        env['TENSEGRITY_CPUS'] = args.cpus
+    return env
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -79,6 +106,10 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.composed and not args.sim:
         ap.error('--composed needs --sim')
+    try:
+        env_extra = node_env(args)
+    except ValueError as exc:
+        ap.error(str(exc))
     from tensegrity_mpc import graph_runner as gr
     from tensegrity_mpc.config import load_params
 
@@ -90,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, _on_signal)
     signal.signal(signal.SIGTERM, _on_signal)
     params_dir = Path(tempfile.mkdtemp(prefix='tensegrity-bringup-'))
-    graph = gr.Graph(args.log_dir, domain_id=args.domain_id)
+    graph = gr.Graph(args.log_dir, domain_id=args.domain_id, env_extra=env_extra)
     print(f'tensegrity-bringup: ROS_DOMAIN_ID={graph.domain_id}, namespace '
           f'{graph.namespace}, parameters in {params_dir}', file=sys.stderr)
     rc = 0

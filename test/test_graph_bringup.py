@@ -93,3 +93,29 @@ def test_bringup_record_closes_its_bag_on_sigint(tmp_path):
     counts = bag_io.topic_counts(bag)
     assert counts['/tensegrity/joint_states'] > 50
     assert counts['/tensegrity/motor_velocity_command'] > 50
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason='needs two CPUs to split')
+def test_bringup_cpus_split_pins_the_mpc_to_a_core_of_its_own(tmp_path):
+    proc, domain = start_bringup(tmp_path, '--sim', '--cpus', 'split')
+    probe = Probe(domain)
+    try:
+        probe.wait_count(io.TOPIC_MOTOR_VELOCITY, 20, timeout=60.0)
+        pids = {}
+        out = subprocess.run(['ps', '-o', 'pid=,args=', '--ppid', str(proc.pid)],
+                             capture_output=True, text=True, check=True).stdout
+        for line in out.splitlines():
+            pid, args = line.split(None, 1)
+            for name in ('plant_sim', 'mpc_controller', 'tension_loop'):
+                if name in args.split('--ros-args')[0]:
+                    pids[name] = int(pid)
+        cpus = {name: os.sched_getaffinity(pid) for name, pid in pids.items()}
+    finally:
+        probe.close()
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err
+    allowed = os.sched_getaffinity(0)
+    top = max(allowed)
+    assert cpus == {'mpc_controller': {top}, 'plant_sim': allowed - {top},
+                    'tension_loop': allowed - {top}}, (cpus, out)
