@@ -467,6 +467,8 @@ class MPC:
         # plan.u row j = absolute input of the last decision step <= j
         starts = np.arange(hu) if self._starts is None else self._starts
         self._hold = np.searchsorted(starts, np.arange(hp), side='right') - 1
+        self._hold_identity = bool(np.array_equal(self._hold, np.arange(hp)))
+        self._full_state = tuple(f.state_index) == tuple(range(M.NX))
         self._u_lo, self._u_hi = f.input_bounds()
         n_u = hu * nu
         # Constraint rows: absolute inputs; optionally |du| per step; optionally tensions.
@@ -592,6 +594,7 @@ class MPC:
             # dU = Dm U - [u_prev; 0...]: dU' R dU = U' (Dm' R Dm) U - 2 r_0 u_prev' U_0 + c.
             Dm = np.eye(self._n_u) - np.eye(self._n_u, k=-self.nu)
             self._RD = Dm.T @ (self._rv[:, None] * Dm)
+            self._RD2 = 2.0 * self._RD
 
     # --- the step ------------------------------------------------------------------------
 
@@ -671,19 +674,25 @@ class MPC:
             pr = self._pred.build(A, B, d, xs)
         else:
             pr = self._pred.build(A, B, d)
-        if self._tau_err is not None and tau_measured is not None:
+        shift = self._tau_err is not None and tau_measured is not None
+        if self._full_state:
+            # The formulation state is the full state: no gather (a copy only if shifted).
+            T = x_ref.copy() if shift else x_ref
+        else:
+            T = f.reference(x_ref)
+        if shift:
             # Cable references come from tensions through eq. (2) with the nominal k: shift
             # them by the measured tension error so the rig reaches the tensions (and so the
             # stiffness) they stand for, not just the nominal cable lengths.
-            x_ref = x_ref.copy()
-            x_ref[:, :2] -= self._tau_err / self.p.k
-        T = f.reference(x_ref).reshape(-1)
+            T[:, :2] -= self._tau_err / self.p.k
+        T = T.reshape(-1)
         hu, nu, n_u = self.hu, self.nu, self._n_u
         if self._absolute:
-            # Y = free + Theta_U U; dU' R dU in U (see _apply_weights).
+            # Y = free + Theta_U U; dU' R dU in U (see _apply_weights). The solvers minimise
+            # 1/2 x' H x + g' x: 2H for the paper's U' H U, doubled exactly in the Gram.
             free = pr.free
-            Huu = self._pred.weighted_gram(pr.Theta, self._sqrt_qv[:self.nx])
-            Huu += self._RD
+            H2 = self._pred.weighted_gram(pr.Theta, self._sqrt_qv[:self.nx], 2.0)
+            H2 += self._RD2
             Guu = -2.0 * (pr.Theta.T @ (self._qv * (T - free)))
             Guu[:nu] -= 2.0 * self._rv[:nu] * u_prev
         else:
@@ -726,14 +735,17 @@ class MPC:
             m = self.cfg.tension_margin + 1e-6
             self._l[row:row + nt] = self.limits.tau_min + m - tau_free
             self._u[row + nt:row + 2 * nt] = self.limits.tau_max - m - tau_free
-        else:
+        elif not self._absolute:
             H, G = Huu, Guu
+        else:
+            G = Guu
+        if not self._absolute:
+            # The solvers minimise 1/2 x' H x + g' x: pass 2H for the paper's dU' H dU.
+            H2 = 2.0 * H
         # One sum: NaN and inf propagate (an overflow to inf is a fallback too).
-        if not math.isfinite(float(H.sum() + G.sum())):
+        if not math.isfinite(float(H2.sum() + G.sum())):
             return self._fallback(MPCStatus.NOT_FINITE, 0, timings, t0)
         x0, z0 = self._warm_start()
-        # The solvers minimise 1/2 x' H x + g' x: pass 2H for the paper's dU' H dU.
-        H2 = 2.0 * H
         # The input-limit rows never change; only tension rows follow the linearisation.
         # Asked of the QP, not remembered here: a solve that never reached it (a replaced or
         # failing solver) must not leave it without C for good.
@@ -746,12 +758,14 @@ class MPC:
             return self._fallback(_FROM_QP[sol.status], sol.iterations, timings, t0)
         v = sol.x[:n_u].reshape(hu, nu)
         # Solver tolerance may leave inputs a hair outside; clipping keeps the plan feasible.
-        u_abs = np.clip(v if self._absolute else u_prev + np.cumsum(v, axis=0),
-                        self._u_lo, self._u_hi)
+        # (two ufuncs: np.clip's Python wrapper costs more than the clipping)
+        u_abs = np.minimum(np.maximum(v if self._absolute else u_prev + np.cumsum(v, axis=0),
+                                      self._u_lo), self._u_hi)
         du = np.empty_like(u_abs)
         du[0] = u_abs[0] - u_prev
         np.subtract(u_abs[1:], u_abs[:-1], out=du[1:])
-        u_plan = u_abs[self._hold]
+        # With Hu = Hp nothing is held: the plan's inputs are u_abs itself (never mutated).
+        u_plan = u_abs if self._hold_identity else u_abs[self._hold]
         y = (free + pr.Theta @ (u_abs if self._absolute else du).reshape(-1)).reshape(
             self.hp, self.nx)
         K, k0 = tension_map(self.p, x)
@@ -810,12 +824,12 @@ class MPC:
         if self.form.name == 'velocity':
             return None
         lo, hi = self.limits.tau_min, self.limits.tau_max
-        j = min(shift + self.cfg.tension_lookahead - 1, self.hp - 1)
         if self.form.name == 'torque' and self.cfg.tension_conversion == 'static':
-            tau = plan.u[min(shift, self.hp - 1)] / self.p.R
+            u0, u1 = plan.u[min(shift, self.hp - 1)].tolist()
+            t0, t1 = u0 / self.p.R, u1 / self.p.R
         else:
-            tau = plan.tau[j]
-        tau = np.array([min(max(float(tau[0]), lo), hi), min(max(float(tau[1]), lo), hi)])
+            t0, t1 = plan.tau[min(shift + self.cfg.tension_lookahead - 1, self.hp - 1)].tolist()
+        tau = np.array([min(max(t0, lo), hi), min(max(t1, lo), hi)])
         self._last_tau_sp = tau
         return tau.copy()
 

@@ -133,6 +133,8 @@ class AbsoluteInputPredictor:
         idx = blk[:, None, :, None] * (nx * nu) + r * nu + c      # (Hp, nx, Hu, nu)
         self._index = np.ascontiguousarray(idx.reshape(hp * nx, hu * nu))
         self._table = np.zeros((2 * hp + 1, nx, nu))
+        self._gram = np.empty((hp * nu, hp * nu))
+        self._gram_masks: dict[float, np.ndarray] = {}
 
     def build(self, A: np.ndarray, B: np.ndarray, d: np.ndarray,
               x: np.ndarray) -> AbsolutePrediction:
@@ -156,27 +158,44 @@ class AbsoluteInputPredictor:
         free = Z[1:, :, nu + 1] + np.cumsum(Z[:hp, :, nu], axis=0)
         return AbsolutePrediction(free.reshape(hp * nx), np.take(tab, self._index))
 
-    def weighted_gram(self, theta: np.ndarray, sqrt_q: np.ndarray) -> np.ndarray:
-        """Return ``Theta_U' Q Theta_U`` of the last :meth:`build` (its Theta_U is ``theta``).
+    def weighted_gram(self, theta: np.ndarray, sqrt_q: np.ndarray,
+                      scale: float = 1.0) -> np.ndarray:
+        """Return ``scale * Theta_U' Q Theta_U`` of the last :meth:`build` (Theta_U: ``theta``).
 
-        ``sqrt_q`` (nx,) is the square root of Q's diagonal, the same at every step. With
-        Hu = Hp, Theta_U is block lower-triangular Toeplitz, so block (i, k) is
+        ``sqrt_q`` (nx,) is the square root of Q's diagonal, the same at every step; ``scale``
+        a power of two keeps the result bitwise that of scaling afterwards. With Hu = Hp,
+        Theta_U is block lower-triangular Toeplitz, so block (i, k) is
         ``sum_{j >= max(i, k)} G_{j-i}' Q G_{j-k}``: the sum along its block diagonal, from
         (i, k) on, of ``V = Gr' Q Gr`` (Gr: the impulse responses in reverse order). One
         (nx x Hp nu) Gram product and log2(Hp) shifted additions replace the
-        (Hp nx x Hp nu) product, about 30 % faster at Hp = 40 (bench.mpc_step).
+        (Hp nx x Hp nu) product.
+
+        The additions run on the upper triangle of V only, as flat contiguous slices: in a
+        row-major (N x N) array the shift by (s, s) is the offset s (N + 1), and the entries
+        it reads past the last column are strictly lower ones, kept zero. Row-by-row 2-D
+        slices cost 2.5x as much (6.6 vs 2.5 us per pass at N = 80). The diagonal is halved
+        beforehand, so ``U + U'`` is the symmetric result.
         """
         nx, nu, hp = self.nx, self.nu, self.hp
         if self.hu != hp:
             W = theta * np.tile(sqrt_q, hp)[:, None]
-            return W.T @ W
+            H = W.T @ W
+            return H * scale if scale != 1.0 else H
+        n = hp * nu
+        mask = self._gram_masks.get(scale)
+        if mask is None:
+            mask = np.triu(np.full((n, n), float(scale)), 1)
+            mask[np.diag_indices(n)] = 0.5 * scale
+            self._gram_masks[scale] = mask
         G = self._table[1:hp + 1]
-        Gr = (G[::-1] * sqrt_q[None, :, None]).transpose(1, 0, 2).reshape(nx, hp * nu)
-        H = Gr.T @ Gr
+        Gr = (G[::-1] * sqrt_q[None, :, None]).transpose(1, 0, 2).reshape(nx, n)
+        V = self._gram
+        np.matmul(Gr.T, Gr, out=V)
+        V *= mask
+        flat = V.reshape(-1)
         s = nu
-        while s < hp * nu:
-            # Hillis-Steele suffix sums along the diagonals: numpy buffers the overlapping
-            # operands, so each pass adds the previous pass's values.
-            H[:-s, :-s] += H[s:, s:]
+        while s < n:
+            o = s * (n + 1)
+            flat[:n * n - o] += flat[o:]
             s *= 2
-        return H
+        return V + V.T
