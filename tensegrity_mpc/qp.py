@@ -30,6 +30,7 @@ import numpy as np
 import proxsuite
 from scipy.linalg.lapack import dpotrf as _dpotrf
 from scipy.linalg.lapack import dpotrs as _dpotrs
+from scipy.linalg.lapack import dtrtri as _dtrtri
 
 BACKENDS = ('proxsuite', 'daqp')
 _DAQP_INF = 1.0e30      # DAQP's infinity (no bound)
@@ -105,7 +106,11 @@ class DenseQP:
             raise ValueError(f'x_scale must be ({self.n},) finite and > 0')
         self._s = s
         self._ss = np.outer(s, s)
+        self._s2 = s * s
         self._diag = np.diag_indices(self.n)
+        self._upper = np.triu(np.ones((self.n, self.n)))
+        self._eye_c = False         # C is the identity: every row a simple bound
+        self._factor: np.ndarray | None = None    # Cholesky of the last unconstrained check
         if self.settings.backend not in BACKENDS:
             raise ValueError(f'backend must be one of {list(BACKENDS)}, '
                              f'got {self.settings.backend!r}')
@@ -137,8 +142,9 @@ class DenseQP:
 
     def _new_daqp(self) -> SimpleNamespace:
         # The model plus the arrays it was set up with (kept alive, and reused in place).
+        # fmodel: the factored problem of _solve_daqp_factored (set up at its first use).
         return SimpleNamespace(model=daqp.Model(), settings=SimpleNamespace(), layout=None,
-                               data=None)
+                               data=None, fmodel=None, fdata=None)
 
     @property
     def has_constraint_matrix(self) -> bool:
@@ -162,6 +168,8 @@ class DenseQP:
         if C is not None:
             self._C_raw = C
             self._Cs = C * self._s
+            self._eye_c = C.shape == (self.n, self.n) and bool(
+                np.array_equal(C, np.eye(self.n)))
         elif self._Cs is None:
             raise ValueError('the first solve needs the constraint matrix C')
         guess = None
@@ -174,6 +182,10 @@ class DenseQP:
                 # set than DAQP's own last one (on the replayed paper QPs: 3x fewer
                 # iterations, QP p99 0.31 -> 0.29 ms, even counting the Cholesky).
                 guess = np.where(r > u, 1.0, np.where(r < l, -1.0, 0.0))
+            if r is not None and self._daqp and self._eye_c:
+                sol = self._solve_daqp_factored(H, g, l, u, guess)
+                if sol is not None:
+                    return sol
         s = self._s
         Hs = H * self._ss
         c = float(np.max(np.abs(Hs[self._diag])))
@@ -222,18 +234,84 @@ class DenseQP:
                        u: np.ndarray) -> tuple[QPSolution | None, np.ndarray | None]:
         """Return (the unconstrained minimiser if feasible, else None; its rows C x)."""
         # LAPACK directly: scipy.linalg's wrappers cost as much as the 80 x 80 factorisation.
+        self._factor = None
         factor, info = _dpotrf(H, lower=False, clean=False)
         if info != 0:
             return None, None       # not positive definite (or not finite): the solver decides
         x, info = _dpotrs(factor, -g, lower=False)
         if info != 0 or not math.isfinite(float(x.sum())):
             return None, None
-        r = self._C_raw @ x
+        self._factor = factor
+        r = x if self._eye_c else self._C_raw @ x
         if not (np.all(r >= l) and np.all(r <= u)):
             return None, r
         return QPSolution(x, np.zeros(self.n_in), QPStatus.SOLVED, 0), r
 
     # --- DAQP ----------------------------------------------------------------------------
+
+    def _solve_daqp_factored(self, H: np.ndarray, g: np.ndarray, l: np.ndarray,  # noqa: E741
+                             u: np.ndarray, guess: np.ndarray | None) -> QPSolution | None:
+        """Solve a bounds-only QP with DAQP on the Cholesky factor the check computed.
+
+        With ``H = R' R`` and ``y = R x`` (scaled as in :meth:`solve`) the QP is
+        ``min 1/2 y'y + (R^-T g)' y`` s.t. ``l <= R^-1 y <= u``: the same minimiser and
+        multipliers, but DAQP's Hessian is the identity, set up once and never refactored.
+        Given H, DAQP factors and inverts it in its own unblocked code (~0.1 ms at 80
+        variables, half a binding step); LAPACK's triangular inverse of the factor we already
+        have costs a quarter of that. Returns None (caller: the plain DAQP path) if the
+        factor is missing or singular, or DAQP fails on it.
+        """
+        R = self._factor
+        if R is None:
+            return None
+        Ri, info = _dtrtri(R, lower=False)
+        if info != 0:
+            return None
+        # dpotrf(clean=False) left H's lower triangle in R and dtrtri copies it through.
+        Ri *= self._upper
+        s = self._s
+        c = float(np.max(H[self._diag] * self._s2))
+        if not math.isfinite(c) or c <= 0.0:
+            c = 1.0
+        sc = math.sqrt(c)
+        # Scaled variables x_s = x / s = A y with A = R_s^-1, R_s = R diag(s) / sqrt(c).
+        A = Ri * (sc / s)[:, None]
+        f = (g @ Ri) * (1.0 / sc)
+        bu = np.minimum(u / s, _DAQP_INF)
+        bl = np.maximum(l / s, -_DAQP_INF)
+        if guess is None:
+            sense = np.zeros(self.n, dtype=np.intc)     # empty working set
+        else:
+            sense = np.where(guess > 0.0, 1, np.where(guess < 0.0, 3, 0)).astype(np.intc)
+        sv = self._solver
+        try:
+            m = sv.fmodel
+            if m is None:
+                m = daqp.Model()
+                flag, _ = m.setup(np.eye(self.n), f, A, bu, bl, sense)
+                st = self.settings
+                m.settings = {'iter_limit': int(st.max_iter),
+                              'primal_tol': min(1e-6, float(st.eps_abs))}
+                sv.fmodel = m
+            else:
+                flag = m.update(f=f, A=A, bupper=bu, blower=bl, sense=sense)
+            sv.fdata = (f, A, bu, bl, sense)     # kept alive until the next call
+            if flag < 0:
+                raise RuntimeError(f'DAQP setup failed ({flag})')
+            y, _, exitflag, info = m.solve()
+        except (RuntimeError, ValueError, TypeError):
+            sv.fmodel = sv.fdata = None
+            return None
+        status = _DAQP_STATUS.get(int(exitflag), QPStatus.ERROR)
+        if status != QPStatus.SOLVED:
+            sv.fmodel = sv.fdata = None
+            return None
+        x = Ri @ (sc * np.asarray(y, dtype=float))
+        z = np.asarray(info['lam'], dtype=float) * (c / s)
+        if not math.isfinite(float(x.sum() + z.sum())):
+            sv.fmodel = sv.fdata = None
+            return None
+        return QPSolution(x, z, status, int(info['iterations']))
 
     def _daqp_layout(self, Cs: np.ndarray) -> SimpleNamespace:
         """Split C into simple bounds (rows with one non-zero, one per variable) and rows."""

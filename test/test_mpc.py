@@ -96,6 +96,9 @@ def test_absolute_input_prediction_equals_a_step_by_step_simulation(hp, hu):
     ap.build(A, B, d, x0)
     np.testing.assert_allclose(ap.weighted_gram(pr.Theta, sq), W.T @ W, rtol=1e-12,
                                atol=1e-12 * np.abs(W.T @ W).max())
+    # Scaled by a power of two inside the shortcut: exactly the doubled result.
+    np.testing.assert_array_equal(ap.weighted_gram(pr.Theta, sq, 2.0),
+                                  2.0 * ap.weighted_gram(pr.Theta, sq))
 
 
 def test_torque_plans_agree_between_backends_on_a_binding_state():
@@ -600,6 +603,44 @@ def test_bounds_the_unconstrained_minimiser_violates_start_daqp_nearer_the_optim
     assert guessed.status == plain.status == QPStatus.SOLVED
     np.testing.assert_allclose(guessed.x, plain.x, atol=1e-9)
     assert guessed.iterations < plain.iterations / 2
+
+
+def test_bounds_only_qps_solved_on_the_checks_factor_match_quadprog_and_the_kkt_conditions():
+    # DAQP on y = R x (H = R'R, identity Hessian) must give the box QP's own optimum: checked
+    # against quadprog (an independent exact solver) and the KKT conditions of the caller's
+    # problem, over a sequence of QPs (the factored model is set up once, then updated), with
+    # and without the first working set from the unconstrained minimiser.
+    import quadprog
+
+    from tensegrity_mpc.qp import DenseQP, QPSettings
+    rng = np.random.default_rng(11)
+    n = 30
+    scale = rng.uniform(0.01, 0.1, n)
+    bound = 0
+    for warm in (True, False):
+        qp = DenseQP(n, n, QPSettings(backend='daqp', unconstrained_first=True,
+                                      warm_start=warm), scale)
+        for k in range(6):
+            L = rng.standard_normal((n, n))
+            H = (L @ L.T + n * np.eye(n)) * 1e4
+            g = rng.standard_normal(n) * 3e4 * (k + 1)
+            lo, hi = -scale * rng.uniform(0.5, 1.0, n), scale * rng.uniform(0.5, 1.0, n)
+            sol = qp.solve(H, g, np.eye(n) if k == 0 else None, lo, hi)
+            assert sol.status == QPStatus.SOLVED
+            x_free = np.linalg.solve(H, -g)
+            binding = not np.all((x_free >= lo) & (x_free <= hi))
+            assert (qp._solver.fmodel is not None) or not binding
+            Cq = np.hstack([np.eye(n), -np.eye(n)])
+            xq = quadprog.solve_qp(H, -g, Cq, np.concatenate([lo, -hi]), 0)[0]
+            np.testing.assert_allclose(sol.x, xq, atol=1e-9 * np.abs(scale).max())
+            # Stationarity H x + g + z = 0 with z >= 0 at upper, <= 0 at lower bounds.
+            np.testing.assert_allclose(H @ sol.x + g + sol.z, 0.0,
+                                       atol=1e-7 * np.abs(g).max())
+            assert np.all(sol.z[sol.z > 0] == sol.z[(sol.z > 0) & np.isclose(sol.x, hi)])
+            assert np.all(sol.z[sol.z < 0] == sol.z[(sol.z < 0) & np.isclose(sol.x, lo)])
+            assert np.any(sol.z != 0.0) == binding
+            bound += binding
+    assert bound >= 8        # most of them went to the factored DAQP path
 
 
 def test_daqp_reuses_its_model_and_a_changed_layout_is_set_up_anew():
