@@ -10,8 +10,10 @@ next tick, the plant holds that command for the following period. Deterministic 
 from __future__ import annotations
 
 from collections.abc import Callable
+import copy
 from dataclasses import dataclass
 import math
+import os
 import time
 from typing import Any
 
@@ -55,13 +57,13 @@ def build_stack(seed: int = 0, plant_profile: str = 'realistic',
     from tensegrity_mpc.tension_control import TensionControlConfig, TensionController
     from tensegrity_sim.plant import Plant, PlantConfig
 
-    ctrl_params = cfgmod.load_params('mpc_controller', params_files)
+    ctrl_params = _load_params('mpc_controller', params_files)
     if formulation is not None:
         ctrl_params['formulation'] = formulation
     p, limits, ts = cfgmod.mechanism_from_params(ctrl_params)
     mpc_cfg = MPCConfig.from_params(ctrl_params)
-    tc_cfg = TensionControlConfig.from_params(cfgmod.load_params('tension_loop', params_files))
-    plant_cfg = PlantConfig.from_params(cfgmod.load_params('plant_sim', params_files),
+    tc_cfg = TensionControlConfig.from_params(_load_params('tension_loop', params_files))
+    plant_cfg = PlantConfig.from_params(_load_params('plant_sim', params_files),
                                         profile=plant_profile)
     mpc = MPC(p, limits, mpc_cfg)
     plant = Plant(p, plant_cfg, seed=seed)
@@ -78,6 +80,29 @@ def build_stack(seed: int = 0, plant_profile: str = 'realistic',
     }
     return Stack(p, limits, ts, mpc, StateEstimator(p, ts), TensionController(tc_cfg, ts), plant,
                  builder, meta)
+
+
+_PARAMS_CACHE: dict[tuple[Any, ...], dict[str, Any]] = {}
+
+
+def _load_params(node: str, files: list[str] | None) -> dict[str, Any]:
+    """``config.load_params``, parsed once per process while the files stay unchanged.
+
+    A ``paper`` run builds a stack per experiment, and PyYAML's pure-Python parser took
+    ~25 ms of each 27 ms build (three nodes x every config file). The key holds the files'
+    sizes and modification times, so an edited file is read again; callers get a copy.
+    """
+    try:
+        paths = (list(files) if files is not None
+                 else sorted(cfgmod.config_dir().glob('*.yaml')))
+        key = (node, files is None) + tuple(
+            (str(f), st.st_mtime_ns, st.st_size) for f in paths for st in (os.stat(f),))
+    except OSError:
+        return cfgmod.load_params(node, files)     # let it report the missing file
+    hit = _PARAMS_CACHE.get(key)
+    if hit is None:
+        hit = _PARAMS_CACHE[key] = cfgmod.load_params(node, files)
+    return copy.deepcopy(hit)
 
 
 def _pretension_kwargs(params: dict[str, Any]) -> dict[str, float]:

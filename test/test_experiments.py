@@ -70,3 +70,21 @@ def test_unknown_experiment_names_list_the_known_ones():
     with pytest.raises(ValueError, match='known: track_30s'):
         E.expand(['track_2s'])
     assert E.expand(['paper']) == list(E.GROUPS['paper'])
+
+
+def test_lockstep_parameter_cache_rereads_an_edited_file_and_hands_out_copies(tmp_path):
+    from tensegrity_mpc import config as cfgmod
+    from tensegrity_mpc.closed_loop import _load_params
+    shipped = sorted(str(p) for p in cfgmod.config_dir().glob('*.yaml') if p.name != 'hw.yaml')
+    extra = tmp_path / 'override.yaml'
+    files = shipped + [str(extra)]
+    for horizon in (30, 25):
+        # A different size as well as a new mtime: the edit is seen even on coarse clocks.
+        extra.write_text('mpc_controller:\n  ros__parameters:\n'
+                         f'    horizon_p: {horizon}\n    horizon_u: {horizon}\n' + '#' * horizon)
+        got = _load_params('mpc_controller', files)
+        assert got == cfgmod.load_params('mpc_controller', files)
+        assert got['horizon_p'] == horizon
+        got['solver']['backend'] = 'changed'          # must not reach the cache
+        assert _load_params('mpc_controller', files)['solver']['backend'] != 'changed'
+    assert _load_params('tension_loop', None) == cfgmod.load_params('tension_loop')
