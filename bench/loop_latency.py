@@ -20,9 +20,10 @@ Figures per configuration:
   ``motor_velocity_command``; the latency of sample k is the ROS time the first command after
   it arrived minus the sample's stamp (its nominal time t0 + k Ts). It includes the plant
   timer's lateness, both DDS hops, MPC, tension loop and the probe's own receive delay.
-* ``node_latency_ms``: what the nodes measure themselves over the window (tension_loop:
-  publish time minus stamp; plant_sim: publish -> first command, steady clock), from their
-  diagnostics.
+* ``node_latency_ms``: what the nodes measure themselves over their window, start-up
+  included (tension_loop: publish time minus stamp, column ``node p99``; plant_sim: publish ->
+  first command and, column ``plant p99``, the sample's stamp -> first command at the plant,
+  both steady clock), from their diagnostics.
 * ``sample_period_ms`` / ``jitter_ms``: period between consecutive ``joint_states`` at the
   probe and its deviation from Ts; ``publish_delay_ms``: receive time minus stamp.
 * ``deadline_misses``: samples with no command before the next sample (probe view), plus the
@@ -202,6 +203,8 @@ _COUNTERS = (('plant_sim', 'late_ticks'), ('plant_sim', 'dropped_periods'),
 _NODE_LAT = (('tension_loop', 'latency_median_ms'), ('tension_loop', 'latency_p99_ms'),
              ('tension_loop', 'latency_max_ms'), ('plant_sim', 'latency_median_ms'),
              ('plant_sim', 'latency_p99_ms'), ('plant_sim', 'latency_max_ms'),
+             ('plant_sim', 'stamp_latency_median_ms'), ('plant_sim', 'stamp_latency_p99_ms'),
+             ('plant_sim', 'stamp_latency_max_ms'),
              ('mpc_controller', 'input_latency_median_ms'),
              ('mpc_controller', 'input_latency_p99_ms'),
              ('mpc_controller', 'setpoint_latency_median_ms'),
@@ -455,12 +458,13 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for label, r in results['configs'].items():
         if 'error' in r:
-            rows.append([label, 'error: ' + r['error'][:90]] + [''] * 11)
+            rows.append([label, 'error: ' + r['error'][:90]] + [''] * 12)
             continue
         lat = r.get('latency_ms', {})
         nl = r.get('node_latency_ms', {})
         rows.append([label, r.get('samples'), lat.get('p50'), lat.get('p99'), lat.get('max'),
-                     nl.get('tension_loop.latency_p99_ms'), r['jitter_ms'].get('p99'),
+                     nl.get('tension_loop.latency_p99_ms'),
+                     nl.get('plant_sim.stamp_latency_p99_ms'), r['jitter_ms'].get('p99'),
                      r['jitter_ms'].get('max'), r.get('deadline_misses'),
                      r.get('late_setpoints'), r['mpc_step_ms'].get('p99'),
                      r.get('latency_p99_ratio_vs_single'),
@@ -470,7 +474,8 @@ def main(argv: list[str] | None = None) -> int:
     common.print_table(
         f'Sensor stamp -> motor command over DDS ({duration:g} s per config, Ts 7 ms, '
         f'target p99 <= {TARGET_P99_MS:g} ms, no misses)',
-        ['config', 'samples', 'lat p50', 'lat p99', 'lat max', 'node p99', 'jitter p99',
+        ['config', 'samples', 'lat p50', 'lat p99', 'lat max', 'node p99', 'plant p99',
+         'jitter p99',
          'jitter max', 'misses', 'late sp', 'mpc p99', 'p99/single', 'others cpu'], rows)
     print('  ' + common.load_line(ld))
     if bad:

@@ -27,7 +27,8 @@ Actuator-side safety, independent of the controller:
 
 It also measures the loop latency it sees: time from publishing sample k to receiving the
 first motor command after it (steady clock, one process), reported in diagnostics and logged
-at shutdown.
+at shutdown, and from the sample's own time (its stamp, on the steady clock) to that command
+(``stamp_latency_*``).
 """
 
 from __future__ import annotations
@@ -167,6 +168,10 @@ class PlantSim(Node):
         self._dropped_periods = 0
         self._tick_stats = io.TimingStats(self._ts)
         self._latency = io.LatencyWindow(LATENCY_WINDOW)
+        # sample stamp -> first command at the actuator side (steady clock, due time of the
+        # sample): issue 7's latency without an observer's own receive delay
+        self._stamp_latency = io.LatencyWindow(LATENCY_WINDOW)
+        self._last_due = 0.0
         self._last_pub_steady: float | None = None
         self._latency_pending = False
         self._diag_counts = (0, 0, 0, 0)    # (late ticks, drops, guard, swing) at the last report
@@ -260,7 +265,9 @@ class PlantSim(Node):
             self._drops.drop('motor_velocity_command', str(exc))
             return
         if self._latency_pending and self._last_pub_steady is not None:
-            self._latency.append(time.monotonic() - self._last_pub_steady)
+            now = time.monotonic()
+            self._latency.append(now - self._last_pub_steady)
+            self._stamp_latency.append(now - self._last_due)
             self._latency_pending = False
         clamped = np.clip(cmd, -self._vmax, self._vmax)
         if np.any(clamped != cmd):
@@ -351,6 +358,7 @@ class PlantSim(Node):
         msg.header.stamp = io.ns_to_stamp(stamp_ns)
         self._pub_js.publish(msg)
         self._last_pub_steady = time.monotonic()
+        self._last_due = self._s0 + self._k * self._ts
         self._latency_pending = True
         if self._pub_gt is not None:
             gt = io.state_to_joint_state(t, self._plant.true_state, self._plant.true_tensions,
@@ -395,6 +403,7 @@ class PlantSim(Node):
             'swing_guard': self._swing is not None,
         }
         values.update(self.latency_summary())
+        values.update(self._stamp_latency.summary('stamp_latency'))
         self._diag_counts = (self._late_ticks, self._drops.count, self._guard_limited,
                              self._swing_limited)
         st = io.diagnostic_status(f'{self.get_name()}: simulated rig', 'plant_sim', level, text,

@@ -41,6 +41,25 @@ def test_plant_sim_holds_a_command_then_its_watchdog_stops_the_motors(ctx):
         node.destroy_node()
 
 
+def test_plant_sim_measures_stamp_to_command_once_per_sample(ctx):
+    import time
+
+    from tensegrity_sim.plant_sim import PlantSim
+    node = PlantSim(context=ctx)
+    try:
+        node._timer.cancel()
+        time.sleep(0.002)
+        node._on_command(io.array_msg([0.0, 0.0]))      # answers the sample of start-up
+        node._on_command(io.array_msg([0.0, 0.0]))      # a second one is not a new latency
+        stamp, pub = node._stamp_latency.values(), node._latency.values()
+        assert len(stamp) == len(pub) == 1
+        # from the sample's due time, so at least publish -> command and the 2 ms slept
+        assert stamp[0] >= pub[0] >= 0.002
+        assert node._stamp_latency.summary('stamp_latency')['stamp_latency_n'] == 1
+    finally:
+        node.destroy_node()
+
+
 def test_plant_sim_clamps_and_drops_bad_commands(ctx):
     from tensegrity_sim.plant_sim import PlantSim
     node = PlantSim(context=ctx)
