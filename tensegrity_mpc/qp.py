@@ -243,7 +243,7 @@ class DenseQP:
             return None, None
         self._factor = factor
         r = x if self._eye_c else self._C_raw @ x
-        if not (np.all(r >= l) and np.all(r <= u)):
+        if not ((r >= l).all() and (r <= u).all()):    # methods: no np.all wrapper
             return None, r
         return QPSolution(x, np.zeros(self.n_in), QPStatus.SOLVED, 0), r
 
