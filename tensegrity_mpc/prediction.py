@@ -154,7 +154,11 @@ class AbsoluteInputPredictor:
                 Ak = Ak @ Ak
         tab = self._table
         tab[1:hp + 1] = Z[:hp, :, :nu]
-        np.cumsum(Z[:hp, :, :nu], axis=0, out=tab[hp + 1:])
+        if self.hu < hp:
+            np.cumsum(Z[:hp, :, :nu], axis=0, out=tab[hp + 1:])
+        else:
+            # Hu = Hp: the held input's column is only ever S_0 = G_0 (last block row).
+            tab[hp + 1] = Z[0, :, :nu]
         free = Z[1:, :, nu + 1] + np.cumsum(Z[:hp, :, nu], axis=0)
         return AbsolutePrediction(free.reshape(hp * nx), np.take(tab, self._index))
 
