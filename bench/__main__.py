@@ -25,7 +25,7 @@ from bench import common  # noqa: E402
 
 BENCHMARKS = ('mpc_step', 'qp_solvers', 'sim_speed', 'loop_latency')
 # Per-benchmark wall-time limits (s), full run; make bench must stay under 10 minutes.
-TIMEOUTS = {'mpc_step': 200, 'qp_solvers': 120, 'sim_speed': 150, 'loop_latency': 420}
+TIMEOUTS = {'mpc_step': 200, 'qp_solvers': 120, 'sim_speed': 150, 'loop_latency': 560}
 
 
 def _get(d: Any, *keys: str) -> Any:
@@ -214,8 +214,12 @@ def main(argv: list[str] | None = None) -> int:
         cmd = [sys.executable, '-m', f'bench.{name}', '--out-dir', str(args.out_dir)]
         if args.quick:
             cmd.append('--quick')
-        if name == 'loop_latency' and args.duration is not None:
-            cmd += ['--duration', str(args.duration)]
+        if name == 'loop_latency':
+            # SingleThreadedExecutor vs EventsExecutor, and EventsExecutor at SCHED_FIFO 10
+            # (what a rig would run; unprivileged, the row says rt_applied false).
+            cmd += ['--rt', '0', '10']
+            if args.duration is not None:
+                cmd += ['--duration', str(args.duration)]
         print(f'== {name} ({" ".join(cmd[1:])})', flush=True)
         t = time.monotonic()
         try:

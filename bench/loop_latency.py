@@ -406,7 +406,10 @@ def main(argv: list[str] | None = None) -> int:
     hogs = {'both': (False, True), 'off': (False,), 'on': (True,)}[args.hog]
     configs = [(e, h, lay == 'composed', n, c, r, pe) for h in hogs for n in args.nice
                for r in args.rt for c in args.cpus for pe in args.probe_executor
-               for lay in args.layouts for e in args.executors]
+               for lay in args.layouts for e in args.executors
+               # Real-time priority is measured on the default executor only: the single
+               # executor is the baseline, and every combination would double make bench.
+               if not (r and e == 'single' and len(args.executors) > 1)]
     domains = _domain_ids(len(configs))
     results: dict[str, Any] = {'sample_time_ms': 7.0, 'target_latency_p99_ms': TARGET_P99_MS,
                                'reference': 'theta 90 -> 45 -> 90 deg, 5 s quintics, '
@@ -431,8 +434,11 @@ def main(argv: list[str] | None = None) -> int:
                     _set_probe_nice(nice)
                 if rt:
                     _set_probe_rt(rt)
+                # Same user, same privileges: if the probe got SCHED_FIFO, so did the nodes.
+                rt_applied = bool(rt) and os.sched_getscheduler(0) == os.SCHED_FIFO
                 results['configs'][label] = run_config(ex, hog, duration, dom, work, comp,
                                                        nice, cpus, rt, pe)
+                results['configs'][label]['rt_applied'] = rt_applied
             except Exception as exc:  # noqa: BLE001 - report and go on with the next
                 results['configs'][label] = {'executor': ex, 'cpu_hog': hog, 'composed': comp,
                                              'nice': nice,
