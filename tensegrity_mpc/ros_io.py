@@ -803,6 +803,16 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None,
     return run_nodes([factory], args, None if name is None else [name])
 
 
+def shutdown_follows(wait: float = 0.5, poll: float = 0.01) -> bool:
+    """Return True if rclpy's context is, or within ``wait`` s becomes, shut down."""
+    deadline = time.monotonic() + wait
+    while rclpy.ok():
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(poll)
+    return True
+
+
 def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = None,
               names: Sequence[str] | None = None) -> int:
     """Run several nodes in one process on one executor (composition); see :func:`run_node`.
@@ -830,10 +840,12 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = 
             try:
                 executor.spin_once(timeout_sec=0.1)
             except RuntimeError:
-                # EventsExecutor may raise from a callback interrupted by shutdown.
-                if rclpy.ok():
-                    raise
-                break
+                # EventsExecutor may raise from a callback interrupted by shutdown, a moment
+                # before rclpy.ok() turns False (seen once on SIGTERM in a loaded test run:
+                # "Unable to convert call argument '0' to Python object", exit 1).
+                if shutdown_follows():
+                    break
+                raise
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (ConfigError, ParameterException) as exc:

@@ -300,3 +300,46 @@ def test_array_msg_reuse_and_two_value_fast_path():
     msg.data = [1.0, math.nan]
     with pytest.raises(io.MessageError, match='not finite'):
         io.array_from_msg(msg, 2)
+
+
+class _RaisingExecutor:
+    """Stands in for the EventsExecutor: spin_once raises, optionally during a shutdown."""
+
+    def __init__(self, shut_down_after: float | None) -> None:
+        self.shut_down_after = shut_down_after
+        self.calls = 0
+
+    def add_node(self, node) -> None:
+        pass
+
+    def spin_once(self, timeout_sec=None) -> None:
+        self.calls += 1
+        if self.shut_down_after is not None:
+            import threading
+            threading.Timer(self.shut_down_after, rclpy.try_shutdown).start()
+        raise RuntimeError('Unable to convert call argument to Python object')
+
+    def shutdown(self) -> None:
+        pass
+
+
+@pytest.mark.parametrize('shut_down_after', [0.0, 0.05])
+def test_run_nodes_treats_an_executor_error_during_a_stop_as_a_clean_exit(monkeypatch,
+                                                                          shut_down_after):
+    # The context is shut down (by the signal handler) a moment after spin_once raised.
+    ex = _RaisingExecutor(shut_down_after)
+    monkeypatch.setattr(io, 'make_executor', lambda kind: ex)
+    monkeypatch.setattr(io, 'freeze_startup_objects', lambda: None)
+    assert io.run_nodes([lambda: Node('stop_probe')], []) == 0
+    assert ex.calls == 1
+
+
+def test_run_nodes_raises_an_executor_error_while_running(monkeypatch):
+    ex = _RaisingExecutor(None)
+    monkeypatch.setattr(io, 'make_executor', lambda kind: ex)
+    monkeypatch.setattr(io, 'freeze_startup_objects', lambda: None)
+    follows = io.shutdown_follows
+    monkeypatch.setattr(io, 'shutdown_follows', lambda: follows(wait=0.05))
+    with pytest.raises(RuntimeError, match='convert'):
+        io.run_nodes([lambda: Node('run_probe')], [])
+    assert not rclpy.ok()     # torn down all the same
