@@ -98,12 +98,8 @@ class SafetyLimits:
                      'swing_deceleration'):
             if not math.isfinite(getattr(self, name)):
                 raise ValueError(f'{name} must be finite, got {getattr(self, name)!r}')
-        if not 0.0 <= self.swing_tau_min < self.swing_tau_max:
-            raise ValueError(f'need 0 <= swing_tau_min ({self.swing_tau_min}) < swing_tau_max '
-                             f'({self.swing_tau_max})')
-        if not 0.0 < self.swing_theta_min < self.swing_theta_max < math.pi:
-            raise ValueError(f'need 0 < swing_theta_min ({self.swing_theta_min}) < '
-                             f'swing_theta_max ({self.swing_theta_max}) < pi')
+        _check_swing_band('', 'swing_', self.swing_tau_min, self.swing_tau_max,
+                          self.swing_theta_min, self.swing_theta_max)
         if self.swing_deceleration <= 0.0:
             raise ValueError(f'swing_deceleration must be > 0, got {self.swing_deceleration!r}')
         if isinstance(self.swing_hold_cycles, bool) or not isinstance(
@@ -346,6 +342,17 @@ class SwingState(NamedTuple):
     previous_command: Optional[Sequence[float]] = None
 
 
+def _check_swing_band(context: str, prefix: str, tau_min: float, tau_max: float,
+                      theta_min: float, theta_max: float) -> None:
+    """Refuse a swing band that is empty or outside (0, pi); names as the caller spells them."""
+    if not 0.0 <= tau_min < tau_max:
+        raise ValueError(f'{context}need 0 <= {prefix}tau_min ({tau_min}) < {prefix}tau_max '
+                         f'({tau_max})')
+    if not 0.0 < theta_min < theta_max < math.pi:
+        raise ValueError(f'{context}need 0 < {prefix}theta_min ({theta_min}) < '
+                         f'{prefix}theta_max ({theta_max}) < pi')
+
+
 def _ramp(w: float, target: float, a: float, duration: float) -> tuple[float, float]:
     """Return (velocity, distance) after following ``target`` at acceleration ``a``."""
     t1 = min(abs(target - w) / a, duration)
@@ -418,12 +425,8 @@ class SwingGuard:
                 self.hold_periods < 1):
             raise ValueError(f'swing guard hold_periods must be an integer >= 1, got '
                              f'{self.hold_periods!r}')
-        if not 0.0 <= self.tau_min < self.tau_max:
-            raise ValueError(f'swing guard: need 0 <= tau_min ({self.tau_min}) < tau_max '
-                             f'({self.tau_max})')
-        if not 0.0 < self.theta_min < self.theta_max < math.pi:
-            raise ValueError(f'swing guard: need 0 < theta_min ({self.theta_min}) < '
-                             f'theta_max ({self.theta_max}) < pi')
+        _check_swing_band('swing guard: ', '', self.tau_min, self.tau_max, self.theta_min,
+                          self.theta_max)
 
     @classmethod
     def for_mechanism(cls, p, sample_time: float, **band: float) -> SwingGuard:
