@@ -179,8 +179,7 @@ def joint_state_to_sample(msg: JointState) -> JointSample:
             v0, v1, v2 = vel
             e0, e1, e2 = eff
             if math.isfinite(p0 + p1 + p2 + v0 + v1 + v2 + e0 + e1 + e2):
-                st = msg.header.stamp
-                return JointSample(t=float(st.sec) + 1e-9 * float(st.nanosec),
+                return JointSample(t=stamp_to_sec(msg.header.stamp),
                                    theta=float(p0), rho=np.array((p1, p2), dtype=float),
                                    theta_dot=float(v0), rho_dot=np.array((v1, v2), dtype=float),
                                    tau=np.array((e1, e2), dtype=float), ext_torque=float(e0))
