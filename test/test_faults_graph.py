@@ -222,11 +222,13 @@ def test_kill_9_of_the_recorder_leaves_a_readable_bag_and_a_restart_records_agai
     g.start('recorder', params={'output': str(work / 'bag2'), 'flush_period': 0.2},
             label='recorder')
     t_re = time.monotonic()
-    # Up (its 1 Hz diagnostics reach the probe), then 4 s of recording: a fixed wait from the
-    # start left the set-points' discovery (seconds on a loaded machine) inside the 4 s.
-    probe.wait_for(lambda: _diag(probe, '/tensegrity/recorder', t_re), 15.0,
-                   'diagnostics of the restarted recorder')
-    time.sleep(4.0)
+    # Receiving (its 1 Hz diagnostics count what it got), then 3 s more: after a kill -9 the
+    # publishers' discovery of the new recorder took from under 1 s to over 5 s here, so a
+    # fixed wait from the start (or from its first diagnostics) sometimes recorded nothing.
+    probe.wait_for(lambda: (d := _diag(probe, '/tensegrity/recorder', t_re))
+                   and int(d[3].get('received', 0)) > 300, 30.0,
+                   'the restarted recorder receiving the graph')
+    time.sleep(3.0)
     g.stop(['recorder'])
     counts2 = bag_io.topic_counts(work / 'bag2')
     # Records again. (joint_states is best effort: a CPU-starved recorder loses some at the

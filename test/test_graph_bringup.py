@@ -102,7 +102,9 @@ def test_bringup_cpus_split_pins_the_mpc_to_a_core_of_its_own(tmp_path):
     try:
         probe.wait_count(io.TOPIC_MOTOR_VELOCITY, 20, timeout=60.0)
         pids = {}
-        out = subprocess.run(['ps', '-o', 'pid=,args=', '--ppid', str(proc.pid)],
+        # -ww: without a terminal ps cuts args at 80 columns, which a long checkout path
+        # fills before the node's name
+        out = subprocess.run(['ps', '-ww', '-o', 'pid=,args=', '--ppid', str(proc.pid)],
                              capture_output=True, text=True, check=True).stdout
         for line in out.splitlines():
             pid, args = line.split(None, 1)
