@@ -151,6 +151,10 @@ class NodeProcess:
         self.argv = argv
         self.log_path = log_path
         # No log file: the process shares the caller's terminal output.
+        if log_path is not None and log_path.exists():
+            # A node restarted under the same label: keep its predecessor's log (the one that
+            # holds what happened before a kill) next to the new one.
+            log_path.replace(log_path.with_name(log_path.name + '.1'))
         self._log = open(log_path, 'wb') if log_path is not None else None
         self.popen = subprocess.Popen(argv, env=env, stdout=self._log,
                                       stderr=subprocess.STDOUT if self._log else None,

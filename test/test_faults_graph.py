@@ -73,8 +73,8 @@ def _standstill_time(probe, t0, limit=3.0):
 
     Measured on the samples' own stamps (the plant's clock), not on when the probe received
     them: a probe thread starved for a moment on a loaded machine must not count as motion.
-    Samples the probe lost (best effort) only make the figure an upper bound; the message
-    of a failed bound says how many it got and when the first one was stamped.
+    Returns it with the (s after t0, cable speed) of every sample received. Samples the
+    probe lost (best effort) only make the figure an upper bound.
     """
     t0_stamp = time.time() - (time.monotonic() - t0)     # t0 on the ROS (system) clock
     deadline = t0 + limit
@@ -82,19 +82,21 @@ def _standstill_time(probe, t0, limit=3.0):
         time.sleep(0.05)
     gt = [(io.stamp_to_sec(m.header.stamp), m) for _, m in probe.get(io.TOPIC_GROUND_TRUTH)]
     gt = [(t, m) for t, m in sorted(gt, key=lambda e: e[0]) if t > t0_stamp]
-    for i, (t, _m) in enumerate(gt):
-        rest = gt[i:i + 20]
-        if len(rest) == 20 and all(max(abs(v) for v in mm.velocity[1:]) < 1e-3
-                                   for _, mm in rest):
-            return t - t0_stamp, len(gt), gt[0][0] - t0_stamp
-    return None, len(gt), (gt[0][0] - t0_stamp) if gt else None
+    speed = [(t - t0_stamp, max(abs(v) for v in m.velocity[1:])) for t, m in gt]
+    for i, (t, _v) in enumerate(speed):
+        rest = speed[i:i + 20]
+        if len(rest) == 20 and all(v < 1e-3 for _, v in rest):
+            return t, speed
+    return None, speed
 
 
 def _assert_standstill_within(probe, t_kill, bound=0.5):
-    t_zero, n, first = _standstill_time(probe, t_kill)
+    t_zero, speed = _standstill_time(probe, t_kill)
+    moving = [(round(t, 3), f'{v:.1e}') for t, v in speed if v >= 1e-3][-5:]
     assert t_zero is not None and t_zero < bound, (
-        f'cables at rest after {t_zero} s (bound {bound} s); the probe got {n} ground-truth '
-        f'samples after the kill, the first stamped {first} s after it')
+        f'cables at rest after {t_zero} s (bound {bound} s); the probe got {len(speed)} '
+        f'ground-truth samples after the kill, the first stamped '
+        f'{speed[0][0] if speed else None} s after it; last moving (s, m/s): {moving}')
     return t_zero
 
 
