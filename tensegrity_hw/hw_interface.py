@@ -39,11 +39,12 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
 from std_srvs.srv import Trigger
 
-from tensegrity_hw.errors import HwError
+from tensegrity_hw.errors import HwConfigError, HwError
 from tensegrity_hw.rig import Phase, Rig, RigConfig, RigSample
 from tensegrity_mpc import ros_io as io
 from tensegrity_mpc._threads import limit_blas_threads
 from tensegrity_mpc.config import config_file, load_params
+from tensegrity_mpc.model import ConfigError
 
 NODE_NAME = 'hw_interface'
 
@@ -59,7 +60,10 @@ class HwInterface(LifecycleNode):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
         self._params = io.declare_from_defaults(self, default_params(), {})
-        self._cfg = RigConfig.from_params(self._params)
+        try:
+            self._cfg = RigConfig.from_params(self._params)
+        except HwConfigError as exc:
+            raise ConfigError(str(exc)) from None      # one line and exit 2 (run_node)
         self._emu = None
         self._bus: Optional[can.BusABC] = None
         self._rig: Optional[Rig] = None
@@ -78,7 +82,10 @@ class HwInterface(LifecycleNode):
         self.create_timer(1.0, self._publish_diagnostics)
         self._pub_gt = None
         if self._params['emulate_devices']:
-            self._start_emulation()
+            try:
+                self._start_emulation()
+            except (HwError, ValueError) as exc:
+                raise ConfigError(f'emulation: {exc}') from None
             # the emulated rig's truth, as plant_sim publishes it, and its external torque
             self._pub_gt = self.create_publisher(JointState, io.TOPIC_GROUND_TRUTH,
                                                  io.SENSOR_QOS)

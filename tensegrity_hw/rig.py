@@ -109,6 +109,27 @@ class RigConfig:
             if d.sync_period_us != round(self.sync_period * 1e6):
                 raise HwConfigError(f'drive node {d.node_id}: sync_period_us '
                                     f'{d.sync_period_us} != sync_period {self.sync_period} s')
+        for name in ('sensor_node_id', 'master_node_id'):
+            if not 1 <= getattr(self, name) <= 127:
+                raise HwConfigError(f'{name} must be in 1..127, got {getattr(self, name)}')
+        for name in ('boot_timeout', 'state_timeout'):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0.0):
+                raise HwConfigError(f'{name} must be a finite number > 0 (s), got {v}')
+        if self.sensor_heartbeat_ms <= 0:
+            raise HwConfigError(f'sensor_heartbeat_ms must be > 0, got '
+                                f'{self.sensor_heartbeat_ms}')
+        # The drives' consumer must outlast the PC's heartbeat period, or they fault at once.
+        for d in self.drives:
+            if not 0 < self.master_heartbeat_ms < d.heartbeat_consumer_ms:
+                raise HwConfigError(f'master_heartbeat_ms must be in (0, drives.'
+                                    f'heartbeat_consumer_ms = {d.heartbeat_consumer_ms}), got '
+                                    f'{self.master_heartbeat_ms}')
+        if not 0 <= self.cycle_priority <= 99:
+            raise HwConfigError(f'cycle_priority must be in 0..99 (SCHED_FIFO), got '
+                                f'{self.cycle_priority}')
+        if not all(math.isfinite(v) for v in self.cable_offset):
+            raise HwConfigError(f'cable_offset must be finite, got {self.cable_offset}')
         if self.cable_zero not in ('tension', 'fixed'):
             raise HwConfigError(f"cable_zero must be 'tension' or 'fixed', got "
                                 f'{self.cable_zero!r}')

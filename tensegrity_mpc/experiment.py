@@ -30,15 +30,19 @@ experiment --ros-args -p experiment:=track_5s``):
 from __future__ import annotations
 
 import json
+import os
+from pathlib import Path
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 from rclpy.clock import Clock, ClockType
+from rclpy.exceptions import InvalidNodeNameException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
 from rclpy.task import Future
+from rclpy.validate_node_name import validate_node_name
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, String
 from trajectory_msgs.msg import JointTrajectory
@@ -94,6 +98,17 @@ _CONTROLLER_KEYS = ('mechanism', 'limits', 'sample_time', 'horizon_p', 'referenc
                     'formulation')
 
 
+def _check_writable(output: str) -> None:
+    """Refuse at start an output the run could not be saved to (not after the run)."""
+    parent = Path(output).resolve().parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise M.ConfigError(f'output {output!r}: cannot create {parent} ({exc})') from None
+    if not os.access(parent, os.W_OK):
+        raise M.ConfigError(f'output {output!r}: {parent} is not writable')
+
+
 class ExperimentNode(Node):
     """Plays one experiment and records it."""
 
@@ -117,9 +132,18 @@ class ExperimentNode(Node):
         except (ValueError, TypeError) as exc:
             raise M.ConfigError(f'experiment {params["experiment"]!r} with experiment_args '
                                 f'{params["experiment_args"]!r}: {exc}') from None
-        self._builder = StateReferenceBuilder(self._p, self._limits, self._ts,
-                                              int(params.get('horizon_p', 40)), **ref_kw)
+        try:
+            self._builder = StateReferenceBuilder(self._p, self._limits, self._ts,
+                                                  int(params.get('horizon_p', 40)), **ref_kw)
+        except ValueError as exc:
+            raise M.ConfigError(str(exc)) from None
+        try:
+            validate_node_name(params['controller'].rsplit('/', 1)[-1])
+        except InvalidNodeNameException as exc:
+            raise M.ConfigError(f'controller {params["controller"]!r} is not a node name '
+                                f'({str(exc).splitlines()[0]})') from None
         self._output = params['output'] or f'{self._exp.name}.npz'
+        _check_writable(self._output)
         self._start_delay = float(params['start_delay'])
         self._lead = float(params['lead'])
         self._ready_timeout = float(params['ready_timeout'])

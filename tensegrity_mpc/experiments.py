@@ -170,6 +170,34 @@ def stiffness_experiment(p: M.MechanismParams, limits: M.TensionLimits,
     )
 
 
+# The probe's arguments come from users (experiment_args, JSON): each is checked here so that
+# a bad value is a one-line error naming it, not a numpy exception or a huge allocation.
+_PROBE_LONGEST = 3600.0          # s, longest protocol accepted
+
+
+def _check_probe_args(*, theta_deg, levels, torque, tension_margin, ramp, settle,
+                      step_time) -> None:
+    def number(name, v, lo, lo_open):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ValueError(f'{name} must be a finite number, got {v!r}')
+        if v < lo or (lo_open and v == lo):
+            raise ValueError(f'{name} must be {">" if lo_open else ">="} {lo:g}, got {v!r}')
+    number('theta_deg', theta_deg, 0.0, True)
+    if theta_deg >= 180.0:
+        raise ValueError(f'theta_deg must be < 180, got {theta_deg!r}')
+    if isinstance(levels, bool) or not isinstance(levels, int) or not 1 <= levels <= 100:
+        raise ValueError(f'levels must be an integer in [1, 100], got {levels!r}')
+    number('torque', torque, 0.0, True)
+    number('tension_margin', tension_margin, 0.0, False)
+    number('ramp', ramp, 0.0, True)
+    number('settle', settle, 0.0, False)
+    number('step_time', step_time, REFERENCE_PERIOD, False)
+    total = levels * (settle + 5 * step_time)
+    if total > _PROBE_LONGEST:
+        raise ValueError(f'the protocol would last {total:g} s (levels x (settle + 5 '
+                         f'step_time)); at most {_PROBE_LONGEST:g} s')
+
+
 def stiffness_probe_experiment(p: M.MechanismParams, limits: M.TensionLimits,
                                theta_deg: float = 70.0, levels: int = 5,
                                torque: float = 0.02, tension_margin: float = 0.3,
@@ -184,6 +212,9 @@ def stiffness_probe_experiment(p: M.MechanismParams, limits: M.TensionLimits,
     the deflection G / K_theta keeps both tensions ``tension_margin`` inside the limits
     (with the cables held, dtau/dtheta = k L [-sin, cos](theta / 2)).
     """
+    _check_probe_args(theta_deg=theta_deg, levels=levels, torque=torque,
+                      tension_margin=tension_margin, ramp=ramp, settle=settle,
+                      step_time=step_time)
     th = theta_deg * DEG
     b = M.lambda_bounds(p, th, limits)
     grid = np.linspace(b.lam_min, b.lam_max, 2001)

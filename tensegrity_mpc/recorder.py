@@ -29,9 +29,10 @@ import time
 from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rcl_interfaces.srv import GetParameters, ListParameters
 import rclpy
+from rclpy.exceptions import InvalidNodeNameException, ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import parameter_value_to_python
@@ -43,6 +44,7 @@ from rclpy.qos import (
     ReliabilityPolicy,
 )
 from rclpy.serialization import serialize_message
+from rclpy.validate_node_name import validate_node_name
 from std_msgs.msg import String
 
 from tensegrity_mpc._threads import limit_blas_threads
@@ -71,6 +73,15 @@ def _qos(kind: str) -> Any:
                       durability=dur)
 
 
+def _ranged(description: str, lo: float, hi: float) -> ParameterDescriptor:
+    d = ParameterDescriptor(description=description, read_only=True)
+    if isinstance(lo, int):
+        d.integer_range = [IntegerRange(from_value=lo, to_value=int(hi), step=0)]
+    else:
+        d.floating_point_range = [FloatingPointRange(from_value=lo, to_value=hi, step=0.0)]
+    return d
+
+
 def _msg_class(msgtype: str) -> Any:
     import importlib
     pkg, _, name = msgtype.split('/')
@@ -92,28 +103,37 @@ class Recorder(Node):
             'output', _default_output(),
             desc(description='bag directory to create (must not exist)',
                  read_only=True)).value
+        # Ranges are checked by rclpy when the parameter file is applied: a queue size of 0
+        # would be unbounded and a flush period <= 0 stops the writer thread (the bag is lost).
         qsize = self.declare_parameter(
             'queue_size', 20000,
-            desc(description='messages buffered between callbacks and the writer thread',
-                 read_only=True)).value
+            _ranged('messages buffered between callbacks and the writer thread', 1,
+                    10_000_000)).value
         self._flush_period = float(self.declare_parameter(
             'flush_period', 0.5,
-            desc(description='seconds between MCAP chunk flushes (loss window on SIGKILL)',
-                 read_only=True)).value)
+            _ranged('seconds between MCAP chunk flushes (loss window on SIGKILL)', 0.01,
+                    60.0)).value)
         run_info = self.declare_parameter(
             'run_info', '{}',
             desc(description='JSON object describing the run (experiment, seed, ...)',
                  read_only=True)).value
-        self._snapshot_nodes = list(self.declare_parameter(
+        # '' entries are skipped: `-p snapshot_nodes:="['']"` is how a command line says
+        # none (an empty list has no type there)
+        self._snapshot_nodes = [n for n in self.declare_parameter(
             'snapshot_nodes', ['mpc_controller', 'tension_loop', 'plant_sim'],
             desc(description='nodes (in this namespace) whose parameters go into the bag',
-                 read_only=True)).value)
+                 read_only=True)).value if n]
+        for name in self._snapshot_nodes:
+            try:
+                validate_node_name(name)
+            except InvalidNodeNameException as exc:
+                raise ConfigError(f'snapshot_nodes: {name!r} is not a node name '
+                                  f'({exc})') from None
         try:
             info = json.loads(run_info)
             if not isinstance(info, dict):
                 raise ValueError('not an object')
         except ValueError as exc:
-            from tensegrity_mpc.model import ConfigError
             raise ConfigError(f'run_info must be a JSON object, got {run_info!r} '
                               f'({exc})') from None
         ns = self.get_namespace().rstrip('/')
@@ -126,7 +146,6 @@ class Recorder(Node):
             self._bag = BagWriter(out, self._specs,
                                   {CUSTOM_DATA_RUN_INFO: json.dumps(info, sort_keys=True)})
         except BagError as exc:
-            from tensegrity_mpc.model import ConfigError
             raise ConfigError(str(exc)) from None
         self.output = self._bag.path
         self._queue: queue.Queue[Any] = queue.Queue(maxsize=int(qsize))
@@ -282,11 +301,14 @@ def main(args: list[str] | None = None) -> None:
     node = None
     try:
         node = Recorder()
+        from tensegrity_mpc.ros_io import warn_unknown_overrides
+        warn_unknown_overrides(node)
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except ConfigError as exc:
-        print(f'recorder: {exc}', file=sys.stderr)
+    except (ConfigError, ParameterException) as exc:
+        # as run_node: one line naming the value, no traceback
+        print(f'configuration error: {exc}', file=sys.stderr)
         sys.exit(2)
     finally:
         if node is not None:

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
+import difflib
 import gc
 import math
 import os
@@ -52,7 +53,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from tensegrity_mpc.config import flatten, load_params, unflatten
+from tensegrity_mpc.config import config_file, flatten, load_params, load_yaml, unflatten
 from tensegrity_mpc.model import ConfigError
 
 # --- names ----------------------------------------------------------------------------------
@@ -200,6 +201,29 @@ def joint_state_to_sample(msg: JointState) -> JointSample:
     return JointSample(t=stamp_to_sec(msg.header.stamp), theta=float(pos[0]), rho=pos[1:].copy(),
                        theta_dot=float(vel[0]), rho_dot=vel[1:].copy(), tau=eff[1:].copy(),
                        ext_torque=float(eff[0]))
+
+
+# How far a sample's stamp may be ahead of the receiving node's clock. The rig's time base
+# is the clock of the PC that stamps (plant_sim, hw_interface), so on one machine this is
+# scheduling jitter only; across machines it is the clock sync error, which should be far
+# smaller. A stamp beyond it is refused: taken as the newest, it would make every honest
+# sample after it look old and lock the loop out.
+FUTURE_STAMP_TOLERANCE = 0.5    # s
+
+
+def stamp_order_error(t: float, last_t: float, now: float,
+                      tolerance: float = FUTURE_STAMP_TOLERANCE) -> str | None:
+    """Return why a sample stamped ``t`` (s) must be dropped, or None to take it.
+
+    ``last_t`` is the stamp of the last sample taken, ``now`` the receiver's clock (s, the
+    same time base as the stamps).
+    """
+    if t > now + tolerance:
+        return (f'stamp {t:.6f} s is {t - now:.3f} s ahead of the receiving clock '
+                f'(tolerance {tolerance:g} s)')
+    if t <= last_t:
+        return f'stamp {t:.6f} s not newer than {last_t:.6f} s'
+    return None
 
 
 def sample_state(s: JointSample) -> np.ndarray:
@@ -802,6 +826,34 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None,
     return run_nodes([factory], args, None if name is None else [name])
 
 
+def unknown_overrides(node: Node) -> list[str]:
+    """Return the parameter overrides (-p, --params-file) that name no declared parameter.
+
+    The names of config/mechanism.yaml's ``/**`` section are left out: that file feeds every
+    node of the graph, including those that need none of it (recorder).
+    """
+    shared = set(flatten(load_yaml(config_file('mechanism.yaml'))['/**']['ros__parameters']))
+    overrides = getattr(node, '_parameter_overrides', {})
+    return sorted(n for n in overrides if not node.has_parameter(n) and n not in shared)
+
+
+def warn_unknown_overrides(node: Node) -> None:
+    """Warn about overrides the node ignores: a misspelt name would otherwise go unnoticed.
+
+    A warning, not a refusal: ROS applies ``/**`` sections and global ``-p`` values to every
+    node of a process, so a value meant for another node is legitimate.
+    """
+    unknown = unknown_overrides(node)
+    if unknown:
+        known = sorted(node._parameters)
+        hints = []
+        for n in unknown:
+            close = difflib.get_close_matches(n, known, n=1)
+            hints.append(f'{n} (did you mean {close[0]}?)' if close else n)
+        node.get_logger().warning('ignoring parameters this node does not have: '
+                                  + ', '.join(hints))
+
+
 def shutdown_follows(wait: float = 0.5, poll: float = 0.01) -> bool:
     """Return True if rclpy's context is, or within ``wait`` s becomes, shut down."""
     deadline = time.monotonic() + wait
@@ -827,7 +879,14 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = 
     executor = None
     try:
         for factory in factories:
-            nodes.append(factory())
+            try:
+                nodes.append(factory())
+            except ValueError as exc:
+                # A value the node's own classes refuse while it is built (a parameter out of
+                # what the model allows): the same one-line report as a ConfigError. Only
+                # here: a ValueError while running is a bug and keeps its traceback.
+                raise ConfigError(str(exc)) from None
+            warn_unknown_overrides(nodes[-1])
         executor = make_executor(executor_kind())
         for node in nodes:
             executor.add_node(node)

@@ -202,6 +202,11 @@ class PlantSim(Node):
         if not np.any(tau0):
             from tensegrity_mpc.experiments import pretension_lambda
             tau0 = M.tensions_for_lambda(p, theta0, pretension_lambda(p, theta0, limits))
+        elif not (np.all(np.isfinite(tau0)) and np.all(tau0 > 0.0)
+                  and np.all(tau0 <= 2.0 * limits.tau_max)):
+            # outside the limits is allowed (fault experiments), absurd values are not
+            raise M.ConfigError(f'initial_tau must be [0, 0] or two tensions in (0, '
+                                f'{2.0 * limits.tau_max:g}] N, got {tau0.tolist()}')
         plant.reset_equilibrium(theta=theta0, tau=tau0)
         return plant
 

@@ -88,3 +88,27 @@ def test_lockstep_parameter_cache_rereads_an_edited_file_and_hands_out_copies(tm
         got['solver']['backend'] = 'changed'          # must not reach the cache
         assert _load_params('mpc_controller', files)['solver']['backend'] != 'changed'
     assert _load_params('tension_loop', None) == cfgmod.load_params('tension_loop')
+
+
+@pytest.mark.parametrize('kw, words', [
+    ({'levels': 0}, ['levels']),
+    ({'levels': 2.0}, ['levels']),
+    ({'levels': True}, ['levels']),
+    ({'torque': 0.0}, ['torque', '> 0']),
+    ({'torque': float('nan')}, ['torque', 'finite']),
+    ({'settle': -1.0}, ['settle', '>= 0']),
+    ({'ramp': 0.0}, ['ramp']),
+    ({'step_time': 0.001}, ['step_time']),
+    ({'step_time': 1e9}, ['3600']),
+    ({'tension_margin': -0.1}, ['tension_margin']),
+    ({'theta_deg': 180.0}, ['theta_deg']),
+    ({'theta_deg': 20.0}, ['theta', 'feasible']),
+    ({'torque': 5.0}, ['torque', 'smaller']),
+])
+def test_stiffness_probe_refuses_bad_arguments_naming_them(kw, words):
+    # experiment_args come from users (JSON): a one-line error naming the value, never a
+    # numpy exception or a multi-terabyte allocation
+    with pytest.raises(ValueError) as info:
+        E.stiffness_probe_experiment(P, LIM, **kw)
+    for w in words:
+        assert w in str(info.value), str(info.value)

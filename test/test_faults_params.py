@@ -8,8 +8,12 @@ the service).
 """
 
 import math
+from pathlib import Path
 import random
+import subprocess
+import tempfile
 
+from graph_probe import fresh_domain_id
 import numpy as np
 import pytest
 import rclpy
@@ -19,6 +23,7 @@ from rclpy.parameter import Parameter
 
 from tensegrity_mpc import ros_io as io
 from tensegrity_mpc.config import load_params
+from tensegrity_mpc.graph_runner import node_command, ros_env
 from tensegrity_mpc.model import ConfigError
 
 
@@ -46,6 +51,16 @@ def _make(name, ctx, overrides=()):
         kw['parameter_overrides'] = [Parameter('emulate_devices', value=False),
                                      Parameter('autostart', value=False)] + list(overrides)
         return HwInterface(**kw)
+    if name == 'recorder':
+        from tensegrity_mpc.recorder import Recorder
+        bag = Path(tempfile.mkdtemp(prefix='faults_params_')) / 'bag'
+        kw['parameter_overrides'] = [Parameter('output', value=str(bag))] + list(overrides)
+        return Recorder(**kw)
+    if name == 'experiment':
+        from tensegrity_mpc.experiment import ExperimentNode
+        out = Path(tempfile.mkdtemp(prefix='faults_params_')) / 'run.npz'
+        kw['parameter_overrides'] = [Parameter('output', value=str(out))] + list(overrides)
+        return ExperimentNode(**kw)
     raise KeyError(name)
 
 
@@ -58,6 +73,10 @@ def _running(node):
         return (node._mpc.weights, node._mpc.pending, node._mpc.mode, node._stale_cycles)
     if n == 'tension_loop':
         return (node._timeout, node._tau_lo, node._tau_hi, node._tc.cfg)
+    if n == 'recorder':
+        return (node.output, node._flush_period, node._queue.maxsize, node._snapshot_nodes)
+    if n == 'experiment':
+        return (node._exp.name, node._exp.duration, node._output, node._lead, node._tail)
     return (node._cfg,)
 
 
@@ -116,7 +135,8 @@ VALID_ANYWAY = {
     ('mpc_controller', 'q_diag', 'all zero'),       # Q >= 0: a zero weight ignores a state
 }
 
-NODES = ('plant_sim', 'mpc_controller', 'tension_loop', 'hw_interface')
+NODES = ('plant_sim', 'mpc_controller', 'tension_loop', 'hw_interface', 'recorder',
+         'experiment')
 
 
 @pytest.mark.parametrize('node_name', NODES)
@@ -227,6 +247,32 @@ def test_plant_sim_tension_guard_band_is_cross_checked(ctx):
     ('plant_sim', [('tension_guard.tau_min', 20.0)], ['tau_min']),
     ('plant_sim', [('profile', 'perfect')], ['profile']),
     ('plant_sim', [('max_motor_velocity', -1.0)], ['max_motor_velocity']),
+    # a queue of 0 is unbounded, a flush period <= 0 stopped the writer thread (bag lost)
+    ('recorder', [('queue_size', 0)], ['queue_size']),
+    ('recorder', [('flush_period', 0.0)], ['flush_period']),
+    ('recorder', [('flush_period', -1.0)], ['flush_period']),
+    ('recorder', [('flush_period', math.nan)], ['flush_period']),
+    ('recorder', [('snapshot_nodes', ['mpc_controller', 'tension loop'])], ['snapshot_nodes']),
+    ('recorder', [('run_info', '[1, 2]')], ['run_info']),
+    ('experiment', [('experiment', 'track_2s')], ['track_2s', 'track_5s']),
+    ('experiment', [('controller', '')], ['controller']),
+    ('experiment', [('lead', -0.1)], ['lead']),
+    ('experiment', [('source', 'lab')], ['source']),
+    ('experiment', [('horizon_p', 0)], ['horizon']),
+    ('experiment', [('experiment', 'stiffness_probe'), ('experiment_args', '{"levels": 0}')],
+     ['levels']),
+    ('experiment', [('experiment', 'stiffness_probe'),
+                    ('experiment_args', '{"step_time": 1e9}')], ['3600']),
+    ('experiment', [('experiment_args', '{"levels": 2}')], ['stiffness_probe']),
+    ('hw_interface', [('boot_timeout', -1.0)], ['boot_timeout']),
+    ('hw_interface', [('state_timeout', math.nan)], ['state_timeout']),
+    # a PC heartbeat slower than the drives' consumer time faults them at once
+    ('hw_interface', [('master_heartbeat_ms', 150)], ['master_heartbeat_ms', '100']),
+    ('hw_interface', [('master_heartbeat_ms', 0)], ['master_heartbeat_ms']),
+    ('hw_interface', [('sensor_node_id', 0)], ['sensor_node_id']),
+    ('hw_interface', [('cycle_priority', 120)], ['cycle_priority']),
+    ('hw_interface', [('drives.mode', 7)], ['mode']),
+    ('hw_interface', [('rx_window', 0.007)], ['rx_window']),
 ])
 def test_a_bad_parameter_file_is_refused_at_start_naming_the_value(ctx, node_name, overrides,
                                                                    words):
@@ -295,5 +341,53 @@ def test_hundreds_of_sets_between_steps_are_never_half_applied(ctx):
                 assert node._status == 0, 'a weight change made the QP fall back'
         assert accepted > 150 and refused > 30
         assert node._rejected_sets == refused        # counted in diagnostics
+    finally:
+        node.destroy_node()
+
+
+@pytest.mark.parametrize('node_name, arg, words', [
+    ('plant_sim', 'watchdog_cycles:=0', ['watchdog_cycles']),
+    ('mpc_controller', 'horizon_u:=41', ['horizon_u']),
+    ('tension_loop', 'kp:=-1.0', ['kp']),
+    ('recorder', 'flush_period:=0.0', ['flush_period']),
+    ('experiment', 'experiment:=track_2s', ['track_2s']),
+    ('hw_interface', 'boot_timeout:=-1.0', ['boot_timeout']),
+    ('hw_interface', 'drives.mode:=7', ['mode', '7']),
+    # refused by the model's classes (plain ValueError) while the node is built
+    ('mpc_controller', 'reference.pretension:=-1.0', ['pretension']),
+    ('plant_sim', 'initial_tau:=[-5.0, 5.0]', ['initial_tau']),
+])
+def test_a_node_started_with_a_bad_value_exits_2_with_one_line_naming_it(tmp_path, node_name,
+                                                                          arg, words):
+    # What `ros2 run tensegrity_mpc NODE --ros-args -p ...` shows a user: the reason, no
+    # traceback, exit 2 (a launch file sees the node die at once, not hang half configured).
+    cmd = node_command(node_name) + ['--ros-args', '-p', arg]
+    if node_name == 'recorder':
+        cmd += ['-p', f'output:={tmp_path / "bag"}']
+    proc = subprocess.run(cmd, env=ros_env(fresh_domain_id()), cwd=tmp_path,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2, (proc.returncode, proc.stderr[-2000:])
+    assert 'Traceback' not in proc.stderr, proc.stderr[-2000:]
+    line = [ln for ln in proc.stderr.splitlines() if 'configuration error' in ln]
+    assert len(line) == 1, proc.stderr[-2000:]
+    for w in words:
+        assert w in line[0], line[0]
+
+
+def test_a_misspelt_parameter_is_reported_not_silently_ignored(ctx):
+    # ROS ignores overrides for undeclared names; a typo in a parameter file would leave the
+    # default in force without a word. The mechanism file's /** names feed every node.
+    node = _make('tension_loop', ctx, [Parameter('kp_gain', value=3.0),
+                                       Parameter('setpoint_timeout_cycle', value=9),
+                                       Parameter('mechanism.L', value=0.05),
+                                       Parameter('kp', value=2.0)])
+    try:
+        assert io.unknown_overrides(node) == ['kp_gain', 'setpoint_timeout_cycle']
+        logged = []
+        node.get_logger().warning = logged.append
+        io.warn_unknown_overrides(node)
+        assert len(logged) == 1
+        assert 'setpoint_timeout_cycle (did you mean setpoint_timeout_cycles?)' in logged[0]
+        assert 'kp_gain' in logged[0]
     finally:
         node.destroy_node()

@@ -343,3 +343,13 @@ def test_run_nodes_raises_an_executor_error_while_running(monkeypatch):
     with pytest.raises(RuntimeError, match='convert'):
         io.run_nodes([lambda: Node('run_probe')], [])
     assert not rclpy.ok()     # torn down all the same
+
+
+def test_a_stamp_ahead_of_the_clock_or_not_newer_is_refused_with_the_reason():
+    assert io.stamp_order_error(10.0, 9.993, now=10.001) is None
+    assert io.stamp_order_error(10.4, 9.993, now=10.0) is None         # within tolerance
+    why = io.stamp_order_error(10.6, 9.993, now=10.0)
+    assert why is not None and 'ahead' in why and '0.600' in why
+    why = io.stamp_order_error(9.993, 9.993, now=10.0)
+    assert why is not None and 'not newer' in why
+    assert io.stamp_order_error(11.0, 9.0, now=10.0, tolerance=2.0) is None
