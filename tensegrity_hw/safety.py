@@ -83,13 +83,20 @@ class SafetyLimits:
     def __post_init__(self) -> None:
         if not (self.max_velocity > 0 and math.isfinite(self.max_velocity)):
             raise ValueError(f'max_velocity must be finite and > 0, got {self.max_velocity!r}')
+        # Every trip threshold must be finite: NaN compares False and inf is never reached,
+        # so either would switch the trip off without a word.
+        for name in ('tau_slack', 'tau_overload', 'theta_min', 'theta_max', 'heartbeat_factor'):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f'{name} must be finite, got {getattr(self, name)!r}')
         if not 0.0 <= self.tau_slack < self.tau_overload:
             raise ValueError(f'need 0 <= tau_slack ({self.tau_slack}) < tau_overload '
                              f'({self.tau_overload})')
         if not self.theta_min < self.theta_max:
             raise ValueError(f'need theta_min ({self.theta_min}) < theta_max ({self.theta_max})')
-        if self.watchdog_cycles < 1 or self.stale_cycles < 1:
-            raise ValueError('watchdog_cycles and stale_cycles must be >= 1')
+        for name in ('watchdog_cycles', 'stale_cycles'):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f'{name} must be an integer >= 1, got {v!r}')
         if self.heartbeat_factor < 1.0:
             raise ValueError(f'heartbeat_factor must be >= 1, got {self.heartbeat_factor!r}')
         if not isinstance(self.swing_guard, bool):

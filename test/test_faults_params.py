@@ -273,6 +273,13 @@ def test_plant_sim_tension_guard_band_is_cross_checked(ctx):
     ('hw_interface', [('cycle_priority', 120)], ['cycle_priority']),
     ('hw_interface', [('drives.mode', 7)], ['mode']),
     ('hw_interface', [('rx_window', 0.007)], ['rx_window']),
+    # NaN compares False and inf is never reached: either would switch a trip off silently
+    ('hw_interface', [('safety.heartbeat_factor', math.nan)], ['heartbeat_factor']),
+    ('hw_interface', [('safety.heartbeat_factor', math.inf)], ['heartbeat_factor']),
+    ('hw_interface', [('safety.tau_overload', math.inf)], ['tau_overload']),
+    ('hw_interface', [('safety.theta_max', math.nan)], ['theta_max']),
+    ('hw_interface', [('safety.swing_angle_margin', math.nan)], ['swing_theta']),
+    ('plant_sim', [('initial_tau', [100.0, 100.0])], ['initial_tau']),
 ])
 def test_a_bad_parameter_file_is_refused_at_start_naming_the_value(ctx, node_name, overrides,
                                                                    words):
