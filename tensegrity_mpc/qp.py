@@ -173,6 +173,10 @@ class DenseQP:
         elif self._Cs is None:
             raise ValueError('the first solve needs the constraint matrix C')
         guess = None
+        # Iterations of a factored DAQP attempt that failed: the plain solve that follows
+        # reports them too, so that a step's count is all the work it did (at most 2 x
+        # max_iter on DAQP: each attempt stops at its iter_limit).
+        spent = 0
         if self.settings.unconstrained_first:
             sol, r = self._unconstrained(H, g, l, u)
             if sol is not None:
@@ -183,7 +187,7 @@ class DenseQP:
                 # iterations, QP p99 0.31 -> 0.29 ms, even counting the Cholesky).
                 guess = np.where(r > u, 1.0, np.where(r < l, -1.0, 0.0))
             if r is not None and self._daqp and self._eye_c:
-                sol = self._solve_daqp_factored(H, g, l, u, guess)
+                sol, spent = self._solve_daqp_factored(H, g, l, u, guess)
                 if sol is not None:
                     return sol
         s = self._s
@@ -194,7 +198,8 @@ class DenseQP:
         Hs *= 1.0 / c
         gs = g * (s / c)
         if self._daqp:
-            return self._solve_daqp(Hs, gs, C is not None, l, u, c, guess)
+            sol = self._solve_daqp(Hs, gs, C is not None, l, u, c, guess)
+            return sol._replace(iterations=sol.iterations + spent) if spent else sol
         qp = self._solver
         try:
             if not self._initialised:
@@ -250,7 +255,8 @@ class DenseQP:
     # --- DAQP ----------------------------------------------------------------------------
 
     def _solve_daqp_factored(self, H: np.ndarray, g: np.ndarray, l: np.ndarray,  # noqa: E741
-                             u: np.ndarray, guess: np.ndarray | None) -> QPSolution | None:
+                             u: np.ndarray, guess: np.ndarray | None,
+                             ) -> tuple[QPSolution | None, int]:
         """Solve a bounds-only QP with DAQP on the Cholesky factor the check computed.
 
         With ``H = R' R`` and ``y = R x`` (scaled as in :meth:`solve`) the QP is
@@ -258,15 +264,16 @@ class DenseQP:
         multipliers, but DAQP's Hessian is the identity, set up once and never refactored.
         Given H, DAQP factors and inverts it in its own unblocked code (~0.1 ms at 80
         variables, half a binding step); LAPACK's triangular inverse of the factor we already
-        have costs a quarter of that. Returns None (caller: the plain DAQP path) if the
-        factor is missing or singular, or DAQP fails on it.
+        have costs a quarter of that. Returns (solution, iterations); the solution is None
+        (caller: the plain DAQP path) if the factor is missing or singular, or DAQP fails on
+        it, and the iterations are what DAQP spent before it failed.
         """
         R = self._factor
         if R is None:
-            return None
+            return None, 0
         Ri, info = _dtrtri(R, lower=False)
         if info != 0:
-            return None
+            return None, 0
         # dpotrf(clean=False) left H's lower triangle in R and dtrtri copies it through.
         Ri *= self._upper
         s = self._s
@@ -301,17 +308,18 @@ class DenseQP:
             y, _, exitflag, info = m.solve()
         except (RuntimeError, ValueError, TypeError):
             sv.fmodel = sv.fdata = None
-            return None
+            return None, 0
         status = _DAQP_STATUS.get(int(exitflag), QPStatus.ERROR)
+        iterations = int(info['iterations'])
         if status != QPStatus.SOLVED:
             sv.fmodel = sv.fdata = None
-            return None
+            return None, iterations
         x = Ri @ (sc * np.asarray(y, dtype=float))
         z = np.asarray(info['lam'], dtype=float) * (c / s)
         if not math.isfinite(float(x.sum() + z.sum())):
             sv.fmodel = sv.fdata = None
-            return None
-        return QPSolution(x, z, status, int(info['iterations']))
+            return None, iterations
+        return QPSolution(x, z, status, iterations), iterations
 
     def _daqp_layout(self, Cs: np.ndarray) -> SimpleNamespace:
         """Split C into simple bounds (rows with one non-zero, one per variable) and rows."""

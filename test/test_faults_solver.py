@@ -6,12 +6,14 @@ node's reporting of fallbacks. Extends test_mpc.py (solver basics).
 """
 
 import math
+import time
 import warnings
 
 import numpy as np
 import pytest
 import rclpy
 from rclpy.context import Context
+import yaml
 
 from tensegrity_mpc import model as M
 from tensegrity_mpc import ros_io as io
@@ -94,36 +96,170 @@ def _stack(form):
 
 
 FAR_OUTSIDE = [
-    # formulation, label, state entries, offset, failed before plausibility + budget fixes
-    ('torque', 'cables 0.1 m too short (tau ~ +48 N)', (0, 1), 0.1, False),
-    ('torque', 'angle 4 rad (beyond the geometry)', (2,), 4.0 - math.pi / 2, False),
-    ('torque', 'cables 1 km (sensor garbage)', (0, 1), 1e3, True),
-    ('torque', 'values near overflow', (0, 1, 2, 3, 4, 5), 1e150, True),
-    ('velocity', 'cables 0.1 m too short (tau ~ +48 N)', (0, 1), 0.1, True),
-    ('velocity', 'angle 4 rad (beyond the geometry)', (2,), 4.0 - math.pi / 2, True),
-    ('velocity', 'cables 1 km (sensor garbage)', (0, 1), 1e3, True),
-    ('velocity', 'values near overflow', (0, 1, 2, 3, 4, 5), 1e150, True),
+    # formulation, label, state entries, offset
+    ('torque', 'cables 0.1 m too short (tau ~ +48 N)', (0, 1), 0.1),
+    ('torque', 'angle 4 rad (beyond the geometry)', (2,), 4.0 - math.pi / 2),
+    ('torque', 'cables 1 km (sensor garbage)', (0, 1), 1e3),
+    ('torque', 'values near overflow', (0, 1, 2, 3, 4, 5), 1e150),
+    ('velocity', 'cables 0.1 m too short (tau ~ +48 N)', (0, 1), 0.1),
+    ('velocity', 'angle 4 rad (beyond the geometry)', (2,), 4.0 - math.pi / 2),
+    ('velocity', 'cables 1 km (sensor garbage)', (0, 1), 1e3),
+    ('velocity', 'values near overflow', (0, 1, 2, 3, 4, 5), 1e150),
 ]
 
 
-@pytest.mark.parametrize('form, label, idx, delta', [
-    pytest.param(*f[:4], id=f'{f[0]}: {f[1]}')
-    for f in FAR_OUTSIDE])
-def test_an_implausible_state_falls_back_within_the_iteration_budget(form, label, idx, delta):
-    s = _stack(form)
+def _far_outside(s, idx, delta):
     x = _state(s.p, math.pi / 2, (7.0, 7.0))
     x[list(idx)] += delta
+    return x
+
+
+@pytest.mark.parametrize('form, label, idx, delta', [
+    pytest.param(*f, id=f'{f[0]}: {f[1]}') for f in FAR_OUTSIDE])
+def test_an_implausible_state_is_refused_before_the_qp(form, label, idx, delta):
+    # Refused by the plausibility check: the QP never runs (0 iterations), the output is a
+    # hold. (Before the check, the 1 km and 1e150 states took up to 40200 proxsuite
+    # iterations; test_a_qp_out_of_iterations_falls_back_within_its_budget below runs the
+    # solver out of its budget for real.)
+    s = _stack(form)
     s.mpc.reset()
-    budget = s.mpc.cfg.solver.max_iter
-    # Inner iterations capped at 1 so that today's failure costs < 1 s instead of minutes;
-    # the assertion is on the total count, which a fixed core keeps within max_iter.
-    s.mpc._qp._solver.settings.max_iter_in = 1
     with warnings.catch_warnings():
         warnings.simplefilter('ignore', RuntimeWarning)
-        res = s.mpc.step(x, _ref(s))
+        res = s.mpc.step(_far_outside(s, idx, delta), _ref(s))
     s.mpc.reset()
-    assert res.iterations <= budget, f'{label}: {res.iterations} QP iterations'
+    assert res.status == MPCStatus.BAD_INPUT, (label, res.status)
+    assert res.iterations == 0 and res.fallback == 'hold', (label, res)
     _check_output(s, res)
+
+
+def _config_files(tmp_path, form, backend, max_iter=None):
+    """Return the shipped parameter files plus one that selects the QP backend (and budget).
+
+    The backend is chosen per formulation in config/mpc.yaml (``solver.backend`` for the
+    torque formulation, ``solver.velocity_backend`` for the velocity one); both default to
+    DAQP, so proxsuite's budget split (qp.py: outer x inner) only runs when selected so.
+    """
+    from tensegrity_mpc.config import config_dir
+    key = 'velocity_backend' if form == 'velocity' else 'backend'
+    solver = {key: backend}
+    if max_iter is not None:
+        solver['max_iter'] = max_iter
+    f = tmp_path / f'{form}_{backend}_{max_iter}.yaml'
+    f.write_text(yaml.safe_dump({'/**/mpc_controller': {'ros__parameters': {
+        'solver': solver}}}))
+    shipped = sorted(p for p in config_dir().glob('*.yaml') if p.name != 'hw.yaml')
+    return [str(p) for p in shipped] + [str(f)]
+
+
+# Weights the parameter check accepts (finite, R > 0) whose QP no solver finishes within
+# its budget: R 1e-12 against Q up to 8e4 (the tracking preset's R is 9e8), and Q 1e12 with
+# R 1e-9. A plausible state, an accepted parameter set: nothing refuses them before the QP.
+_R_TINY = 'accepted weights, R 1e-12'
+_Q_HUGE = 'accepted weights, Q 1e12, R 1e-9'
+_BYPASSED = 'cables 0.1 m too short, plausibility check bypassed'
+
+
+def _hard_weights(nx, which):
+    if which == _R_TINY:
+        return (1e-3, 1e-3, 8e4) + (1e-3,) * (nx - 3), (1e-12, 1e-12)
+    return (1e12,) * nx, (1e-9, 1e-9)
+
+
+OUT_OF_ITERATIONS = [
+    # formulation, backend, max_iter (None: the shipped 200), what makes the QP hard
+    ('torque', 'daqp', None, _R_TINY),           # the shipped torque configuration
+    # At 200 proxsuite solved every torque case tried; at 100 (10 outer iterations) it runs
+    # out on R 1e-12 and still solves the presets (at 60 and below it fails them too).
+    ('torque', 'proxsuite', 100, _R_TINY),
+    ('velocity', 'daqp', None, _R_TINY),         # the shipped velocity configuration
+    ('velocity', 'proxsuite', None, _Q_HUGE),
+    ('velocity', 'proxsuite', None, _BYPASSED),  # the state that once took 40200 iterations
+]
+
+
+def _budget(s):
+    """Most QP iterations one step may take (qp.py), and what bounds them."""
+    st = s.mpc.cfg.solver
+    if st.backend == 'proxsuite':
+        # max_iter // 10 outer (ALM) iterations of up to min(max_iter, 50) inner ones; each
+        # inner loop may run one more than its cap: 20 x 51 = 1020 for max_iter = 200.
+        qs = s.mpc._qp._solver.settings
+        assert qs.max_iter == max(1, st.max_iter // 10) and qs.max_iter_in == min(
+            st.max_iter, 50)
+        return qs.max_iter * (qs.max_iter_in + 1)
+    # DAQP stops at iter_limit = max_iter; the torque formulation may try twice (on the
+    # Cholesky factor, then the plain problem), both counted in the step's iterations.
+    return st.max_iter * (2 if s.mpc.cfg.formulation == 'torque' else 1)
+
+
+@pytest.mark.parametrize('form, backend, max_iter, hard', [
+    pytest.param(*c, id=f'{c[0]}, {c[1]}, max_iter {c[2] or 200}: {c[3]}')
+    for c in OUT_OF_ITERATIONS])
+def test_a_qp_out_of_iterations_falls_back_within_its_budget(tmp_path, form, backend,
+                                                             max_iter, hard):
+    s = build_stack(formulation=form,
+                    params_files=_config_files(tmp_path, form, backend, max_iter))
+    cfg = s.mpc.cfg
+    assert cfg.solver.backend == backend and (max_iter is None or cfg.solver.max_iter
+                                              == max_iter)
+    budget = _budget(s)
+    # 'About 5 x max_iter' (doc/faults.md): 5 x max_iter plus one per outer iteration.
+    assert budget <= 5 * cfg.solver.max_iter + max(1, cfg.solver.max_iter // 10)
+    # On the way from 60 to 120 deg, swinging: the active set changes a lot.
+    x = _state(s.p, math.radians(60.0), (6.0, 8.0), (0.01, -0.01, 2.0))
+    tau = np.array([6.0, 8.0])
+    ref = _ref(s, math.radians(120.0))
+    for _ in range(3):
+        ok = s.mpc.step(x, ref, tau)
+        assert ok.status == MPCStatus.OK, ok.status     # a plan to fall back on
+    if hard == _BYPASSED:
+        s.mpc._plausible = lambda *a: True
+        x = _far_outside(s, (0, 1), 0.1)
+        tau = None
+    else:
+        s.mpc.request_weights(*_hard_weights(s.mpc.nx, hard))
+    # The real solver runs out (nothing sabotaged): MAX_ITER, which the node counts as a
+    # fallback (status != OK, test_the_node_counts_fallbacks_... below). On the bypassed
+    # state proxsuite also declares some steps primal infeasible (after 300-700 iterations)
+    # although the slack makes every such QP feasible: a fallback all the same.
+    allowed = {MPCStatus.MAX_ITER}
+    if hard == _BYPASSED:
+        allowed.add(MPCStatus.INFEASIBLE)
+    # Hp + 3 steps: the whole shifted plan, then hold. The bypassed state only 4: each of its
+    # steps takes 0.1-0.5 s on proxsuite (the budget bounds iterations, not time).
+    n = 4 if hard == _BYPASSED else s.mpc.hp + 3
+    kinds, iterations, statuses, worst_s = [], [], [], 0.0
+    for _ in range(n):
+        t0 = time.perf_counter()
+        res = s.mpc.step(x, ref, tau)
+        worst_s = max(worst_s, time.perf_counter() - t0)
+        assert res.status in allowed, (hard, res.status, res.iterations)
+        _check_output(s, res)
+        kinds.append(res.fallback)
+        iterations.append(res.iterations)
+        statuses.append(res.status)
+    assert MPCStatus.MAX_ITER in statuses
+    assert max(iterations) <= budget, (iterations, budget)
+    if backend == 'daqp':
+        assert min(iterations) >= cfg.solver.max_iter     # it did stop at its iter_limit
+    # The documented fallback: the shifted previous plan while it lasts, then hold.
+    assert kinds[:s.mpc.hp - 1] == ['shifted'] * min(n, s.mpc.hp - 1), kinds
+    if n > s.mpc.hp - 1:
+        assert kinds[s.mpc.hp - 1:] == ['hold'] * (n - s.mpc.hp + 1), kinds
+        if form == 'velocity':
+            assert not np.any(res.motor_velocity_command)     # holding still
+        else:
+            np.testing.assert_allclose(res.tension_setpoint, s.mpc._last_tau_sp)
+    # The next solvable step is solved again.
+    if hard == _BYPASSED:
+        del s.mpc._plausible
+        x, tau = _state(s.p, math.radians(60.0), (6.0, 8.0)), np.array([6.0, 8.0])
+    else:
+        s.mpc.request_mode('tracking')
+    assert s.mpc.step(x, ref, tau).status == MPCStatus.OK
+    print(f'{form}/{backend} max_iter {cfg.solver.max_iter}, {hard}: {len(kinds)} fallbacks '
+          f'({statuses.count(MPCStatus.MAX_ITER)} MAX_ITER), iterations {min(iterations)}-'
+          f'{max(iterations)} (budget {budget}), slowest step {worst_s * 1e3:.1f} ms')
 
 
 def _sabotage(s, status, x_value=None):
