@@ -387,3 +387,40 @@ def test_an_exception_in_the_mpc_step_is_a_counted_fallback_not_a_crash(ctx):
         assert len(sent) == 2 and all(4.0 <= v <= 10.0 for v in sent[-1])
     finally:
         node.destroy_node()
+
+
+def test_an_accepted_weight_set_that_no_qp_finishes_is_a_counted_fallback_in_the_node(ctx):
+    # The shipped controller (torque, DAQP): R 1e-12 passes the parameter check (R > 0) but
+    # every QP then stops at its iteration limit. Counted and visible, set-points stay safe.
+    from rclpy.parameter import Parameter
+
+    from tensegrity_mpc.mpc_controller import MPCController
+    node = MPCController(context=ctx)
+    sent, info, diags = [], [], []
+    node._pub_cmd.publish = lambda m: sent.append(list(m.data))
+    node._pub_info.publish = lambda m: info.append(list(m.data))
+    node._pub_diag.publish = diags.append
+    try:
+        def js(k):
+            return io.joint_state_msg(1.0 + 0.007 * k, math.pi / 2, [0.0, 0.0], 0.0,
+                                      [0.0, 0.0], [6.0, 6.0])
+        node._on_reference(io.trajectory_msg([0.0, 0.5], ['theta'],
+                                             np.radians([[90.0], [120.0]])))
+        for k in range(5):
+            node._on_measurement(js(k))
+        res = node.set_parameters([Parameter('r_diag', Parameter.Type.DOUBLE_ARRAY,
+                                             [1e-12, 1e-12])])
+        assert res[0].successful, res[0].reason
+        for k in range(5, 60):
+            node._on_measurement(js(k))
+        budget = 2 * node._cfg.solver.max_iter
+        assert [int(row[4]) for row in info[5:]] == [int(MPCStatus.MAX_ITER)] * 55
+        assert all(row[3] <= budget for row in info), max(row[3] for row in info)
+        assert len(sent) == 60 and all(4.0 <= v <= 10.0 for s in sent for v in s)
+        node._publish_diagnostics()
+        st = diags[-1].status[0]
+        values = {kv.key: kv.value for kv in st.values}
+        assert values['fallbacks'] == '55' and io.status_level(st) == io.WARN
+        assert 'fallback' in st.message
+    finally:
+        node.destroy_node()
