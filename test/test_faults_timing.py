@@ -66,12 +66,9 @@ def test_stale_measurements_hold_the_motors_then_resume_with_consistent_data(loo
     assert all(not np.any(c) for c in loop.applied[start + zero_after:])
     level, message, _ = loop.diagnostics(loop.plant)
     assert level == io.ERROR and 'watchdog' in message
-    # The controller's own stale check (steady clock): ERROR, holding.
-    loop.mpc._last_rx = time.monotonic() - 1.0
-    loop.mpc._check_stale()
-    level, message, values = loop.diagnostics(loop.mpc)
-    assert level == io.ERROR and 'stale' in message and values['stale_events'] == '1'
-    # Samples return: estimator restarted, set-points and commands resume, watchdog clears.
+    # (No executor here, so the controller's steady-clock stale check never runs: it is
+    # measured in real time by the next test.)
+    # Samples return: set-points and commands resume, watchdog clears.
     loop.drop_measurements = False
     loop.run(30)
     assert not loop.mpc._stale
@@ -81,6 +78,103 @@ def test_stale_measurements_hold_the_motors_then_resume_with_consistent_data(loo
     assert np.all(tau > 1.0) and np.all(tau < 15.0)
     print(f'stale measurements: motors at zero {zero_after} periods '
           f'({zero_after * TS * 1e3:.0f} ms) after the last sample')
+
+
+def _timer_period(node, not_s=1.0):
+    """Return the period (s) of the node's timer that is not the 1 Hz diagnostics one."""
+    periods = [t.timer_period_ns * 1e-9 for t in node.timers]
+    (period,) = [p for p in periods if abs(p - not_s) > 1e-9]
+    return period
+
+
+def test_stale_samples_measured_on_the_steady_clock_hold_then_the_plant_stops(ctx):
+    """The three nodes on a real executor, the plant's 7 ms steady timer as the clock.
+
+    Mid-motion the samples stop reaching the controller and the tension loop (sensor path
+    lost, plant alive). Measured on the steady clock: the controller publishes nothing more,
+    declares stale (ERROR) once no sample came for stale_cycles x Ts, checked on its own
+    timer, so within (stale_cycles x Ts, stale_cycles x Ts + timer period]; the plant holds
+    the last command for watchdog_cycles periods, then commands zero and the cables stop.
+    """
+    from rclpy.executors import SingleThreadedExecutor
+    lp = InProcessLoop(ctx)
+    ex = SingleThreadedExecutor(context=ctx)
+    for node in (lp.plant, lp.mpc, lp.loop):
+        ex.add_node(node)
+    setpoint_t, command_t, steps = [], [], []     # steady times (s)
+    for pub, times in ((lp.mpc._pub_cmd, setpoint_t), (lp.loop._pub, command_t)):
+        def timed(msg, publish=pub.publish, times=times):
+            times.append(time.monotonic())
+            publish(msg)
+        pub.publish = timed
+    plant = lp.plant._plant
+    step = plant.step
+
+    def timed_step(cmd):
+        step(cmd)
+        steps.append((time.monotonic(), np.array(cmd, dtype=float),
+                      float(np.max(np.abs(plant.true_state[3:5])))))
+    plant.step = timed_step
+    t_stale = None
+
+    def spin(duration):
+        nonlocal t_stale
+        end = time.monotonic() + duration
+        while (now := time.monotonic()) < end:
+            ex.spin_once(timeout_sec=end - now)
+            if t_stale is None and lp.mpc._stale:
+                t_stale = time.monotonic()
+    try:
+        # Moving when the samples stop: 90 -> 120 deg over 1 s, cut 0.5 s into it.
+        lp.mpc._on_reference(io.trajectory_msg([0.0, 1.0], ['theta'],
+                                               np.radians([[90.0], [120.0]])))
+        spin(0.8)
+        assert len(setpoint_t) > 50 and not lp.mpc._stale
+        lp.drop_measurements = True
+        t_drop = time.monotonic()
+        spin(0.3)
+        last_rx = lp.mpc._last_rx
+        stale_cycles, ts = lp.mpc._stale_cycles, lp.mpc._ts
+        check = _timer_period(lp.mpc)
+        # Publishing stops with the samples: the last set-point answers the last sample.
+        assert last_rx <= t_drop and max(setpoint_t) - last_rx < 0.005
+        assert t_stale is not None, 'never declared stale'
+        stale_after = t_stale - last_rx
+        bound = stale_cycles * ts + check
+        margin = 0.010          # the executor's own latency on a loaded machine
+        assert stale_cycles * ts < stale_after <= bound + margin, (stale_after, bound)
+        level, message, values = lp.diagnostics(lp.mpc)
+        assert level == io.ERROR and 'stale' in message and values['stale_events'] == '1'
+        # The plant: the last command held for watchdog_cycles periods, then zero.
+        last_cmd = max(command_t)
+        assert last_cmd - last_rx < 0.005
+        zero = [(t, v) for t, c, v in steps if t > last_cmd and not np.any(c)]
+        assert zero, 'the plant never commanded zero'
+        zero_after = zero[0][0] - last_cmd
+        wd = lp.plant._watchdog_cycles
+        assert zero_after <= (wd + 1) * ts + margin, zero_after
+        assert all(not np.any(c) for t, c, _ in steps if t >= zero[0][0])
+        # The cables at rest (truth < 1 mm/s) from then on.
+        moving = [t for t, c, v in steps if t > last_cmd and v >= 1e-3]
+        speed_at_cut = max(v for t, c, v in steps if t <= last_cmd)
+        rest_after = (max(moving) - last_cmd + ts) if moving else 0.0
+        assert rest_after <= zero_after + 0.05, (rest_after, zero_after)
+        level, message, _ = lp.diagnostics(lp.plant)
+        assert level == io.ERROR and 'watchdog' in message
+        # Samples return: two in rhythm restart the controller, the watchdog clears.
+        lp.drop_measurements = False
+        n = len(setpoint_t)
+        spin(0.3)
+        assert not lp.mpc._stale and len(setpoint_t) > n + 25
+        assert not lp.plant._watchdog_tripped
+        print(f'stale samples (steady clock): controller stale {stale_after * 1e3:.1f} ms after '
+              f'the last sample (bound {stale_cycles} x {ts * 1e3:.0f} + {check * 1e3:.0f} ms '
+              f'timer = {bound * 1e3:.0f} ms); plant zero command {zero_after * 1e3:.1f} ms '
+              f'after the last command (watchdog {wd} periods), cables at rest (< 1 mm/s, '
+              f'{speed_at_cut * 1e3:.1f} mm/s at the cut) {rest_after * 1e3:.0f} ms after it')
+    finally:
+        ex.shutdown()
+        lp.destroy()
 
 
 def test_after_a_stale_hold_a_lone_sample_does_not_restart_the_controller(ctx):
