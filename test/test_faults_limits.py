@@ -32,8 +32,24 @@ def ctx():
     rclpy.try_shutdown(context=c)
 
 
-def _combined_faults_run(ctx, seed=8, plant_overrides=()):
-    lp = InProcessLoop(ctx, plant_overrides=plant_overrides)
+def _combined_faults_run(ctx, seed=8, plant_overrides=(), formulation='torque'):
+    mpc_overrides = [Parameter('formulation', value=formulation)]
+    lp = InProcessLoop(ctx, plant_overrides=plant_overrides, mpc_overrides=mpc_overrides)
+    velocity = formulation == 'velocity'
+    # What the controller published, copied: it fills and publishes one reused message
+    # (io.ArrayMsg), so the messages kept in lp.sent all show its last value.
+    outputs = []
+    forward = lp.mpc._pub_cmd.publish
+    if velocity:
+        # The velocity MPC commands the motors itself; the graph then runs no tension loop
+        # (graph_runner), so its rogue set-points below have nobody to reach.
+        lp.loop_enabled = False
+        forward = lp.plant._on_command
+
+    def record(msg):
+        outputs.append(np.array(msg.data, dtype=float))
+        forward(msg)
+    lp.mpc._pub_cmd.publish = record
     rng = np.random.default_rng(seed)
     qp = lp.mpc._qp = lp.mpc._mpc._qp
     real_solve = qp.solve
@@ -57,14 +73,17 @@ def _combined_faults_run(ctx, seed=8, plant_overrides=()):
             bad = io.joint_state_msg(0.0, math.nan, [0, 0], 0, [0, 0], [6, 6])
             lp.mpc._on_measurement(bad)
         if k % 23 == 0:
-            lp.loop._on_setpoint(io.array_msg([rng.uniform(-50, 50), rng.uniform(-50, 50)]))
+            rogue = io.array_msg([rng.uniform(-50, 50), rng.uniform(-50, 50)])
+            if not velocity:
+                lp.loop._on_setpoint(rogue)
         if 200 <= k < 220:
             lp.plant._plant.set_external_torque(0.05)       # a push on the end effector
         elif k == 220:
             lp.plant._plant.set_external_torque(0.0)
     try:
         lp.run(430, faults)
-        sp = np.array([m.data for m in lp.sent[io.TOPIC_TENSION_SETPOINT]])
+        # Torque: the tension set-points; velocity: the motor velocity commands.
+        sp = np.array(outputs)
         lp.final_theta = float(lp.plant._plant.true_state[2])
         return sp, np.array(lp.tau_true), lp.loop._clamped, lp.mpc._fallbacks, lp
     finally:
@@ -82,18 +101,39 @@ def test_commanded_tensions_stay_within_the_limits_under_combined_faults(ctx):
           f'tensions [{tau.min():.2f}, {tau.max():.2f}] N, {fallbacks} fallbacks')
 
 
-@pytest.mark.parametrize('seed', [8, 2, 4, 7])
-def test_the_cables_never_go_slack_under_combined_faults(ctx, seed):
+def test_the_velocity_formulation_commands_stay_within_the_clamp_under_combined_faults(ctx):
+    cmd, tau, _, fallbacks, lp = _combined_faults_run(ctx, formulation='velocity')
+    vmax = lp.mpc._cfg.velocity.max_motor_velocity
+    assert lp.mpc._cfg.formulation == 'velocity'
+    assert len(cmd) > 380 and np.all(np.isfinite(cmd))
+    assert np.all(np.abs(cmd) <= vmax + 1e-9), np.abs(cmd).max()
+    assert fallbacks > 20
+    print(f'combined faults, velocity formulation: |commands| <= {np.abs(cmd).max():.1f} '
+          f'rad/s (clamp {vmax:g}), true tensions [{tau.min():.2f}, {tau.max():.2f}] N, '
+          f'{fallbacks} fallbacks')
+
+
+VELOCITY_SEEDS = [8, 2, 4, 7]
+
+
+@pytest.mark.parametrize('formulation, seed', [('torque', s) for s in (8, 2, 4, 7)]
+                         + [('velocity', s) for s in VELOCITY_SEEDS])
+def test_the_cables_never_go_slack_under_combined_faults(ctx, formulation, seed):
     """The swing guard keeps the rig where the controller can bring it back from.
 
     Beyond 136.4 deg no set-point inside [4, 10] N has a restoring torque, so without the
     plant's swing guard the rig stays there (one cable at 2-3 N) until the push slackens a
     cable; with it the rig stays within 3 deg of the range and is back at 90 deg at the end.
     """
-    _, tau, _, _, lp = _combined_faults_run(ctx, seed)
-    print(f'seed {seed}: true tensions [{tau.min():.2f}, {tau.max():.2f}] N, final angle '
-          f'{math.degrees(lp.final_theta):.1f} deg, {lp.plant._swing_limited} swing-limited')
-    assert np.all(tau > 0.5), f'a cable went slack: min {tau.min():.2f} N'
+    _, tau, _, _, lp = _combined_faults_run(ctx, seed, formulation=formulation)
+    print(f'{formulation}, seed {seed}: true tensions [{tau.min():.2f}, {tau.max():.2f}] N, '
+          f'final angle {math.degrees(lp.final_theta):.1f} deg, {lp.plant._swing_limited} '
+          'swing-limited')
+    # The swing guard's band starts at 1 N. The torque runs reach it (seed 8: 1.01 N in one
+    # run, 1.74 N in another: the in-process loop is not bitwise repeatable), so they are
+    # held to 'not slack'; the velocity runs keep 2.9 N or more and are held to the band.
+    floor = 1.0 if formulation == 'velocity' else 0.5
+    assert np.all(tau >= floor), f'a cable went slack: min {tau.min():.2f} N'
     assert np.all(tau < 15.0), f'overload: max {tau.max():.2f} N'
     # Not trapped outside the feasible range: the reference ends at 90 deg.
     assert abs(math.degrees(lp.final_theta) - 90.0) < 5.0
