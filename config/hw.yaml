@@ -72,3 +72,7 @@
       initial_tension: 6.0    # N, |tau| of the initial equilibrium
       brake: true             # a non-energised drive holds its position
       supports_csv: true      # false: emulated drives only offer PV (tests the fallback)
+      external_torque_max: 0.1      # N m, |external_torque| clamp (stiffness_probe: 0.02)
+      external_torque_timeout: 0.5  # s: a torque not re-sent this long is released (the
+                                    # experiment re-sends it every sample; by hand: ros2 topic
+                                    # pub -r 10 or faster); 0 = kept until the next message

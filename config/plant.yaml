@@ -7,6 +7,11 @@
     profile: realistic         # ideal | realistic (PlantConfig.from_params(..., profile=) wins)
     integration_step: 0.001    # RK4 step (s): 7 substeps per 7 ms sample
     delay_samples: 0           # transport delay of the measurements (samples)
+    external_torque_max: 0.1   # N m, |external_torque| clamp (stiffness_probe: 0.02 N m)
+    external_torque_timeout: 0.5   # s: a torque not re-sent this long is released, so a
+                                   # publisher that dies mid-push does not leave it on (the
+                                   # experiment re-sends it every sample; by hand: ros2 topic
+                                   # pub -r 10 or faster); 0 = kept until the next message
     drive:                     # velocity loop of each drive, pulley-shaft units
       bandwidth: 400.0         # kp / I_m (rad/s): kp = 0.144 N m s/rad with I_m = 3.6e-4
       integral_corner: 100.0   # ki / kp (rad/s): ki = 14.4 N m/rad, double pole at -200 rad/s

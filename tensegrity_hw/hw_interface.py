@@ -32,6 +32,7 @@ import can
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 from rclpy._rclpy_pybind11 import RCLError
+from rclpy.clock import Clock, ClockType
 from rclpy.lifecycle import Node as LifecycleNode
 from rclpy.lifecycle import State as LcState
 from rclpy.lifecycle import TransitionCallbackReturn
@@ -45,6 +46,7 @@ from tensegrity_mpc import ros_io as io
 from tensegrity_mpc._threads import limit_blas_threads
 from tensegrity_mpc.config import config_file, load_params
 from tensegrity_mpc.model import ConfigError
+from tensegrity_sim.disturbance import ExternalTorqueInput
 
 NODE_NAME = 'hw_interface'
 
@@ -65,6 +67,7 @@ class HwInterface(LifecycleNode):
         except HwConfigError as exc:
             raise ConfigError(str(exc)) from None      # one line and exit 2 (run_node)
         self._emu = None
+        self._torque_in: Optional[ExternalTorqueInput] = None
         self._bus: Optional[can.BusABC] = None
         self._rig: Optional[Rig] = None
         self._stamp_offset = 0.0
@@ -91,6 +94,10 @@ class HwInterface(LifecycleNode):
                                                  io.SENSOR_QOS)
             self.create_subscription(Float64, io.TOPIC_EXTERNAL_TORQUE, self._on_torque,
                                      io.COMMAND_QOS)
+            # The emulated plant runs whatever the lifecycle state (physical time goes on),
+            # so the torque's expiry has a timer of its own, on the steady clock.
+            self.create_timer(0.01, self._expire_torque,
+                              clock=Clock(clock_type=ClockType.STEADY_TIME))
         if self._params['autostart']:
             self._autostart_timer = self.create_timer(0.05, self._autostart)
 
@@ -104,6 +111,8 @@ class HwInterface(LifecycleNode):
             raise HwError(f"emulate_devices needs interface 'virtual', got "
                           f"{self._params['interface']!r}")
         em = self._params['emulation']
+        self._torque_in = ExternalTorqueInput(em['external_torque_max'],
+                                              em['external_torque_timeout'])
         plant_params = load_params('plant_sim', [config_file('mechanism.yaml'),
                                                  config_file('plant.yaml')])
         plant = Plant(MechanismParams.from_dict(self._params['mechanism']),
@@ -235,10 +244,36 @@ class HwInterface(LifecycleNode):
             pass        # context shut down under the cycle thread (Ctrl-C): destroy follows
 
     def _on_torque(self, msg: Float64) -> None:
-        if self._emu is None or not math.isfinite(msg.data):
+        # As plant_sim: clamped to emulation.external_torque_max, released after
+        # emulation.external_torque_timeout without a new message (tensegrity_sim.disturbance).
+        tin = self._torque_in
+        if self._emu is None or tin is None:
             self._drops += 1
             return
-        self._emu.set_external_torque(float(msg.data))
+        clamped = tin.clamped
+        torque = tin.offer(msg.data, time.monotonic())
+        if torque is None:
+            self._drops += 1
+            return
+        if tin.clamped != clamped:
+            self.get_logger().warning(
+                f'external torque {msg.data!r} N m clamped to {torque:g} N m '
+                f'(emulation.external_torque_max); {tin.clamped} clamped so far',
+                throttle_duration_sec=2.0)
+        self._emu.set_external_torque(torque)
+
+    def _expire_torque(self) -> None:
+        tin = self._torque_in
+        if self._emu is None or tin is None:
+            return
+        now = time.monotonic()
+        age = tin.age(now)
+        if tin.expire(now):
+            self._emu.set_external_torque(0.0)
+            self.get_logger().warning(
+                f'external torque released: not re-sent for {age * 1e3:.0f} ms '
+                f'(emulation.external_torque_timeout {tin.timeout:g} s); {tin.released} '
+                f'released so far')
 
     def _on_command(self, msg: Float64MultiArray) -> None:
         v = list(msg.data)
@@ -294,6 +329,8 @@ class HwInterface(LifecycleNode):
                 values = dict(d['values'])
                 if d['name'] == 'rig':
                     values['dropped_commands'] = str(self._drops)
+                    if self._torque_in is not None:
+                        values.update({k: str(v) for k, v in self._torque_in.counters().items()})
                 statuses.append(io.diagnostic_status(f'{NODE_NAME}: {d["name"]}', NODE_NAME,
                                                      d['level'], d['message'], values))
         self._pub_diag.publish(io.diagnostic_array(self, statuses))

@@ -25,6 +25,11 @@ Actuator-side safety, independent of the controller:
   per-cable band alone cannot stop a rogue that winds one cable in and pays the other out:
   the barely damped angle mode slackens a cable before the measured values leave the band.
 
+The simulated external torque (``external_torque``, N m; see
+:class:`tensegrity_sim.disturbance.ExternalTorqueInput`) is clamped to ``external_torque_max``
+and released (counted, WARN) when no message refreshed it for ``external_torque_timeout``: a
+publisher that dies mid-push must not leave the push on for ever.
+
 It also measures the loop latency it sees: time from publishing sample k to receiving the
 first motor command after it (steady clock, one process), reported in diagnostics and logged
 at shutdown, and from the sample's own time (its stamp, on the steady clock) to that command
@@ -47,6 +52,7 @@ from tensegrity_mpc import model as M
 from tensegrity_mpc import ros_io as io
 from tensegrity_mpc._threads import limit_blas_threads
 from tensegrity_mpc.config import load_params
+from tensegrity_sim.disturbance import ExternalTorqueInput
 
 NODE_NAME = 'plant_sim'
 
@@ -60,6 +66,8 @@ NODE_DEFAULTS = {
     'max_motor_velocity': 30.0,
     'publish_ground_truth': True,
     'catch_up_max': 5,
+    'external_torque_timeout': 0.5,
+    'external_torque_max': 0.1,
     'tension_guard': {'tau_min': 3.0, 'tau_max': 12.0, 'gain': 10.0,
                       'theta_min': math.radians(30.0), 'theta_max': math.radians(150.0),
                       'swing': True, 'swing_tau_min': 1.0, 'swing_tau_max': 13.0,
@@ -86,6 +94,12 @@ SCHEMA = {
     'catch_up_max': io.ParamSpec('at most this many missed periods are simulated after a '
                                  'late tick (the rest are dropped and counted)',
                                  lo=0, hi=100),
+    'external_torque_timeout': io.ParamSpec(
+        'an external torque not re-sent for this long is released (s); its publisher sends '
+        'it at least this often (the experiment node: every sample; by hand: ros2 topic pub '
+        '-r 10 or faster); 0 = kept until the next message', lo=0.0, hi=60.0),
+    'external_torque_max': io.ParamSpec('external torques are clamped to +- this (N m)',
+                                        lo=1e-6, hi=10.0),
     'tension_guard.tau_min': io.ParamSpec('tension guard: no paying out below (N)', lo=0.0,
                                           hi=1000.0),
     'tension_guard.tau_max': io.ParamSpec('tension guard: no winding in above (N)', lo=0.0,
@@ -133,6 +147,12 @@ class PlantSim(Node):
         except ValueError as exc:
             raise M.ConfigError(f'plant_sim.{exc}') from None
         self._guard_cfg = dict(params['tension_guard'])
+        try:
+            self._torque_in = ExternalTorqueInput(params['external_torque_max'],
+                                                  params['external_torque_timeout'])
+        except ValueError as exc:
+            raise M.ConfigError(f'plant_sim.{exc}') from None
+        self._torque_counts = (0, 0)      # (clamped, released) at the last diagnostics
         self._guard_limited = 0
         self._swing_limited = 0
         self.add_on_set_parameters_callback(self._on_set)
@@ -212,7 +232,13 @@ class PlantSim(Node):
 
     def _on_set(self, parameters):
         guard = {}
+        torque = {'external_torque_max': self._torque_in.max_torque,
+                  'external_torque_timeout': self._torque_in.timeout}
+        torque_set = False
         for prm in parameters:
+            if prm.name in torque:
+                torque[prm.name] = prm.value
+                torque_set = True
             if prm.name == 'watchdog_cycles' and int(prm.value) < 1:
                 return io.rejected(f'watchdog_cycles must be >= 1, got {prm.value!r}')
             if prm.name == 'max_motor_velocity' and not (math.isfinite(prm.value)
@@ -224,6 +250,13 @@ class PlantSim(Node):
         if guard:
             try:
                 self._guard_with(guard)
+            except ValueError as exc:
+                return io.rejected(str(exc))
+        if torque_set:
+            try:
+                # the range check lets NaN through
+                ExternalTorqueInput(torque['external_torque_max'],
+                                    torque['external_torque_timeout'])
             except ValueError as exc:
                 return io.rejected(str(exc))
         return io.accepted()
@@ -256,6 +289,10 @@ class PlantSim(Node):
                 self._watchdog_cycles = int(prm.value)
             elif prm.name == 'max_motor_velocity':
                 self._vmax = float(prm.value)
+            elif prm.name == 'external_torque_max':
+                self._torque_in.configure(prm.value, self._torque_in.timeout)
+            elif prm.name == 'external_torque_timeout':
+                self._torque_in.configure(self._torque_in.max_torque, prm.value)
             elif prm.name.startswith('tension_guard.'):
                 guard[prm.name.split('.', 1)[1]] = prm.value
         if guard:
@@ -282,12 +319,32 @@ class PlantSim(Node):
         self._have_cmd = True
 
     def _on_torque(self, msg: Float64) -> None:
-        try:
-            self._ext_torque = io.finite_scalar(msg.data, 'external_torque')
-        except io.MessageError as exc:
-            self._drops.drop('external_torque', str(exc))
+        clamped = self._torque_in.clamped
+        torque = self._torque_in.offer(msg.data, time.monotonic())
+        if torque is None:
+            self._drops.drop('external_torque', self._torque_in.last_drop)
             return
-        self._plant.set_external_torque(self._ext_torque)
+        if self._torque_in.clamped != clamped:
+            self.get_logger().warning(
+                f'external torque {msg.data!r} N m clamped to {torque:g} N m '
+                f'(external_torque_max); {self._torque_in.clamped} clamped so far',
+                throttle_duration_sec=2.0)
+        self._ext_torque = torque
+        self._plant.set_external_torque(torque)
+
+    def _expire_torque(self) -> None:
+        """Release the external torque if its publisher stopped re-sending it."""
+        now = time.monotonic()
+        age = self._torque_in.age(now)
+        if not self._torque_in.expire(now):
+            return
+        self._ext_torque = 0.0
+        self._plant.set_external_torque(0.0)
+        # Once per release (a release needs a new nonzero message first), so never a flood.
+        self.get_logger().warning(
+            f'external torque released: not re-sent for {age * 1e3:.0f} ms '
+            f'(external_torque_timeout {self._torque_in.timeout:g} s; its publisher died or '
+            f'publishes too rarely); {self._torque_in.released} released so far')
 
     # --- the loop ---------------------------------------------------------------------------
 
@@ -339,6 +396,7 @@ class PlantSim(Node):
             self._late_ticks += 1
         n_steps = min(behind, 1 + self._catch_up_max)
         self._dropped_periods += max(0, behind - n_steps)
+        self._expire_torque()
         for _ in range(n_steps):
             cmd = self._applied_command()
             self._plant.step(cmd)
@@ -367,7 +425,7 @@ class PlantSim(Node):
         self._latency_pending = True
         if self._pub_gt is not None:
             gt = io.state_to_joint_state(t, self._plant.true_state, self._plant.true_tensions,
-                                         self._ext_torque)
+                                         self._plant.external_torque)
             gt.header.stamp = msg.header.stamp
             self._pub_gt.publish(gt)
 
@@ -389,6 +447,9 @@ class PlantSim(Node):
                      f', swing [{self._swing.tau_min:g}, {self._swing.tau_max:g}] N')
             level, text = io.WARN, ('tension guard limited motor commands in the last second '
                                     f'(band [{g.tau_min:g}, {g.tau_max:g}] N{swing})')
+        elif (self._torque_in.clamped, self._torque_in.released) != self._torque_counts:
+            level, text = io.WARN, ('external torque clamped or released (not re-sent) in the '
+                                    'last second')
         elif (self._late_ticks, self._drops.count) != self._diag_counts[:2]:
             level, text = io.WARN, 'running; late ticks or dropped inputs in the last second'
         else:
@@ -402,15 +463,16 @@ class PlantSim(Node):
             'late_ticks': self._late_ticks, 'dropped_periods': self._dropped_periods,
             'deadline_misses': self._tick_stats.misses,
             'tick_ms_last': self._tick_stats.last * 1e3, 'tick_ms_max': self._tick_stats.max * 1e3,
-            'external_torque': self._ext_torque,
             'tension_guard_limited': self._guard_limited,
             'swing_guard_limited': self._swing_limited,
             'swing_guard': self._swing is not None,
         }
+        values.update(self._torque_in.counters())
         values.update(self.latency_summary())
         values.update(self._stamp_latency.summary('stamp_latency'))
         self._diag_counts = (self._late_ticks, self._drops.count, self._guard_limited,
                              self._swing_limited)
+        self._torque_counts = (self._torque_in.clamped, self._torque_in.released)
         st = io.diagnostic_status(f'{self.get_name()}: simulated rig', 'plant_sim', level, text,
                                   values)
         self._pub_diag.publish(io.diagnostic_array(self, [st]))
