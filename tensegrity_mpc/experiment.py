@@ -17,26 +17,36 @@ experiment --ros-args -p experiment:=track_5s``):
    (:class:`rclpy.parameter_client.AsyncParameterClient`, the service ``ros2 param set``
    uses), ``lead`` seconds ahead so that the change is applied at the phase's first step;
 4. follow the experiment's external-torque schedule (``stiffness_probe``): on each sample
-   k publish ``external_torque`` (std_msgs/Float64, N m, only when the value changes) with
-   the torque scheduled at t_k, so that it acts over [t_k, t_k+1] as in the lockstep loop;
-   log it as ``ext_torque`` (and check it against the torque plant_sim reports in its
-   ground truth: ``meta['ext_torque_mismatch']``);
+   k publish ``external_torque`` (std_msgs/Float64, N m) with the torque scheduled at t_k,
+   so that it acts over [t_k, t_k+1] as in the lockstep loop; every sample, not only when
+   the value changes, because the rig side releases a torque that is not re-sent within its
+   ``external_torque_timeout`` (a dead experiment must not leave its push on); 0 at the end
+   and when the node is destroyed (Ctrl-C); log it as ``ext_torque`` (and check it against
+   the torque plant_sim reports in its ground truth: ``meta['ext_torque_mismatch']``);
 5. meanwhile collect a :class:`~tensegrity_mpc.runlog.RunLog` (measurements, ground truth,
    set-points, commands, step_info, mode) indexed by sample time, exactly like the lockstep
    loop fills it; save it (``output``, .npz) and exit 0. Exit 1 if the graph never came up or
    a mode switch was refused.
+
+Malformed input (NaN/inf, wrong length, a joint_states stamp not newer than the last one or
+ahead of this node's clock, :func:`tensegrity_mpc.ros_io.stamp_order_error`) is dropped and
+counted (``meta['dropped_inputs']``, throttled warning), never fatal: one sample stamped in
+2038 would otherwise end the run at once.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
+from rclpy._rclpy_pybind11 import RCLError
 from rclpy.clock import Clock, ClockType
+from rclpy.context import Context
 from rclpy.exceptions import InvalidNodeNameException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -165,6 +175,10 @@ class ExperimentNode(Node):
         self._refs = [self._reference_of(seg) for seg in self._exp.segments]
         self._torque_schedule = bool(self._exp.extra.get('torque_schedule'))
         self._torque_sent: float | None = None
+        self._drops = io.DropCounter(self)
+        # kept for the release after Ctrl-C, when the context can no longer be asked
+        self._domain_id = self.context.get_domain_id()
+        self._drops_by: dict[str, int] = {}
         self._gt_torque = np.full(self._n, np.nan)
 
         self.done = Future()
@@ -303,10 +317,25 @@ class ExperimentNode(Node):
 
     # --- recording --------------------------------------------------------------------------
 
+    def _drop(self, what: str, reason: str) -> None:
+        self._drops_by[what] = self._drops_by.get(what, 0) + 1
+        self._drops.drop(what, reason)
+
+    def _now(self) -> float:
+        return self.get_clock().now().nanoseconds * 1e-9
+
     def _on_js(self, msg: JointState) -> None:
         try:
             s = io.joint_state_to_sample(msg)
-        except io.MessageError:
+        except io.MessageError as exc:
+            self._drop('joint_states', str(exc))
+            return
+        last = -math.inf if self._last_js_t is None else self._last_js_t
+        why = io.stamp_order_error(s.t, last, self._now())
+        if why is not None:
+            # taken, a stamp years ahead would make its index the last sample's: the run
+            # would end at once with every segment and mode request sent together
+            self._drop('joint_states', why)
             return
         self._last_js_t = s.t
         self._last_js_ns = io.stamp_to_ns(msg.header.stamp)
@@ -319,7 +348,8 @@ class ExperimentNode(Node):
         d = self._log.data
         t = k * self._ts
         torque = self._exp.external_torque_at(t)
-        if self._pub_torque is not None and torque != self._torque_sent:
+        if self._pub_torque is not None:
+            # re-sent every sample: the rig side releases a torque not refreshed in time
             self._pub_torque.publish(Float64(data=float(torque)))
             self._torque_sent = torque
         d['ext_torque'][k] = torque
@@ -345,7 +375,8 @@ class ExperimentNode(Node):
             return
         try:
             s = io.joint_state_to_sample(msg)
-        except io.MessageError:
+        except io.MessageError as exc:
+            self._drop('ground_truth', str(exc))
             return
         k = self._index(s.t)
         if 0 <= k < self._n:
@@ -353,25 +384,46 @@ class ExperimentNode(Node):
             self._log.data['tau_true'][k] = s.tau
             self._gt_torque[k] = s.ext_torque   # in effect over [t_k-1, t_k]
 
+    def _values(self, msg: Float64MultiArray, what: str, n: int,
+                exact: bool = True) -> list[float] | None:
+        """Return the first ``n`` values of an array message, or None (dropped, counted)."""
+        data = list(msg.data)
+        if len(data) < n or (exact and len(data) != n):
+            self._drop(what, f'{len(data)} values, expected {n}{"" if exact else " or more"}')
+            return None
+        if not all(math.isfinite(v) for v in data[:n]):
+            self._drop(what, f'not finite: {data[:n]}')
+            return None
+        return data[:n]
+
     def _on_info(self, msg: Float64MultiArray) -> None:
-        self._infos += 1
-        if self._t_start is None or len(msg.data) < 5:
+        # (stamp s, step ms, QP ms, iterations, status); a later controller may add fields
+        data = self._values(msg, 'step_info', 5, exact=False)
+        if data is None:
             return
-        k = self._index(msg.data[0])
+        self._infos += 1
+        if self._t_start is None:
+            return
+        k = self._index(data[0])
         if 0 <= k < self._n:
-            self._log.data['solve_ms'][k] = msg.data[1]
-            self._log.data['qp_iter'][k] = msg.data[3]
-            self._step_ms.append(msg.data[1])
+            self._log.data['solve_ms'][k] = data[1]
+            self._log.data['qp_iter'][k] = data[3]
+            self._step_ms.append(data[1])
 
     def _on_sp(self, msg: Float64MultiArray) -> None:
-        if self._t_start is not None and 0 <= self._k_last < self._n and len(msg.data) == 2:
-            self._log.data['tau_cmd'][self._k_last] = msg.data
+        data = self._values(msg, 'tension_setpoint', 2)
+        if data is not None and self._t_start is not None and 0 <= self._k_last < self._n:
+            self._log.data['tau_cmd'][self._k_last] = data
 
     def _on_cmd(self, msg: Float64MultiArray) -> None:
-        if self._t_start is not None and 0 <= self._k_last < self._n and len(msg.data) == 2:
-            self._log.data['motor_vel_cmd'][self._k_last] = msg.data
+        data = self._values(msg, 'motor_velocity_command', 2)
+        if data is not None and self._t_start is not None and 0 <= self._k_last < self._n:
+            self._log.data['motor_vel_cmd'][self._k_last] = data
 
     def _on_mode(self, msg: String) -> None:
+        if msg.data not in self._modes:
+            self._drop('mode', f'unknown mode {msg.data!r} (known: {self._modes})')
+            return
         self._mode_now = msg.data
         for req in self._mode_requests:
             if req['mode'] == msg.data and 'applied_rig_t' not in req and self._last_js_t:
@@ -396,7 +448,11 @@ class ExperimentNode(Node):
     def _on_diag(self, msg: DiagnosticArray) -> None:
         for st in msg.status:
             vals = {kv.key: kv.value for kv in st.values}
-            vals['level'] = str(io.status_level(st))
+            try:
+                vals['level'] = str(io.status_level(st))
+            except (IndexError, TypeError, ValueError) as exc:
+                self._drop('diagnostics', f'{st.name}: level {st.level!r} ({exc})')
+                continue
             vals['message'] = st.message
             self._diag[st.name] = vals
 
@@ -406,9 +462,7 @@ class ExperimentNode(Node):
         if self.done.done():
             return
         self._timer.cancel()
-        if self._pub_torque is not None and self._torque_sent:
-            self._pub_torque.publish(Float64(data=0.0))   # release the end effector
-            self._torque_sent = 0.0
+        self._release_torque()
         if save:
             lost = int(np.count_nonzero(~self._received))
             log = self._log
@@ -427,6 +481,8 @@ class ExperimentNode(Node):
                 'filled_rows': filled,
                 'mode_requests': self._mode_requests,
                 'mode_refused': self._mode_refused,
+                'dropped_inputs': dict(self._drops_by),
+                'last_drop': self._drops.last_reason,
                 'diagnostics': self._diag,
                 'sample_time': self._ts,
                 'mechanism': self._p.to_dict(),
@@ -437,6 +493,56 @@ class ExperimentNode(Node):
                                    f'{log.deadline_misses} deadline misses)')
         self.exit_code = code
         self.done.set_result(code)
+
+    def _release_torque(self) -> None:
+        """Publish 0 external torque if a nonzero one was sent (release the end effector)."""
+        if self._pub_torque is None or not self._torque_sent:
+            return
+        try:
+            self._pub_torque.publish(Float64(data=0.0))
+            self._torque_sent = 0.0
+        except RCLError:
+            # Ctrl-C/SIGTERM: rclpy's signal handler shut the context down before the node is
+            # destroyed, so this publisher is dead; say it through a short-lived one.
+            if _publish_zero_torque(self.get_namespace(), self._domain_id):
+                self._torque_sent = 0.0
+
+    def destroy_node(self) -> None:
+        """Release the external torque (Ctrl-C mid-push), then destroy the node."""
+        self._release_torque()
+        super().destroy_node()
+
+
+def _publish_zero_torque(namespace: str, domain_id: int, wait: float = 1.0) -> bool:
+    """Publish 0 on ``external_torque`` from a fresh context; True if a subscriber acked it.
+
+    The rig side releases the torque by itself after its ``external_torque_timeout``; this
+    only makes it sooner when discovery of the new participant is quick. Bounded by ``wait``
+    s for discovery and as much for the acknowledgement.
+    """
+    import rclpy
+    from rclpy.duration import Duration
+    ctx = Context()
+    try:
+        rclpy.init(context=ctx, args=[], domain_id=domain_id)
+    except Exception:  # noqa: BLE001 - best effort on the way out
+        return False
+    try:
+        node = rclpy.create_node('experiment_release', namespace=namespace, context=ctx,
+                                 start_parameter_services=False,
+                                 enable_rosout=False)
+        pub = node.create_publisher(Float64, io.TOPIC_EXTERNAL_TORQUE, io.COMMAND_QOS)
+        deadline = time.monotonic() + wait
+        while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
+            time.sleep(0.005)
+        if pub.get_subscription_count() == 0:
+            return False
+        pub.publish(Float64(data=0.0))
+        return bool(pub.wait_for_all_acked(Duration(seconds=wait)))
+    except Exception:  # noqa: BLE001 - best effort on the way out
+        return False
+    finally:
+        rclpy.try_shutdown(context=ctx)
 
 
 def _fill_gaps(log: RunLog, keep_nan: tuple[str, ...] = ()) -> dict[str, int]:
