@@ -1,9 +1,18 @@
 # SPDX-License-Identifier: Apache-2.0
-"""track_5s on the ROS graph (real time, separate processes) against the lockstep loop."""
+"""Experiments on the ROS graph (real time, separate processes) against the lockstep loop.
 
-from graph_probe import fresh_domain_id
+Also the experiment node killed mid-push (kill -9) and restarted on the same graph.
+"""
+
+import json
+import signal
+import time
+
+from graph_probe import fresh_domain_id, Probe
 import numpy as np
 import pytest
+
+from tensegrity_mpc import ros_io as io
 
 pytestmark = [pytest.mark.graph, pytest.mark.slow]
 
@@ -69,3 +78,104 @@ def test_stiffness_probe_applies_its_torque_schedule_and_gives_the_probe_metrics
           [r['k_measured'] for r in ml['probe']], 'eq5', [r['k_eq5'] for r in m['probe']])
     for g, lk in zip(m['probe'], ml['probe'], strict=True):
         assert g['k_measured'] == pytest.approx(lk['k_measured'], rel=0.25)
+
+
+def _effort(probe, t0_stamp):
+    """Return (stamp s after t0_stamp, ground-truth effort) of the samples after it, sorted."""
+    gt = [(io.stamp_to_sec(m.header.stamp), m) for _, m in probe.get(io.TOPIC_GROUND_TRUTH)]
+    gt.sort(key=lambda e: e[0])
+    return [(t - t0_stamp, list(m.effort)) for t, m in gt if t > t0_stamp]
+
+
+def test_kill_9_of_the_experiment_mid_push_releases_the_torque_and_a_restart_runs(tmp_path):
+    # The experiment node is the only publisher of the external torque: killed mid-push it
+    # cannot send 0, so plant_sim releases the torque once it is not re-sent for
+    # external_torque_timeout. The controller must not notice (no fallback, set-points in the
+    # limits, cables taut), and a new experiment node runs on the same graph.
+    from tensegrity_mpc.config import load_params, mechanism_from_params
+    from tensegrity_mpc.graph_runner import (
+        build_experiment,
+        Graph,
+        start_sim_graph,
+        write_params_file,
+    )
+    from tensegrity_mpc.runlog import RunLog
+    ctrl = load_params('mpc_controller')
+    p, limits, ts = mechanism_from_params(ctrl)
+    timeout = float(load_params('plant_sim')['external_torque_timeout'])
+    args = {'levels': 2, 'settle': 1.0, 'step_time': 1.5}
+    exp = build_experiment('stiffness_probe', p, limits, args=args)
+    domain = fresh_domain_id()
+    g = Graph(tmp_path, domain_id=domain)
+    probe = None
+
+    def start_experiment(label, exp_args):
+        f = write_params_file(tmp_path / f'{label}.yaml', 'mpc_controller', None, {
+            'experiment': 'stiffness_probe', 'output': str(tmp_path / f'{label}.npz'),
+            'experiment_args': json.dumps(exp_args)})
+        return g.start('experiment', [f], label=label)
+
+    def rig_alive():
+        for n in ('plant_sim', 'mpc_controller', 'tension_loop'):
+            assert g.procs[n].poll() is None, f'{n} exited: {g.procs[n].output()[-2000:]}'
+
+    try:
+        start_sim_graph(g, tmp_path, mode=exp.mode_at(0.0), initial_theta=exp.theta0,
+                        initial_tau=list(exp.tau0))
+        probe = Probe(domain)
+        probe.wait_count(io.TOPIC_STEP_INFO, 50, timeout=60.0)
+        first = start_experiment('experiment', args)
+        # the first push (+0.02 N m) starts `settle` s into the run: wait until the plant
+        # applies it, then a little more so that the push is established
+        pushed = probe.wait_for(
+            lambda: [m for _, m in probe.get(io.TOPIC_GROUND_TRUTH) if m.effort[0] != 0.0],
+            40.0, 'the plant applying the pushed torque')
+        assert pushed[0].effort[0] == pytest.approx(0.02)
+        time.sleep(0.2)
+        rig_alive()
+        probe.clear()
+        t_kill_stamp = time.time()          # the plant stamps its samples on this clock
+        first.signal(signal.SIGKILL)
+        assert first.wait(5.0) == -signal.SIGKILL
+        time.sleep(timeout + 1.0)
+        eff = _effort(probe, t_kill_stamp)
+        assert eff and eff[0][1][0] == pytest.approx(0.02), eff[:3]   # still pushed at first
+        released = next(t for t, e in eff if e[0] == 0.0)
+        assert all(e[0] == 0.0 for t, e in eff if t >= released)
+        # The release comes at the first tick (7 ms) after the timeout, counted from the
+        # last message, which left the experiment a period before the kill unless it was
+        # starved (0.2 s of slack below); + 0.15 s above for late ticks on a loaded machine
+        # (the stamps are the plant's schedule, so a late tick shows no later than it was).
+        assert timeout - 0.2 < released < timeout + 0.15, released
+        print(f'experiment kill -9 -> external torque released {released * 1e3:.0f} ms after '
+              f'the kill (external_torque_timeout {timeout:g} s)')
+        # meanwhile the loop ran on as if nothing had happened
+        info = np.array([m.data for _, m in probe.get(io.TOPIC_STEP_INFO)])
+        window = eff[-1][0]
+        assert len(info) >= 0.6 * window / ts and np.all(info[:, 4] == 0)
+        sp = np.array([m.data for _, m in probe.get(io.TOPIC_TENSION_SETPOINT)])
+        assert len(sp) > 0
+        assert np.all((sp >= limits.tau_min - 1e-9) & (sp <= limits.tau_max + 1e-9))
+        assert min(min(e[1:]) for _, e in eff) > 1.0
+        print(f'after the kill: {len(info)} steps in {window:.2f} s, no fallback, set-points '
+              f'{sp.min():.2f}..{sp.max():.2f} N, true tensions >= '
+              f'{min(min(e[1:]) for _, e in eff):.2f} N')
+        diag = probe.wait_for(lambda: [s for s in probe.diagnostics('plant_sim')
+                                       if s[3].get('external_torque_released') == '1'],
+                              3.0, 'plant_sim diagnostics counting the release')
+        assert diag
+        # a new (short) experiment runs to the end on the same graph
+        short = {'levels': 1, 'settle': 0.5, 'step_time': 0.5}
+        second = start_experiment('experiment_2', short)
+        assert second.wait(40.0) == 0, second.output()[-2000:]
+        rig_alive()
+        log = RunLog.load_npz(str(tmp_path / 'experiment_2.npz'))
+        n = int(round(build_experiment('stiffness_probe', p, limits, args=short).duration / ts))
+        assert len(log) == n and log.meta['lost_samples'] < 0.05 * n
+        assert np.all(np.isfinite(log['theta_meas'])) and np.ptp(log['ext_torque']) > 0.0
+        mism = log.meta['ext_torque_mismatch']
+        assert mism['compared'] > 0.9 * n and mism['differ'] <= 0.02 * mism['compared']
+    finally:
+        if probe is not None:
+            probe.close()
+        g.stop()
