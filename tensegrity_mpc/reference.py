@@ -10,6 +10,22 @@ the last point held after the end.
 With only ``theta`` given (tracking), the cable references come from the null-space tension
 distribution (21)-(22) at a nominal pretension; with ``cable_1``/``cable_2`` given (stiffness
 modulation), the cable trajectory is used as is.
+
+Infeasible references (what the tension limits cannot hold):
+
+* an angle-only reference outside the feasible angle range is **clamped** sample by sample
+  to the range edge and counted (``clamped_total``): its cables follow from the clamped angle,
+  so the preview stays an equilibrium the limits allow;
+* a reference that carries cable positions is **refused** as a whole when one of its points
+  is infeasible (:meth:`StateReferenceBuilder.check_reference`: the angle, given or the one
+  the cables hold by eq. 4, outside the feasible range, or the tensions the cables imply
+  outside the limits). The cables fix both the angle and the pretension, so there is no
+  single nearest feasible point to clamp to; the node drops the reference (counted, throttled
+  warning) and keeps the previous one. Between feasible points the angle stays feasible (the
+  range is a convex cone of cable positions); should a caller build a preview of an unchecked
+  cable reference, samples whose angle is clamped get the cables of the clamped angle (the
+  pretension the given cables imply, clipped into the band) and are counted, so the preview
+  is never an angle with the cables of another.
 """
 
 from __future__ import annotations
@@ -185,6 +201,18 @@ def equilibrium_angles(p: M.MechanismParams, rho: np.ndarray) -> np.ndarray:
     return 2.0 * np.arctan2(p.L * M.SQRT2 - rho[:, 1], p.L * M.SQRT2 - rho[:, 0])
 
 
+def _is_number(v) -> bool:
+    """Whether ``v`` is a finite real number (not a bool)."""
+    return (not isinstance(v, bool) and isinstance(v, (int, float, np.integer, np.floating))
+            and math.isfinite(v))
+
+
+# Slack for reference points built exactly on a limit (lambda_max: one cable at tau_max) that
+# rounding puts a hair outside it.
+_TENSION_TOLERANCE = 1e-6   # N
+_ANGLE_TOLERANCE = 1e-9     # rad
+
+
 class StatePreview(NamedTuple):
     """Desired states over the horizon and what had to be changed to get them."""
 
@@ -208,12 +236,21 @@ class StateReferenceBuilder:
     def __init__(self, p: M.MechanismParams, limits: M.TensionLimits, sample_time: float,
                  horizon: int, pretension: float = DEFAULT_PRETENSION,
                  margin_fraction: float = 0.25, max_margin: float = 0.5) -> None:
-        if not (math.isfinite(sample_time) and sample_time > 0.0):
-            raise ValueError(f'sample_time must be finite and > 0, got {sample_time!r}')
-        if int(horizon) != horizon or horizon < 1:
+        # Each argument is checked here, naming it: a NaN margin went through np.minimum into
+        # every preview (each step then a BAD_INPUT hold), a negative one widened the band
+        # beyond the limits, and neither said so at start-up.
+        if not (_is_number(sample_time) and sample_time > 0.0):
+            raise ValueError(f'sample_time must be finite and > 0 s, got {sample_time!r}')
+        if not (_is_number(horizon) and int(horizon) == horizon and horizon >= 1):
             raise ValueError(f'horizon must be an integer >= 1, got {horizon!r}')
-        if not (math.isfinite(pretension) and pretension > 0.0):
+        if not (_is_number(pretension) and pretension > 0.0):
             raise ValueError(f'pretension must be finite and > 0 N, got {pretension!r}')
+        # The band is shrunk by this share of its width on each side: at 0.5 it is its middle.
+        if not (_is_number(margin_fraction) and 0.0 <= margin_fraction <= 0.5):
+            raise ValueError(f'margin_fraction must be finite and in [0, 0.5], got '
+                             f'{margin_fraction!r}')
+        if not (_is_number(max_margin) and max_margin >= 0.0):
+            raise ValueError(f'max_margin must be finite and >= 0 N, got {max_margin!r}')
         self.p = p
         self.limits = limits
         self.ts = float(sample_time)
@@ -242,28 +279,92 @@ class StateReferenceBuilder:
         out = np.clip(theta, lo + eps, hi - eps)
         return out, int(np.count_nonzero(np.abs(out - theta) > 2 * eps))
 
-    def build(self, ref: ReferenceTrajectory, t_k: float) -> StatePreview:
-        """Desired states at t_k + j Ts, j = 1..Hp, with t_k in the reference's own time (s)."""
-        t = t_k + self._offsets
+    def _state_columns(self, ref: ReferenceTrajectory, t: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """Return the clamped angle, the cables (None if not given) and the raw angle at t.
+
+        The raw angle is the one the reference asks for (given, or held by its cables).
+        """
         pos = ref.sample(t)
         names = ref.joint_names
         col = {n: pos[:, i] for i, n in enumerate(names)}
-        clamped = 0
         if 'theta' in col:
-            theta, _ = self.clamp_theta(col['theta'])
-            clamped = int(np.count_nonzero(theta[1:-1] != col['theta'][1:-1]))
+            raw = col['theta']
+            theta, _ = self.clamp_theta(raw)
             if 'cable_1' in col and 'cable_2' in col:
                 rho = np.stack([col['cable_1'], col['cable_2']], axis=-1)
             elif 'cable_1' in col or 'cable_2' in col:
                 rho = self._complete_cables(theta, col)
             else:
-                rho = self.cable_reference(theta)
-        elif 'cable_1' in col and 'cable_2' in col:
+                return theta, None, raw
+            return theta, rho, raw
+        if 'cable_1' in col and 'cable_2' in col:
             rho = np.stack([col['cable_1'], col['cable_2']], axis=-1)
-            theta = equilibrium_angles(self.p, rho)
-        else:
-            raise ValueError(f'a reference with joints {list(names)} does not define the state: '
-                             'give theta, or both cable_1 and cable_2')
+            raw = equilibrium_angles(self.p, rho)
+            return self.clamp_theta(raw)[0], rho, raw
+        raise ValueError(f'a reference with joints {list(names)} does not define the state: '
+                         'give theta, or both cable_1 and cable_2')
+
+    def implied_tensions(self, theta: np.ndarray, rho: np.ndarray) -> np.ndarray:
+        """Tensions (n, 2) (N) of cables rho (n, 2) (m) with the end effector at theta (n,)."""
+        h = 0.5 * np.asarray(theta, dtype=float)
+        geom = np.stack([2.0 * self.p.L * np.cos(h), 2.0 * self.p.L * np.sin(h)], axis=-1)
+        return self.p.k * (np.asarray(rho, dtype=float) + geom - self.p.L * M.SQRT2)
+
+    def check_reference(self, ref: ReferenceTrajectory) -> None:
+        """Raise ValueError naming the first infeasible point of a reference with cables.
+
+        A point is infeasible when its angle (given, or held by the cables, eq. 4) lies
+        outside the feasible range or the tensions its cables imply at that angle lie
+        outside the limits. Angle-only references pass: they are clamped sample by sample.
+        """
+        if not any(ref.has(n) for n in ('cable_1', 'cable_2')):
+            return
+        t = ref.times
+        _, rho, raw = self._state_columns(ref, t)
+        lo, hi = self.theta_range
+        out = (raw < lo - _ANGLE_TOLERANCE) | (raw > hi + _ANGLE_TOLERANCE)
+        if np.any(out):
+            i = int(np.argmax(out))
+            raise ValueError(
+                f'reference point {i} (t = {t[i]:g} s) asks for an angle of '
+                f'{math.degrees(raw[i]):.1f} deg, outside the feasible range '
+                f'[{math.degrees(lo):.1f}, {math.degrees(hi):.1f}] deg of the tension limits')
+        tau = self.implied_tensions(raw, rho)
+        lim = self.limits
+        bad = np.any((tau < lim.tau_min - _TENSION_TOLERANCE)
+                     | (tau > lim.tau_max + _TENSION_TOLERANCE), axis=1)
+        if np.any(bad):
+            i = int(np.argmax(bad))
+            raise ValueError(
+                f'reference point {i} (t = {t[i]:g} s): its cables {rho[i].tolist()} m imply '
+                f'tensions {np.round(tau[i], 3).tolist()} N at '
+                f'{math.degrees(raw[i]):.1f} deg, outside [{lim.tau_min:g}, {lim.tau_max:g}] N')
+
+    def _cables_at(self, theta: np.ndarray, rho: np.ndarray) -> np.ndarray:
+        """Equilibrium cables at theta keeping the pretension rho implies, inside the band."""
+        tau = self.implied_tensions(theta, rho)
+        h = 0.5 * theta
+        lam = (tau[:, 0] * np.cos(h) + tau[:, 1] * np.sin(h)) / self.p.L
+        lo, hi = lambda_band(self.p, self.limits, theta)
+        # Garbage cables (inf - inf) give no pretension: take the lowest the limits allow.
+        lam = np.clip(np.nan_to_num(lam, nan=-np.inf), lo, hi)
+        return equilibrium_rho(self.p, theta, equilibrium_tensions(self.p, theta, lam))
+
+    def build(self, ref: ReferenceTrajectory, t_k: float) -> StatePreview:
+        """Desired states at t_k + j Ts, j = 1..Hp, with t_k in the reference's own time (s)."""
+        t = t_k + self._offsets
+        names = ref.joint_names
+        theta, rho, raw = self._state_columns(ref, t)
+        moved = theta != raw
+        clamped = int(np.count_nonzero(moved[1:-1]))
+        if rho is None:
+            rho = self.cable_reference(theta)
+        elif np.any(moved):
+            # Cables given with an angle that had to be clamped: the cables of the clamped
+            # angle, or the preview would ask for an angle and the cables of another.
+            rho = rho.copy()
+            rho[moved] = self._cables_at(theta[moved], rho[moved])
         x = np.empty((self.hp + 2, M.NX))
         x[:, 0:2] = rho
         x[:, 2] = theta
@@ -272,7 +373,7 @@ class StateReferenceBuilder:
         # tension distribution), not with a velocity the cables cannot follow.
         x[:, 3:] = np.gradient(x[:, :3], self.ts, axis=0)
         x_ref = x[1:-1].copy()
-        if ref.has_velocities and 'theta' in col and clamped == 0:
+        if ref.has_velocities and 'theta' in names and clamped == 0:
             # Given velocities are exact where the interpolation is not (at knots).
             x_ref[:, 5] = ref.sample_velocity(t[1:-1])[:, names.index('theta')]
         self.clamped_total += clamped

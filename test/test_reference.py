@@ -154,3 +154,90 @@ def test_a_reference_that_does_not_define_the_state_is_refused():
     ref = ReferenceTrajectory([0.0], ['cable_1'], [[0.0]])
     with pytest.raises(ValueError, match='give theta'):
         StateReferenceBuilder(P, LIM, TS, 3).build(ref, 0.0)
+
+
+@pytest.mark.parametrize('kwargs, match', [
+    ({'margin_fraction': math.nan}, 'margin_fraction'),
+    ({'margin_fraction': -0.01}, 'margin_fraction'),
+    ({'margin_fraction': 0.51}, 'margin_fraction'),
+    ({'max_margin': -1.0}, 'max_margin'),
+    ({'max_margin': math.nan}, 'max_margin'),
+    ({'max_margin': math.inf}, 'max_margin'),
+    ({'pretension': math.inf}, 'pretension'),
+    ({'pretension': -8.6}, 'pretension'),
+    ({'pretension': '8.6'}, 'pretension'),
+    ({'sample_time': math.nan}, 'sample_time'),
+    ({'sample_time': 0.0}, 'sample_time'),
+    ({'horizon': 0}, 'horizon'),
+    ({'horizon': 2.5}, 'horizon'),
+    ({'horizon': math.nan}, 'horizon'),
+])
+def test_builder_arguments_are_checked_naming_them(kwargs, match):
+    args = {'sample_time': TS, 'horizon': 10, **kwargs}
+    with pytest.raises(ValueError, match=match):
+        StateReferenceBuilder(P, LIM, **args)
+
+
+def test_the_margins_keep_the_pretension_inside_the_limits():
+    # margin_fraction 0.5 is the band's middle; a negative max_margin is refused (above), so
+    # the reference never leaves [tau_min, tau_max].
+    th = np.linspace(45.0, 135.0, 19) * DEG
+    for frac, mm in ((0.0, 0.0), (0.5, 100.0), (0.25, 0.5)):
+        b = StateReferenceBuilder(P, LIM, TS, 3, pretension=50.0, margin_fraction=frac,
+                                  max_margin=mm)
+        tau = np.array([M.cable_tensions(P, r, t) for r, t in
+                        zip(b.cable_reference(th), th, strict=True)])
+        assert np.all(tau >= LIM.tau_min - 1e-9) and np.all(tau <= LIM.tau_max + 1e-9)
+
+
+def _rho(theta_deg, tau):
+    return M.rho_for_tensions(P, theta_deg * DEG, np.asarray(tau, dtype=float))
+
+
+@pytest.mark.parametrize('names, pos, match', [
+    (['cable_1', 'cable_2'], [[5.0, -5.0]], 'angle of 268.4 deg'),
+    (['cable_1', 'cable_2'], [[*_rho(90.0, (8.0, 8.0))], [*_rho(170.0, (8.0, 8.0))]],
+     r'point 1 \(t = 1 s\) asks for an angle of 191.0 deg'),
+    (['theta', 'cable_1', 'cable_2'], [[170.0 * DEG, *_rho(170.0, (8.0, 8.0))]],
+     'angle of 170.0 deg'),
+    (['cable_1', 'cable_2'], [[*_rho(90.0, (12.0, 12.0))]], r'tensions \[12.0, 12.0\] N'),
+    (['theta', 'cable_1', 'cable_2'], [[90.0 * DEG, *_rho(90.0, (3.0, 6.0))]],
+     r'tensions \[3.0, 6.0\] N at 90.0 deg'),
+    (['theta', 'cable_2'], [[90.0 * DEG, _rho(90.0, (11.0, 11.0))[1]]], 'tensions'),
+])
+def test_infeasible_cable_references_are_refused_naming_the_point(names, pos, match):
+    ref = ReferenceTrajectory(np.arange(len(pos), dtype=float), names, pos)
+    with pytest.raises(ValueError, match=match):
+        StateReferenceBuilder(P, LIM, TS, 10).check_reference(ref)
+
+
+def test_feasible_references_pass_the_check_including_the_shipped_experiments():
+    from tensegrity_mpc import experiments as E
+    b = StateReferenceBuilder(P, LIM, TS, 10)
+    b.check_reference(ReferenceTrajectory([0.0], ['theta'], [[170.0 * DEG]]))  # clamped
+    exps = [E.stiffness_experiment(P, LIM), E.stiffness_probe_experiment(P, LIM)]
+    segs = [s for e in exps for s in e.segments]
+    assert any('cable_1' in s.joint_names for s in segs)
+    for s in segs:
+        b.check_reference(ReferenceTrajectory(s.times, s.joint_names, s.positions,
+                                              s.velocities))
+
+
+@pytest.mark.parametrize('names, pos', [
+    (['cable_1', 'cable_2'], [[5.0, -5.0]]),
+    (['cable_1', 'cable_2'], [[*_rho(170.0, (8.0, 8.0))]]),
+    (['theta', 'cable_1', 'cable_2'], [[170.0 * DEG, *_rho(170.0, (8.0, 8.0))]]),
+])
+def test_an_unchecked_cable_reference_outside_the_range_gets_the_cables_of_the_clamped_angle(
+        names, pos):
+    b = StateReferenceBuilder(P, LIM, TS, 10)
+    pv = b.build(ReferenceTrajectory([0.0], names, pos), 0.0)
+    _, hi = b.theta_range
+    assert pv.clamped == 10 and b.clamped_total == 10
+    np.testing.assert_allclose(pv.x_ref[:, 2], hi, atol=1e-8)
+    # consistent: the cables hold the clamped angle, with tensions inside the limits
+    np.testing.assert_allclose(equilibrium_angles(P, pv.x_ref[:, :2]), pv.x_ref[:, 2],
+                               atol=1e-9)
+    tau = np.array([M.cable_tensions(P, x[:2], x[2]) for x in pv.x_ref])
+    assert np.all(tau >= LIM.tau_min - 1e-6) and np.all(tau <= LIM.tau_max + 1e-6)
+    assert np.all(np.isfinite(pv.x_ref))
