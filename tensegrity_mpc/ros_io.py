@@ -167,8 +167,18 @@ def state_to_joint_state(t: float, x: Sequence[float], tau: Sequence[float],
     return joint_state_msg(t, x[2], (x[0], x[1]), x[5], (x[3], x[4]), tau, ext_torque)
 
 
+def _check_stamp(stamp: TimeMsg, what: str) -> None:
+    """Raise MessageError if a Time/Duration is not a normalised, non-negative time."""
+    # nanosec is a uint32: up to 4.29 s more than sec says, which no publisher means.
+    if stamp.nanosec >= 1_000_000_000:
+        raise MessageError(f'{what} has nanosec {stamp.nanosec} (must be < 1e9)')
+    if stamp.sec < 0:
+        raise MessageError(f'{what} is negative ({stamp.sec} s)')
+
+
 def joint_state_to_sample(msg: JointState) -> JointSample:
     """Parse a ``joint_states`` message (names in any order); raise MessageError if malformed."""
+    _check_stamp(msg.header.stamp, 'header.stamp')
     # The common case (names in the published order, three finite values each) in scalar
     # Python: it runs on the loop's critical path in two nodes, where numpy's per-call
     # overhead was most of the parse (15 us warm, 3-5x that after a period asleep). Anything
@@ -332,13 +342,19 @@ def trajectory_from_msg(msg: JointTrajectory) -> TrajectoryData:
         raise MessageError(f'reference repeats joint names: {list(names)}')
     if not msg.points:
         raise MessageError('reference has no points')
+    _check_stamp(msg.header.stamp, 'reference header.stamp')
     m = len(names)
+    for i, p in enumerate(msg.points):
+        # A negative time_from_start would put a point before the reference's own start.
+        _check_stamp(p.time_from_start, f'reference point {i} time_from_start')
     times = np.array([stamp_to_sec(p.time_from_start) for p in msg.points])
     if np.any(np.diff(times) <= 0.0):
         raise MessageError('reference time_from_start must be strictly increasing')
     pos = []
     vel = []
-    has_vel = all(len(p.velocities) > 0 for p in msg.points)
+    # Velocities on every point or on none: given on some only, they were dropped without a
+    # word (the preview then differentiated positions where the sender meant velocities).
+    has_vel = any(len(p.velocities) > 0 for p in msg.points)
     for i, p in enumerate(msg.points):
         if len(p.positions) != m:
             raise MessageError(f'reference point {i} has {len(p.positions)} positions for '
@@ -347,7 +363,8 @@ def trajectory_from_msg(msg: JointTrajectory) -> TrajectoryData:
         if has_vel:
             if len(p.velocities) != m:
                 raise MessageError(f'reference point {i} has {len(p.velocities)} velocities '
-                                   f'for {m} joint names')
+                                   f'for {m} joint names (velocities go on every point or '
+                                   'on none)')
             vel.append(list(p.velocities))
     positions = np.asarray(pos, dtype=float)
     if not np.all(np.isfinite(positions)):
