@@ -13,6 +13,11 @@ A set-point outside the tension limits ``[limits.tau_min, limits.tau_max]`` is c
 them (counted as ``clamped_setpoints``, diagnostics WARN), so whatever the MPC publishes, the
 tension this loop commands stays within the limits.
 
+A ``joint_states`` sample that is malformed, not newer than the last one or stamped more than
+``ros_io.FUTURE_STAMP_TOLERANCE`` ahead of the node's clock is dropped and counted
+(``dropped_inputs``, ``last_drop``, throttled warning); the loop steps on the next honest one.
+Every refused parameter set counts in ``rejected_parameter_sets``.
+
 It measures sensor-stamp -> motor-command latency (ROS time at publish minus the measurement's
 stamp) and reports median/p99 in diagnostics.
 """
@@ -24,8 +29,10 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
@@ -52,6 +59,8 @@ class TensionLoop(Node):
     """Inner tension loop node."""
 
     def __init__(self, **kwargs) -> None:
+        self._rejected_sets = 0           # every refused parameter set, see _count_refusals
+        self._in_set = False
         super().__init__(NODE_NAME, **kwargs)
         from tensegrity_mpc.tension_control import TensionControlConfig, TensionController
         defaults = io.merge_defaults(NODE_DEFAULTS, load_params(NODE_NAME))
@@ -63,6 +72,7 @@ class TensionLoop(Node):
         from tensegrity_mpc.config import mechanism_from_params
         _, limits, _ = mechanism_from_params(params)
         self._tau_lo, self._tau_hi = limits.tau_min, limits.tau_max
+        self._tau_bound = 3.0 * limits.tau_max     # the MPC's plausibility bound, mpc.py
         self._clamped = 0
 
         self._pub = self.create_publisher(Float64MultiArray, io.TOPIC_MOTOR_VELOCITY,
@@ -91,6 +101,34 @@ class TensionLoop(Node):
         self.create_timer(1.0, self._publish_diagnostics,
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
 
+    def set_parameters(self, parameter_list: list[Parameter]) -> list[SetParametersResult]:
+        """Set parameters one at a time (rclpy); each refusal counts as a rejected set."""
+        return self._count_refusals(super().set_parameters, parameter_list)
+
+    def set_parameters_atomically(self, parameter_list: list[Parameter]) -> SetParametersResult:
+        """Set parameters all at once (rclpy, and the SetParameters services); count a refusal."""
+        return self._count_refusals(super().set_parameters_atomically, parameter_list)
+
+    def _count_refusals(self, call, parameter_list):
+        # As in mpc_controller: rclpy's descriptor checks (type, range, read-only) refuse
+        # before any callback of ours runs, so the count wraps both public entry points (the
+        # parameter services call set_parameters_atomically); the flag counts a set once.
+        outer = not self._in_set
+        self._in_set = True
+        try:
+            out = call(parameter_list)
+        except Exception:
+            if outer:
+                self._rejected_sets += 1     # e.g. not declared: the service refuses it too
+            raise
+        finally:
+            if outer:
+                self._in_set = False
+        if outer:
+            self._rejected_sets += sum(
+                not r.successful for r in (out if isinstance(out, list) else [out]))
+        return out
+
     def _post_set(self, parameters) -> None:
         for prm in parameters:
             if prm.name == 'setpoint_timeout_cycles':
@@ -102,8 +140,18 @@ class TensionLoop(Node):
         except io.MessageError as exc:
             self._drops.drop('joint_states', str(exc))
             return
-        if s.t <= self._last_stamp:
-            self._drops.drop('joint_states', f'stamp {s.t:.6f} s not newer than the last')
+        # A far-future stamp taken as the newest made every honest sample after it 'not
+        # newer': the loop never stepped again.
+        why = io.stamp_order_error(s.t, self._last_stamp, self._clock.now().nanoseconds * 1e-9)
+        if why is not None:
+            self._drops.drop('joint_states', why)
+            return
+        t0, t1 = float(s.tau[0]), float(s.tau[1])
+        if abs(t0) > self._tau_bound or abs(t1) > self._tau_bound:
+            # No cable carries this (the MPC refuses it too): fed to the PI loop, a finite
+            # 1e300 N left its integrator absurd for good.
+            self._drops.drop('joint_states', f'tensions {s.tau.tolist()} N beyond '
+                                             f'{self._tau_bound:g} N (3 tau_max)')
             return
         self._last_stamp = s.t
         if self._pending is not None and self._setpoint is not None and not self._stopped:
@@ -150,7 +198,10 @@ class TensionLoop(Node):
         t0 = time.perf_counter()
         cmd = np.asarray(self._tc.step(sp, s.tau), dtype=float)
         if not (math.isfinite(float(cmd[0])) and math.isfinite(float(cmd[1]))):
-            self._drops.drop('tension controller output', f'not finite: {cmd.tolist()}')
+            self._drops.drop('tension controller output', f'not finite: {cmd.tolist()} '
+                                                          '(controller reset)')
+            # A NaN integrator stays NaN: without the reset the loop never commanded again.
+            self._tc.reset(self._cmd)
             return
         self._pub.publish(self._cmd_msg.fill(cmd))
         self._step_stats.add(time.perf_counter() - t0)
@@ -181,6 +232,7 @@ class TensionLoop(Node):
                   'command': self._cmd.tolist(),
                   'dropped_inputs': self._drops.count, 'last_drop': self._drops.last_reason,
                   'clamped_setpoints': self._clamped,
+                  'rejected_parameter_sets': self._rejected_sets,
                   'tension_limits': [self._tau_lo, self._tau_hi]}
         values.update(self.latency_summary())
         self._diag_drops = self._drops.count
