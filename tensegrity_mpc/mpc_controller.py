@@ -8,20 +8,35 @@ formulation; the velocity formulation publishes ``motor_velocity_command`` direc
 
 Parameters (``ros2 param describe`` shows every descriptor):
 
-* ``mode`` (tracking | tracking_fast | stiffness, the presets of the config) and the live
-  weights ``q_diag`` / ``r_diag``. Setting ``mode`` also sets ``q_diag``/``r_diag`` to the
-  preset's values in the same atomic set (pre-set callback), so ``ros2 param get`` always
-  shows the weights in use; setting the weights directly overrides the preset.
+* ``mode`` (one of the presets of the config: tracking, tracking_fast, stiffness,
+  hold_cables as shipped) and the live weights ``q_diag`` / ``r_diag``. Setting ``mode``
+  also sets ``q_diag``/``r_diag`` to the preset's values in the same atomic set (pre-set
+  callback), so ``ros2 param get`` always shows the weights in use; setting the weights
+  directly overrides the preset.
 * Everything else (horizons, sample time, limits, formulation, presets, solver) is read-only.
 
 A change is validated in the on-set callback (refused with a reason naming the value, the
 controller keeps its weights) and handed to the core with ``request_mode``/``request_weights``
 in the post-set callback; the core commits it at the start of the next step, never half-way.
+Every refused set counts in ``rejected_parameter_sets``, also those rclpy's descriptor checks
+(type, range, read-only) refuse before the on-set callback runs.
 The mode in use is echoed on the latched ``mpc_controller/mode`` after the step that applied it.
 
 Stale measurements (none for ``stale_cycles`` periods) stop the controller from publishing
 (the inner loop and the actuator side then go safe on their own) and turn diagnostics ERROR;
 when samples return, the estimator restarts from the first one.
+
+Inputs the node does not take, each counted in ``dropped_inputs`` with the reason in
+``last_drop`` and a warning at most every 2 s: malformed ``joint_states`` (NaN/inf, lengths,
+names, a stamp's nanoseconds >= 1e9), a stamp not newer than the last sample's or more than
+``ros_io.FUTURE_STAMP_TOLERANCE`` ahead of the node's clock (taken, it would make every honest
+sample after it look old), and references ``ros_io.trajectory_from_msg`` or
+``StateReferenceBuilder.check_reference`` refuse (a reference carrying cable positions
+outside the feasible set is refused, an angle-only one is clamped: ``reference_clamped``).
+A reference stamped more than a period before the step that takes it is used (from where it
+is by then) but counted (``reference_late``) and warned about. The velocity formulation's
+softened steps (tension rows relaxed by the QP's slack) are counted (``softened_steps``,
+``max_slack``, ``last_slack``) and warned about.
 """
 
 from __future__ import annotations
@@ -31,6 +46,7 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -57,8 +73,8 @@ SCHEMA = {
     'horizon_p': io.ParamSpec('prediction horizon Hp (steps)', read_only=True, lo=1, hi=500),
     'horizon_u': io.ParamSpec('control horizon Hu <= Hp (steps)', read_only=True, lo=1,
                               hi=500),
-    'mode': io.ParamSpec('weight preset in use; setting it also sets q_diag and r_diag',
-                         choices=('tracking', 'tracking_fast', 'stiffness')),
+    # The choices are the configured presets, filled in when the node has read them.
+    'mode': io.ParamSpec('weight preset in use; setting it also sets q_diag and r_diag'),
     'limits.tau_min': io.ParamSpec('lowest cable tension (N)', read_only=True, lo=0.0,
                                    hi=1000.0),
     'limits.tau_max': io.ParamSpec('highest cable tension (N)', read_only=True, lo=0.0,
@@ -66,6 +82,10 @@ SCHEMA = {
     'stale_cycles': io.ParamSpec('periods without a measurement before the controller holds',
                                  lo=1, hi=1000),
 }
+
+
+# reference.* parameters, passed to StateReferenceBuilder under these names.
+_REFERENCE_ARGS = ('pretension', 'margin_fraction', 'max_margin')
 
 
 def _weights_schema(nx: int) -> dict[str, io.ParamSpec]:
@@ -80,6 +100,8 @@ class MPCController(Node):
     """MPC node: measurements in, tension set-points out."""
 
     def __init__(self, **kwargs) -> None:
+        self._rejected_sets = 0           # every refused parameter set, see _count_refusals
+        self._in_set = False
         super().__init__(NODE_NAME, **kwargs)
         from tensegrity_mpc.estimator import StateEstimator
         from tensegrity_mpc.mpc import MPC, MPCConfig
@@ -93,6 +115,13 @@ class MPCController(Node):
         self._mpc = MPC(self._p, self._limits, self._cfg)
         self._nx, self._nu = self._cfg.nx, self._cfg.nu
         preset = self._cfg.presets[self._cfg.mode]
+        # Described with the presets of this formulation's configuration, so that
+        # `ros2 param describe` lists every mode a set accepts (hold_cables too).
+        d = self.describe_parameter('mode')
+        d.additional_constraints = io.descriptor(
+            'mode', self._cfg.mode, io.ParamSpec('', choices=tuple(self._cfg.presets))
+        ).additional_constraints
+        self.set_descriptor('mode', d)
         # The weights in use are parameters too; their defaults are the start mode's preset,
         # an override (params file, -p) replaces them from the first step.
         weights = io.declare_from_defaults(
@@ -103,9 +132,16 @@ class MPCController(Node):
         self._velocity_out = self._cfg.formulation == 'velocity'
         self._cmd_label = 'motor_velocity' if self._velocity_out else 'tension'
         ref_kw = {k: float(v) for k, v in (params.get('reference') or {}).items()
-                  if k in ('pretension', 'margin_fraction', 'max_margin')}
-        self._builder = StateReferenceBuilder(self._p, self._limits, self._ts,
-                                              self._cfg.horizon_p, **ref_kw)
+                  if k in _REFERENCE_ARGS}
+        try:
+            self._builder = StateReferenceBuilder(self._p, self._limits, self._ts,
+                                                  self._cfg.horizon_p, **ref_kw)
+        except ValueError as exc:
+            # The builder names its argument: say which parameter that is.
+            why = str(exc)
+            if why.split(' ', 1)[0] in _REFERENCE_ARGS:
+                why = f'reference.{why}'
+            raise ConfigError(f'{NODE_NAME}: {why}') from None
         self._previews = PreviewCache(self._builder)
         self._est = StateEstimator(self._p, self._ts)
 
@@ -132,6 +168,14 @@ class MPCController(Node):
                                  io.LATCHED_QOS)
 
         self._drops = io.DropCounter(self)
+        # Throttled warnings of their own, so that a flood of drops does not hide them.
+        self._late_log = io.DropCounter(self)
+        self._slack_log = io.DropCounter(self)
+        self._clamp_log = io.DropCounter(self)
+        self._est_log = io.DropCounter(self)
+        self._est_resets = 0
+        self._clamped_seen = 0
+        self._diag_softened = 0
         self._ref = None                  # ReferenceTrajectory in use
         self._ref_start: float | None = None
         self._new_ref = None              # (ReferenceTrajectory, start or None) to switch to
@@ -150,8 +194,11 @@ class MPCController(Node):
         self._iterations = 0
         self._status = 0
         self._fallbacks = 0
+        self._ref_late = 0                # references stamped more than a period late
+        self._softened = 0                # steps whose plan needed the tension-row slack
+        self._max_slack = 0.0             # N
+        self._last_slack = 0.0            # N
         self._mode_published = None
-        self._rejected_sets = 0
         self._diag_drops = 0
         self._clock = self.get_clock()
         self._publish_mode()
@@ -163,6 +210,37 @@ class MPCController(Node):
             f'Hu {self._cfg.horizon_u}, Ts {self._ts * 1e3:.1f} ms, mode {self._mpc.mode}')
 
     # --- parameters -------------------------------------------------------------------------
+
+    def set_parameters(self, parameter_list: list[Parameter]) -> list[SetParametersResult]:
+        """Set parameters one at a time (rclpy); each refusal counts as a rejected set."""
+        return self._count_refusals(super().set_parameters, parameter_list)
+
+    def set_parameters_atomically(self, parameter_list: list[Parameter]) -> SetParametersResult:
+        """Set parameters all at once (rclpy, and the SetParameters services); count a refusal."""
+        return self._count_refusals(super().set_parameters_atomically, parameter_list)
+
+    def _count_refusals(self, call, parameter_list):
+        # rclpy refuses a wrong type, an out-of-range or a read-only value in its descriptor
+        # checks before the on-set callback runs, so counting in that callback missed them.
+        # Both public entry points are wrapped (the parameter services call
+        # set_parameters_atomically, once per parameter for SetParameters); the flag keeps a
+        # set counted once should one of them call the other.
+        outer = not self._in_set
+        self._in_set = True
+        try:
+            out = call(parameter_list)
+        except Exception:
+            # e.g. ParameterNotDeclaredException: the service answers it as a refusal too
+            if outer:
+                self._rejected_sets += 1
+            raise
+        finally:
+            if outer:
+                self._in_set = False
+        if outer:
+            self._rejected_sets += sum(
+                not r.successful for r in (out if isinstance(out, list) else [out]))
+        return out
 
     def _check_start_weights(self, weights: dict) -> None:
         from tensegrity_mpc.mpc import validate_weights
@@ -189,25 +267,21 @@ class MPCController(Node):
         from tensegrity_mpc.mpc import validate_weights
         q = r = None
         for prm in parameters:
+            # stale_cycles needs no check here: its descriptor's range (>= 1) refuses first.
             if prm.name == 'mode':
                 if prm.value not in self._cfg.presets:
-                    self._rejected_sets += 1
                     return io.rejected(f'mode {prm.value!r} is not a preset; known: '
                                        f'{sorted(self._cfg.presets)}')
             elif prm.name == 'q_diag':
                 q = list(prm.value)
             elif prm.name == 'r_diag':
                 r = list(prm.value)
-            elif prm.name == 'stale_cycles' and int(prm.value) < 1:
-                self._rejected_sets += 1
-                return io.rejected(f'stale_cycles must be >= 1, got {prm.value!r}')
         if q is not None or r is not None:
             cur = self._pending_weights()
             try:
                 validate_weights(NODE_NAME, cur.q if q is None else q,
                                  cur.r if r is None else r, self._nx, self._nu)
             except ConfigError as exc:
-                self._rejected_sets += 1
                 return io.rejected(str(exc))
         return io.accepted()
 
@@ -244,6 +318,8 @@ class MPCController(Node):
             if 'theta' not in tr.names and not {'cable_1', 'cable_2'} <= set(tr.names):
                 raise io.MessageError(f'joints {list(tr.names)} do not define the state: give '
                                       'theta, or both cable_1 and cable_2')
+            # Cable positions outside the feasible set: refused (reference.py says why).
+            self._builder.check_reference(ref)
         except (io.MessageError, ValueError) as exc:
             self._drops.drop('reference', str(exc))
             return
@@ -257,9 +333,11 @@ class MPCController(Node):
         except io.MessageError as exc:
             self._drops.drop('joint_states', str(exc))
             return
-        if s.t <= self._last_t:
-            self._drops.drop('joint_states', f'stamp {s.t:.6f} s not newer than the last '
-                                             f'{self._last_t:.6f} s')
+        # A stamp far ahead of this node's clock is refused, not taken as the newest: taken,
+        # it made every honest sample after it 'not newer' and the controller stale for good.
+        why = io.stamp_order_error(s.t, self._last_t, rx_ns * 1e-9)
+        if why is not None:
+            self._drops.drop('joint_states', why)
             return
         self._last_t = s.t
         self._last_rx = time.monotonic()
@@ -300,6 +378,7 @@ class MPCController(Node):
             self._ref_start = s.t if start is None else start
             self._new_ref = None
             self._previews.set_reference(self._ref, self._ref_start)
+            self._check_late(s.t)
         if self._ref is None:
             # No reference yet: hold the angle and cables where the rig is.
             self._ref = ReferenceTrajectory([0.0], list(io.JOINT_NAMES),
@@ -307,6 +386,17 @@ class MPCController(Node):
             self._ref_start = s.t
             self._previews.set_reference(self._ref, self._ref_start)
         x_hat = np.asarray(self._est.update(s), dtype=float)
+        if not (0.0 < x_hat[2] < math.pi and np.all(np.isfinite(x_hat))):
+            # One finite garbage sample (an angle or a tension of 1e300) left the filter's
+            # state absurd for good: every later step was a BAD_INPUT hold. Restart it from
+            # this sample; if the sample itself is the garbage, the MPC refuses it (hold) and
+            # the next one restarts the filter again.
+            self._est_resets += 1
+            self._est_log.warn_throttled(
+                f'state estimate {x_hat.tolist()} is implausible: estimator restarted from the '
+                f'sample at {s.t:.6f} s; {self._est_resets} restart(s) so far')
+            self._est.reset()
+            x_hat = np.asarray(self._est.update(s), dtype=float)
         x_ref = self._previews.preview(s.t)
         res = self._mpc.step(x_hat, x_ref, s.tau, self._est.bias_torque)
         out = res.motor_velocity_command if self._velocity_out else res.tension_setpoint
@@ -321,6 +411,12 @@ class MPCController(Node):
         self._status = int(res.status)
         if self._status != 0:
             self._fallbacks += 1
+        self._count_slack(res)
+        if self._builder.clamped_total != self._clamped_seen:
+            self._clamped_seen = self._builder.clamped_total
+            self._clamp_log.warn_throttled(
+                f'reference outside the feasible angle range: clamped to its edge; '
+                f'{self._clamped_seen} preview sample(s) clamped so far')
         self._pub_info.publish(io.array_msg(
             [s.t, step_s * 1e3, qp_s * 1e3, float(res.iterations), float(res.status)],
             'step_info'))
@@ -328,6 +424,33 @@ class MPCController(Node):
         if self._mpc.mode != self._mode_published:
             self._publish_mode()
         self._previews.prefetch()
+
+    def _check_late(self, t: float) -> None:
+        """Count and warn about a reference that started more than a period before t (s)."""
+        # Used anyway (from where it is by now: the stamp may be the sender's 'now', and a
+        # late reference is better than none), but never silently: the controller jumps into
+        # its middle or to its end. Within one period is the normal 'start now' delay.
+        late = t - self._ref_start
+        if late <= self._ts:
+            return
+        self._ref_late += 1
+        where = ('past its end: holding its last point' if late > self._ref.duration
+                 else f'from {late:.3f} s into it')
+        self._late_log.warn_throttled(
+            f'reference stamped {late:.3f} s before the step that takes it: used {where}; '
+            f'{self._ref_late} late reference(s) so far')
+
+    def _count_slack(self, res) -> None:
+        """Count a step whose plan needed the QP's slack on the tension rows, and warn."""
+        slack = 0.0 if res.plan is None else float(res.plan.slack)
+        self._last_slack = slack
+        if slack <= 0.0:
+            return
+        self._softened += 1
+        self._max_slack = max(self._max_slack, slack)
+        self._slack_log.warn_throttled(
+            f'step softened: the plan violates the tension limits by {slack:.3g} N (QP slack); '
+            f'{self._softened} softened step(s) so far, largest {self._max_slack:.3g} N')
 
     def _publish_mode(self) -> None:
         self._mode_published = self._mpc.mode
@@ -344,6 +467,8 @@ class MPCController(Node):
             level, text = io.WARN, f'fallback (status {self._status})'
         elif self._drops.count != self._diag_drops:
             level, text = io.WARN, 'running; dropped inputs in the last second'
+        elif self._softened != self._diag_softened:
+            level, text = io.WARN, 'running; softened tension limits in the last second'
         else:
             level, text = io.OK, 'running'
         w = self._mpc.weights
@@ -358,12 +483,16 @@ class MPCController(Node):
             'dropped_inputs': self._drops.count, 'last_drop': self._drops.last_reason,
             'stale_events': self._stale_events, 'rejected_parameter_sets': self._rejected_sets,
             'reference_clamped': self._builder.clamped_total,
+            'reference_late': self._ref_late, 'estimator_resets': self._est_resets,
+            'softened_steps': self._softened, 'max_slack': self._max_slack,
+            'last_slack': self._last_slack,
             'q_diag': list(w.q), 'r_diag': list(w.r),
             'preview_chunks': self._previews.chunks_built,
             **self._rx_latency.summary('input_latency'),
             **self._tx_latency.summary('setpoint_latency'),
         }
         self._diag_drops = self._drops.count
+        self._diag_softened = self._softened
         st = io.diagnostic_status(f'{self.get_name()}: MPC', 'controller', level, text, values)
         self._pub_diag.publish(io.diagnostic_array(self, [st]))
 

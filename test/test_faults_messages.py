@@ -48,6 +48,11 @@ def _bad_joint_states():
         for k, v in fields.items():
             setattr(m, k, v)
         return m
+
+    def stamp(sec, nanosec):
+        m = _js(1.007)
+        m.header.stamp.sec, m.header.stamp.nanosec = sec, nanosec
+        return m
     return [
         ('nan position', mod(position=[math.nan, 0.0, 0.0]), 'not finite'),
         ('inf velocity', mod(velocity=[0.0, math.inf, 0.0]), 'not finite'),
@@ -60,6 +65,10 @@ def _bad_joint_states():
         ('two names', mod(name=['theta', 'cable_1']), 'joint names'),
         ('older stamp', _js(0.993), 'not newer'),
         ('same stamp', _js(1.000), 'not newer'),
+        # taken, it made every later sample 'not newer': the controller stale for good
+        ('future stamp', stamp(2**31 - 1, 0), 'ahead of the receiving clock'),
+        ('nanosec out of range', stamp(1, 2_000_000_000), 'nanosec'),
+        ('negative stamp', stamp(-5, 0), 'negative'),
     ]
 
 
@@ -104,6 +113,15 @@ def _bad_references():
     nanpos = pts([0.0, 1.0], ['theta'], [[1.5], [math.nan]])
     infvel = io.trajectory_msg([0.0, 1.0], ['theta'], np.array([[1.5], [1.6]]),
                                velocities=np.array([[0.0], [math.inf]]))
+    partial_vel = io.trajectory_msg([0.0, 1.0], ['theta'], np.array([[1.5], [1.6]]),
+                                    velocities=np.array([[0.0], [0.1]]))
+    partial_vel.points[1].velocities = []
+    negative_t = pts([0.0, 1.0], ['theta'], [[1.5], [1.6]])
+    negative_t.points[0].time_from_start.sec = -5
+    bad_ns = pts([0.0, 1.0], ['theta'], [[1.5], [1.6]])
+    bad_ns.points[0].time_from_start.nanosec = 2_000_000_000
+    bad_stamp = pts([0.0, 1.0], ['theta'], [[1.5], [1.6]])
+    bad_stamp.header.stamp.nanosec = 1_000_000_000
     return good, [
         ('non-monotonic time', nonmono, 'strictly increasing'),
         ('repeated time', repeated, 'strictly increasing'),
@@ -115,6 +133,13 @@ def _bad_references():
         ('nan position', nanpos, 'not finite'),
         ('inf velocity', infvel, 'not finite'),
         ('one cable only', pts([0.0], ['cable_1'], [[0.0]]), 'do not define the state'),
+        ('velocities on some points only', partial_vel, '0 velocities for 1 joint names'),
+        ('negative time_from_start', negative_t, 'point 0 time_from_start is negative'),
+        ('time_from_start nanosec >= 1e9', bad_ns, 'nanosec 2000000000'),
+        ('header stamp nanosec >= 1e9', bad_stamp, 'header.stamp has nanosec'),
+        # cables outside the feasible set: refused (an angle-only reference is clamped)
+        ('cables at an infeasible angle', pts([0.0], ['cable_1', 'cable_2'], [[5.0, -5.0]]),
+         'outside the feasible range'),
     ]
 
 
@@ -184,7 +209,9 @@ def test_a_flood_of_bad_messages_is_counted_with_a_throttled_warning(ctx):
             node._on_measurement(bad)
         assert node._drops.count == 500
         assert 1 <= len(log.warnings) <= 2, log.warnings    # one per 2 s, not 500
-        assert '500 dropped' in node._drops.last_reason or 'not finite' in log.warnings[0]
+        # the one warning names the reason and the count so far
+        assert 'not finite' in log.warnings[0] and '1 dropped so far' in log.warnings[0]
+        assert node._drops.last_reason.startswith('joint_states: position is not finite')
         node._publish_diagnostics()
         st = diags[-1].status[0]
         values = {kv.key: kv.value for kv in st.values}
@@ -228,9 +255,10 @@ def test_tension_loop_drops_bad_joint_states(ctx):
     node = TensionLoop(context=ctx)
     node._pub.publish = lambda m: None
     try:
-        for _label, msg, _ in _bad_joint_states()[:9]:
+        cases = [c for c in _bad_joint_states() if c[2] != 'not newer']
+        for _label, msg, _ in cases:
             node._on_measurement(msg)
-        assert node._drops.count == 9 and node._pending is None
+        assert node._drops.count == len(cases) == 12 and node._pending is None
     finally:
         node.destroy_node()
 
