@@ -104,7 +104,7 @@ SCHEMA = {
 }
 
 # What the experiment needs from the controller's configuration (same files as the nodes).
-_CONTROLLER_KEYS = ('mechanism', 'limits', 'sample_time', 'horizon_p', 'reference', 'presets',
+CONTROLLER_KEYS = ('mechanism', 'limits', 'sample_time', 'horizon_p', 'reference', 'presets',
                     'formulation')
 
 
@@ -128,7 +128,7 @@ class ExperimentNode(Node):
         from tensegrity_mpc.reference import StateReferenceBuilder
         ctrl = load_params('mpc_controller')
         defaults = io.merge_defaults(NODE_DEFAULTS,
-                                     {k: v for k, v in ctrl.items() if k in _CONTROLLER_KEYS})
+                                     {k: v for k, v in ctrl.items() if k in CONTROLLER_KEYS})
         params = io.declare_from_defaults(self, defaults, SCHEMA)
         self._p, self._limits, self._ts = mechanism_from_params(params)
         ref_kw = {k: float(v) for k, v in (params.get('reference') or {}).items()

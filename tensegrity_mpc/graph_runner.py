@@ -106,8 +106,11 @@ def _plain(value: Any) -> Any:
 
 
 def _node_params(node_name: str, files: Sequence[str | os.PathLike] | None,
-                 extra: Mapping[str, Any] | None) -> dict[str, Any]:
+                 extra: Mapping[str, Any] | None,
+                 keys: Sequence[str] | None = None) -> dict[str, Any]:
     params = load_params(node_name, list(files) if files else None)
+    if keys is not None:
+        params = {k: v for k, v in params.items() if k in keys}
     for key, value in (extra or {}).items():
         node = params
         *parents, leaf = key.split('.')
@@ -118,12 +121,17 @@ def _node_params(node_name: str, files: Sequence[str | os.PathLike] | None,
 
 
 def write_params_file(path: Path, node_name: str, files: Sequence[str | os.PathLike] | None,
-                      extra: Mapping[str, Any] | None = None) -> Path:
-    """Write the parameters ``node_name`` gets from ``files`` (+ ``extra``) under ``/**``."""
+                      extra: Mapping[str, Any] | None = None,
+                      keys: Sequence[str] | None = None) -> Path:
+    """Write the parameters ``node_name`` gets from ``files`` (+ ``extra``) under ``/**``.
+
+    ``keys`` keeps only those top-level names of what ``node_name`` gets (the experiment
+    reads a few of the controller's sections and would warn about the others).
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
+    params = _node_params(node_name, files, extra, keys)
     with open(path, 'w', encoding='utf-8') as fh:
-        yaml.safe_dump({'/**': {'ros__parameters': _node_params(node_name, files, extra)}}, fh,
-                       sort_keys=False)
+        yaml.safe_dump({'/**': {'ros__parameters': params}}, fh, sort_keys=False)
     return path
 
 
@@ -532,9 +540,9 @@ def run_graph_experiment(name: str, out_dir: str | os.PathLike, seed: int = 0,
     the experiment fails or the bag was not closed. ``experiment_args`` shorten a protocol
     (:func:`build_experiment`).
 
-    hw_interface publishes no ground truth: the RunLog's ``theta_true``/``tau_true`` stay NaN
-    with ``plant='hw-emulated'``, and the ``external_torque`` of ``stiffness_probe`` reaches
-    only plant_sim.
+    With ``plant='hw-emulated'`` the emulated rig publishes its ground truth and applies the
+    ``external_torque`` of ``stiffness_probe``, as plant_sim does; on the real rig
+    (``'hw'``) the RunLog's ``theta_true``/``tau_true`` stay NaN.
     """
     from tensegrity_mpc.config import mechanism_from_params
     from tensegrity_mpc.runlog import RunLog
@@ -585,8 +593,9 @@ def run_graph_experiment(name: str, out_dir: str | os.PathLike, seed: int = 0,
             exp_extra['wait_for_nodes'] = ','.join(wait_for)
         if experiment_args:
             exp_extra['experiment_args'] = json.dumps(_plain(dict(experiment_args)))
+        from tensegrity_mpc.experiment import CONTROLLER_KEYS, NODE_DEFAULTS
         exp_file = write_params_file(work / 'experiment.yaml', 'mpc_controller', files,
-                                     exp_extra)
+                                     exp_extra, keys=(*CONTROLLER_KEYS, *NODE_DEFAULTS))
         proc = graph.start('experiment', [exp_file])
         limit = timeout if timeout is not None else exp.duration + 90.0
         while True:
