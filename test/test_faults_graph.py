@@ -20,6 +20,7 @@ import pytest
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
+from trajectory_msgs.msg import JointTrajectory
 
 from tensegrity_mpc import bag_io
 from tensegrity_mpc import ros_io as io
@@ -91,13 +92,27 @@ def _standstill_time(probe, t0, limit=3.0):
 
 
 def _assert_standstill_within(probe, t_kill, bound=0.5):
+    # The plant's own slips around the kill: after a stall it simulates at most
+    # 1 + catch_up_max periods, drops the rest and re-anchors its stamps to the wall clock,
+    # so a stalled plant shows a late standstill in stamp time although the simulated
+    # cables stopped within the watchdog's periods. The message says which it was.
+    before = _diag(probe, 'plant_sim')
     t_zero, speed = _standstill_time(probe, t_kill)
+    after = _diag(probe, 'plant_sim')
+    slips = {k: int(after[3][k]) - int(before[3][k]) if before and after else None
+             for k in ('late_ticks', 'dropped_periods')}
     moving = [(round(t, 3), f'{v:.1e}') for t, v in speed if v >= 1e-3][-5:]
+    stamps = [t for t, _ in speed]
+    gap = max((b - a for a, b in zip(stamps, stamps[1:], strict=False)), default=None)
     assert t_zero is not None and t_zero < bound, (
         f'cables at rest after {t_zero} s (bound {bound} s); the probe got {len(speed)} '
         f'ground-truth samples after the kill, the first stamped '
-        f'{speed[0][0] if speed else None} s after it; last moving (s, m/s): {moving}')
-    return t_zero
+        f'{speed[0][0] if speed else None} s after it, the largest stamp gap {gap} s; last '
+        f'moving (s, m/s): {moving}; plant since the kill: {slips}')
+    # How fast the cables were going when the kill came: at rest already (the rig holding
+    # its reference), the figure only says that nothing set them moving.
+    v_kill = max((v for t, v in speed if t < 0.02), default=math.nan)
+    return t_zero, v_kill
 
 
 def test_hundreds_of_sets_through_the_service_while_running_are_never_half_applied(graph):
@@ -136,48 +151,128 @@ def test_hundreds_of_sets_through_the_service_while_running_are_never_half_appli
           f'({len(info) * TS / elapsed:.0%} of the periods)')
 
 
+NODES = ('plant_sim', 'mpc_controller', 'tension_loop')
+
+
+def _diag_after(probe, after, timeout=3.0):
+    """Wait for a diagnostics status of every node received after ``after`` (steady s).
+
+    Returns {node: (stamp s, values)}, the stamp being the node's own clock when it
+    published, so that a node's counters can be set against the periods that passed.
+    """
+    def latest():
+        out = {}
+        for t, arr in probe.get(io.TOPIC_DIAGNOSTICS):
+            for st in arr.status:
+                name = next((n for n in NODES if st.name.startswith(n)), None)
+                if t > after and name is not None:
+                    out[name] = (io.stamp_to_sec(arr.header.stamp),
+                                 {kv.key: kv.value for kv in st.values})
+        return len(out) == len(NODES) and out
+    return probe.wait_for(latest, timeout, f'diagnostics of {NODES} after the mark')
+
+
 def test_a_cpu_hog_and_a_message_flood_degrade_visibly_never_silently(graph):
+    """A 3.5 s busy loop and 3 s of malformed inputs on every input topic of the loop.
+
+    Accounting, per node over the same window (its own diagnostics before and after):
+    the periods that passed, (t_after - t_before) / Ts, are the plant's simulated periods
+    plus its dropped ones; the samples the controller did not step on are at most what the
+    plant did not publish (a late tick publishes one sample for up to 1 + catch_up_max
+    periods, and dropped periods none), plus one per MPC deadline miss and per malformed
+    joint_states it took (each can stand for a real sample overwritten in its depth-1
+    queue), within a tolerance of 2 % of the periods + 5 (DDS losses nobody can count). And
+    a rate that fell by more than the tolerance shows in late ticks or dropped periods.
+    """
     g, probe, _ = graph
-    hog = subprocess.Popen([sys.executable, '-c',
-                            'import time\nt = time.monotonic() + 4.0\n'
-                            'while time.monotonic() < t: pass'])
     pub_js = probe.node.create_publisher(JointState, io.TOPIC_JOINT_STATES, io.SENSOR_QOS)
     pub_cmd = probe.node.create_publisher(Float64MultiArray, io.TOPIC_MOTOR_VELOCITY,
                                           io.COMMAND_QOS)
-    time.sleep(1.0)                                  # discovery of the new publishers
-    before = {n: _diag(probe, n) for n in ('plant_sim', 'mpc_controller', 'tension_loop')}
+    pub_sp = probe.node.create_publisher(Float64MultiArray, io.TOPIC_TENSION_SETPOINT,
+                                         io.COMMAND_QOS)
+    pub_ref = probe.node.create_publisher(JointTrajectory, io.TOPIC_REFERENCE,
+                                          io.LATCHED_QOS)
+    # Discovery of the new publishers, then every node's counters before the load.
+    before = _diag_after(probe, time.monotonic() + 0.5)
+    hog = subprocess.Popen([sys.executable, '-c',
+                            'import time\nt = time.monotonic() + 3.5\n'
+                            'while time.monotonic() < t: pass'])
     probe.clear(io.TOPIC_JOINT_STATES)
     t0 = time.monotonic()
     bad = io.joint_state_msg(0.0, math.pi / 2, [0, 0], 0, [0, 0], [6, 6])
     bad.position = [math.nan, 0.0, 0.0]
-    n_flood = 0
-    while time.monotonic() - t0 < 3.0:
-        for _ in range(20):
-            pub_js.publish(bad)
+    # Not monotonic in time: refused, the reference in use stays.
+    bad_ref = io.trajectory_msg([0.0, 0.5, 0.5], ['theta'], np.radians([[90.0], [95.0],
+                                                                         [100.0]]))
+    sent = {'joint_states': 0, 'motor_velocity_command': 0, 'tension_setpoint': 0,
+            'reference': 0}
+    while (now := time.monotonic()) - t0 < 3.0:
+        # The last 0.5 s without joint_states, so that each node's last drop names the
+        # other topics: the reference (controller) and the set-point (tension loop).
+        js_phase = now - t0 < 2.5
+        for i in range(20):
+            if js_phase:
+                pub_js.publish(bad)
+                sent['joint_states'] += 1
             pub_cmd.publish(io.array_msg([math.nan, math.inf]))
-            n_flood += 2
+            sent['motor_velocity_command'] += 1
+            if not js_phase:
+                pub_sp.publish(io.array_msg([math.nan, 1.0] if i % 2 else [5.0]))
+                sent['tension_setpoint'] += 1
+                if i % 4 == 0:
+                    pub_ref.publish(bad_ref)
+                    sent['reference'] += 1
         time.sleep(0.002)
     elapsed = time.monotonic() - t0
     hog.wait(10.0)
-    time.sleep(1.2)
+    after = _diag_after(probe, time.monotonic() + 0.3)
     js = [m for t, m in probe.get(io.TOPIC_JOINT_STATES) if t < t0 + elapsed
           and math.isfinite(m.position[0])]
     rate = len(js) / elapsed
-    after = {n: _diag(probe, n) for n in ('plant_sim', 'mpc_controller', 'tension_loop')}
-    for n in ('mpc_controller', 'tension_loop', 'plant_sim'):
-        assert int(after[n][3]['dropped_inputs']) > int(before[n][3]['dropped_inputs']), n
-    plant_v = after['plant_sim'][3]
-    late = int(plant_v['late_ticks']) - int(before['plant_sim'][3]['late_ticks'])
-    misses = int(after['mpc_controller'][3]['deadline_misses']) - int(
-        before['mpc_controller'][3]['deadline_misses'])
-    # Either the 7 ms clock held, or the slip shows in the counters.
-    assert rate >= 0.9 / TS or late > 0 or misses > 0, (rate, late, misses)
     g.check_alive()
-    print(f'hog + flood of {n_flood} bad messages in {elapsed:.1f} s: samples at '
-          f'{rate * TS:.0%} of 1/7 ms, plant late ticks +{late}, MPC deadline misses '
-          f'+{misses}, drops mpc {after["mpc_controller"][3]["dropped_inputs"]}')
-    probe.node.destroy_publisher(pub_js)
-    probe.node.destroy_publisher(pub_cmd)
+
+    def delta(node, key):
+        return int(after[node][1][key]) - int(before[node][1][key])
+
+    def periods(node):
+        return (after[node][0] - before[node][0]) / TS
+
+    for n in NODES:
+        assert delta(n, 'dropped_inputs') > 0, n
+    # Each node's last drop is of the topic flooded last: those drops are counted too.
+    assert after['mpc_controller'][1]['last_drop'].startswith('reference'), after[
+        'mpc_controller'][1]['last_drop']
+    assert after['tension_loop'][1]['last_drop'].startswith('tension_setpoint'), after[
+        'tension_loop'][1]['last_drop']
+    assert after['plant_sim'][1]['last_drop'].startswith('motor_velocity_command')
+    # The plant loses no period without counting it.
+    late, dropped = delta('plant_sim', 'late_ticks'), delta('plant_sim', 'dropped_periods')
+    simulated = delta('plant_sim', 'samples')
+    expected = periods('plant_sim')
+    tol = 0.02 * expected + 5
+    assert abs(expected - simulated - dropped) <= tol, (expected, simulated, dropped)
+    # The controller's missing samples are explained by what the diagnostics count.
+    catch_up = int(load_params('plant_sim').get('catch_up_max', 5))
+    steps = delta('mpc_controller', 'steps')
+    misses = delta('mpc_controller', 'deadline_misses')
+    drops = delta('mpc_controller', 'dropped_inputs')
+    missing = periods('mpc_controller') - steps
+    explained = dropped + catch_up * late + misses + drops
+    assert missing <= explained + tol, (missing, explained, tol)
+    if missing > tol:
+        assert late + dropped > 0, (missing, late, dropped)     # never silent
+    loop_steps = delta('tension_loop', 'steps')
+    print(f'hog + flood of {sum(sent.values())} bad messages {sent} in {elapsed:.1f} s: '
+          f'probe got samples at {rate * TS:.0%} of 1/7 ms; over '
+          f'{periods("mpc_controller"):.0f} periods the controller stepped {steps} '
+          f'(missing {missing:.0f}, explained by {explained}: plant late ticks +{late} x '
+          f'{catch_up}, dropped periods +{dropped}, MPC deadline misses +{misses}, '
+          f'controller drops +{drops}; tolerance {tol:.0f}); plant simulated {simulated} + '
+          f'dropped {dropped} of {expected:.0f} periods; tension loop stepped {loop_steps}, '
+          f'drops +{delta("tension_loop", "dropped_inputs")}, plant drops '
+          f'+{delta("plant_sim", "dropped_inputs")}')
+    for pub in (pub_js, pub_cmd, pub_sp, pub_ref):
+        probe.node.destroy_publisher(pub)
 
 
 def _kill(g, name):
@@ -196,7 +291,7 @@ def test_kill_9_of_the_tension_loop_stops_the_motors_and_a_restart_resumes(graph
     g, probe, work = graph
     _watching(probe)
     t_kill = _kill(g, 'tension_loop')
-    t_zero = _assert_standstill_within(probe, t_kill)
+    t_zero, v_kill = _assert_standstill_within(probe, t_kill)
     st = probe.wait_for(lambda: _diag(probe, 'plant_sim', t_kill + 0.05)
                         and _diag(probe, 'plant_sim', t_kill + 0.05)[1] == io.ERROR, 3.0,
                         'plant watchdog ERROR')
@@ -208,7 +303,8 @@ def test_kill_9_of_the_tension_loop_stops_the_motors_and_a_restart_resumes(graph
     probe.wait_for(lambda: _diag(probe, 'plant_sim', time.monotonic() - 0.1)
                    and _diag(probe, 'plant_sim', time.monotonic() - 1.5)[1] != io.ERROR,
                    5.0, 'plant watchdog cleared')
-    print(f'tension_loop kill -9 -> cables at rest after {t_zero * 1e3:.0f} ms')
+    print(f'tension_loop kill -9 -> cables at rest after {t_zero * 1e3:.0f} ms '
+          f'({v_kill * 1e3:.1f} mm/s at the kill)')
 
 
 def test_kill_9_of_the_recorder_leaves_a_readable_bag_and_a_restart_records_again(graph):
@@ -266,7 +362,12 @@ def test_kill_9_of_the_controller_stops_the_motors_and_a_restart_resumes(graph):
     g, probe, work = graph
     _watching(probe)
     t_kill = _kill(g, 'mpc_controller')
-    t_zero = _assert_standstill_within(probe, t_kill)
+    t_zero, v_kill = _assert_standstill_within(probe, t_kill)
+    # The chain that stops the motors: the tension loop's set-point timeout, then the
+    # plant's watchdog (both long reported by now: the standstill wait is 3 s).
+    for node, what in (('tension_loop', 'set-point timeout'), ('plant_sim', 'watchdog')):
+        probe.wait_for(lambda node=node: (d := _diag(probe, node, t_kill + 0.05))
+                       and d[1] == io.ERROR, 3.0, f'{node} {what} ERROR')
     f = write_params_file(work / 'mpc_restart.yaml', 'mpc_controller', None,
                           {'mode': 'tracking'})
     g.start('mpc_controller', [f], label='mpc_controller')
@@ -275,4 +376,5 @@ def test_kill_9_of_the_controller_stops_the_motors_and_a_restart_resumes(graph):
                                 if t > t_re]) > 50, 40.0, 'commands after restart')
     sp = np.array([m.data for t, m in probe.get(io.TOPIC_TENSION_SETPOINT) if t > t_re])
     assert np.all((sp >= 4.0) & (sp <= 10.0))
-    print(f'mpc_controller kill -9 -> cables at rest after {t_zero * 1e3:.0f} ms')
+    print(f'mpc_controller kill -9 -> cables at rest after {t_zero * 1e3:.0f} ms '
+          f'({v_kill * 1e3:.1f} mm/s at the kill)')
