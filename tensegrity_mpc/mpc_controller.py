@@ -46,7 +46,6 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
-from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -96,12 +95,10 @@ def _weights_schema(nx: int) -> dict[str, io.ParamSpec]:
     }
 
 
-class MPCController(Node):
+class MPCController(io.CountsRefusedSets, Node):
     """MPC node: measurements in, tension set-points out."""
 
     def __init__(self, **kwargs) -> None:
-        self._rejected_sets = 0           # every refused parameter set, see _count_refusals
-        self._in_set = False
         super().__init__(NODE_NAME, **kwargs)
         from tensegrity_mpc.estimator import StateEstimator
         from tensegrity_mpc.mpc import MPC, MPCConfig
@@ -210,37 +207,6 @@ class MPCController(Node):
             f'Hu {self._cfg.horizon_u}, Ts {self._ts * 1e3:.1f} ms, mode {self._mpc.mode}')
 
     # --- parameters -------------------------------------------------------------------------
-
-    def set_parameters(self, parameter_list: list[Parameter]) -> list[SetParametersResult]:
-        """Set parameters one at a time (rclpy); each refusal counts as a rejected set."""
-        return self._count_refusals(super().set_parameters, parameter_list)
-
-    def set_parameters_atomically(self, parameter_list: list[Parameter]) -> SetParametersResult:
-        """Set parameters all at once (rclpy, and the SetParameters services); count a refusal."""
-        return self._count_refusals(super().set_parameters_atomically, parameter_list)
-
-    def _count_refusals(self, call, parameter_list):
-        # rclpy refuses a wrong type, an out-of-range or a read-only value in its descriptor
-        # checks before the on-set callback runs, so counting in that callback missed them.
-        # Both public entry points are wrapped (the parameter services call
-        # set_parameters_atomically, once per parameter for SetParameters); the flag keeps a
-        # set counted once should one of them call the other.
-        outer = not self._in_set
-        self._in_set = True
-        try:
-            out = call(parameter_list)
-        except Exception:
-            # e.g. ParameterNotDeclaredException: the service answers it as a refusal too
-            if outer:
-                self._rejected_sets += 1
-            raise
-        finally:
-            if outer:
-                self._in_set = False
-        if outer:
-            self._rejected_sets += sum(
-                not r.successful for r in (out if isinstance(out, list) else [out]))
-        return out
 
     def _check_start_weights(self, weights: dict) -> None:
         from tensegrity_mpc.mpc import validate_weights
@@ -481,7 +447,8 @@ class MPCController(Node):
             'iterations': self._iterations, 'status': self._status, 'fallbacks': self._fallbacks,
             'deadline_misses': self._step_stats.misses,
             'dropped_inputs': self._drops.count, 'last_drop': self._drops.last_reason,
-            'stale_events': self._stale_events, 'rejected_parameter_sets': self._rejected_sets,
+            'stale_events': self._stale_events,
+            'rejected_parameter_sets': self.rejected_parameter_sets,
             'reference_clamped': self._builder.clamped_total,
             'reference_late': self._ref_late, 'estimator_resets': self._est_resets,
             'softened_steps': self._softened, 'max_slack': self._max_slack,

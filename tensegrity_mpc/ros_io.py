@@ -501,6 +501,46 @@ def accepted() -> SetParametersResult:
     return SetParametersResult(successful=True)
 
 
+class CountsRefusedSets:
+    """Node mixin (before ``Node`` in the bases): count every refused parameter set.
+
+    rclpy refuses a wrong type, an out-of-range or a read-only value in its descriptor checks
+    before any on-set callback runs, so a count kept in that callback misses them. Both
+    public entry points are wrapped (the parameter services call ``set_parameters_atomically``,
+    once per parameter for SetParameters); the flag counts a set once should one call the
+    other. The count is ``rejected_parameter_sets`` in the node's diagnostics.
+    """
+
+    rejected_parameter_sets = 0
+    _in_set = False
+
+    def set_parameters(self, parameter_list):
+        """Set parameters one at a time (rclpy); each refusal counts as a rejected set."""
+        return self._count_refusals(super().set_parameters, parameter_list)
+
+    def set_parameters_atomically(self, parameter_list):
+        """Set parameters all at once (rclpy, and the SetParameters services); count a refusal."""
+        return self._count_refusals(super().set_parameters_atomically, parameter_list)
+
+    def _count_refusals(self, call, parameter_list):
+        outer = not self._in_set
+        self._in_set = True
+        try:
+            out = call(parameter_list)
+        except Exception:
+            if outer:
+                # e.g. ParameterNotDeclaredException: the service answers it as a refusal too
+                self.rejected_parameter_sets += 1
+            raise
+        finally:
+            if outer:
+                self._in_set = False
+        if outer:
+            self.rejected_parameter_sets += sum(
+                not r.successful for r in (out if isinstance(out, list) else [out]))
+        return out
+
+
 # --- diagnostics ----------------------------------------------------------------------------
 
 # Levels as ints (the message field is a byte).

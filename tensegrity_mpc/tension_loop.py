@@ -29,10 +29,8 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
-from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
@@ -55,12 +53,10 @@ SCHEMA = {
 LATENCY_WINDOW = 20000
 
 
-class TensionLoop(Node):
+class TensionLoop(io.CountsRefusedSets, Node):
     """Inner tension loop node."""
 
     def __init__(self, **kwargs) -> None:
-        self._rejected_sets = 0           # every refused parameter set, see _count_refusals
-        self._in_set = False
         super().__init__(NODE_NAME, **kwargs)
         from tensegrity_mpc.tension_control import TensionControlConfig, TensionController
         defaults = io.merge_defaults(NODE_DEFAULTS, load_params(NODE_NAME))
@@ -100,34 +96,6 @@ class TensionLoop(Node):
         self._diag_clamped = 0
         self.create_timer(1.0, self._publish_diagnostics,
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
-
-    def set_parameters(self, parameter_list: list[Parameter]) -> list[SetParametersResult]:
-        """Set parameters one at a time (rclpy); each refusal counts as a rejected set."""
-        return self._count_refusals(super().set_parameters, parameter_list)
-
-    def set_parameters_atomically(self, parameter_list: list[Parameter]) -> SetParametersResult:
-        """Set parameters all at once (rclpy, and the SetParameters services); count a refusal."""
-        return self._count_refusals(super().set_parameters_atomically, parameter_list)
-
-    def _count_refusals(self, call, parameter_list):
-        # As in mpc_controller: rclpy's descriptor checks (type, range, read-only) refuse
-        # before any callback of ours runs, so the count wraps both public entry points (the
-        # parameter services call set_parameters_atomically); the flag counts a set once.
-        outer = not self._in_set
-        self._in_set = True
-        try:
-            out = call(parameter_list)
-        except Exception:
-            if outer:
-                self._rejected_sets += 1     # e.g. not declared: the service refuses it too
-            raise
-        finally:
-            if outer:
-                self._in_set = False
-        if outer:
-            self._rejected_sets += sum(
-                not r.successful for r in (out if isinstance(out, list) else [out]))
-        return out
 
     def _post_set(self, parameters) -> None:
         for prm in parameters:
@@ -232,7 +200,7 @@ class TensionLoop(Node):
                   'command': self._cmd.tolist(),
                   'dropped_inputs': self._drops.count, 'last_drop': self._drops.last_reason,
                   'clamped_setpoints': self._clamped,
-                  'rejected_parameter_sets': self._rejected_sets,
+                  'rejected_parameter_sets': self.rejected_parameter_sets,
                   'tension_limits': [self._tau_lo, self._tau_hi]}
         values.update(self.latency_summary())
         self._diag_drops = self._drops.count

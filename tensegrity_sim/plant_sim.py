@@ -127,7 +127,7 @@ SCHEMA = {
 LATENCY_WINDOW = 20000
 
 
-class PlantSim(Node):
+class PlantSim(io.CountsRefusedSets, Node):
     """Simulated rig: steps the Plant every period and publishes its sensors."""
 
     def __init__(self, **kwargs) -> None:
@@ -460,6 +460,7 @@ class PlantSim(Node):
             'cycles_without_command': self._cycles_without_cmd,
             'command': self._cmd.tolist(), 'clamped_commands': self._clamped,
             'dropped_inputs': self._drops.count, 'last_drop': self._drops.last_reason,
+            'rejected_parameter_sets': self.rejected_parameter_sets,
             'late_ticks': self._late_ticks, 'dropped_periods': self._dropped_periods,
             'deadline_misses': self._tick_stats.misses,
             'tick_ms_last': self._tick_stats.last * 1e3, 'tick_ms_max': self._tick_stats.max * 1e3,

@@ -245,10 +245,10 @@ def test_every_refused_parameter_set_is_counted(ctx, which, kind, params):
     try:
         before = {p.name: node.get_parameter(p.name).value for p in params}
         assert not node.set_parameters(params)[0].successful
-        assert node._rejected_sets == 1
+        assert node.rejected_parameter_sets == 1
         # the parameter services call set_parameters_atomically
         assert not node.set_parameters_atomically(params).successful
-        assert node._rejected_sets == 2
+        assert node.rejected_parameter_sets == 2
         assert {p.name: node.get_parameter(p.name).value for p in params} == before
     finally:
         node.destroy_node()
@@ -264,7 +264,7 @@ def test_accepted_and_undeclared_sets_count_right_and_diagnostics_show_it(ctx):
         assert node.set_parameters([Parameter('mode', value='stiffness')])[0].successful
         assert node.set_parameters([Parameter('stale_cycles', value=7),
                                     Parameter('horizon_u', value=3)]) [1].successful is False
-        assert node._rejected_sets == 1
+        assert node.rejected_parameter_sets == 1
         with pytest.raises(ParameterNotDeclaredException):
             node.set_parameters_atomically([Parameter('no_such_parameter', value=1)])
         _, values = _diag_values(node, out)

@@ -167,6 +167,8 @@ def test_every_parameter_refuses_bad_values_with_a_reason_and_keeps_running_valu
                              np.ndarray)) else before_param), (node_name, name, label)
                 assert _running(node) == before, (node_name, name, label)
         print(f'{node_name}: {refused}/{tried} bad parameter values refused')
+        if isinstance(node, io.CountsRefusedSets):   # the live nodes count every refusal
+            assert node.rejected_parameter_sets == refused
     finally:
         node.destroy_node()
 
@@ -347,7 +349,7 @@ def test_hundreds_of_sets_between_steps_are_never_half_applied(ctx):
                 assert modes_pub[-1] == node._mpc.mode     # the latched mode topic agrees
                 assert node._status == 0, 'a weight change made the QP fall back'
         assert accepted > 150 and refused > 30
-        assert node._rejected_sets == refused        # counted in diagnostics
+        assert node.rejected_parameter_sets == refused        # counted in diagnostics
     finally:
         node.destroy_node()
 
