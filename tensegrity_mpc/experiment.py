@@ -46,7 +46,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.clock import Clock, ClockType
-from rclpy.context import Context
+from rclpy.duration import Duration
 from rclpy.exceptions import InvalidNodeNameException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -176,8 +176,6 @@ class ExperimentNode(Node):
         self._torque_schedule = bool(self._exp.extra.get('torque_schedule'))
         self._torque_sent: float | None = None
         self._drops = io.DropCounter(self)
-        # kept for the release after Ctrl-C, when the context can no longer be asked
-        self._domain_id = self.context.get_domain_id()
         self._drops_by: dict[str, int] = {}
         self._gt_torque = np.full(self._n, np.nan)
 
@@ -501,48 +499,18 @@ class ExperimentNode(Node):
         try:
             self._pub_torque.publish(Float64(data=0.0))
             self._torque_sent = 0.0
+            # on the way out (Ctrl-C): let it reach the plant before the process exits
+            self._pub_torque.wait_for_all_acked(Duration(seconds=0.5))
         except RCLError:
-            # Ctrl-C/SIGTERM: rclpy's signal handler shut the context down before the node is
-            # destroyed, so this publisher is dead; say it through a short-lived one.
-            if _publish_zero_torque(self.get_namespace(), self._domain_id):
-                self._torque_sent = 0.0
+            # The context is gone (a caller that kept rclpy's own signal handlers; run_nodes
+            # destroys the nodes first): the plant releases it after external_torque_timeout.
+            self.get_logger().warning('could not release the external torque; the plant '
+                                      'drops it after its external_torque_timeout')
 
     def destroy_node(self) -> None:
         """Release the external torque (Ctrl-C mid-push), then destroy the node."""
         self._release_torque()
         super().destroy_node()
-
-
-def _publish_zero_torque(namespace: str, domain_id: int, wait: float = 1.0) -> bool:
-    """Publish 0 on ``external_torque`` from a fresh context; True if a subscriber acked it.
-
-    The rig side releases the torque by itself after its ``external_torque_timeout``; this
-    only makes it sooner when discovery of the new participant is quick. Bounded by ``wait``
-    s for discovery and as much for the acknowledgement.
-    """
-    import rclpy
-    from rclpy.duration import Duration
-    ctx = Context()
-    try:
-        rclpy.init(context=ctx, args=[], domain_id=domain_id)
-    except Exception:  # noqa: BLE001 - best effort on the way out
-        return False
-    try:
-        node = rclpy.create_node('experiment_release', namespace=namespace, context=ctx,
-                                 start_parameter_services=False,
-                                 enable_rosout=False)
-        pub = node.create_publisher(Float64, io.TOPIC_EXTERNAL_TORQUE, io.COMMAND_QOS)
-        deadline = time.monotonic() + wait
-        while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
-            time.sleep(0.005)
-        if pub.get_subscription_count() == 0:
-            return False
-        pub.publish(Float64(data=0.0))
-        return bool(pub.wait_for_all_acked(Duration(seconds=wait)))
-    except Exception:  # noqa: BLE001 - best effort on the way out
-        return False
-    finally:
-        rclpy.try_shutdown(context=ctx)
 
 
 def _fill_gaps(log: RunLog, keep_nan: tuple[str, ...] = ()) -> dict[str, int]:

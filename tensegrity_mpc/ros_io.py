@@ -28,7 +28,9 @@ import difflib
 import gc
 import math
 import os
+import signal
 import sys
+import threading
 import time
 import traceback
 from typing import Any, NamedTuple
@@ -49,6 +51,7 @@ import rclpy.logging
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
@@ -931,7 +934,16 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = 
     """
     pin_cpus(list(names or ()))
     raise_priority()
-    rclpy.init(args=args if args is not None else sys.argv)
+    # SIGINT/SIGTERM end the spin loop here, and the context is shut down only after the
+    # nodes are destroyed. With rclpy's own handlers the context went down first, while the
+    # executor could still be inside a callback: a publish there logged a FATAL "context is
+    # invalid" on most Ctrl-C, and a node's destroy_node could no longer publish (the
+    # experiment's release of the external torque).
+    stop = threading.Event()
+    rclpy.init(args=args if args is not None else sys.argv,
+               signal_handler_options=SignalHandlerOptions.NO)
+    previous = {sig: signal.signal(sig, lambda *_: stop.set())
+                for sig in (signal.SIGINT, signal.SIGTERM)}
     nodes: list[Node] = []
     executor = None
     try:
@@ -951,14 +963,14 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = 
         freeze_startup_objects()
         # spin_once in a loop rather than spin(): rclpy's EventsExecutor.spin() (Jazzy) does
         # not return on SIGINT/SIGTERM; spin_once does, for both executors.
-        while rclpy.ok() and not any(d.done() for d in dones):
+        while not stop.is_set() and rclpy.ok() and not any(d.done() for d in dones):
             try:
                 executor.spin_once(timeout_sec=0.1)
             except RuntimeError:
                 # EventsExecutor may raise from a callback interrupted by shutdown, a moment
                 # before rclpy.ok() turns False (seen once on SIGTERM in a loaded test run:
                 # "Unable to convert call argument '0' to Python object", exit 1).
-                if shutdown_follows():
+                if stop.is_set() or shutdown_follows():
                     break
                 raise
     except (KeyboardInterrupt, ExternalShutdownException):
@@ -982,5 +994,7 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = 
             except Exception:  # noqa: BLE001 - teardown goes on, the traceback is printed
                 print('teardown error (ignored):', file=sys.stderr)
                 traceback.print_exc()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     codes = [int(getattr(n, 'exit_code', 0)) for n in nodes]
     return next((c for c in codes if c != 0), 0)

@@ -258,9 +258,9 @@ def test_the_experiment_re_sends_its_torque_every_sample_and_releases_it_when_de
             node.destroy_node()
 
 
-def test_the_experiment_releases_its_torque_after_ctrl_c_shut_the_context_down(tmp_path):
-    # rclpy's SIGINT handler shuts the context down before destroy_node: its publisher is
-    # dead, so the release goes out from a short-lived context of its own.
+def test_the_experiment_releases_its_torque_to_a_listener_when_destroyed(tmp_path):
+    # What Ctrl-C does through run_nodes: the node is destroyed while the context still runs
+    # (test_ros_io), so the 0 goes out on the node's own publisher and is waited for.
     ns = f'/ext_{uuid.uuid4().hex[:8]}'
     listen = Context()
     rclpy.init(context=listen)
@@ -276,8 +276,10 @@ def test_the_experiment_releases_its_torque_after_ctrl_c_shut_the_context_down(t
     rclpy.init(context=c, args=['--ros-args', '-r', f'__ns:={ns}'])
     node = _experiment(c, tmp_path)
     try:
+        deadline = time.monotonic() + 5.0
+        while node._pub_torque.get_subscription_count() == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
         node._torque_sent = 0.02                 # mid-push
-        c.shutdown()                             # what SIGINT does
         t = time.monotonic()
         node.destroy_node()
         dt = time.monotonic() - t
@@ -285,9 +287,10 @@ def test_the_experiment_releases_its_torque_after_ctrl_c_shut_the_context_down(t
         while not got and time.monotonic() < deadline:
             time.sleep(0.01)
         assert got == [0.0] and node._torque_sent == 0.0
-        assert dt < 2.5                          # bounded: discovery + acknowledgement
-        print(f'release after the context was shut down: {dt * 1e3:.0f} ms')
+        assert dt < 1.0                          # bounded by the acknowledgement wait
+        print(f'release on destroy: {dt * 1e3:.0f} ms')
     finally:
+        rclpy.try_shutdown(context=c)
         ex.shutdown()
         thread.join(2.0)
         lnode.destroy_node()

@@ -2,6 +2,8 @@
 """Message <-> numpy conversions, QoS choices and parameter helpers of ros_io (no DDS)."""
 
 import math
+import os
+import signal
 
 import numpy as np
 import pytest
@@ -353,3 +355,31 @@ def test_a_stamp_ahead_of_the_clock_or_not_newer_is_refused_with_the_reason():
     why = io.stamp_order_error(9.993, 9.993, now=10.0)
     assert why is not None and 'not newer' in why
     assert io.stamp_order_error(11.0, 9.0, now=10.0, tolerance=2.0) is None
+
+
+class _SignalsItself(Node):
+    """Sends its own process a signal once spinning; records what destroy_node could do."""
+
+    def __init__(self, sig) -> None:
+        super().__init__('signal_probe')
+        self.context_ok_at_destroy = None
+        self._timer = self.create_timer(0.1, lambda: (self._timer.cancel(),
+                                                      os.kill(os.getpid(), sig)))
+        self._pub = self.create_publisher(Float64MultiArray, '~/probe', 1)
+
+    def destroy_node(self) -> None:
+        self.context_ok_at_destroy = self.context.ok()
+        self._pub.publish(Float64MultiArray(data=[0.0]))    # raised once the context was gone
+        super().destroy_node()
+
+
+@pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_ends_the_spin_and_the_nodes_are_destroyed_before_the_context(sig):
+    # rclpy's own handlers shut the context down first: a callback publishing at that moment
+    # logged a FATAL, and destroy_node could no longer publish (the experiment's release).
+    before = signal.getsignal(sig)
+    made = []
+    assert io.run_nodes([lambda: made.append(_SignalsItself(sig)) or made[-1]], []) == 0
+    assert made[0].context_ok_at_destroy is True
+    assert not rclpy.ok()
+    assert signal.getsignal(sig) is before        # the caller's handler is back
