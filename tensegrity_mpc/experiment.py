@@ -190,8 +190,9 @@ class ExperimentNode(Node):
                                  io.SENSOR_LOG_QOS)
         self.create_subscription(JointState, io.TOPIC_GROUND_TRUTH, self._on_gt,
                                  io.SENSOR_LOG_QOS)
+        # the logger's depth (reliable, 50): a few starved executor turns lose no step
         self.create_subscription(Float64MultiArray, io.TOPIC_STEP_INFO, self._on_info,
-                                 io.INFO_QOS)
+                                 io.COMMAND_LOG_QOS)
         self.create_subscription(Float64MultiArray, io.TOPIC_TENSION_SETPOINT, self._on_sp,
                                  io.COMMAND_LOG_QOS)
         self.create_subscription(Float64MultiArray, io.TOPIC_MOTOR_VELOCITY, self._on_cmd,

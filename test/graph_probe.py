@@ -25,6 +25,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 import rclpy.time
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, String
@@ -54,6 +55,14 @@ def start_bringup(log_dir: Path, *flags: str) -> tuple[subprocess.Popen, int]:
     return proc, domain
 
 
+# step_info as the controller publishes it (reliable) but with a deep reader queue: with
+# INFO_QOS's 10 a probe thread starved for more than 70 ms (the pytest process on a loaded
+# machine) lost samples, which a test then read as steps the controller skipped.
+_DEEP_INFO_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=500,
+                            reliability=ReliabilityPolicy.RELIABLE,
+                            durability=DurabilityPolicy.VOLATILE)
+
+
 class Probe:
     """Subscribe to the graph's topics in namespace /tensegrity; records (t_rx, msg)."""
 
@@ -62,7 +71,7 @@ class Probe:
         io.TOPIC_GROUND_TRUTH: (JointState, io.SENSOR_LOG_QOS),
         io.TOPIC_TENSION_SETPOINT: (Float64MultiArray, io.COMMAND_LOG_QOS),
         io.TOPIC_MOTOR_VELOCITY: (Float64MultiArray, io.COMMAND_LOG_QOS),
-        io.TOPIC_STEP_INFO: (Float64MultiArray, io.INFO_QOS),
+        io.TOPIC_STEP_INFO: (Float64MultiArray, _DEEP_INFO_QOS),
         io.TOPIC_STIFFNESS: (Float64, io.COMMAND_LOG_QOS),
         io.TOPIC_MODE: (String, io.LATCHED_QOS),
         io.TOPIC_DIAGNOSTICS: (DiagnosticArray, io.DIAGNOSTICS_QOS),

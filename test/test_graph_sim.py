@@ -137,7 +137,10 @@ def test_mode_switch_through_the_parameter_service_applies_within_one_step(graph
     around = [m.data for _, m in info if abs(m.data[0] - applied_stamp) < 0.1]
     assert all(d[4] == 0 for d in around)
     stamps = sorted(d[0] for d in around)
-    assert len(stamps) > 10 and max(np.diff(stamps)) < 6 * TS
+    gaps = [(round(a - applied_stamp, 3), round(b - a, 3))
+            for a, b in zip(stamps[:-1], stamps[1:], strict=True) if b - a > 1.5 * TS]
+    assert len(stamps) > 10 and max(np.diff(stamps)) < 6 * TS, (
+        f'step gaps (s after the switch, gap s): {gaps}')
     res = probe.set_params([Parameter('mode', Parameter.Type.STRING, 'tracking')])
     assert res[0].successful
     probe.wait_for(lambda: probe.get(io.TOPIC_MODE)[-1][1].data == 'tracking', 2.0,
