@@ -128,10 +128,11 @@ class DenseQP:
         qp.settings.eps_rel = self.settings.eps_rel
         # proxsuite runs up to max_iter outer (ALM) iterations of up to max_iter_in inner ones
         # each. Split the budget so the total stays bounded (about 5 x max_iter) instead of
-        # max_iter^2: one implausible state once took 40200 iterations, over a minute.
+        # max_iter^2: one implausible state once took 40200 iterations, over a minute. At
+        # least 10 outer ones: with fewer (max_iter < 100) ordinary tracking QPs ran out.
         inner = min(self.settings.max_iter, 50)
         qp.settings.max_iter_in = inner
-        qp.settings.max_iter = max(1, self.settings.max_iter // 10)
+        qp.settings.max_iter = max(10, self.settings.max_iter // 10)
         qp.settings.verbose = False
         qp.settings.primal_infeasibility_solving = self.settings.closest_feasible
         # Our QPs are feasible by construction (inputs: dU = 0; tension rows: the slack);

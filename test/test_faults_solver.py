@@ -181,10 +181,10 @@ def _budget(s):
     """Most QP iterations one step may take (qp.py), and what bounds them."""
     st = s.mpc.cfg.solver
     if st.backend == 'proxsuite':
-        # max_iter // 10 outer (ALM) iterations of up to min(max_iter, 50) inner ones; each
+        # max(10, max_iter // 10) outer (ALM) iterations of up to min(max_iter, 50) inner; each
         # inner loop may run one more than its cap: 20 x 51 = 1020 for max_iter = 200.
         qs = s.mpc._qp._solver.settings
-        assert qs.max_iter == max(1, st.max_iter // 10) and qs.max_iter_in == min(
+        assert qs.max_iter == max(10, st.max_iter // 10) and qs.max_iter_in == min(
             st.max_iter, 50)
         return qs.max_iter * (qs.max_iter_in + 1)
     # DAQP stops at iter_limit = max_iter; the torque formulation may try twice (on the
@@ -424,3 +424,19 @@ def test_an_accepted_weight_set_that_no_qp_finishes_is_a_counted_fallback_in_the
         assert 'fallback' in st.message
     finally:
         node.destroy_node()
+
+
+@pytest.mark.parametrize('form', ['torque', 'velocity'])
+@pytest.mark.parametrize('max_iter', [30, 60])
+def test_a_small_proxsuite_budget_still_solves_ordinary_tracking_qps(tmp_path, form,
+                                                                     max_iter):
+    # With max_iter // 10 outer iterations (3 or 6 here) proxsuite ran out on the presets'
+    # ordinary QPs: a small budget turned normal tracking into fallbacks.
+    s = build_stack(formulation=form,
+                    params_files=_config_files(tmp_path, form, 'proxsuite', max_iter))
+    assert s.mpc._qp._solver.settings.max_iter == 10
+    x = _state(s.p, math.radians(60.0), (6.0, 8.0), (0.01, -0.01, 2.0))
+    tau = np.array([6.0, 8.0])
+    ref = _ref(s, math.radians(120.0))
+    statuses = [s.mpc.step(x, ref, tau).status for _ in range(5)]
+    assert statuses == [MPCStatus.OK] * 5, statuses
