@@ -11,8 +11,9 @@ experiment --ros-args -p experiment:=track_5s``):
    ``wait_for_nodes`` (comma-separated, e.g. ``recorder``) also wait until those nodes
    subscribe to ``joint_states`` and ``reference``; set the first phase's mode if the
    controller is in another one;
-2. publish each reference segment (``reference``, transient local) ``lead`` seconds before it
-   starts, stamped with its start time in the rig's time base (``joint_states`` stamps);
+2. publish each reference segment (``reference``, transient local) ``reference_lead``
+   seconds before it starts, stamped with its start time in the rig's time base
+   (``joint_states`` stamps): the controller keeps the segment in use until then;
 3. at each phase change, set the controller's ``mode`` through its SetParameters service
    (:class:`rclpy.parameter_client.AsyncParameterClient`, the service ``ros2 param set``
    uses), ``lead`` seconds ahead so that the change is applied at the phase's first step;
@@ -70,7 +71,9 @@ NODE_DEFAULTS = {
     'output': '',                  # .npz path; '' = <experiment>.npz in the working directory
     'controller': 'mpc_controller',  # node name (relative to this node's namespace)
     'start_delay': 0.2,            # s after the graph is up
-    'lead': 0.021,                 # s: publish segments / request modes this early
+    'lead': 0.021,                 # s: request modes this early
+    'reference_lead': 0.25,        # s: publish reference segments this early (the controller
+                                   # holds a segment until its stamp)
     'ready_timeout': 60.0,         # s to wait for the graph
     'tail': 0.1,                   # s to wait after the end for late messages
     'source': 'simulation',        # RunLog source: simulation (plant_sim, emulated rig) or
@@ -88,8 +91,10 @@ SCHEMA = {
     'controller': io.ParamSpec('name of the MPC node', read_only=True),
     'start_delay': io.ParamSpec('delay between graph up and experiment start (s)',
                                 read_only=True, lo=0.0, hi=60.0),
-    'lead': io.ParamSpec('references and modes are sent this early (s)', read_only=True,
+    'lead': io.ParamSpec('modes are requested this early (s)', read_only=True,
                          lo=0.0, hi=1.0),
+    'reference_lead': io.ParamSpec('reference segments are published this early (s)',
+                                   read_only=True, lo=0.0, hi=5.0),
     'ready_timeout': io.ParamSpec('time to wait for the graph (s)', read_only=True, lo=0.1,
                                   hi=3600.0),
     'tail': io.ParamSpec('wait after the end for late messages (s)', read_only=True, lo=0.0,
@@ -156,6 +161,7 @@ class ExperimentNode(Node):
         _check_writable(self._output)
         self._start_delay = float(params['start_delay'])
         self._lead = float(params['lead'])
+        self._ref_lead = float(params['reference_lead'])
         self._ready_timeout = float(params['ready_timeout'])
         self._tail = float(params['tail'])
         self._modes = list((params.get('presets') or {}).keys()) or [
@@ -173,6 +179,11 @@ class ExperimentNode(Node):
                                     meta={'experiment': self._exp.description,
                                           'extra': self._exp.extra, 'runner': 'graph'})
         self._refs = [self._reference_of(seg) for seg in self._exp.segments]
+        # Built now: a 3300-point segment took 16 ms to build (and 6 ms to publish) when it
+        # was due, which made it arrive after its start.
+        self._ref_msgs = [io.trajectory_msg(seg.times, seg.joint_names, seg.positions,
+                                            seg.velocities, start=0.0)
+                          for seg in self._exp.segments]
         self._torque_schedule = bool(self._exp.extra.get('torque_schedule'))
         self._torque_sent: float | None = None
         self._drops = io.DropCounter(self)
@@ -253,8 +264,9 @@ class ExperimentNode(Node):
         if self._last_js_t is None:
             return
         t_rel = self._last_js_t - self._t_start + self._lead
+        t_ref = self._last_js_t - self._t_start + self._ref_lead
         while (self._next_seg < len(self._exp.segments)
-               and self._exp.segments[self._next_seg].start <= t_rel + 1e-9):
+               and self._exp.segments[self._next_seg].start <= t_ref + 1e-9):
             self._publish_segment(self._next_seg)
             self._next_seg += 1
         phases = self._exp.phases
@@ -286,8 +298,7 @@ class ExperimentNode(Node):
 
     def _publish_segment(self, i: int) -> None:
         seg = self._exp.segments[i]
-        msg = io.trajectory_msg(seg.times, seg.joint_names, seg.positions, seg.velocities,
-                                start=self._t_start + seg.start)
+        msg = self._ref_msgs[i]
         # exact in ns: a float of ~1e9 s is only good to ~0.2 us, and the bag analysis starts
         # the run at the first sample stamped at or after the reference's stamp
         msg.header.stamp = io.ns_to_stamp(self._t_start_ns + int(round(seg.start * 1e9)))

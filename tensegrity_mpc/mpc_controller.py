@@ -33,8 +33,10 @@ names, a stamp's nanoseconds >= 1e9), a stamp not newer than the last sample's o
 sample after it look old), and references ``ros_io.trajectory_from_msg`` or
 ``StateReferenceBuilder.check_reference`` refuse (a reference carrying cable positions
 outside the feasible set is refused, an angle-only one is clamped: ``reference_clamped``).
-A reference stamped more than a period before the step that takes it is used (from where it
-is by then) but counted (``reference_late``) and warned about. The velocity formulation's
+A reference stamped in the future waits until its stamp (the one in use runs on until then;
+a newer message replaces a waiting one), so a sender can publish ahead of time. One stamped
+more than a period before the step that takes it is used (from where it is by then) but
+counted (``reference_late``) and warned about. The velocity formulation's
 softened steps (tension rows relaxed by the QP's slack) are counted (``softened_steps``,
 ``max_slack``, ``last_slack``) and warned about.
 """
@@ -289,7 +291,7 @@ class MPCController(io.CountsRefusedSets, Node):
         except (io.MessageError, ValueError) as exc:
             self._drops.drop('reference', str(exc))
             return
-        # Switched at the next step; a zero stamp means 'from that step on'.
+        # Switched at the step its stamp is due (a zero stamp: the next one).
         self._new_ref = (ref, tr.start if tr.start > 0.0 else None)
 
     def _on_measurement(self, msg: JointState) -> None:
@@ -339,7 +341,8 @@ class MPCController(io.CountsRefusedSets, Node):
             self._stale = False
             self._initialised = True
             self._est.reset()
-        if self._new_ref is not None:
+        if self._new_ref is not None and (self._new_ref[1] is None
+                                          or s.t >= self._new_ref[1] - 0.5 * self._ts):
             self._ref, start = self._new_ref
             self._ref_start = s.t if start is None else start
             self._new_ref = None

@@ -202,6 +202,13 @@ def test_a_reference_stamped_in_the_past_is_used_but_counted_and_warned(ctx, sta
         node._on_reference(io.trajectory_msg([0.0, 0.5], ['theta'], [[1.4], [1.6]],
                                              start=start))
         node._on_measurement(_js(1.0 + TS))
+        if start > 1.0 + TS:
+            # stamped ahead: the reference in use (here the hold of the first sample) runs
+            # on until the new one's stamp is due
+            assert node._ref.joint_names == tuple(io.JOINT_NAMES)
+            node._on_measurement(_js(start - 2 * TS))
+            assert node._ref.joint_names == tuple(io.JOINT_NAMES)
+            node._on_measurement(_js(start))
         assert node._ref is not None and node._ref.joint_names == ('theta',)
         assert node._ref_start == pytest.approx(1.0 + TS if start == 0.0 else start)
         _, values = _diag_values(node, out)
