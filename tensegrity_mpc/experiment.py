@@ -30,7 +30,7 @@ experiment --ros-args -p experiment:=track_5s``):
    a mode switch was refused.
 
 Malformed input (NaN/inf, wrong length, a joint_states stamp not newer than the last one or
-ahead of this node's clock, :func:`tensegrity_mpc.ros_io.stamp_order_error`) is dropped and
+ahead of the stream, :class:`tensegrity_mpc.ros_io.StampGate`) is dropped and
 counted (``meta['dropped_inputs']``, throttled warning), never fatal: one sample stamped in
 2038 would otherwise end the run at once.
 """
@@ -218,6 +218,7 @@ class ExperimentNode(Node):
         self._last_js_ns: int | None = None
         self._t_wait0 = time.monotonic()
         self._last_js_t: float | None = None
+        self._stamps = io.StampGate()
         self._k_last = -1                    # index of the latest sample
         self._infos = 0
         self._mode_now: str | None = None
@@ -340,8 +341,7 @@ class ExperimentNode(Node):
         except io.MessageError as exc:
             self._drop('joint_states', str(exc))
             return
-        last = -math.inf if self._last_js_t is None else self._last_js_t
-        why = io.stamp_order_error(s.t, last, self._now())
+        why = self._stamps.check(s.t, time.monotonic())
         if why is not None:
             # taken, a stamp years ahead would make its index the last sample's: the run
             # would end at once with every segment and mode request sent together

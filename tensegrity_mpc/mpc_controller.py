@@ -29,8 +29,9 @@ when samples return, the estimator restarts from the first one.
 Inputs the node does not take, each counted in ``dropped_inputs`` with the reason in
 ``last_drop`` and a warning at most every 2 s: malformed ``joint_states`` (NaN/inf, lengths,
 names, a stamp's nanoseconds >= 1e9), a stamp not newer than the last sample's or more than
-``ros_io.FUTURE_STAMP_TOLERANCE`` ahead of the node's clock (taken, it would make every honest
-sample after it look old), and references ``ros_io.trajectory_from_msg`` or
+``ros_io.FUTURE_STAMP_TOLERANCE`` ahead of the stream (``ros_io.StampGate``: taken, it would
+make every honest sample after it look old; a stream that moved is followed again after a
+few consistent samples, ``stamp_resyncs``), and references ``ros_io.trajectory_from_msg`` or
 ``StateReferenceBuilder.check_reference`` refuse (a reference carrying cable positions
 outside the feasible set is refused, an angle-only one is clamped: ``reference_clamped``).
 A reference stamped in the future waits until its stamp (the one in use runs on until then;
@@ -179,6 +180,7 @@ class MPCController(io.CountsRefusedSets, Node):
         self._ref_start: float | None = None
         self._new_ref = None              # (ReferenceTrajectory, start or None) to switch to
         self._last_t = -math.inf
+        self._stamps = io.StampGate()
         self._last_rx = None              # steady time of the last accepted sample
         self._stale = False
         self._resume_t: float | None = None   # stamp of the first sample after a stale hold
@@ -301,12 +303,16 @@ class MPCController(io.CountsRefusedSets, Node):
         except io.MessageError as exc:
             self._drops.drop('joint_states', str(exc))
             return
-        # A stamp far ahead of this node's clock is refused, not taken as the newest: taken,
-        # it made every honest sample after it 'not newer' and the controller stale for good.
-        why = io.stamp_order_error(s.t, self._last_t, rx_ns * 1e-9)
+        # A stamp far ahead of the stream is refused, not taken as the newest: taken, it
+        # made every honest sample after it 'not newer' and the controller stale for good.
+        resyncs = self._stamps.resyncs
+        why = self._stamps.check(s.t, time.monotonic())
         if why is not None:
             self._drops.drop('joint_states', why)
             return
+        if self._stamps.resyncs != resyncs:
+            self.get_logger().warning(f'joint_states time base moved: following the stream '
+                                      f'from stamp {s.t:.6f} s (resync {resyncs + 1})')
         self._last_t = s.t
         self._last_rx = time.monotonic()
         self._rx_latency.append(rx_ns * 1e-9 - s.t)
@@ -450,7 +456,7 @@ class MPCController(io.CountsRefusedSets, Node):
             'iterations': self._iterations, 'status': self._status, 'fallbacks': self._fallbacks,
             'deadline_misses': self._step_stats.misses,
             'dropped_inputs': self._drops.count, 'last_drop': self._drops.last_reason,
-            'stale_events': self._stale_events,
+            'stale_events': self._stale_events, 'stamp_resyncs': self._stamps.resyncs,
             'rejected_parameter_sets': self.rejected_parameter_sets,
             'reference_clamped': self._builder.clamped_total,
             'reference_late': self._ref_late, 'estimator_resets': self._est_resets,

@@ -216,27 +216,65 @@ def joint_state_to_sample(msg: JointState) -> JointSample:
                        ext_torque=float(eff[0]))
 
 
-# How far a sample's stamp may be ahead of the receiving node's clock. The rig's time base
-# is the clock of the PC that stamps (plant_sim, hw_interface), so on one machine this is
-# scheduling jitter only; across machines it is the clock sync error, which should be far
-# smaller. A stamp beyond it is refused: taken as the newest, it would make every honest
-# sample after it look old and lock the loop out.
+# How far a sample's stamp may run ahead of its stream: of the last stamp taken plus the
+# steady time since then. Judged against the stream, not against the receiver's clock: the
+# senders tie their time base to their own clock once (plant_sim at start, hw_interface at
+# activate), and the receiver's clock may be sim time, another PC's, or stepped by NTP.
 FUTURE_STAMP_TOLERANCE = 0.5    # s
 
 
-def stamp_order_error(t: float, last_t: float, now: float,
-                      tolerance: float = FUTURE_STAMP_TOLERANCE) -> str | None:
-    """Return why a sample stamped ``t`` (s) must be dropped, or None to take it.
+class StampGate:
+    """Take a sample stream's stamps in order; refuse old ones and jumps ahead of the stream.
 
-    ``last_t`` is the stamp of the last sample taken, ``now`` the receiver's clock (s, the
-    same time base as the stamps).
+    Refused: a stamp not newer than the last one taken, or further ahead of it than the
+    steady time since then plus ``tolerance`` (one far-future stamp, taken, made every honest
+    sample after it look old and locked the loop out). The first stamp anchors the stream.
+    ``resync`` consecutive refused stamps that form a stream of their own (each newer than the
+    one before it, by no more than the steady time between them plus the tolerance) mean that
+    the stamp taken was the outlier or that the sender's time base moved (a restart, a clock
+    step): the gate re-anchors on them, counted in ``resyncs``.
     """
-    if t > now + tolerance:
-        return (f'stamp {t:.6f} s is {t - now:.3f} s ahead of the receiving clock '
-                f'(tolerance {tolerance:g} s)')
-    if t <= last_t:
-        return f'stamp {t:.6f} s not newer than {last_t:.6f} s'
-    return None
+
+    def __init__(self, tolerance: float = FUTURE_STAMP_TOLERANCE, resync: int = 5) -> None:
+        self.tolerance = float(tolerance)
+        self.resync = int(resync)
+        self.last_t = -math.inf           # stamp of the last sample taken (s)
+        self.resyncs = 0
+        self._steady: float | None = None
+        self._run_t = 0.0                 # the latest refused stamp of a run, and when
+        self._run_steady = 0.0
+        self._run_n = 0
+
+    def _follows(self, t: float, last_t: float, steady: float, last_steady: float) -> bool:
+        return last_t < t <= last_t + (steady - last_steady) + self.tolerance
+
+    def check(self, t: float, steady: float) -> str | None:
+        """Return why the sample stamped ``t`` must be dropped, or None (it is taken).
+
+        ``steady`` is the receiver's steady clock (s, ``time.monotonic()``) at its arrival.
+        """
+        if self._steady is None or self._follows(t, self.last_t, steady, self._steady):
+            self._take(t, steady)
+            return None
+        if t <= self.last_t:
+            why = f'stamp {t:.6f} s not newer than {self.last_t:.6f} s'
+        else:
+            why = (f'stamp {t:.6f} s is {t - self.last_t:.3f} s after the last one, '
+                   f'{steady - self._steady:.3f} s later (tolerance {self.tolerance:g} s)')
+        if self._run_n and self._follows(t, self._run_t, steady, self._run_steady):
+            self._run_n += 1
+        else:
+            self._run_n = 1
+        self._run_t, self._run_steady = t, steady
+        if self._run_n >= self.resync:
+            self.resyncs += 1
+            self._take(t, steady)
+            return None
+        return why
+
+    def _take(self, t: float, steady: float) -> None:
+        self.last_t, self._steady = t, steady
+        self._run_n = 0
 
 
 def sample_state(s: JointSample) -> np.ndarray:

@@ -14,7 +14,7 @@ them (counted as ``clamped_setpoints``, diagnostics WARN), so whatever the MPC p
 tension this loop commands stays within the limits.
 
 A ``joint_states`` sample that is malformed, not newer than the last one or stamped more than
-``ros_io.FUTURE_STAMP_TOLERANCE`` ahead of the node's clock is dropped and counted
+``ros_io.FUTURE_STAMP_TOLERANCE`` ahead of the stream (``ros_io.StampGate``) is dropped and counted
 (``dropped_inputs``, ``last_drop``, throttled warning); the loop steps on the next honest one.
 Every refused parameter set counts in ``rejected_parameter_sets``.
 
@@ -84,6 +84,7 @@ class TensionLoop(io.CountsRefusedSets, Node):
         self._setpoint: np.ndarray | None = None
         self._pending: io.JointSample | None = None   # measurement waiting for its set-point
         self._last_stamp = -math.inf
+        self._stamps = io.StampGate()
         self._since_setpoint = 0         # measurements since the last set-point
         self._stopped = False
         self._steps = 0
@@ -110,7 +111,7 @@ class TensionLoop(io.CountsRefusedSets, Node):
             return
         # A far-future stamp taken as the newest made every honest sample after it 'not
         # newer': the loop never stepped again.
-        why = io.stamp_order_error(s.t, self._last_stamp, self._clock.now().nanoseconds * 1e-9)
+        why = self._stamps.check(s.t, time.monotonic())
         if why is not None:
             self._drops.drop('joint_states', why)
             return
@@ -201,6 +202,7 @@ class TensionLoop(io.CountsRefusedSets, Node):
                   'dropped_inputs': self._drops.count, 'last_drop': self._drops.last_reason,
                   'clamped_setpoints': self._clamped,
                   'rejected_parameter_sets': self.rejected_parameter_sets,
+                  'stamp_resyncs': self._stamps.resyncs,
                   'tension_limits': [self._tau_lo, self._tau_hi]}
         values.update(self.latency_summary())
         self._diag_drops = self._drops.count

@@ -26,7 +26,6 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-import rclpy.time
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, String
 
@@ -170,17 +169,6 @@ def _as_param_msg(name, value):
     return ParameterMsg(name=name, value=value)
 
 
-class _PlantClock:
-    """The in-process plant's time base, as a clock (``now()``) for the nodes it feeds."""
-
-    def __init__(self, plant) -> None:
-        self._plant = plant
-
-    def now(self):
-        p = self._plant
-        return rclpy.time.Time(nanoseconds=p._t0_ns + int(round(p._k * p._ts * 1e9)))
-
-
 class InProcessLoop:
     """plant_sim, mpc_controller and tension_loop in one process, wired by direct calls.
 
@@ -205,10 +193,6 @@ class InProcessLoop:
         self.plant = PlantSim(context=ctx, parameter_overrides=list(plant_overrides))
         self.mpc = MPCController(context=ctx, parameter_overrides=list(mpc_overrides))
         self.loop = TensionLoop(context=ctx, parameter_overrides=list(loop_overrides))
-        # The loop runs faster than real time while the plant stamps on its own time base
-        # (start + k Ts): the nodes must read that time, or the stamps run ahead of their
-        # clocks and are refused (ros_io.stamp_order_error).
-        self.mpc._clock = self.loop._clock = _PlantClock(self.plant)
         self._wire()
 
     def _wire(self) -> None:

@@ -357,7 +357,7 @@ def test_a_joint_state_stamped_in_the_future_does_not_end_the_run(ctx, tmp_path)
         bad = _js(node._t_start + 4 * node._ts)
         bad.header.stamp.sec = 2 ** 31 - 1              # 2038
         node._on_js(bad)
-        assert 'ahead of the receiving clock' in node._drops.last_reason
+        assert 'after the last one' in node._drops.last_reason
         node._on_js(_js(node._t_start + 2 * node._ts))  # older than the last one taken
         assert 'not newer' in node._drops.last_reason
         node._on_js(_js(node._t_start + 3 * node._ts))  # repeated

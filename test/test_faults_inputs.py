@@ -77,7 +77,7 @@ def test_a_future_stamped_sample_is_dropped_and_the_controller_keeps_stepping(ct
         node._on_measurement(_js(1.0 + TS))
         node._on_measurement(_future(1.0 + 2 * TS))
         assert node._drops.count == 1
-        assert 'ahead of the receiving clock' in node._drops.last_reason
+        assert 'after the last one' in node._drops.last_reason
         for k in range(3, 50):
             node._on_measurement(_js(1.0 + k * TS))
         assert node._drops.count == 1, node._drops.last_reason
@@ -96,7 +96,7 @@ def test_a_future_stamped_sample_is_dropped_and_the_tension_loop_keeps_stepping(
         node._on_setpoint(io.array_msg([6.0, 6.0]))
         node._on_measurement(_future(1.0 + TS))
         node._on_setpoint(io.array_msg([6.0, 6.0]))
-        assert node._drops.count == 1 and 'ahead' in node._drops.last_reason
+        assert node._drops.count == 1 and 'after the last one' in node._drops.last_reason
         for k in range(2, 30):
             node._on_measurement(_js(1.0 + k * TS))
             node._on_setpoint(io.array_msg([6.0, 6.0]))
@@ -105,13 +105,33 @@ def test_a_future_stamped_sample_is_dropped_and_the_tension_loop_keeps_stepping(
         node.destroy_node()
 
 
-def test_a_stamp_slightly_ahead_of_the_clock_is_taken(ctx):
-    # Within FUTURE_STAMP_TOLERANCE: clock sync error or jitter, not a fault.
+@pytest.mark.parametrize('offset', [5.0, -3600.0])
+def test_a_stream_on_another_time_base_than_the_nodes_clock_is_taken(ctx, offset):
+    # The rig PC's clock ahead of or behind the controller PC's, or use_sim_time: stamps are
+    # judged against their own stream, never against this node's clock.
     node, out = _controller(ctx)
     try:
         now = node.get_clock().now().nanoseconds * 1e-9
-        node._on_measurement(_js(now + 0.5 * io.FUTURE_STAMP_TOLERANCE))
-        assert node._drops.count == 0 and len(out['cmd']) == 1
+        for k in range(10):
+            node._on_measurement(_js(now + offset + k * TS))
+        assert node._drops.count == 0 and len(out['cmd']) == 10
+    finally:
+        node.destroy_node()
+
+
+def test_a_stream_whose_time_base_steps_back_is_followed_again(ctx):
+    # plant_sim restarted after an NTP step back (or a first sample that was the outlier):
+    # a few consistent samples and the controller follows the new time base, counted.
+    node, out = _controller(ctx)
+    try:
+        for k in range(5):
+            node._on_measurement(_js(100.0 + k * TS))
+        for k in range(10):
+            node._on_measurement(_js(50.0 + k * TS))
+        assert node._drops.count == 4 and 'not newer' in node._drops.last_reason
+        assert len(out['cmd']) == 5 + 6
+        _, values = _diag_values(node, out)
+        assert values['stamp_resyncs'] == '1'
     finally:
         node.destroy_node()
 
@@ -205,9 +225,11 @@ def test_a_reference_stamped_in_the_past_is_used_but_counted_and_warned(ctx, sta
         if start > 1.0 + TS:
             # stamped ahead: the reference in use (here the hold of the first sample) runs
             # on until the new one's stamp is due
-            assert node._ref.joint_names == tuple(io.JOINT_NAMES)
-            node._on_measurement(_js(start - 2 * TS))
-            assert node._ref.joint_names == tuple(io.JOINT_NAMES)
+            t = 1.0 + TS
+            while t < start - 1.5 * TS:
+                t += TS
+                node._on_measurement(_js(t))
+                assert node._ref.joint_names == tuple(io.JOINT_NAMES)
             node._on_measurement(_js(start))
         assert node._ref is not None and node._ref.joint_names == ('theta',)
         assert node._ref_start == pytest.approx(1.0 + TS if start == 0.0 else start)

@@ -66,7 +66,7 @@ def _bad_joint_states():
         ('older stamp', _js(0.993), 'not newer'),
         ('same stamp', _js(1.000), 'not newer'),
         # taken, it made every later sample 'not newer': the controller stale for good
-        ('future stamp', stamp(2**31 - 1, 0), 'ahead of the receiving clock'),
+        ('future stamp', stamp(2**31 - 1, 0), 'after the last one'),
         ('nanosec out of range', stamp(1, 2_000_000_000), 'nanosec'),
         ('negative stamp', stamp(-5, 0), 'negative'),
     ]
@@ -256,9 +256,11 @@ def test_tension_loop_drops_bad_joint_states(ctx):
     node._pub.publish = lambda m: None
     try:
         cases = [c for c in _bad_joint_states() if c[2] != 'not newer']
+        node._on_measurement(_js(0.993))       # the stream's first sample anchors its stamps
         for _label, msg, _ in cases:
             node._on_measurement(msg)
-        assert node._drops.count == len(cases) == 12 and node._pending is None
+        assert node._drops.count == len(cases) == 12
+        assert node._pending.t == pytest.approx(0.993)
     finally:
         node.destroy_node()
 

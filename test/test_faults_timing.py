@@ -186,7 +186,10 @@ def test_after_a_stale_hold_a_lone_sample_does_not_restart_the_controller(ctx):
     try:
         for k in range(5):
             node._on_measurement(js(1.0 + k * TS, math.pi / 2, [0, 0], 0, [0, 0], [6, 6]))
-        node._last_rx = time.monotonic() - 1.0
+        # as if 10 s passed without a sample (the stale check and the stamp gate both read
+        # the steady clock)
+        node._last_rx = time.monotonic() - 10.0
+        node._stamps._steady -= 10.0
         node._check_stale()
         assert node._stale
         n = len(sent)

@@ -347,14 +347,35 @@ def test_run_nodes_raises_an_executor_error_while_running(monkeypatch):
     assert not rclpy.ok()     # torn down all the same
 
 
-def test_a_stamp_ahead_of_the_clock_or_not_newer_is_refused_with_the_reason():
-    assert io.stamp_order_error(10.0, 9.993, now=10.001) is None
-    assert io.stamp_order_error(10.4, 9.993, now=10.0) is None         # within tolerance
-    why = io.stamp_order_error(10.6, 9.993, now=10.0)
-    assert why is not None and 'ahead' in why and '0.600' in why
-    why = io.stamp_order_error(9.993, 9.993, now=10.0)
+def test_the_stamp_gate_refuses_old_stamps_and_jumps_ahead_of_the_stream():
+    g = io.StampGate(tolerance=0.5, resync=5)
+    assert g.check(1e9, steady=100.0) is None              # the first stamp anchors
+    assert g.check(1e9 + 0.007, steady=100.001) is None
+    why = g.check(1e9 + 0.007, steady=100.002)
     assert why is not None and 'not newer' in why
-    assert io.stamp_order_error(11.0, 9.0, now=10.0, tolerance=2.0) is None
+    why = g.check(2**31 - 1.0, steady=100.003)             # 2038: ahead of the stream
+    assert why is not None and 'after the last one' in why
+    assert g.check(1e9 + 0.014, steady=100.008) is None    # honest samples go on
+    # a stall of the receiver: 2 s of steady time allow a 2 s step of the stamps
+    assert g.check(1e9 + 2.014, steady=102.008) is None
+    assert g.check(1e9 + 2.014 + 0.49, steady=102.009) is None   # within the tolerance
+    assert g.resyncs == 0
+
+
+def test_the_stamp_gate_follows_a_stream_whose_time_base_moved():
+    # The first stamp taken was the outlier (or the sender restarted on another time base,
+    # or its clock stepped back): consistent refused samples re-anchor the gate.
+    g = io.StampGate(tolerance=0.5, resync=5)
+    assert g.check(2**31 - 1.0, steady=0.0) is None        # anchored on a 2038 stamp
+    taken = [g.check(1e9 + 0.007 * k, steady=0.007 * k) for k in range(1, 8)]
+    assert all(why and 'not newer' in why for why in taken[:4])    # refused at first
+    assert taken[4:] == [None, None, None] and g.resyncs == 1
+    assert g.last_t == pytest.approx(1e9 + 0.049)
+    # the same old stamp repeated is no stream of its own: never re-anchored on
+    g = io.StampGate(tolerance=0.5, resync=5)
+    g.check(1e9, steady=0.0)
+    assert all(g.check(1e9 - 1.0, steady=0.007 * k) for k in range(1, 20))
+    assert g.resyncs == 0
 
 
 class _SignalsItself(Node):
