@@ -124,6 +124,11 @@ def _check_writable(output: str) -> None:
         raise M.ConfigError(f'output {output!r}: {parent} is not writable')
 
 
+# s: the scheduled torque is re-sent at least this often while samples pause (plant_sim's
+# external_torque_timeout is 0.5 s)
+_TORQUE_KEEPALIVE = 0.1
+
+
 class ExperimentNode(Node):
     """Plays one experiment and records it."""
 
@@ -186,6 +191,7 @@ class ExperimentNode(Node):
                           for seg in self._exp.segments]
         self._torque_schedule = bool(self._exp.extra.get('torque_schedule'))
         self._torque_sent: float | None = None
+        self._torque_sent_at = 0.0            # steady time of the last send
         self._drops = io.DropCounter(self)
         self._drops_by: dict[str, int] = {}
         self._gt_torque = np.full(self._n, np.nan)
@@ -264,6 +270,12 @@ class ExperimentNode(Node):
             return
         if self._last_js_t is None:
             return
+        if (self._torque_sent and self._end_wall is None
+                and time.monotonic() - self._torque_sent_at > _TORQUE_KEEPALIVE):
+            # samples paused (best effort, a starved turn): keep the push alive meanwhile,
+            # or the rig side releases it after its external_torque_timeout
+            self._pub_torque.publish(Float64(data=float(self._torque_sent)))
+            self._torque_sent_at = time.monotonic()
         t_rel = self._last_js_t - self._t_start + self._lead
         t_ref = self._last_js_t - self._t_start + self._ref_lead
         while (self._next_seg < len(self._exp.segments)
@@ -362,6 +374,7 @@ class ExperimentNode(Node):
             # re-sent every sample: the rig side releases a torque not refreshed in time
             self._pub_torque.publish(Float64(data=float(torque)))
             self._torque_sent = torque
+            self._torque_sent_at = time.monotonic()
         d['ext_torque'][k] = torque
         self._received[k] = True
         d['t'][k] = t

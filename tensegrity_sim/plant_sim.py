@@ -396,7 +396,10 @@ class PlantSim(io.CountsRefusedSets, Node):
             self._late_ticks += 1
         n_steps = min(behind, 1 + self._catch_up_max)
         self._dropped_periods += max(0, behind - n_steps)
-        self._expire_torque()
+        if behind == 1:
+            # Not after a stall: the torque messages that came meanwhile are still queued
+            # behind this tick, and a live push would be released.
+            self._expire_torque()
         for _ in range(n_steps):
             cmd = self._applied_command()
             self._plant.step(cmd)

@@ -113,8 +113,10 @@ def _plant(ctx, timeout=0.05):
     return node, gt, diag
 
 
-def _tick(node):
-    node._s0 -= node._ts         # one period due
+def _tick(node, due=1):
+    # exactly `due` periods due, however long the test took since the last tick (more than
+    # one due is a late tick, which does not release a torque)
+    node._s0 = time.monotonic() - (node._k + due) * node._ts
     node._tick()
 
 
@@ -145,12 +147,28 @@ def test_plant_sim_releases_a_torque_its_publisher_stopped_sending_and_says_so(c
 def test_plant_sim_keeps_a_torque_that_is_re_sent_every_sample(ctx):
     node, gt, _ = _plant(ctx, timeout=0.05)
     try:
-        for _ in range(15):             # ~0.1 s, twice the timeout
+        for _ in range(15):             # 0.6 s in all, 12 timeouts
             node._on_torque(Float64(data=-0.02))
-            time.sleep(0.007)
+            node._torque_in._t_last -= 0.04     # each message 40 ms old at the next tick
             _tick(node)
         assert [m.effort[0] for m in gt[-15:]] == [-0.02] * 15
         assert node._torque_in.released == 0
+    finally:
+        node.destroy_node()
+
+
+def test_plant_sim_does_not_release_a_torque_on_a_tick_after_a_stall(ctx):
+    # After a stall the torque messages sent meanwhile are still queued behind the tick:
+    # releasing then would drop a live push. The next on-time tick decides.
+    node, gt, _ = _plant(ctx, timeout=0.05)
+    try:
+        node._on_torque(Float64(data=0.02))
+        _tick(node)
+        node._torque_in._t_last -= 0.08
+        _tick(node, due=3)                # a late tick
+        assert node._plant.external_torque == 0.02 and node._torque_in.released == 0
+        _tick(node)                       # on time, and no message came: released
+        assert node._plant.external_torque == 0.0 and node._torque_in.released == 1
     finally:
         node.destroy_node()
 
@@ -256,6 +274,30 @@ def test_the_experiment_re_sends_its_torque_every_sample_and_releases_it_when_de
     finally:
         if not destroyed:
             node.destroy_node()
+
+
+def test_the_experiment_keeps_its_push_alive_while_samples_pause(ctx, tmp_path):
+    # joint_states are best effort: while none come, the poll timer re-sends the torque in
+    # effect, faster than the rig side's external_torque_timeout.
+    from tensegrity_mpc.experiment import _TORQUE_KEEPALIVE
+    node = _experiment(ctx, tmp_path)
+    sent = []
+    node._pub_torque.publish = lambda m: sent.append(m.data)
+    try:
+        _start(node, time.time() - 60.0)
+        k_push = next(k for k in range(node._n)
+                      if node._exp.external_torque_at(k * node._ts) != 0.0)
+        for k in range(k_push + 3):
+            node._on_js(_js(node._t_start + k * node._ts))
+        n, push = len(sent), sent[-1]
+        node._poll()
+        assert len(sent) == n                          # just sent with the sample
+        node._torque_sent_at -= _TORQUE_KEEPALIVE + 0.01
+        node._poll()
+        assert sent[n:] == [push] and push != 0.0
+        assert _TORQUE_KEEPALIVE < 0.5 / 2             # well inside the plant's timeout
+    finally:
+        node.destroy_node()
 
 
 def test_the_experiment_releases_its_torque_to_a_listener_when_destroyed(tmp_path):
