@@ -33,7 +33,7 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rcl_interfaces.srv import GetParameters, ListParameters
 import rclpy
 from rclpy.exceptions import InvalidNodeNameException, ParameterException
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import parameter_value_to_python
 from rclpy.qos import (
@@ -44,6 +44,7 @@ from rclpy.qos import (
     ReliabilityPolicy,
 )
 from rclpy.serialization import serialize_message
+from rclpy.signals import SignalHandlerOptions
 from rclpy.validate_node_name import validate_node_name
 from std_msgs.msg import String
 
@@ -297,13 +298,18 @@ def main(args: list[str] | None = None) -> None:
     limit_blas_threads()
     from tensegrity_mpc.ros_io import pin_cpus
     pin_cpus(['recorder'])      # before rclpy.init: the DDS threads inherit it
-    rclpy.init(args=args)
+    from tensegrity_mpc.ros_io import stop_on_signals, warn_unknown_overrides
+    stop = stop_on_signals()        # the bag is closed with the context still up
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
+    executor = None
     try:
         node = Recorder()
-        from tensegrity_mpc.ros_io import warn_unknown_overrides
         warn_unknown_overrides(node)
-        rclpy.spin(node)
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        while not stop.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (ConfigError, ParameterException) as exc:
@@ -311,9 +317,12 @@ def main(args: list[str] | None = None) -> None:
         print(f'configuration error: {exc}', file=sys.stderr)
         sys.exit(2)
     finally:
+        if executor is not None:
+            executor.shutdown()
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+        stop.restore()
 
 
 if __name__ == '__main__':

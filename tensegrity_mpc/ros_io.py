@@ -952,6 +952,36 @@ def warn_unknown_overrides(node: Node) -> None:
                                   + ', '.join(hints))
 
 
+class _SignalStop(threading.Event):
+    """Set by SIGINT/SIGTERM; ``restore()`` puts the previous handlers back."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._previous = {sig: signal.signal(sig, self._on_signal)
+                          for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def _on_signal(self, signum, frame) -> None:
+        self.set()
+        # A second signal gets the previous handler: it can still abort a hung teardown.
+        signal.signal(signum, self._previous[signum])
+
+    def restore(self) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+
+def stop_on_signals() -> _SignalStop:
+    """Take SIGINT and SIGTERM from rclpy: an Event the spin loop checks (see run_nodes).
+
+    With rclpy's own handlers (``rclpy.init`` without ``SignalHandlerOptions.NO``) the
+    context went down first, while the executor could still be inside a callback: a publish
+    there logged a FATAL "context is invalid" on most Ctrl-C, and a node's ``destroy_node``
+    could no longer publish (the experiment's release of the external torque). Here the spin
+    ends, the nodes are destroyed, then the context is shut down.
+    """
+    return _SignalStop()
+
+
 def shutdown_follows(wait: float = 0.5, poll: float = 0.01) -> bool:
     """Return True if rclpy's context is, or within ``wait`` s becomes, shut down."""
     deadline = time.monotonic() + wait
@@ -972,16 +1002,9 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = 
     """
     pin_cpus(list(names or ()))
     raise_priority()
-    # SIGINT/SIGTERM end the spin loop here, and the context is shut down only after the
-    # nodes are destroyed. With rclpy's own handlers the context went down first, while the
-    # executor could still be inside a callback: a publish there logged a FATAL "context is
-    # invalid" on most Ctrl-C, and a node's destroy_node could no longer publish (the
-    # experiment's release of the external torque).
-    stop = threading.Event()
+    stop = stop_on_signals()
     rclpy.init(args=args if args is not None else sys.argv,
                signal_handler_options=SignalHandlerOptions.NO)
-    previous = {sig: signal.signal(sig, lambda *_: stop.set())
-                for sig in (signal.SIGINT, signal.SIGTERM)}
     nodes: list[Node] = []
     executor = None
     try:
@@ -1032,7 +1055,6 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = 
             except Exception:  # noqa: BLE001 - teardown goes on, the traceback is printed
                 print('teardown error (ignored):', file=sys.stderr)
                 traceback.print_exc()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        stop.restore()
     codes = [int(getattr(n, 'exit_code', 0)) for n in nodes]
     return next((c for c in codes if c != 0), 0)

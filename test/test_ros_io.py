@@ -404,3 +404,18 @@ def test_a_signal_ends_the_spin_and_the_nodes_are_destroyed_before_the_context(s
     assert made[0].context_ok_at_destroy is True
     assert not rclpy.ok()
     assert signal.getsignal(sig) is before        # the caller's handler is back
+
+
+def test_after_the_first_signal_a_second_gets_the_previous_handler():
+    # the first Ctrl-C asks for an orderly stop; a second one can still abort a teardown
+    # that hangs (the previous handler: KeyboardInterrupt here, termination for SIGTERM)
+    before = signal.getsignal(signal.SIGINT)
+    stop = io.stop_on_signals()
+    try:
+        assert signal.getsignal(signal.SIGINT) is not before and not stop.is_set()
+        os.kill(os.getpid(), signal.SIGINT)
+        assert stop.wait(1.0)
+        assert signal.getsignal(signal.SIGINT) is before
+    finally:
+        stop.restore()
+    assert signal.getsignal(signal.SIGINT) is before
