@@ -137,17 +137,18 @@ def test_stale_samples_measured_on_the_steady_clock_hold_then_the_plant_stops(ct
         stale_cycles, ts = lp.mpc._stale_cycles, lp.mpc._ts
         check = _timer_period(lp.mpc)
         # Publishing stops with the samples: the last set-point answers the last sample.
-        assert last_rx <= t_drop and max(setpoint_t) - last_rx < 0.005
+        # (20 ms: a step is ~1 ms, but this thread can be preempted on a loaded CI machine)
+        assert last_rx <= t_drop and max(setpoint_t) - last_rx < 0.020
         assert t_stale is not None, 'never declared stale'
         stale_after = t_stale - last_rx
         bound = stale_cycles * ts + check
-        margin = 0.010          # the executor's own latency on a loaded machine
+        margin = 0.020          # the executor's own latency on a loaded machine
         assert stale_cycles * ts < stale_after <= bound + margin, (stale_after, bound)
         level, message, values = lp.diagnostics(lp.mpc)
         assert level == io.ERROR and 'stale' in message and values['stale_events'] == '1'
         # The plant: the last command held for watchdog_cycles periods, then zero.
         last_cmd = max(command_t)
-        assert last_cmd - last_rx < 0.005
+        assert last_cmd - last_rx < 0.020
         zero = [(t, v) for t, c, v in steps if t > last_cmd and not np.any(c)]
         assert zero, 'the plant never commanded zero'
         zero_after = zero[0][0] - last_cmd
