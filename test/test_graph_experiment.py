@@ -142,11 +142,12 @@ def test_kill_9_of_the_experiment_mid_push_releases_the_torque_and_a_restart_run
         assert eff and eff[0][1][0] == pytest.approx(0.02), eff[:3]   # still pushed at first
         released = next(t for t, e in eff if e[0] == 0.0)
         assert all(e[0] == 0.0 for t, e in eff if t >= released)
-        # The release comes at the first tick (7 ms) after the timeout, counted from the
-        # last message, which left the experiment a period before the kill unless it was
-        # starved (0.2 s of slack below); + 0.15 s above for late ticks on a loaded machine
-        # (the stamps are the plant's schedule, so a late tick shows no later than it was).
-        assert timeout - 0.2 < released < timeout + 0.15, released
+        # The release comes at the first on-time tick (7 ms) after the timeout, counted from
+        # the last message, which left the experiment a period before the kill unless it was
+        # starved (0.3 s of slack below; it re-sends at least every 0.1 s while running);
+        # + 0.5 s above: on a loaded machine a late tick does not release (messages may be
+        # queued behind it), the next on-time one does.
+        assert timeout - 0.3 < released < timeout + 0.5, released
         print(f'experiment kill -9 -> external torque released {released * 1e3:.0f} ms after '
               f'the kill (external_torque_timeout {timeout:g} s)')
         # meanwhile the loop ran on as if nothing had happened
