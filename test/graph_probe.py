@@ -54,6 +54,19 @@ def start_bringup(log_dir: Path, *flags: str) -> tuple[subprocess.Popen, int]:
     return proc, domain
 
 
+class WarningLog:
+    """Stands in for a DropCounter's node: keeps the throttled warnings it would log."""
+
+    def __init__(self) -> None:
+        self.warnings: list[str] = []
+
+    def warning(self, text, **_kw) -> None:
+        self.warnings.append(text)
+
+    def get_logger(self):
+        return self
+
+
 # step_info as the controller publishes it (reliable) but with a deep reader queue: with
 # INFO_QOS's 10 a probe thread starved for more than 70 ms (the pytest process on a loaded
 # machine) lost samples, which a test then read as steps the controller skipped.

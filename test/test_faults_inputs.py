@@ -8,6 +8,7 @@ the review of issue 8 found missing.
 
 import math
 
+from graph_probe import WarningLog
 import numpy as np
 import pytest
 import rclpy
@@ -28,17 +29,6 @@ def ctx():
     rclpy.init(context=c, args=['--ros-args', '-r', '__ns:=/faults_inputs'])
     yield c
     rclpy.try_shutdown(context=c)
-
-
-class _Logger:
-    def __init__(self) -> None:
-        self.warnings = []
-
-    def warning(self, text, **_kw) -> None:
-        self.warnings.append(text)
-
-    def get_logger(self):
-        return self
 
 
 def _js(t, theta=math.pi / 2, tau=(6.0, 6.0), rho=(0.0, 0.0)):
@@ -160,7 +150,7 @@ def _cables(p, theta_deg, tau):
                                    'cables at 30 N', 'one cable too long'])
 def test_an_infeasible_cable_reference_is_refused_and_the_previous_one_kept(ctx, label):
     node, out = _controller(ctx)
-    log = _Logger()
+    log = WarningLog()
     node._drops._node = log
     p = node._p
     rho170 = _cables(p, 170.0, (8.0, 8.0))
@@ -215,7 +205,7 @@ def test_a_reference_stamped_in_the_past_is_used_but_counted_and_warned(ctx, sta
     # A zero stamp means 'from the step that takes it'; within one period is the normal delay
     # of a reference stamped 'now'; beyond that the controller jumps into it: counted.
     node, out = _controller(ctx)
-    log = _Logger()
+    log = WarningLog()
     node._late_log._node = log
     try:
         node._on_measurement(_js(1.0))
@@ -323,7 +313,7 @@ def test_the_mode_descriptor_lists_every_configured_preset(ctx):
 
 def test_the_velocity_formulation_reports_softened_steps(ctx):
     node, out = _controller(ctx, formulation='velocity')
-    log = _Logger()
+    log = WarningLog()
     node._slack_log._node = log
     try:
         p = node._p

@@ -8,6 +8,7 @@ commands) and test_ros_io.py (the conversions themselves).
 
 import math
 
+from graph_probe import WarningLog
 import numpy as np
 import pytest
 import rclpy
@@ -25,17 +26,6 @@ def ctx():
     rclpy.init(context=c, args=['--ros-args', '-r', '__ns:=/faults_messages'])
     yield c
     rclpy.try_shutdown(context=c)
-
-
-class _Logger:
-    def __init__(self) -> None:
-        self.warnings = []
-
-    def warning(self, text, **_kw) -> None:
-        self.warnings.append(text)
-
-    def get_logger(self):
-        return self
 
 
 def _js(t, theta=math.pi / 2, tau=(6.0, 6.0)):
@@ -198,7 +188,7 @@ def test_reference_outside_the_feasible_angle_range_is_clamped_and_reported(ctx)
 def test_a_flood_of_bad_messages_is_counted_with_a_throttled_warning(ctx):
     from tensegrity_mpc.mpc_controller import MPCController
     node = MPCController(context=ctx)
-    log = _Logger()
+    log = WarningLog()
     node._drops._node = log
     diags = []
     node._pub_diag.publish = diags.append
@@ -231,7 +221,7 @@ def test_tension_loop_drops_malformed_and_clamps_out_of_range_setpoints(ctx, dat
     node = TensionLoop(context=ctx)
     sent = []
     node._pub.publish = lambda m: sent.append(list(m.data))
-    log = _Logger()
+    log = WarningLog()
     node._drops._node = log
     try:
         node._on_measurement(_js(1.0))

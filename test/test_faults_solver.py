@@ -339,24 +339,32 @@ def ctx():
     rclpy.try_shutdown(context=c)
 
 
-def test_the_node_counts_fallbacks_in_diagnostics_and_publishes_no_nan(ctx):
+def _captured_controller(ctx):
+    """Return an mpc_controller whose set-points, step_info and diagnostics go to lists."""
     from tensegrity_mpc.mpc_controller import MPCController
     node = MPCController(context=ctx)
     sent, info, diags = [], [], []
     node._pub_cmd.publish = lambda m: sent.append(list(m.data))
     node._pub_info.publish = lambda m: info.append(list(m.data))
     node._pub_diag.publish = diags.append
+    return node, sent, info, diags
+
+
+def _js_at(k):
+    return io.joint_state_msg(1.0 + 0.007 * k, math.pi / 2, [0.0, 0.0], 0.0, [0.0, 0.0],
+                              [6.0, 6.0])
+
+
+def test_the_node_counts_fallbacks_in_diagnostics_and_publishes_no_nan(ctx):
+    node, sent, info, diags = _captured_controller(ctx)
     try:
-        def js(k):
-            return io.joint_state_msg(1.0 + 0.007 * k, math.pi / 2, [0.0, 0.0], 0.0,
-                                      [0.0, 0.0], [6.0, 6.0])
         for k in range(3):
-            node._on_measurement(js(k))
+            node._on_measurement(_js_at(k))
         qp = node._mpc._qp
         qp.solve = lambda *a, **kw: QPSolution(np.full(qp.n, np.nan), np.zeros(qp.n_in),
                                                QPStatus.PRIMAL_INFEASIBLE, 3)
         for k in range(3, 60):
-            node._on_measurement(js(k))
+            node._on_measurement(_js_at(k))
         assert len(sent) == 60 and np.all(np.isfinite(sent))
         assert all(4.0 <= v <= 10.0 for s in sent for v in s)
         assert [row[4] for row in info[3:]] == [float(MPCStatus.INFEASIBLE)] * 57
@@ -394,25 +402,17 @@ def test_an_accepted_weight_set_that_no_qp_finishes_is_a_counted_fallback_in_the
     # every QP then stops at its iteration limit. Counted and visible, set-points stay safe.
     from rclpy.parameter import Parameter
 
-    from tensegrity_mpc.mpc_controller import MPCController
-    node = MPCController(context=ctx)
-    sent, info, diags = [], [], []
-    node._pub_cmd.publish = lambda m: sent.append(list(m.data))
-    node._pub_info.publish = lambda m: info.append(list(m.data))
-    node._pub_diag.publish = diags.append
+    node, sent, info, diags = _captured_controller(ctx)
     try:
-        def js(k):
-            return io.joint_state_msg(1.0 + 0.007 * k, math.pi / 2, [0.0, 0.0], 0.0,
-                                      [0.0, 0.0], [6.0, 6.0])
         node._on_reference(io.trajectory_msg([0.0, 0.5], ['theta'],
                                              np.radians([[90.0], [120.0]])))
         for k in range(5):
-            node._on_measurement(js(k))
+            node._on_measurement(_js_at(k))
         res = node.set_parameters([Parameter('r_diag', Parameter.Type.DOUBLE_ARRAY,
                                              [1e-12, 1e-12])])
         assert res[0].successful, res[0].reason
         for k in range(5, 60):
-            node._on_measurement(js(k))
+            node._on_measurement(_js_at(k))
         budget = 2 * node._cfg.solver.max_iter
         assert [int(row[4]) for row in info[5:]] == [int(MPCStatus.MAX_ITER)] * 55
         assert all(row[3] <= budget for row in info), max(row[3] for row in info)
