@@ -306,7 +306,8 @@ class MPCController(io.CountsRefusedSets, Node):
         # A stamp far ahead of the stream is refused, not taken as the newest: taken, it
         # made every honest sample after it 'not newer' and the controller stale for good.
         resyncs = self._stamps.resyncs
-        why = self._stamps.check(s.t, time.monotonic())
+        now = time.monotonic()
+        why = self._stamps.check(s.t, now)
         if why is not None:
             self._drops.drop('joint_states', why)
             return
@@ -314,7 +315,7 @@ class MPCController(io.CountsRefusedSets, Node):
             self.get_logger().warning(f'joint_states time base moved: following the stream '
                                       f'from stamp {s.t:.6f} s (resync {resyncs + 1})')
         self._last_t = s.t
-        self._last_rx = time.monotonic()
+        self._last_rx = now
         self._rx_latency.append(rx_ns * 1e-9 - s.t)
         self._step(s)
 
@@ -361,7 +362,8 @@ class MPCController(io.CountsRefusedSets, Node):
             self._ref_start = s.t
             self._previews.set_reference(self._ref, self._ref_start)
         x_hat = np.asarray(self._est.update(s), dtype=float)
-        if not (0.0 < x_hat[2] < math.pi and np.all(np.isfinite(x_hat))):
+        # (one scalar sum: an inf or NaN anywhere, or values so absurd they overflow)
+        if not (0.0 < x_hat[2] < math.pi and math.isfinite(float(x_hat.sum()))):
             # One finite garbage sample (an angle or a tension of 1e300) left the filter's
             # state absurd for good: every later step was a BAD_INPUT hold. Restart it from
             # this sample; if the sample itself is the garbage, the MPC refuses it (hold) and
