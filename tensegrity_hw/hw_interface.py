@@ -133,8 +133,14 @@ class HwInterface(LifecycleNode):
 
     def _autostart(self) -> None:
         self._autostart_timer.cancel()
-        if self.trigger_configure() == TransitionCallbackReturn.SUCCESS:
-            self.trigger_activate()
+        if self.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+            return
+        if io.stop_requested():
+            # Ctrl-C while configure waited for the devices (up to boot_timeout): do not go
+            # on to enable the drives just to quick-stop them in destroy_node.
+            self.get_logger().info('stop requested during configure: not activating')
+            return
+        self.trigger_activate()
 
     # --- transitions ----------------------------------------------------------------------
 

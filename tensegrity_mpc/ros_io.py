@@ -952,13 +952,27 @@ def warn_unknown_overrides(node: Node) -> None:
                                   + ', '.join(hints))
 
 
+_STOP: threading.Event | None = None      # the process's stop request (stop_on_signals)
+
+
+def stop_requested() -> bool:
+    """Return True once SIGINT/SIGTERM asked this process to stop (see stop_on_signals).
+
+    For a callback that blocks for long (hw_interface configuring the drives at autostart):
+    the spin loop only sees the request when the callback returns.
+    """
+    return _STOP is not None and _STOP.is_set()
+
+
 class _SignalStop(threading.Event):
     """Set by SIGINT/SIGTERM; ``restore()`` puts the previous handlers back."""
 
     def __init__(self) -> None:
+        global _STOP
         super().__init__()
         self._previous = {sig: signal.signal(sig, self._on_signal)
                           for sig in (signal.SIGINT, signal.SIGTERM)}
+        _STOP = self
 
     def _on_signal(self, signum, frame) -> None:
         self.set()
@@ -966,8 +980,11 @@ class _SignalStop(threading.Event):
         signal.signal(signum, self._previous[signum])
 
     def restore(self) -> None:
+        global _STOP
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)
+        if _STOP is self:
+            _STOP = None
 
 
 def stop_on_signals() -> _SignalStop:

@@ -17,6 +17,7 @@ from std_srvs.srv import Trigger
 
 from tensegrity_hw.cia402 import State
 from tensegrity_hw.hw_interface import HwInterface
+from tensegrity_hw.rig import Phase
 from tensegrity_mpc import ros_io as io
 
 
@@ -99,3 +100,31 @@ def test_configure_failure_names_the_missing_node(graph):
     node._emu.drives[1].go_silent()
     assert node.trigger_configure() == TransitionCallbackReturn.FAILURE
     assert node._rig is None and node._bus is None
+
+
+def test_autostart_does_not_enable_the_drives_after_a_stop_request_during_configure():
+    # Ctrl-C while configure waits for the devices: the spin loop sees it only afterwards,
+    # so the autostart itself must not go on to activate (enable) the drives.
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx)
+    stop = io.stop_on_signals()
+    node = HwInterface(context=ctx, parameter_overrides=[
+        Parameter('channel', value=f'node-{uuid.uuid4().hex[:8]}')])
+    try:
+        configure = node.trigger_configure
+
+        def configure_then_ctrl_c():
+            res = configure()
+            stop.set()                       # the signal arrived meanwhile
+            return res
+        node.trigger_configure = configure_then_ctrl_c
+        node._autostart_timer = node.create_timer(10.0, lambda: None)
+        node._autostart()
+        assert node._rig is not None
+        assert all(d.state is not State.OPERATION_ENABLED for d in node._emu.drives)
+        assert node._rig.phase is Phase.CONFIGURED
+    finally:
+        stop.restore()
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+    assert not io.stop_requested()
