@@ -26,8 +26,9 @@ experiment --ros-args -p experiment:=track_5s``):
    the torque plant_sim reports in its ground truth: ``meta['ext_torque_mismatch']``);
 5. meanwhile collect a :class:`~tensegrity_mpc.runlog.RunLog` (measurements, ground truth,
    set-points, commands, step_info, mode) indexed by sample time, exactly like the lockstep
-   loop fills it; save it (``output``, .npz) and exit 0. Exit 1 if the graph never came up or
-   a mode switch was refused.
+   loop fills it; save it (``output``, .npz) and exit 0. Exit 1 if the graph never came up, a
+   mode switch was refused, or the controller refused a reference segment (its diagnostics'
+   ``refused_references`` rose: ``meta['reference_refused']``).
 
 Malformed input (NaN/inf, wrong length, a joint_states stamp not newer than the last one or
 ahead of the stream, :class:`tensegrity_mpc.ros_io.StampGate`) is dropped and
@@ -233,6 +234,9 @@ class ExperimentNode(Node):
         self._mode_requests: list[dict] = []
         self._pending_mode: Future | None = None
         self._mode_refused: list[str] = []
+        self._ref_refused: list[str] = []
+        self._ctrl_status = f'{params["controller"].rsplit("/", 1)[-1]}: MPC'
+        self._ctrl_refused: int | None = None   # the controller's refused_references
         self._diag: dict[str, dict[str, str]] = {}
         self._received = np.zeros(self._n, dtype=bool)
         self._end_wall: float | None = None
@@ -289,7 +293,7 @@ class ExperimentNode(Node):
         if self._k_last >= self._n - 1 and self._end_wall is None:
             self._end_wall = time.monotonic()
         if self._end_wall is not None and time.monotonic() - self._end_wall >= self._tail:
-            self._finish(1 if self._mode_refused else 0)
+            self._finish(1 if self._mode_refused or self._ref_refused else 0)
 
     def _missing_nodes(self) -> list[str]:
         """Return the ``wait_for_nodes`` not yet subscribed to joint_states and reference."""
@@ -478,6 +482,22 @@ class ExperimentNode(Node):
                 continue
             vals['message'] = st.message
             self._diag[st.name] = vals
+            if st.name == self._ctrl_status:
+                self._watch_references(vals)
+
+    def _watch_references(self, vals: dict) -> None:
+        # A segment the controller refuses (it runs with other limits than this node, say)
+        # would leave the run on the previous one without a word: the run fails instead.
+        try:
+            refused = int(vals.get('refused_references', '0'))
+        except ValueError:
+            return
+        if (self._ctrl_refused is not None and refused > self._ctrl_refused
+                and self._next_seg > 0):
+            why = vals.get('last_drop', '')
+            self._ref_refused.append(why)
+            self.get_logger().error(f'the controller refused a reference segment: {why}')
+        self._ctrl_refused = refused
 
     # --- the end ----------------------------------------------------------------------------
 
@@ -504,6 +524,7 @@ class ExperimentNode(Node):
                 'filled_rows': filled,
                 'mode_requests': self._mode_requests,
                 'mode_refused': self._mode_refused,
+                'reference_refused': self._ref_refused,
                 'dropped_inputs': dict(self._drops_by),
                 'last_drop': self._drops.last_reason,
                 'diagnostics': self._diag,

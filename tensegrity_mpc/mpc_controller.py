@@ -196,6 +196,7 @@ class MPCController(io.CountsRefusedSets, Node):
         self._status = 0
         self._fallbacks = 0
         self._ref_late = 0                # references stamped more than a period late
+        self._refs_refused = 0            # references refused (the sender can watch this)
         self._softened = 0                # steps whose plan needed the tension-row slack
         self._max_slack = 0.0             # N
         self._last_slack = 0.0            # N
@@ -291,6 +292,7 @@ class MPCController(io.CountsRefusedSets, Node):
             # Cable positions outside the feasible set: refused (reference.py says why).
             self._builder.check_reference(ref)
         except (io.MessageError, ValueError) as exc:
+            self._refs_refused += 1
             self._drops.drop('reference', str(exc))
             return
         # Switched at the step its stamp is due (a zero stamp: the next one).
@@ -461,7 +463,8 @@ class MPCController(io.CountsRefusedSets, Node):
             'stale_events': self._stale_events, 'stamp_resyncs': self._stamps.resyncs,
             'rejected_parameter_sets': self.rejected_parameter_sets,
             'reference_clamped': self._builder.clamped_total,
-            'reference_late': self._ref_late, 'estimator_resets': self._est_resets,
+            'reference_late': self._ref_late, 'refused_references': self._refs_refused,
+            'estimator_resets': self._est_resets,
             'softened_steps': self._softened, 'max_slack': self._max_slack,
             'last_slack': self._last_slack,
             'q_diag': list(w.q), 'r_diag': list(w.r),

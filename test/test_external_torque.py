@@ -421,3 +421,34 @@ def test_a_malformed_joint_state_is_counted(ctx, tmp_path):
         assert node._drops_by == {'joint_states': 1} and node._last_js_t is None
     finally:
         node.destroy_node()
+
+
+def test_a_segment_the_controller_refuses_fails_the_run(ctx, tmp_path):
+    # e.g. the controller runs with other tension limits than this node: without a word the
+    # run would go on with the previous segment and exit 0
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+    node = _experiment(ctx, tmp_path, experiment='track_5s', args='')
+    node._pub_ref.publish = lambda m: None
+
+    def diag(refused, last):
+        st = DiagnosticStatus(name='mpc_controller: MPC', level=DiagnosticStatus.OK,
+                              message='running', values=[
+                                  KeyValue(key='refused_references', value=str(refused)),
+                                  KeyValue(key='last_drop', value=last)])
+        return DiagnosticArray(status=[st])
+    try:
+        node._on_diag(diag(0, ''))                 # before any segment
+        _start(node, time.time() - 60.0)
+        node._on_js(_js(node._t_start))
+        node._poll()                               # the first segment goes out
+        assert node._next_seg > 0
+        node._on_diag(diag(0, ''))
+        assert node._ref_refused == []
+        node._on_diag(diag(1, 'reference: reference point 3 ... outside [4, 9] N'))
+        assert node._ref_refused == ['reference: reference point 3 ... outside [4, 9] N']
+        node._end_wall = time.monotonic() - 10.0
+        node._k_last = node._n - 1
+        node._poll()
+        assert node.done.done() and node.exit_code == 1
+    finally:
+        node.destroy_node()

@@ -170,6 +170,8 @@ def test_an_infeasible_cable_reference_is_refused_and_the_previous_one_kept(ctx,
         node._on_reference(io.trajectory_msg([0.0], names, pos))
         assert node._drops.count == 1 and node._drops.last_reason.startswith('reference: ')
         assert log.warnings and 'reference point 0' in log.warnings[-1]
+        _, values = _diag_values(node, out)
+        assert values['refused_references'] == '1'   # what the experiment node watches
         for k in range(1, 5):
             node._on_measurement(_js(1.0 + k * TS))
         assert node._ref is ref
