@@ -348,9 +348,6 @@ class ExperimentNode(Node):
         self._drops_by[what] = self._drops_by.get(what, 0) + 1
         self._drops.drop(what, reason)
 
-    def _now(self) -> float:
-        return self.get_clock().now().nanoseconds * 1e-9
-
     def _on_js(self, msg: JointState) -> None:
         try:
             s = io.joint_state_to_sample(msg)

@@ -179,7 +179,6 @@ class MPCController(io.CountsRefusedSets, Node):
         self._ref = None                  # ReferenceTrajectory in use
         self._ref_start: float | None = None
         self._new_ref = None              # (ReferenceTrajectory, start or None) to switch to
-        self._last_t = -math.inf
         self._stamps = io.StampGate()
         self._last_rx = None              # steady time of the last accepted sample
         self._stale = False
@@ -316,7 +315,6 @@ class MPCController(io.CountsRefusedSets, Node):
         if self._stamps.resyncs != resyncs:
             self.get_logger().warning(f'joint_states time base moved: following the stream '
                                       f'from stamp {s.t:.6f} s (resync {resyncs + 1})')
-        self._last_t = s.t
         self._last_rx = now
         self._rx_latency.append(rx_ns * 1e-9 - s.t)
         self._step(s)

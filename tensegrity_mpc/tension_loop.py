@@ -83,7 +83,6 @@ class TensionLoop(io.CountsRefusedSets, Node):
         self._drops = io.DropCounter(self)
         self._setpoint: np.ndarray | None = None
         self._pending: io.JointSample | None = None   # measurement waiting for its set-point
-        self._last_stamp = -math.inf
         self._stamps = io.StampGate()
         self._since_setpoint = 0         # measurements since the last set-point
         self._stopped = False
@@ -122,7 +121,6 @@ class TensionLoop(io.CountsRefusedSets, Node):
             self._drops.drop('joint_states', f'tensions {s.tau.tolist()} N beyond '
                                              f'{self._tau_bound:g} N (3 tau_max)')
             return
-        self._last_stamp = s.t
         if self._pending is not None and self._setpoint is not None and not self._stopped:
             self._late += 1
             self._step(self._pending, self._setpoint)

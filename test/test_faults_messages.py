@@ -77,7 +77,7 @@ def test_mpc_controller_drops_bad_joint_states_and_keeps_its_last_valid_sample(
         node._on_measurement(msg)
         assert len(sent) == 1, 'a malformed sample produced a set-point'
         assert node._drops.count == 1 and words in node._drops.last_reason
-        assert node._last_t == pytest.approx(1.000)          # last valid sample kept
+        assert node._stamps.last_t == pytest.approx(1.000)   # last valid sample kept
         np.testing.assert_array_equal(node._est._z, z_before)   # estimator untouched
         node._on_measurement(_js(1.014))
         assert len(sent) == 2 and np.all(np.isfinite(sent[-1]))
