@@ -32,12 +32,26 @@ from std_msgs.msg import Float64, Float64MultiArray, String
 from tensegrity_mpc import ros_io as io
 
 
+def domain_range() -> tuple[int, int]:
+    """The domain ids this test run may use: ``TENSEGRITY_TEST_DOMAINS=LO-HI``, else 20-200.
+
+    Several suites running at once on one machine (developers' worktrees) give each its own
+    range, so that two graphs never share a domain by chance.
+    """
+    text = os.environ.get('TENSEGRITY_TEST_DOMAINS', '')
+    if text:
+        lo, _, hi = text.partition('-')
+        return int(lo), int(hi or lo)
+    return 20, 200
+
+
 def fresh_domain_id() -> int:
     """Return a domain id for one graph test, different from the test run's default."""
     base = int(os.environ.get('ROS_DOMAIN_ID', '0'))
+    lo, hi = domain_range()
     while True:
-        d = random.SystemRandom().randint(20, 200)
-        if d != base:
+        d = random.SystemRandom().randint(lo, hi)
+        if d != base or lo == hi:
             return d
 
 
