@@ -33,6 +33,7 @@ from pathlib import Path
 import struct
 import tempfile
 from typing import Any, NamedTuple
+import zlib
 
 import numpy as np
 
@@ -87,92 +88,189 @@ def _typestore() -> Any:
 
 # --- writing -------------------------------------------------------------------------------
 
-_INF = (9223372036, 854775807)   # what rosbag2 writes for an infinite QoS duration
+_INF = {'sec': 9223372036, 'nsec': 854775807}   # rosbag2's infinite QoS duration
+ROS_DISTRO = 'jazzy'          # the message definitions and type hashes are Jazzy's
+BAG_VERSION = 9               # rosbag2 metadata version of Jazzy (rosbag2_storage 0.26)
 
 
-def _qos(kind: str) -> list[Any]:
-    from rosbags.interfaces import (
-        Qos,
-        QosDurability,
-        QosHistory,
-        QosLiveliness,
-        QosReliability,
-        QosTime,
-    )
-    rel = QosReliability.BEST_EFFORT if kind == 'sensor' else QosReliability.RELIABLE
-    dur = QosDurability.TRANSIENT_LOCAL if kind == 'latched' else QosDurability.VOLATILE
+def _qos(kind: str) -> list[dict[str, Any]]:
+    """Offered QoS profiles of a topic's publisher, in rosbag2's version-9 layout."""
     depth = {'sensor': 1, 'command': 1, 'latched': 1, 'info': 10, 'default': 10,
              'parameter_events': 1000}.get(kind, 10)
-    inf = QosTime(*_INF)
-    return [Qos(QosHistory.KEEP_LAST, depth, rel, dur, inf, inf, QosLiveliness.AUTOMATIC, inf,
-                False)]
+    return [{'history': 'keep_last', 'depth': depth,
+             'reliability': 'best_effort' if kind == 'sensor' else 'reliable',
+             'durability': 'transient_local' if kind == 'latched' else 'volatile',
+             'deadline': dict(_INF), 'lifespan': dict(_INF), 'liveliness': 'automatic',
+             'liveliness_lease_duration': dict(_INF),
+             'avoid_ros_namespace_conventions': False}]
+
+
+def _qos_from_rosbags(profiles: Sequence[Any]) -> list[dict[str, Any]]:
+    """Convert rosbags' Qos objects (as its reader returns them) to rosbag2's v9 layout."""
+    def t(x: Any) -> dict[str, int]:
+        return {'sec': int(x.sec), 'nsec': int(x.nsec)}
+    return [{'history': q.history.name.lower(), 'depth': int(q.depth),
+             'reliability': q.reliability.name.lower(),
+             'durability': q.durability.name.lower(), 'deadline': t(q.deadline),
+             'lifespan': t(q.lifespan), 'liveliness': q.liveliness.name.lower(),
+             'liveliness_lease_duration': t(q.liveliness_lease_duration),
+             'avoid_ros_namespace_conventions': bool(q.avoid_ros_namespace_conventions)}
+            for q in profiles]
+
+
+def _yaml(doc: Any) -> str:
+    import yaml
+    return yaml.safe_dump(doc, sort_keys=False, default_flow_style=False, width=1 << 30,
+                          allow_unicode=True).rstrip('\n')
+
+
+def type_hash(msgtype: str, typestore: Any = None) -> str:
+    """Return the REP-2011 type hash (``RIHS01_<sha256 hex>``) of a Jazzy message type.
+
+    It is what rclpy reports as a publisher's ``topic_type_hash`` and what rosbag2 stores as
+    the topic's ``type_description_hash`` (computed by rosbags' typesys from the type
+    descriptions of its Jazzy store; test_bag_io checks it against the ``.json`` type
+    descriptions installed with the message packages, test_recorder against rclpy).
+    """
+    ts = typestore or _typestore()
+    return str(ts.hash_rihs01(msgtype))
+
+
+class Channel(NamedTuple):
+    """A topic as a bag stores it: the MCAP channel, its schema and the rosbag2 metadata."""
+
+    name: str
+    msgtype: str
+    msgdef: str                 # schema data: the message definition with its dependencies
+    msgdef_encoding: str        # 'ros2msg' or 'ros2idl'
+    type_hash: str              # RIHS01_..., '' if unknown (as rosbag2 writes it then)
+    qos: list[dict[str, Any]]   # offered QoS profiles, rosbag2 version-9 layout
+    serialization_format: str = 'cdr'
+
+
+def channel(spec: TopicSpec, typestore: Any = None) -> Channel:
+    """Return the bag channel of one of the package's topics (Jazzy definitions and hash)."""
+    ts = typestore or _typestore()
+    try:
+        msgdef, _ = ts.generate_msgdef(spec.msgtype, ros_version=2)
+    except Exception as exc:  # noqa: BLE001 - rosbags raises several kinds for unknown types
+        raise BagError(f'unknown message type {spec.msgtype!r} for {spec.name}: {exc}') \
+            from None
+    return Channel(spec.name, spec.msgtype, msgdef, 'ros2msg', type_hash(spec.msgtype, ts),
+                   _qos(spec.qos))
 
 
 class BagWriter:
     """A rosbag2 MCAP bag being written, with periodic chunk flushes for crash safety.
 
+    The layout is rosbag2's (Jazzy): each MCAP channel's metadata has ``offered_qos_profiles``
+    and ``topic_type_hash`` (what ``ros2 bag reindex`` reads back), the file ends with a
+    ``rosbag2`` metadata record, a summary and the footer, all CRCs are written
+    (:mod:`tensegrity_mpc.mcap_writer`), and ``metadata.yaml`` (version 9) lists each topic
+    with its QoS and ``type_description_hash``.
+
     Not thread-safe: one thread (the recorder's writer thread) calls everything.
 
     Args:
         path: bag directory to create (must not exist).
-        topics: topics to register, in this order (connection ids 1..n).
+        topics: topics to register, in this order (channel ids 1..n): the package's
+            :class:`TopicSpec` (Jazzy definitions) or ready :class:`Channel` s.
         custom_data: ``custom_data`` strings of ``metadata.yaml``.
 
     """
 
-    def __init__(self, path: str | Path, topics: Sequence[TopicSpec] = TOPICS,
+    def __init__(self, path: str | Path, topics: Sequence[TopicSpec | Channel] = TOPICS,
                  custom_data: Mapping[str, str] | None = None) -> None:
-        from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
+        from tensegrity_mpc.mcap_writer import McapWriter
         self.path = Path(path)
-        self._ts = _typestore()
+        ts = _typestore()
+        channels = [t if isinstance(t, Channel) else channel(t, ts) for t in topics]
+        names = [c.name for c in channels]
+        if len(set(names)) != len(names):
+            raise BagError(f'cannot create bag {self.path}: a topic is listed twice ({names})')
+        if self.path.exists():
+            raise BagError(f'cannot create bag {self.path}: it exists')
         try:
-            self._writer = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
-            for k, v in (custom_data or {}).items():
-                self._writer.set_custom_data(k, v)
-            self._writer.open()
-        except WriterError as exc:
+            self.path.mkdir(parents=True)
+            self._mcap = McapWriter(self.path / f'{self.path.name}.mcap',
+                                    library='tensegrity_mpc bag_io')
+        except OSError as exc:
             raise BagError(f'cannot create bag {self.path}: {exc}') from None
-        self.connections = {}
-        for spec in topics:
-            self.connections[spec.name] = self._writer.add_connection(
-                spec.name, spec.msgtype, typestore=self._ts,
-                offered_qos_profiles=_qos(spec.qos))
-        self.counts: dict[str, int] = dict.fromkeys(self.connections, 0)
+        self._custom = dict(custom_data or {})
+        self.channels: dict[str, Channel] = {}
+        self._ids: dict[str, int] = {}
+        schemas: dict[tuple[str, str], int] = {}
+        for c in channels:
+            key = (c.msgtype, c.msgdef)
+            if key not in schemas:
+                schemas[key] = self._mcap.add_schema(c.msgtype, c.msgdef_encoding,
+                                                     c.msgdef.encode('utf-8'))
+            self._ids[c.name] = self._mcap.add_channel(
+                schemas[key], c.name, c.serialization_format,
+                {'offered_qos_profiles': _yaml(c.qos), 'topic_type_hash': c.type_hash})
+            self.channels[c.name] = c
+        self.counts: dict[str, int] = dict.fromkeys(self.channels, 0)
+        self._first_ns: int | None = None
         self._last_ns = 0
-        self.flush()   # schemas and channels reach the file at once
+        self._closed = False
 
     def write(self, topic: str, stamp_ns: int, data: bytes | memoryview) -> None:
         """Append one CDR-serialised message received at ``stamp_ns`` (ns, log time)."""
         # log times must not go backwards: an unindexed (recovered) MCAP is read in file order
         stamp_ns = max(int(stamp_ns), self._last_ns)
         self._last_ns = stamp_ns
-        self._writer.write(self.connections[topic], stamp_ns, data)
+        self._mcap.write(self._ids[topic], stamp_ns, data)
+        if self._first_ns is None:
+            self._first_ns = stamp_ns
         self.counts[topic] += 1
 
     def set_custom_data(self, key: str, value: str) -> None:
         """Set a ``custom_data`` entry of metadata.yaml (written at close)."""
-        self._writer.set_custom_data(key, value)
+        self._custom[str(key)] = str(value)
 
     def flush(self) -> None:
-        """Close the pending MCAP chunk and push it to the OS (survives SIGKILL of the writer).
+        """Close the open MCAP chunk and push it to the OS (survives SIGKILL of the writer).
 
-        rosbags (0.10/0.11) has no public flush: its MCAP storage keeps the open chunk in
-        memory until it exceeds 1 MiB. ``close_chunk`` writes it as a complete chunk record.
+        Nothing is written while no message came since the last flush: the schemas and
+        channels reach the file with the first chunk of messages, as rosbag2 writes them.
         """
-        storage = getattr(self._writer, 'storage', None)
-        if storage is None:
-            return
-        chunk = getattr(storage, 'chunk', None)
-        if chunk is not None and chunk.bio.tell() and hasattr(storage, 'close_chunk'):
-            storage.close_chunk()
-        bio = getattr(storage, 'bio', None)
-        if bio is not None:
-            bio.flush()
+        if not self._closed:
+            self._mcap.flush()
+
+    def metadata(self) -> dict[str, Any]:
+        """Return the bag's rosbag2 metadata (version 9), as metadata.yaml holds it."""
+        n = sum(self.counts.values())
+        # rosbag2 keeps its initial time_point::max() as the start of a bag without messages
+        start = self._first_ns if self._first_ns is not None else 2 ** 63 - 1
+        duration = self._last_ns - start if n else 0
+        rel = self._mcap.path.name
+        topics = [{'topic_metadata': {'name': c.name, 'type': c.msgtype,
+                                      'serialization_format': c.serialization_format,
+                                      'offered_qos_profiles': c.qos,
+                                      'type_description_hash': c.type_hash},
+                   'message_count': self.counts[c.name]} for c in self.channels.values()]
+        return {'version': BAG_VERSION, 'storage_identifier': 'mcap',
+                'duration': {'nanoseconds': duration},
+                'starting_time': {'nanoseconds_since_epoch': start},
+                'message_count': n, 'topics_with_message_count': topics,
+                'compression_format': '', 'compression_mode': '',
+                'relative_file_paths': [rel],
+                'files': [{'path': rel, 'starting_time': {'nanoseconds_since_epoch': start},
+                           'duration': {'nanoseconds': duration}, 'message_count': n}],
+                'custom_data': dict(self._custom), 'ros_distro': ROS_DISTRO}
 
     def close(self) -> None:
-        """Write the MCAP summary and footer and metadata.yaml."""
-        if getattr(self._writer, 'storage', None) is not None:
-            self._writer.close()
+        """Write the MCAP summary and footer, then metadata.yaml (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        meta = self.metadata()
+        # as rosbag2_storage_mcap's update_metadata: the metadata in the MCAP file too
+        self._mcap.add_metadata('rosbag2', {'serialized_metadata': _yaml(meta)})
+        self._mcap.close()
+        tmp = self.path / '.metadata.yaml.tmp'
+        tmp.write_text(_yaml({'rosbag2_bagfile_information': meta}) + '\n', encoding='utf-8')
+        tmp.replace(self.path / 'metadata.yaml')
 
 
 # --- reading: raw access ---------------------------------------------------------------------
@@ -232,6 +330,7 @@ def _patched_copy(mcap: Path, tmpdir: Path) -> Path:
     """Copy the complete records of an unfinished MCAP and close it with data end + footer."""
     n = _complete_prefix(mcap)
     out = tmpdir / mcap.name
+    crc = 0
     with mcap.open('rb') as src, out.open('wb') as dst:
         remaining = n
         while remaining:
@@ -239,8 +338,9 @@ def _patched_copy(mcap: Path, tmpdir: Path) -> Path:
             if not buf:
                 break
             dst.write(buf)
+            crc = zlib.crc32(buf, crc)
             remaining -= len(buf)
-        dst.write(struct.pack('<BQI', 0x0F, 4, 0))               # data end, no CRC
+        dst.write(struct.pack('<BQI', 0x0F, 4, crc))             # data end
         dst.write(struct.pack('<BQQQI', 0x02, 20, 0, 0, 0))      # footer, no summary
         dst.write(MCAP_MAGIC)
     return out
@@ -355,29 +455,36 @@ def recover(path: str | Path, out: str | Path | None = None) -> Path:
     ``<path>.recovered``) has a summary, a footer and metadata.yaml, so ``ros2 bag info``,
     Foxglove and indexed readers open it.
     """
-    from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
     path = Path(path)
     out = Path(out) if out is not None else path.with_name(path.name + '.recovered')
+    ts = _typestore()
     with _Opened(path) as bag:
-        try:
-            writer = Writer(out, version=9, storage_plugin=StoragePlugin.MCAP)
-            writer.set_custom_data('tensegrity.recovered_from', str(path))
-            writer.open()
-        except WriterError as exc:
-            raise BagError(f'cannot create {out}: {exc}') from None
-        conns = {}
+        channels = []
         for c in bag.reader.connections:
-            conns[c.id] = writer.add_connection(
-                c.topic, c.msgtype, msgdef=c.msgdef.data, rihs01=c.digest or 'RIHS01_' + '0' * 64,
-                offered_qos_profiles=c.ext.offered_qos_profiles)
+            fmt = 'ros2idl' if c.msgdef.data.startswith('=' * 80 + '\nIDL: ') else 'ros2msg'
+            channels.append(Channel(c.topic, c.msgtype, c.msgdef.data, fmt,
+                                    _known_hash(ts, c.msgtype, c.msgdef.data),
+                                    _qos_from_rosbags(c.ext.offered_qos_profiles),
+                                    c.ext.serialization_format))
+        writer = BagWriter(out, channels, {'tensegrity.recovered_from': str(path)})
         try:
             for c, ns, data in bag.reader.messages():
-                writer.write(conns[c.id], ns, data)
+                writer.write(c.topic, ns, data)
         except _READ_ERRORS as exc:
             raise BagError(f'bag {path} is corrupted: {_why(exc)}') from None
         finally:
             writer.close()
     return out
+
+
+def _known_hash(ts: Any, msgtype: str, msgdef: str) -> str:
+    """Return a recovered channel's type hash: Jazzy's if its schema is Jazzy's, else ''."""
+    try:
+        if ts.generate_msgdef(msgtype, ros_version=2)[0] == msgdef:
+            return type_hash(msgtype, ts)
+    except Exception:  # noqa: BLE001, S110 - a type rosbags does not know: hash unknown
+        pass
+    return ''
 
 
 # --- reading: RunLogs ------------------------------------------------------------------------

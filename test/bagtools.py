@@ -98,3 +98,42 @@ def write_tracking_bag(path, n=400, err=0.01, move_s=1.0, stiffness_at=None, run
     if close:
         w.close()
     return w, expected
+
+
+def installed_type_hash(msgtype):
+    """Return the RIHS01 hash rosidl computed when the message package was built, or None.
+
+    ``share/<pkg>/msg/<Type>.json`` (rosidl_generator_type_description) is installed with every
+    Jazzy message package, in the venv as on a ROS install.
+    """
+    import os
+    from pathlib import Path
+    import sys
+    pkg, _, name = msgtype.split('/')
+    prefixes = [p for p in os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep) if p]
+    for prefix in [*prefixes, sys.prefix]:
+        path = Path(prefix) / 'share' / pkg / 'msg' / f'{name}.json'
+        if path.exists():
+            doc = json.loads(path.read_text())
+            return next(h['hash_string'] for h in doc['type_hashes'] if h['type_name'] == msgtype)
+    return None
+
+
+def mcap_records(path):
+    """All records of an MCAP file in file order, chunks expanded, CRCs validated by ``mcap``.
+
+    Returns (records, chunks): the top-level and in-chunk records, and per chunk the chunk
+    record with the records it holds.
+    """
+    from mcap.records import Chunk
+    from mcap.stream_reader import breakup_chunk, StreamReader
+    records, chunks = [], []
+    with open(path, 'rb') as f:
+        for rec in StreamReader(f, skip_magic=False, emit_chunks=True,
+                                validate_crcs=True).records:
+            records.append(rec)
+            if isinstance(rec, Chunk):
+                inner = breakup_chunk(rec, validate_crc=True)
+                chunks.append((rec, inner))
+                records.extend(inner)
+    return records, chunks

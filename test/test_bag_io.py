@@ -2,8 +2,10 @@
 """Bags written with rosbags read back into RunLogs; an independent MCAP reader; bad bags."""
 
 import math
+import struct
+import zlib
 
-from bagtools import DEG, SAMPLE, write_tracking_bag
+from bagtools import DEG, installed_type_hash, mcap_records, SAMPLE, write_tracking_bag
 import numpy as np
 import pytest
 import yaml
@@ -82,10 +84,105 @@ def test_an_independent_mcap_reader_decodes_the_bag(tmp_path):
     assert summary.statistics.message_count == sum(counts.values())
 
 
+def _channels(mcap_path):
+    from mcap.reader import make_reader
+    with open(mcap_path, 'rb') as f:
+        summary = make_reader(f).get_summary()
+    return {c.topic: (summary.schemas[c.schema_id].name, dict(c.metadata))
+            for c in summary.channels.values()}
+
+
+def test_channels_and_metadata_carry_qos_and_the_installed_type_hash(tmp_path):
+    """As Jazzy's rosbag2 writes them (rosbag2_storage_mcap create_topic, yaml.hpp v9)."""
+    write_tracking_bag(tmp_path / 'bag', n=10)
+    channels = _channels(tmp_path / 'bag' / 'bag.mcap')
+    assert set(channels) == {t.name for t in bag_io.TOPICS}
+    doc = yaml.safe_load((tmp_path / 'bag' / 'metadata.yaml').read_text())
+    info = doc['rosbag2_bagfile_information']
+    assert info['version'] == 9 and info['ros_distro'] == 'jazzy'
+    topics = {t['topic_metadata']['name']: t['topic_metadata']
+              for t in info['topics_with_message_count']}
+    for spec in bag_io.TOPICS:
+        msgtype, meta = channels[spec.name]
+        assert msgtype == spec.msgtype
+        assert set(meta) == {'offered_qos_profiles', 'topic_type_hash'}
+        expected = installed_type_hash(spec.msgtype)
+        if expected is None:
+            pytest.skip(f'no installed type description for {spec.msgtype} (no ROS messages)')
+        assert meta['topic_type_hash'] == expected, spec.name
+        assert topics[spec.name]['type_description_hash'] == expected
+        # the QoS string is rosbag2's version-9 YAML, the same profiles as metadata.yaml
+        qos = yaml.safe_load(meta['offered_qos_profiles'])
+        assert qos == topics[spec.name]['offered_qos_profiles']
+        assert list(qos[0]) == ['history', 'depth', 'reliability', 'durability', 'deadline',
+                                'lifespan', 'liveliness', 'liveliness_lease_duration',
+                                'avoid_ros_namespace_conventions']
+        assert qos[0]['reliability'] == ('best_effort' if spec.qos == 'sensor' else 'reliable')
+    # rosbags' reader sees the same hashes (from metadata.yaml)
+    from rosbags.rosbag2 import Reader
+    with Reader(tmp_path / 'bag') as reader:
+        assert {c.topic: c.digest for c in reader.connections} == \
+            {t: m['topic_type_hash'] for t, (_, m) in channels.items()}
+
+
+def test_crcs_are_present_and_correct(tmp_path):
+    from mcap.records import Chunk, DataEnd, Footer
+    from mcap.stream_reader import CRCValidationError
+    write_tracking_bag(tmp_path / 'bag', n=300, flush_every=100)
+    mcap = tmp_path / 'bag' / 'bag.mcap'
+    records, chunks = mcap_records(mcap)      # raises on a wrong chunk or data CRC
+    assert len(chunks) >= 3
+    assert all(c.uncompressed_crc != 0 for c, _ in chunks)
+    assert all(zlib.crc32(c.data) == c.uncompressed_crc for c, _ in chunks)
+    data_end = next(r for r in records if isinstance(r, DataEnd))
+    footer = next(r for r in records if isinstance(r, Footer))
+    raw = mcap.read_bytes()
+    # data section CRC: every byte from the magic up to the DataEnd record (MCAP spec)
+    end = raw.index(struct.pack('<BQI', 0x0F, 4, data_end.data_section_crc))
+    assert data_end.data_section_crc == zlib.crc32(raw[:end]) != 0
+    # summary CRC: the summary through the footer's summary_offset_start field
+    assert footer.summary_crc == zlib.crc32(raw[footer.summary_start:-8 - 4]) != 0
+    # and the reader does check them: one flipped byte inside a chunk is caught
+    first = chunks[0][0]
+    at = raw.index(first.data) + len(first.data) // 2
+    bad = tmp_path / 'bad.mcap'
+    bad.write_bytes(raw[:at] + bytes([raw[at] ^ 0xFF]) + raw[at + 1:])
+    with pytest.raises(CRCValidationError):
+        mcap_records(bad)
+    assert isinstance(first, Chunk)
+
+
+def test_every_chunk_holds_messages_and_its_times_are_theirs(tmp_path):
+    from mcap.records import Message
+    w, _ = write_tracking_bag(tmp_path / 'bag', n=120, close=False, flush_every=40)
+    w.flush()
+    w.flush()       # a flush with nothing new writes nothing
+    w.close()
+    _, chunks = mcap_records(tmp_path / 'bag' / 'bag.mcap')
+    assert len(chunks) == 4      # flushes after samples 0, 40 and 80, then the close
+    for chunk, inner in chunks:
+        times = [r.log_time for r in inner if isinstance(r, Message)]
+        assert times, 'empty chunk'
+        assert (chunk.message_start_time, chunk.message_end_time) == (min(times), max(times))
+    # the schemas and channels travel with the first messages, in the first chunk
+    kinds = [type(r).__name__ for r in chunks[0][1]]
+    assert kinds.index('Message') > kinds.index('Channel') > kinds.index('Schema')
+
+
+def test_a_bag_without_messages_has_its_channels_and_no_chunk(tmp_path):
+    w = bag_io.BagWriter(tmp_path / 'bag', topics=bag_io.TOPICS[:2])
+    w.flush()
+    w.close()
+    records, chunks = mcap_records(tmp_path / 'bag' / 'bag.mcap')
+    assert chunks == []
+    assert set(_channels(tmp_path / 'bag' / 'bag.mcap')) == {t.name for t in bag_io.TOPICS[:2]}
+    assert bag_io.topic_counts(tmp_path / 'bag') == {}
+
+
 def test_an_unfinished_bag_is_readable_up_to_the_last_flush_and_recoverable(tmp_path):
     w, exp = write_tracking_bag(tmp_path / 'bag', n=200, close=False, flush_every=50)
-    # simulate SIGKILL: nothing after the last flush (k = 150) reaches the file
-    w._writer.storage.bio.flush()
+    # as after SIGKILL: the file holds what reached the OS, i.e. everything up to the last
+    # flush (k = 150); the open chunk is still in the writer's memory
     mcap = tmp_path / 'bag' / 'bag.mcap'
     size = mcap.stat().st_size
     raw = mcap.read_bytes()
@@ -106,6 +203,19 @@ def test_an_unfinished_bag_is_readable_up_to_the_last_flush_and_recoverable(tmp_
     assert not bag_io.is_unfinished(out)
     assert bag_io.topic_counts(out)[f'{NAMESPACE}/joint_states'] == 151
     assert bag_io.main(['recover', str(killed), str(tmp_path / 'again')]) == 0
+    # recovery keeps all of it: the channels with their QoS and type hash, and every
+    # message that had been flushed, byte for byte, in a bag with valid CRCs
+    w.close()
+    assert _channels(out / 'killed.recovered.mcap') == _channels(mcap)
+    recovered = list(bag_io.iter_messages(out))
+    assert recovered == list(bag_io.iter_messages(killed))
+    assert recovered == list(bag_io.iter_messages(tmp_path / 'bag'))[:len(recovered)]
+    _, chunks = mcap_records(out / 'killed.recovered.mcap')
+    assert chunks and all(c.uncompressed_crc for c, _ in chunks)
+    meta = yaml.safe_load((out / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    assert {t['topic_metadata']['name']: t['topic_metadata']['type_description_hash']
+            for t in meta['topics_with_message_count']} == \
+        {t: m['topic_type_hash'] for t, (_, m) in _channels(mcap).items()}
 
 
 @pytest.mark.parametrize('case, match', [
