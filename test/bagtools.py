@@ -119,21 +119,28 @@ def installed_type_hash(msgtype):
     return None
 
 
-def mcap_records(path):
+def mcap_records(path, unfinished=False):
     """All records of an MCAP file in file order, chunks expanded, CRCs validated by ``mcap``.
+
+    ``unfinished``: the file may end early (a writer killed): return what is complete.
 
     Returns (records, chunks): the top-level and in-chunk records, and per chunk the chunk
     record with the records it holds.
     """
+    from mcap.exceptions import EndOfFile
     from mcap.records import Chunk
     from mcap.stream_reader import breakup_chunk, StreamReader
     records, chunks = [], []
     with open(path, 'rb') as f:
-        for rec in StreamReader(f, skip_magic=False, emit_chunks=True,
-                                validate_crcs=True).records:
-            records.append(rec)
-            if isinstance(rec, Chunk):
-                inner = breakup_chunk(rec, validate_crc=True)
-                chunks.append((rec, inner))
-                records.extend(inner)
+        try:
+            for rec in StreamReader(f, skip_magic=False, emit_chunks=True,
+                                    validate_crcs=True).records:
+                records.append(rec)
+                if isinstance(rec, Chunk):
+                    inner = breakup_chunk(rec, validate_crc=True)
+                    chunks.append((rec, inner))
+                    records.extend(inner)
+        except EndOfFile:
+            if not unfinished:
+                raise
     return records, chunks

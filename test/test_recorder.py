@@ -10,8 +10,10 @@ import sys
 import threading
 import time
 
+from bagtools import installed_type_hash, mcap_records
 import numpy as np
 import pytest
+import yaml
 
 rclpy = pytest.importorskip('rclpy')
 
@@ -132,6 +134,48 @@ def test_round_trip_in_process_counts_match_and_stamps_are_monotonic(context, tm
     assert snap['parameters']['mechanism.k'] == 480.0
 
 
+def _channel_metadata(mcap_path):
+    """Return topic -> MCAP channel metadata, read with the ``mcap`` package."""
+    from mcap.records import Channel
+    records, _ = mcap_records(mcap_path, unfinished=True)
+    return {r.topic: dict(r.metadata) for r in records if isinstance(r, Channel)}
+
+
+def test_the_recorded_type_hashes_are_those_rclpy_reports(context, tmp_path):
+    """topic_type_hash of every channel = the publishers' topic_type_hash in the ROS graph."""
+    import importlib
+    bag = tmp_path / 'bag'
+    rec = Recorder(context=context, parameter_overrides=[
+        Parameter('output', value=str(bag)), Parameter('snapshot_nodes', value=[''])])
+    node = rclpy.create_node('type_hash_probe', namespace=NS, context=context)
+    for spec in bag_io.TOPICS:
+        if spec.name in ('/diagnostics', '/parameter_events'):
+            continue        # published by the recorder and every node themselves
+        pkg, _, name = spec.msgtype.split('/')
+        qos = LATCHED if spec.qos == 'latched' else RELIABLE
+        node.create_publisher(getattr(importlib.import_module(f'{pkg}.msg'), name), spec.name,
+                              qos)
+    try:
+        def graph_hashes():
+            out = {}
+            for spec in bag_io.TOPICS:
+                infos = node.get_publishers_info_by_topic(spec.name)
+                if infos:
+                    out[spec.name] = str(infos[0].topic_type_hash)
+            return out
+        assert wait_for(lambda: len(graph_hashes()) == len(bag_io.TOPICS))
+        reported = graph_hashes()
+    finally:
+        rec.destroy_node()
+        node.destroy_node()
+    assert all(h.startswith('RIHS01_') for h in reported.values()), reported
+    channels = _channel_metadata(bag / 'bag.mcap')
+    assert {t: m['topic_type_hash'] for t, m in channels.items()} == reported
+    meta = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    assert {t['topic_metadata']['name']: t['topic_metadata']['type_description_hash']
+            for t in meta['topics_with_message_count']} == reported
+
+
 def _start_recorder(bag, flush_period=0.2):
     env = dict(os.environ)
     cmd = [sys.executable, '-m', 'tensegrity_mpc.recorder', '--ros-args',
@@ -199,3 +243,20 @@ def test_sigkill_leaves_a_bag_readable_up_to_the_last_flush(context, tmp_path):
     fixed = bag_io.recover(bag)
     assert (Path(fixed) / 'metadata.yaml').exists()
     assert bag_io.topic_counts(fixed) == counts
+    # the documented command keeps all of it: every channel with its QoS and type hash
+    # (rosbag2's channel metadata), every message byte for byte, valid CRCs
+    out = tmp_path / 'out'
+    res = subprocess.run([sys.executable, '-m', 'tensegrity_mpc.bag_io', 'recover', str(bag),
+                          str(out)], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert f'recovered {sum(counts.values())} messages into {out}' in res.stdout
+    assert list(bag_io.iter_messages(out)) == list(bag_io.iter_messages(bag))
+    killed = _channel_metadata(bag / 'bag.mcap')
+    assert set(killed) == {s.name for s in bag_io.TOPICS}
+    assert _channel_metadata(out / 'out.mcap') == killed
+    for spec in bag_io.TOPICS:
+        expected = installed_type_hash(spec.msgtype)
+        assert expected is not None, spec.msgtype      # rclpy is here: so are the messages
+        assert killed[spec.name]['topic_type_hash'] == expected
+    _, chunks = mcap_records(out / 'out.mcap')
+    assert chunks and all(c.uncompressed_crc for c, _ in chunks)
