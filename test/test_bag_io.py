@@ -169,6 +169,49 @@ def test_every_chunk_holds_messages_and_its_times_are_theirs(tmp_path):
     assert kinds.index('Message') > kinds.index('Channel') > kinds.index('Schema')
 
 
+def test_full_chunks_close_and_every_index_points_at_its_record(tmp_path):
+    """Chunk and message indexes (what indexed readers, rosbag2's among them, seek with)."""
+    from bagtools import ser, string
+    from mcap.reader import make_reader
+    from mcap.records import ChunkIndex
+    from mcap_ros2.decoder import DecoderFactory
+    w = bag_io.BagWriter(tmp_path / 'bag', topics=bag_io.TOPICS)
+    texts = [f'{k:04d}' + 'x' * 20_000 for k in range(100)]     # 2 MB: chunks close by size
+    for k, text in enumerate(texts):
+        w.write(bag_io.RUN_INFO_TOPIC, 1_000 + k, ser(string(text)))
+        w.write(f'{NAMESPACE}/stiffness', 1_000 + k, ser(bag_io._typestore().types[
+            'std_msgs/msg/Float64'](data=float(k))))
+    w.close()
+    mcap = tmp_path / 'bag' / 'bag.mcap'
+    raw = mcap.read_bytes()
+    records, chunks = mcap_records(mcap)
+    assert len(chunks) >= 2
+    indexes = [r for r in records if isinstance(r, ChunkIndex)]
+    assert len(indexes) == len(chunks)
+    n_indexed = 0
+    for ci, (chunk, _) in zip(indexes, chunks, strict=True):
+        op, length = struct.unpack_from('<BQ', raw, ci.chunk_start_offset)
+        assert op == 0x06 and 9 + length == ci.chunk_length
+        assert (ci.message_start_time, ci.message_end_time) == \
+            (chunk.message_start_time, chunk.message_end_time)
+        for cid, offset in ci.message_index_offsets.items():
+            # message index record: opcode, length, channel id, array of (log time, offset)
+            op, _, ch, size = struct.unpack_from('<BQHI', raw, offset)
+            assert (op, ch) == (0x07, cid)
+            entries = struct.unpack_from(f'<{size // 8}Q', raw, offset + 15)
+            for log_time, at in zip(entries[::2], entries[1::2], strict=True):
+                op, _, ch, _, log, _ = struct.unpack_from('<BQHIQQ', chunk.data, at)
+                assert (op, ch, log) == (0x05, cid, log_time)
+                n_indexed += 1
+    assert n_indexed == 200
+    got = []
+    with open(mcap, 'rb') as f:
+        for _, _, _, msg in make_reader(f, decoder_factories=[DecoderFactory()]) \
+                .iter_decoded_messages(topics=[bag_io.RUN_INFO_TOPIC]):
+            got.append(msg.data)
+    assert got == texts
+
+
 def test_a_bag_without_messages_has_its_channels_and_no_chunk(tmp_path):
     w = bag_io.BagWriter(tmp_path / 'bag', topics=bag_io.TOPICS[:2])
     w.flush()
