@@ -1,11 +1,13 @@
 # SPDX-License-Identifier: Apache-2.0
-"""rosbag2 (MCAP) bags of this package <-> RunLogs, with ``rosbags`` only (no ROS needed).
+"""rosbag2 (MCAP) bags of this package <-> RunLogs, with no ROS needed.
 
 Writing (:class:`BagWriter`, used by the ``recorder`` node): a rosbag2 directory with one
-``<name>.mcap`` file and, on a clean close, ``metadata.yaml`` as ``ros2 bag`` writes it
-(version 9, Jazzy types and message definitions). The pending MCAP chunk is closed and flushed
-to the file every ``flush_period`` seconds, so a recorder killed with SIGKILL leaves an MCAP
-file whose complete chunks are all readable; only its summary section, footer and
+``<name>.mcap`` file and, on a clean close, ``metadata.yaml``, laid out as Jazzy's rosbag2
+writes them (metadata version 9; each MCAP channel's metadata has ``offered_qos_profiles`` and
+``topic_type_hash``; Jazzy message definitions and RIHS01 type hashes from ``rosbags``'
+typesys; all CRCs; :mod:`tensegrity_mpc.mcap_writer`). The open MCAP chunk is closed and
+flushed to the file every ``flush_period`` seconds, so a recorder killed with SIGKILL leaves
+an MCAP file whose complete chunks are all readable; only its summary section, footer and
 ``metadata.yaml`` are missing. :func:`recover` turns such an *unfinished* bag into a complete
 one; :func:`bag_to_runlogs` reads unfinished bags transparently (through a patched temporary
 copy), so ``tensegrity-analyse`` works on them as they are.

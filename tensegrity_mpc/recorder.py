@@ -1,10 +1,12 @@
 # SPDX-License-Identifier: Apache-2.0
-"""``recorder`` node: record the package's topics into a rosbag2 MCAP bag (rosbags, no ros2 CLI).
+"""``recorder`` node: record the package's topics into a rosbag2 MCAP bag (no ros2 CLI needed).
 
 Subscriptions are ``raw``: the callback gets the CDR bytes as they came off the wire, stamps
 them with the receive time and puts them into a bounded queue; a writer thread drains the queue
-into :class:`tensegrity_mpc.bag_io.BagWriter`. A full queue drops the message and counts it
-(``recorder_stats`` in metadata.yaml, /diagnostics), it never blocks the executor.
+into :class:`tensegrity_mpc.bag_io.BagWriter` (the layout of Jazzy's ``ros2 bag record``: MCAP
+channels with QoS and type hash, CRCs, metadata.yaml version 9). A full queue drops the
+message and counts it (``recorder_stats`` in metadata.yaml, /diagnostics), it never blocks the
+executor.
 
 Crash safety: the writer closes the open MCAP chunk and flushes it every ``flush_period`` s;
 after SIGKILL the bag holds everything up to the last flush (no metadata.yaml; read it as is
