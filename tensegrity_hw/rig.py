@@ -22,7 +22,6 @@ from enum import Enum
 import logging
 import math
 import os
-from pathlib import Path
 import threading
 import time
 from typing import Any, NamedTuple, Optional
@@ -46,6 +45,7 @@ from tensegrity_hw.safety import (
 )
 from tensegrity_hw.sensor_board import sensor_board_od, SensorBoard
 from tensegrity_hw.units import DriveUnits, EncoderUnits, LoadCellCalibration
+from tensegrity_mpc.config import config_file
 from tensegrity_mpc.model import (
     feasible_angle_range,
     MechanismParams,
@@ -55,7 +55,6 @@ from tensegrity_mpc.model import (
 
 logger = logging.getLogger(__name__)
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent / 'config'
 # SocketCAN error classes in the error frame's id (linux/can/error.h)
 CAN_ERR_CRTL = 0x004
 CAN_ERR_BUSOFF = 0x040
@@ -76,8 +75,9 @@ class RigConfig:
     """Everything the rig needs, validated (SI units)."""
 
     drives: tuple[DriveConfig, DriveConfig]
-    eds_path: str = str(CONFIG_DIR / 'tensegrity_drive.eds')
-    dbc_path: str = str(CONFIG_DIR / 'tensegrity_sensors.dbc')
+    # the shipped files, found as the YAML files are (colcon install, pip install, checkout)
+    eds_path: str = field(default_factory=lambda: str(config_file('tensegrity_drive.eds')))
+    dbc_path: str = field(default_factory=lambda: str(config_file('tensegrity_sensors.dbc')))
     sensor_node_id: int = 3
     encoder: EncoderUnits = EncoderUnits()
     cells: tuple[LoadCellCalibration, LoadCellCalibration] = (LoadCellCalibration(),

@@ -16,9 +16,8 @@ energised (the plant has one enable for both drives).
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 import math
-import os
 import threading
 import time
 from typing import Optional
@@ -28,12 +27,11 @@ import canopen
 import numpy as np
 
 from tensegrity_hw.units import DriveUnits, EncoderUnits
+from tensegrity_mpc.config import config_file
 from tensegrity_mpc.model import MechanismParams
 from tensegrity_sim.emulated_drive import EmulatedDrive, ENERGISED
 from tensegrity_sim.emulated_sensors import EmulatedSensorBoard
 from tensegrity_sim.plant import Plant, PlantConfig
-
-CONFIG_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'config')
 
 
 @dataclass(frozen=True)
@@ -44,8 +42,8 @@ class EmulationConfig:
     interface: str = 'virtual'
     drive_ids: tuple[int, int] = (1, 2)
     sensor_id: int = 3
-    eds_path: str = os.path.join(CONFIG_DIR, 'tensegrity_drive.eds')
-    dbc_path: str = os.path.join(CONFIG_DIR, 'tensegrity_sensors.dbc')
+    eds_path: str = field(default_factory=lambda: str(config_file('tensegrity_drive.eds')))
+    dbc_path: str = field(default_factory=lambda: str(config_file('tensegrity_sensors.dbc')))
     units: tuple[DriveUnits, DriveUnits] = (DriveUnits(2048, 19.0, 0.01, 1.0),
                                             DriveUnits(2048, 19.0, 0.01, 1.0))
     encoder: EncoderUnits = EncoderUnits(1600)
