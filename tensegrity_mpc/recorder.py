@@ -298,7 +298,7 @@ def main(args: list[str] | None = None) -> None:
     limit_blas_threads()
     from tensegrity_mpc.ros_io import pin_cpus
     pin_cpus(['recorder'])      # before rclpy.init: the DDS threads inherit it
-    from tensegrity_mpc.ros_io import stop_on_signals, warn_unknown_overrides
+    from tensegrity_mpc.ros_io import stop_on_signals, teardown_guard, warn_unknown_overrides
     stop = stop_on_signals()        # the bag is closed with the context still up
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
@@ -317,11 +317,12 @@ def main(args: list[str] | None = None) -> None:
         print(f'configuration error: {exc}', file=sys.stderr)
         sys.exit(2)
     finally:
-        if executor is not None:
-            executor.shutdown()
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+        with teardown_guard():
+            if executor is not None:
+                executor.shutdown()
+            if node is not None:
+                node.destroy_node()
+            rclpy.try_shutdown()
         stop.restore()
 
 

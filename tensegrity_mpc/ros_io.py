@@ -964,27 +964,101 @@ def stop_requested() -> bool:
     return _STOP is not None and _STOP.is_set()
 
 
+TEARDOWN_TIMEOUT = 10.0     # s a stopping process may take to tear down (env overrides)
+
+
 class _SignalStop(threading.Event):
-    """Set by SIGINT/SIGTERM; ``restore()`` puts the previous handlers back."""
+    """Set by SIGINT/SIGTERM; ``restore()`` puts the previous handlers back.
+
+    The stop contract of every node process (run_node, run_nodes, the recorder), as rclpy's
+    own handler has it:
+
+    * SIGINT is idempotent. A Ctrl-C in the terminal running ``ros2 launch`` reaches every
+      process of the group and launch then forwards its own SIGINT to each node: the second
+      one must not interrupt the teardown the first one started (a KeyboardInterrupt inside
+      ``destroy_node`` left the drives without their quick stop and the bag unclosed).
+    * The first SIGINT or SIGTERM stops the spin; the nodes are destroyed, then the context
+      is shut down, and the process exits 0.
+    * A SIGTERM after the stop was requested (launch escalates to it ``sigterm_timeout``,
+      5 s, after its SIGINT) means the teardown hangs: the process ends at once, killed by
+      SIGTERM (exit -15), without waiting for the rest of the teardown.
+    * The teardown is bounded anyway (:func:`teardown_guard`, ``TEARDOWN_TIMEOUT``).
+    """
 
     def __init__(self) -> None:
         global _STOP
         super().__init__()
+        self.signals: list[int] = []
         self._previous = {sig: signal.signal(sig, self._on_signal)
                           for sig in (signal.SIGINT, signal.SIGTERM)}
         _STOP = self
 
     def _on_signal(self, signum, frame) -> None:
-        self.set()
-        # A second signal gets the previous handler: it can still abort a hung teardown.
-        signal.signal(signum, self._previous[signum])
+        self.signals.append(signum)
+        if not self.is_set():
+            self.set()
+            return
+        if signum == signal.SIGTERM:
+            _die_now('SIGTERM during teardown: exiting without finishing it', signum)
+        # a repeated SIGINT: the stop is already under way
 
     def restore(self) -> None:
+        """Put the previous handlers back; after a SIGINT stop, SIGINT stays ignored.
+
+        A process that a Ctrl-C stopped is on its way out: launch's forwarded SIGINT can
+        still come after the teardown (between here and the interpreter's exit), and must
+        not turn a clean exit 0 into a KeyboardInterrupt (exit -2).
+        """
         global _STOP
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)
+        if signal.SIGINT in self.signals:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
         if _STOP is self:
             _STOP = None
+
+
+def _die_now(why: str, signum: int | None = None) -> None:
+    """End the process at once (a hung teardown): by ``signum`` at its default, else exit 1."""
+    try:
+        os.write(2, f'[{os.path.basename(sys.argv[0] or "node")}] {why}\n'.encode())
+    except OSError:
+        pass
+    if signum is not None:
+        signal.signal(signum, signal.SIG_DFL)
+        os.kill(os.getpid(), signum)
+    os._exit(1)
+
+
+class teardown_guard:  # noqa: N801 - used as a context manager, named like one
+    """Bound the teardown of a stopping process: ``with teardown_guard(): destroy...``.
+
+    Past ``TEARDOWN_TIMEOUT`` s (env ``TENSEGRITY_TEARDOWN_TIMEOUT``) a watchdog thread
+    prints that the teardown hangs and ends the process with exit 1: a stuck driver or DDS
+    call cannot keep a node alive for good when nobody escalates to SIGTERM / SIGKILL.
+    """
+
+    def __init__(self, timeout: float | None = None) -> None:
+        if timeout is None:
+            try:
+                timeout = float(os.environ.get('TENSEGRITY_TEARDOWN_TIMEOUT', TEARDOWN_TIMEOUT))
+            except ValueError:
+                timeout = TEARDOWN_TIMEOUT
+        self.timeout = timeout
+        self._timer: threading.Timer | None = None
+
+    def __enter__(self) -> teardown_guard:
+        if self.timeout > 0:
+            self._timer = threading.Timer(
+                self.timeout, _die_now, (f'teardown did not finish within {self.timeout:g} s '
+                                         '(TENSEGRITY_TEARDOWN_TIMEOUT): exiting',))
+            self._timer.daemon = True
+            self._timer.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._timer is not None:
+            self._timer.cancel()
 
 
 def stop_on_signals() -> _SignalStop:
@@ -994,7 +1068,8 @@ def stop_on_signals() -> _SignalStop:
     context went down first, while the executor could still be inside a callback: a publish
     there logged a FATAL "context is invalid" on most Ctrl-C, and a node's ``destroy_node``
     could no longer publish (the experiment's release of the external torque). Here the spin
-    ends, the nodes are destroyed, then the context is shut down.
+    ends, the nodes are destroyed, then the context is shut down. What repeated signals do:
+    :class:`_SignalStop`.
     """
     return _SignalStop()
 
@@ -1064,14 +1139,15 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = 
         # exit 1; it is printed with its traceback for the log.
         steps = [getattr(executor, 'shutdown', None)]
         steps += [getattr(n, 'destroy_node', None) for n in reversed(nodes)]
-        for step in steps + [rclpy.try_shutdown]:
-            if step is None:
-                continue
-            try:
-                step()
-            except Exception:  # noqa: BLE001 - teardown goes on, the traceback is printed
-                print('teardown error (ignored):', file=sys.stderr)
-                traceback.print_exc()
+        with teardown_guard():
+            for step in steps + [rclpy.try_shutdown]:
+                if step is None:
+                    continue
+                try:
+                    step()
+                except Exception:  # noqa: BLE001 - teardown goes on, the traceback is printed
+                    print('teardown error (ignored):', file=sys.stderr)
+                    traceback.print_exc()
         stop.restore()
     codes = [int(getattr(n, 'exit_code', 0)) for n in nodes]
     return next((c for c in codes if c != 0), 0)

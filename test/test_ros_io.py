@@ -4,6 +4,7 @@
 import math
 import os
 import signal
+import time
 
 import numpy as np
 import pytest
@@ -400,22 +401,33 @@ def test_a_signal_ends_the_spin_and_the_nodes_are_destroyed_before_the_context(s
     # logged a FATAL, and destroy_node could no longer publish (the experiment's release).
     before = signal.getsignal(sig)
     made = []
-    assert io.run_nodes([lambda: made.append(_SignalsItself(sig)) or made[-1]], []) == 0
-    assert made[0].context_ok_at_destroy is True
-    assert not rclpy.ok()
-    assert signal.getsignal(sig) is before        # the caller's handler is back
+    try:
+        assert io.run_nodes([lambda: made.append(_SignalsItself(sig)) or made[-1]], []) == 0
+        assert made[0].context_ok_at_destroy is True
+        assert not rclpy.ok()
+        if sig == signal.SIGTERM:
+            assert signal.getsignal(sig) is before        # the caller's handler is back
+        else:
+            # stopped by Ctrl-C: launch's forwarded SIGINT may still come before the exit
+            assert signal.getsignal(sig) is signal.SIG_IGN
+    finally:
+        signal.signal(sig, before)
 
 
-def test_after_the_first_signal_a_second_gets_the_previous_handler():
-    # the first Ctrl-C asks for an orderly stop; a second one can still abort a teardown
-    # that hangs (the previous handler: KeyboardInterrupt here, termination for SIGTERM)
+def test_sigint_is_idempotent():
+    # A terminal's Ctrl-C under ros2 launch arrives twice (the group, then launch's own):
+    # the second must neither raise KeyboardInterrupt nor restore a handler that would.
     before = signal.getsignal(signal.SIGINT)
     stop = io.stop_on_signals()
     try:
         assert signal.getsignal(signal.SIGINT) is not before and not stop.is_set()
-        os.kill(os.getpid(), signal.SIGINT)
+        for _ in range(3):
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.01)
         assert stop.wait(1.0)
-        assert signal.getsignal(signal.SIGINT) is before
+        assert signal.getsignal(signal.SIGINT) is not before
+        assert stop.signals == [signal.SIGINT] * 3
     finally:
         stop.restore()
+        signal.signal(signal.SIGINT, before)
     assert signal.getsignal(signal.SIGINT) is before
