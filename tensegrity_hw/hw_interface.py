@@ -23,6 +23,7 @@ reset with the bit-7 edge, clear the safety trip if the cause is gone, re-enable
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 import time
@@ -49,6 +50,33 @@ from tensegrity_mpc.model import ConfigError
 from tensegrity_sim.disturbance import ExternalTorqueInput
 
 NODE_NAME = 'hw_interface'
+# Python loggers of the driver and emulation classes (no rclpy there): routed to the node's
+# ROS logger, so that 'safety trip: ...' has the ROS format, severity and destinations.
+PY_LOGGERS = ('tensegrity_hw', 'tensegrity_sim')
+
+
+class _RosLogHandler(logging.Handler):
+    """Forward Python ``logging`` records to an rclpy logger (one line, same severity)."""
+
+    def __init__(self, ros_logger) -> None:
+        super().__init__()
+        self._ros = ros_logger
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            text = record.getMessage()
+            if record.exc_info:
+                text += '\n' + logging.Formatter().formatException(record.exc_info)
+            if record.levelno >= logging.ERROR:
+                self._ros.error(text)
+            elif record.levelno >= logging.WARNING:
+                self._ros.warning(text)
+            elif record.levelno >= logging.INFO:
+                self._ros.info(text)
+            else:
+                self._ros.debug(text)
+        except Exception:  # noqa: BLE001 - logging must never raise into the cycle
+            self.handleError(record)
 
 
 def default_params() -> dict[str, Any]:
@@ -61,6 +89,12 @@ class HwInterface(LifecycleNode):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
+        self._log_handler = _RosLogHandler(self.get_logger())
+        for name in PY_LOGGERS:
+            py = logging.getLogger(name)
+            py.addHandler(self._log_handler)
+            py.setLevel(logging.INFO)
+            py.propagate = False
         self._params = io.declare_from_defaults(self, default_params(), {})
         try:
             self._cfg = RigConfig.from_params(self._params)
@@ -78,7 +112,7 @@ class HwInterface(LifecycleNode):
                                                io.DIAGNOSTICS_QOS)
         self.create_subscription(Float64MultiArray, io.TOPIC_MOTOR_VELOCITY, self._on_command,
                                  io.COMMAND_QOS)
-        for name, fn in (('init', self._srv_enable), ('enable', self._srv_enable),
+        for name, fn in (('init', self._srv_init), ('enable', self._srv_enable),
                          ('halt', self._srv_halt), ('recover', self._srv_recover),
                          ('tare', self._srv_tare)):
             self.create_service(Trigger, f'~/{name}', fn)
@@ -180,13 +214,18 @@ class HwInterface(LifecycleNode):
         return super().on_activate(state)
 
     def on_deactivate(self, state: LcState) -> TransitionCallbackReturn:
-        """Zero velocity, quick stop, disable operation."""
+        """Zero velocity, quick stop, disable operation (a drive in FAULT counts as stopped).
+
+        ERROR if the drives do not get there: the rig has already stopped applying commands,
+        so staying active would be a half state; on_error quick-stops, closes the bus and
+        leaves the node unconfigured, from where configure starts again.
+        """
         assert self._rig is not None
         try:
             self._rig.deactivate()
         except HwError as exc:
-            self.get_logger().error(f'deactivate: {exc}')
-            return TransitionCallbackReturn.FAILURE
+            self.get_logger().error(f'deactivate failed: {exc}')
+            return TransitionCallbackReturn.ERROR
         return super().on_deactivate(state)
 
     def on_cleanup(self, state: LcState) -> TransitionCallbackReturn:
@@ -228,6 +267,10 @@ class HwInterface(LifecycleNode):
         if self._emu is not None:
             self._emu.close()
             self._emu = None
+        for name in PY_LOGGERS:
+            py = logging.getLogger(name)
+            py.removeHandler(self._log_handler)
+            py.propagate = True
         super().destroy_node()
 
     # --- data -----------------------------------------------------------------------------
@@ -293,36 +336,42 @@ class HwInterface(LifecycleNode):
 
     # --- services -------------------------------------------------------------------------
 
-    def _call(self, what: str, fn, response: Trigger.Response) -> Trigger.Response:
+    def _call(self, what: str, op: str, fn, response: Trigger.Response) -> Trigger.Response:
+        """Run ``fn`` for service ``what`` (rig operation ``op``); reply '<what>: <text>'."""
         if self._rig is None:
             response.success, response.message = False, f'{what}: not configured'
             return response
         try:
             out = fn()
         except HwError as exc:
-            response.success, response.message = False, f'{what}: {exc}'
+            text = str(exc)
+            if text.startswith(f'{op}: '):        # the rig's own messages name the operation
+                text = text[len(op) + 2:]
+            response.success, response.message = False, f'{what}: {text}'
+            self.get_logger().warning(response.message)
             return response
         response.success = True
-        response.message = f'{what}: done' + ('' if out is None else f' {out}')
+        response.message = f'{what}: done' + ('' if out is None else f', {out}')
+        self.get_logger().info(response.message)
         return response
 
+    def _srv_init(self, request: Trigger.Request, response: Trigger.Response):
+        return self._call('init', 'enable', lambda: self._rig.enable(), response)
+
     def _srv_enable(self, request: Trigger.Request, response: Trigger.Response):
-        return self._call('enable', lambda: self._rig.enable(), response)
+        return self._call('enable', 'enable', lambda: self._rig.enable(), response)
 
     def _srv_halt(self, request: Trigger.Request, response: Trigger.Response):
-        return self._call('halt', lambda: self._rig.halt(), response)
+        return self._call('halt', 'halt', lambda: self._rig.halt(), response)
 
     def _srv_recover(self, request: Trigger.Request, response: Trigger.Response):
-        return self._call('recover', lambda: self._rig.recover(), response)
+        return self._call('recover', 'recover', lambda: self._rig.recover(), response)
 
     def _srv_tare(self, request: Trigger.Request, response: Trigger.Response):
         def tare() -> str:
-            try:
-                off = self._rig.tare()
-                return f'offsets {off[0]:.3f} N, {off[1]:.3f} N'
-            except RuntimeError as exc:
-                raise HwError(str(exc)) from None
-        return self._call('tare', tare, response)
+            off = self._rig.tare()
+            return f'offsets {off[0]:.3f} N, {off[1]:.3f} N'
+        return self._call('tare', 'tare', tare, response)
 
     def _publish_diagnostics(self) -> None:
         rig = self._rig

@@ -407,17 +407,29 @@ class Rig:
         self.phase = Phase.ACTIVE
 
     def deactivate(self) -> None:
-        """Zero velocity, quick stop, then disable (SWITCH ON DISABLED) if so configured."""
+        """Zero velocity, quick stop, then disable (SWITCH ON DISABLED) if so configured.
+
+        A drive in FAULT counts as stopped (its power stage is off, as in SWITCH ON
+        DISABLED): deactivate succeeds with a warning and the fault stays latched until the
+        next activate (or ``recover``) resets it. Raises StateTransitionError if the drives
+        reach none of these states at standstill in ``state_timeout``; the rig is then
+        INACTIVE (no motion commands) but its drives are in an unknown state.
+        """
         if self.phase is not Phase.ACTIVE:
             raise HwError(f'deactivate: rig is {self.phase.value}')
         self.phase = Phase.INACTIVE
         with self._lock:
             self._target = State.QUICK_STOP_ACTIVE
-        self._wait_states(State.QUICK_STOP_ACTIVE, State.SWITCH_ON_DISABLED, standstill=True)
+        self._wait_states(State.QUICK_STOP_ACTIVE, State.SWITCH_ON_DISABLED, State.FAULT,
+                          standstill=True)
         if self.cfg.deactivate_disable:
             with self._lock:
                 self._target = State.SWITCH_ON_DISABLED
-            self._wait_states(State.SWITCH_ON_DISABLED)
+            self._wait_states(State.SWITCH_ON_DISABLED, State.FAULT)
+        last = self._last
+        if last is not None and State.FAULT in last.states:
+            logger.warning('deactivate: %s (the fault is reset at the next activate)',
+                           self._fault_text())
 
     def cleanup(self) -> None:
         """Disable the drives, stop the cycle, NMT stop all nodes, close the network."""
@@ -538,9 +550,50 @@ class Rig:
         with self._lock:
             self._emcy_seen = [len(d.emcy_log()) for d in self.drives]
 
+    def tare_refusal(self) -> Optional[str]:
+        """Return why taring the load cells now would be unsafe (None: it is safe).
+
+        Safe means: the rig is INACTIVE (the SYNC cycle runs, so the readings are fresh, and
+        no motion command is applied), no drive is energised (a drive in QUICK STOP ACTIVE or
+        OPERATION ENABLED can hold the cables in tension), and both cells read below the
+        slack threshold ``safety.tau_slack``: the cables are unloaded, as far as the rig can
+        tell. A tare under tension zeroes the cells at that tension, and every later reading
+        (and the slack and overload trips) is off by as much.
+        """
+        if self.phase is not Phase.INACTIVE:
+            return (f'rig is {self.phase.value}; tare only when inactive (after deactivate, '
+                    'drives disabled, cables unloaded)')
+        s = self._last
+        if s is None or not s.fresh:
+            return 'no fresh load-cell reading (' + self._stale_names() + ')'
+        energised = [f'drive {i + 1} in {x.value}' for i, x in enumerate(s.states)
+                     if x in (State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE)]
+        if energised:
+            return ', '.join(energised) + ' (energised, can hold tension); disable it first'
+        slack = self.cfg.limits.tau_slack
+        loaded = [f'cable {i + 1} reads {t:.2f} N' for i, t in enumerate(s.tau)
+                  if not abs(t) < slack]
+        if loaded:
+            return (', '.join(loaded) + f', not below the slack threshold {slack:g} N '
+                    '(safety.tau_slack): unload the cables first')
+        return None
+
     def tare(self) -> tuple[float, float]:
-        """Tare the load cells (cables unloaded); return the new offsets (N)."""
-        return self.sensors.tare()
+        """Tare the load cells (cables unloaded); return the new offsets (N).
+
+        Raises HwError with the reason when :meth:`tare_refusal` says it is unsafe. With
+        ``cable_zero: tension`` the cable offsets are found again at the next activate.
+        """
+        why = self.tare_refusal()
+        if why is not None:
+            raise HwError(f'refused: {why}')
+        try:
+            offsets = self.sensors.tare()
+        except RuntimeError as exc:
+            raise HwError(str(exc)) from None
+        if self.cfg.cable_zero == 'tension':
+            self._offset = None
+        return offsets
 
     def set_command(self, velocity: tuple[float, float]) -> None:
         """Set the pulley velocity command (rad/s), applied from the next SYNC on."""

@@ -405,8 +405,24 @@ def test_emergency_stop_quick_stops(active):
     assert all(d.state is State.QUICK_STOP_ACTIVE for d in active.emu.drives)
 
 
-def test_tare_zeroes_the_load_cells(active):
+def test_tare_zeroes_the_load_cells_only_when_unloaded(active):
+    # tensioned (4.24 N each): a tare would zero the cells under load (issue 13), refused
+    with pytest.raises(HwError, match='refused: rig is active'):
+        active.rig.tare()
+    active.rig.deactivate()
+    with pytest.raises(HwError, match=r'cable 1 reads 4\.\d\d N, cable 2 reads'):
+        active.rig.tare()
+    assert active.rig.sensors._cells[0].offset == 0.0
+    # the operator unloads the cables (5 cm of slack each; the plant steps on the
+    # emulator's thread, so set it until it holds)
+    plant = active.emu.plant
+    target = [float(v) - 0.05 for v in plant.true_state[:2]]
+    end = time.monotonic() + 3.0
+    while max(abs(t) for t in active.rig._last.tau) > 0.5 and time.monotonic() < end:
+        plant._s[0], plant._s[1] = target
+        time.sleep(0.005)
+    before = active.rig._last.tau
     offsets = active.rig.tare()
-    assert offsets[0] == pytest.approx(4.24, abs=0.3)
+    assert offsets == pytest.approx(before, abs=0.2)        # the residual zero error
     active.emu.wait_syncs(3)
-    assert active.rig._last.tau == pytest.approx((0.0, 0.0), abs=0.3)
+    assert active.rig._last.tau == pytest.approx((0.0, 0.0), abs=0.2)
