@@ -19,6 +19,7 @@ import yaml
 from tensegrity_mpc.model import ConfigError
 
 PACKAGE = 'tensegrity_mpc'
+NAMESPACE = '/tensegrity'     # the graph's namespace (ros_io.NAMESPACE)
 
 
 class _Yaml12Loader(yaml.SafeLoader):
@@ -98,9 +99,15 @@ def load_params(node_name: str, files: list[str | os.PathLike[str]] | None = Non
     """Return the nested parameters that ``node_name`` gets from the given parameter files.
 
     Sections whose key matches the node's fully qualified name (rcl's ``/**`` and ``*``
-    wildcards, see :func:`_node_matches`) are merged in file order, later ones winning.
-    Without files, the shipped defaults (every config/*.yaml except hw.yaml) are used.
+    wildcards, see :func:`_node_matches`) are merged in file order, a file's sections in
+    the order they are written, later ones winning: the precedence the nodes apply to their
+    command line (doc/ros.md, "Parameter precedence"). A ``node_name`` without a namespace
+    is the node in ``/tensegrity``, where the graph runs it, so that the lockstep tools read
+    a ``/tensegrity/mpc_controller:`` section as the node does. Without files, the shipped
+    defaults (every config/*.yaml except hw.yaml) are used.
     """
+    if not node_name.startswith('/'):
+        node_name = f'{NAMESPACE}/{node_name}'
     if files is None:
         files = sorted(p for p in config_dir().glob('*.yaml') if p.name != 'hw.yaml')
     merged: dict[str, Any] = {}

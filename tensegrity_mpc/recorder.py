@@ -99,6 +99,8 @@ class Recorder(Node):
     def __init__(self, node_name: str = 'recorder', namespace: str = '/tensegrity',
                  **node_kw: Any) -> None:
         super().__init__(node_name, namespace=namespace, **node_kw)
+        from tensegrity_mpc.ros_io import apply_override_order
+        apply_override_order(self)          # -p and later files win (doc/ros.md)
         desc = ParameterDescriptor
         out = self.declare_parameter(
             'output', _default_output(),
@@ -298,8 +300,14 @@ def main(args: list[str] | None = None) -> None:
     limit_blas_threads()
     from tensegrity_mpc.ros_io import pin_cpus
     pin_cpus(['recorder'])      # before rclpy.init: the DDS threads inherit it
-    from tensegrity_mpc.ros_io import stop_on_signals, teardown_guard, warn_unknown_overrides
+    from tensegrity_mpc.ros_io import (
+        set_process_args,
+        stop_on_signals,
+        teardown_guard,
+        warn_unknown_overrides,
+    )
     stop = stop_on_signals()        # the bag is closed with the context still up
+    set_process_args(args if args is not None else sys.argv)
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     executor = None

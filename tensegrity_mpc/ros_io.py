@@ -464,6 +464,113 @@ def _coerce_default(value: Any) -> Any:
     return value
 
 
+# --- parameter precedence -------------------------------------------------------------------
+#
+# The ROS convention, and this package's (doc/ros.md, "Parameter precedence"): the node's
+# shipped defaults < earlier --params-file < later --params-file < -p (wherever it stands); in
+# a file, sections apply in the order they are written, whatever their key (``/**``,
+# ``/**/name``, ``/ns/name``). rcl merges every file and -p into one table keyed by section
+# name, kept in the order a name was first seen, and rclpy applies that table in that order:
+# a ``/**`` section seen first (config/mechanism.yaml) loses to a ``/**/hw_interface`` section
+# of a later file, and ``-p`` values (stored under ``/**``) with it. The nodes therefore apply
+# their command line themselves, in order (:func:`apply_override_order`).
+
+_ROS_ARGS: list[str] | None = None     # this process's command line (run_nodes, recorder)
+_ARG_OPTIONS = {'-r', '--remap', '-e', '--enclave', '--log-level', '--log-config-file',
+                '--log-file-name'}     # --ros-args options with a value, besides -p, files
+
+
+def set_process_args(args: Sequence[str] | None) -> None:
+    """Remember the process's command line for :func:`apply_override_order`."""
+    global _ROS_ARGS
+    _ROS_ARGS = None if args is None else list(args)
+
+
+def ros_arg_items(args: Sequence[str]) -> list[tuple[str, str]]:
+    """Return ``('file', path)`` and ``('param', '[node:]name:=value')`` in command-line order.
+
+    Only what is inside ``--ros-args`` sections (up to ``--``) counts, as for rcl.
+    """
+    items: list[tuple[str, str]] = []
+    inside = False
+    it = iter(args)
+    for a in it:
+        if a == '--ros-args':
+            inside = True
+        elif a == '--':
+            inside = False
+        elif not inside:
+            continue
+        elif a in ('-p', '--param'):
+            items.append(('param', next(it, '')))
+        elif a == '--params-file':
+            items.append(('file', next(it, '')))
+        elif a in _ARG_OPTIONS:
+            next(it, None)
+    return items
+
+
+def ordered_overrides(node_fqn: str, args: Sequence[str]) -> dict[str, Any]:
+    """Return the parameter values the command line gives node ``node_fqn``, later winning.
+
+    The files in command-line order, a file's sections in document order, each applied if
+    its key matches the node (rcl's ``/**`` and ``*`` wildcards); then every ``-p``, in
+    order, wherever it stands among the files. ``-p`` values are YAML as for rcl;
+    ``-p node:name:=value`` applies to the node ``node`` only.
+    """
+    import yaml
+
+    from tensegrity_mpc.config import _node_matches, _Yaml12Loader
+    out: dict[str, Any] = {}
+    items = ros_arg_items(args)
+    items = [i for i in items if i[0] == 'file'] + [i for i in items if i[0] == 'param']
+    for kind, text in items:
+        if kind == 'file':
+            try:
+                doc = load_yaml(text) or {}
+            except (OSError, yaml.YAMLError):
+                continue            # rcl refused it already, with its own message
+            if not isinstance(doc, dict):
+                continue
+            for key, section in doc.items():
+                params = (section or {}).get('ros__parameters') \
+                    if isinstance(section, dict) else None
+                if isinstance(params, dict) and _node_matches(str(key), node_fqn):
+                    out.update(flatten(params))
+        else:
+            lhs, sep, value = text.partition(':=')
+            if not sep:
+                continue
+            target, colon, name = lhs.rpartition(':')
+            if colon and not _node_matches(target, node_fqn):
+                continue
+            try:
+                out[name] = yaml.load(value, Loader=_Yaml12Loader)  # noqa: S506 - SafeLoader
+            except yaml.YAMLError:
+                continue
+    return out
+
+
+def apply_override_order(node: Node) -> None:
+    """Make the node's parameter overrides follow command-line order (see above).
+
+    Only for a node of a process whose command line :func:`set_process_args` recorded
+    (the entry points); a node built in-process with ``parameter_overrides=`` keeps rclpy's.
+    """
+    if _ROS_ARGS is None or getattr(node, '_tensegrity_ordered', False):
+        return
+    node._tensegrity_ordered = True
+    overrides = getattr(node, '_parameter_overrides', None)
+    if overrides is None:
+        return
+    for name, value in ordered_overrides(node.get_fully_qualified_name(), _ROS_ARGS).items():
+        try:
+            param = Parameter(name, value=_coerce_default(value))
+        except (TypeError, ValueError):
+            continue                # a value rclpy cannot hold: keep what rcl made of it
+        overrides[name] = param
+
+
 def declare_from_defaults(node: Node, defaults: Mapping[str, Any],
                           schema: Mapping[str, ParamSpec], default_spec: ParamSpec | None = None,
                           ) -> dict[str, Any]:
@@ -475,6 +582,7 @@ def declare_from_defaults(node: Node, defaults: Mapping[str, Any],
     Return the nested values in effect.
     """
     default_spec = default_spec or ParamSpec('from the shipped configuration', read_only=True)
+    apply_override_order(node)
     flat = flatten(dict(defaults))
     overrides = getattr(node, '_parameter_overrides', {})
     values = {}
@@ -1095,8 +1203,9 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = 
     pin_cpus(list(names or ()))
     raise_priority()
     stop = stop_on_signals()
-    rclpy.init(args=args if args is not None else sys.argv,
-               signal_handler_options=SignalHandlerOptions.NO)
+    args = args if args is not None else sys.argv
+    set_process_args(args)
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     nodes: list[Node] = []
     executor = None
     try:

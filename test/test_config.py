@@ -24,7 +24,7 @@ def test_shipped_mechanism_file_gives_the_documented_defaults():
 
 def test_node_sections_override_the_wildcard_in_file_order(tmp_path):
     a = write(tmp_path, '/**:\n  ros__parameters:\n    x: 1\n    y: {a: 1, b: 2}\n', 'a.yaml')
-    b = write(tmp_path, 'node:\n  ros__parameters:\n    y: {b: 3}\n', 'b.yaml')
+    b = write(tmp_path, '/**/node:\n  ros__parameters:\n    y: {b: 3}\n', 'b.yaml')
     assert config.load_params('node', [a, b]) == {'x': 1, 'y': {'a': 1, 'b': 3}}
     assert config.load_params('other', [a, b]) == {'x': 1, 'y': {'a': 1, 'b': 2}}
 
@@ -74,6 +74,8 @@ def test_exponent_floats_read_as_floats_as_rcl_does(tmp_path):
     ('/**/mpc_controller', 'mpc_controller', True),
     ('/**/mpc_controller', '/tensegrity/mpc_controller', True),
     ('/**/mpc_controller', '/tensegrity/plant_sim', False),
+    ('/tensegrity/mpc_controller', 'mpc_controller', True),   # lockstep: as in the graph
+    ('/tensegrity/mpc_controller', '/mpc_controller', False),
     ('mpc_controller', '/tensegrity/mpc_controller', False),   # rcl: root namespace only
     ('/tensegrity/*', '/tensegrity/plant_sim', True),
     ('/tensegrity/*', '/other/plant_sim', False),

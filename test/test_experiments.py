@@ -80,7 +80,7 @@ def test_lockstep_parameter_cache_rereads_an_edited_file_and_hands_out_copies(tm
     files = shipped + [str(extra)]
     for horizon in (30, 25):
         # A different size as well as a new mtime: the edit is seen even on coarse clocks.
-        extra.write_text('mpc_controller:\n  ros__parameters:\n'
+        extra.write_text('/**/mpc_controller:\n  ros__parameters:\n'
                          f'    horizon_p: {horizon}\n    horizon_u: {horizon}\n' + '#' * horizon)
         got = _load_params('mpc_controller', files)
         assert got == cfgmod.load_params('mpc_controller', files)
