@@ -7,8 +7,13 @@ The ROS-install twin of ``tensegrity-bringup --hw`` / ``--hw-emulated``::
     ros2 launch tensegrity_mpc tensegrity_hw_launch.py emulated:=true channel:=hw_mine
     ros2 launch tensegrity_mpc tensegrity_hw_launch.py emulated:=true seed:=3 record:=true
 
-``hw_interface`` gets the shipped ``mechanism.yaml`` and ``hw.yaml`` (then ``params_file``),
-``autostart`` (configure + activate at start, no lifecycle manager needed). With
+Parameters, later winning (doc/ros.md, "Parameter precedence"): the shipped files
+(``hw_interface``: ``mechanism.yaml``, ``hw.yaml``; the controller: ``mechanism.yaml``,
+``mpc.yaml``, ``plant.yaml``), then this launch file's defaults (``autostart`` true, the
+interface and channel that ``emulated`` implies), then ``params_file``, then the launch
+arguments given on the command line. So a ``params_file`` can set what a launch argument
+left out would have set, and an argument given wins. ``autostart``: configure + activate at
+start, no lifecycle manager needed. With
 ``emulated:=true`` it runs emulated CANopen drives and the sensor board on the python-can
 ``virtual`` channel ``channel`` (one per graph on a machine), driven by the plant model with
 ``seed`` and ``plant_profile``. ``record:=true`` adds the recorder (bag in ``bag``).
@@ -26,7 +31,12 @@ from launch_ros.actions import Node
 from launch import LaunchDescription
 
 
+def _truthy(text):
+    return text.lower() in ('1', 'true', 'yes')
+
+
 def _nodes(context):
+    from tensegrity_mpc.config import load_params
     share = get_package_share_directory('tensegrity_mpc')
     cfg = os.path.join(share, 'config')
 
@@ -35,37 +45,59 @@ def _nodes(context):
 
     user = arg('params_file')
     shared = [os.path.join(cfg, f) for f in ('mechanism.yaml', 'plant.yaml', 'mpc.yaml')]
+    hw_files = [os.path.join(cfg, 'mechanism.yaml'), os.path.join(cfg, 'hw.yaml')]
     extra = [user] if user else []
-    ns = arg('namespace')
-    emulated = arg('emulated').lower() in ('1', 'true', 'yes')
-    formulation = arg('formulation')
-    seed = int(arg('seed'))
-    profile = arg('plant_profile')
-    hw = {'autostart': arg('autostart').lower() in ('1', 'true', 'yes'),
-          'emulate_devices': emulated,
-          'interface': 'virtual' if emulated else arg('interface'),
-          'channel': arg('channel') or ('tensegrity_hw' if emulated else 'can0')}
-    if emulated:
-        hw.update({'emulation.seed': seed, 'emulation.profile': profile})
+    ns = arg('namespace').strip('/')
+    fqn = ('/' + ns if ns else '') + '/{}'
+    # hw_interface: the launch file's defaults (below params_file), the arguments given
+    # (above it); what the graph then runs, for the recorder's run_info
+    emulated = _truthy(arg('emulated') or 'false')
+    defaults = {'autostart': True, 'emulate_devices': emulated,
+                'interface': 'virtual' if emulated else 'socketcan',
+                'channel': 'tensegrity_hw' if emulated else 'can0'}
+    given = {}
+    if arg('emulated'):
+        given.update(emulate_devices=emulated, **({'interface': 'virtual'} if emulated else {}))
+    for name in ('autostart', 'interface', 'channel'):
+        if arg(name):
+            given[name] = _truthy(arg(name)) if name == 'autostart' else arg(name)
+    if arg('seed'):
+        given['emulation.seed'] = int(arg('seed'))
+    if arg('plant_profile'):
+        given['emulation.profile'] = arg('plant_profile')
+    hw = load_params(fqn.format('hw_interface'), hw_files)
+    hw.update(defaults)
+    hw.update(load_params(fqn.format('hw_interface'), extra) if extra else {})
+    hw.update({k: v for k, v in given.items() if '.' not in k})
+    controller = {'formulation': arg('formulation')} if arg('formulation') else {}
+    formulation = controller.get('formulation') or load_params(
+        fqn.format('mpc_controller'), shared + extra).get('formulation')
 
-    def node(name, files, params=None):
-        return Node(package='tensegrity_mpc', executable=name, name=name, namespace=ns,
-                    output='screen', parameters=files + extra + ([params] if params else []))
+    def node(name, files, before_user=None, after_user=None):
+        params = files + ([before_user] if before_user else []) + extra
+        params += [after_user] if after_user else []
+        return Node(package='tensegrity_mpc', executable=name, name=name, namespace='/' + ns,
+                    output='screen', parameters=params)
 
-    nodes = [node('hw_interface', [os.path.join(cfg, 'mechanism.yaml'),
-                                   os.path.join(cfg, 'hw.yaml')], hw),
-             node('mpc_controller', shared, {'formulation': formulation})]
+    nodes = [node('hw_interface', hw_files, defaults, given),
+             node('mpc_controller', shared, None, controller)]
     if formulation != 'velocity':
         nodes.append(node('tension_loop', shared))
-    if arg('record').lower() in ('1', 'true', 'yes'):
+    if _truthy(arg('record')):
+        emulated = bool(hw.get('emulate_devices'))
+        em = hw.get('emulation') or {}
+        seed = int(given.get('emulation.seed', em.get('seed', 0)))
+        profile = given.get('emulation.profile', em.get('profile', 'realistic'))
         info = {'source': 'simulation' if emulated else 'hardware',
                 'plant': 'hw-emulated' if emulated else 'hw', 'formulation': formulation,
                 'plant_profile': profile if emulated else None,
                 'seed': seed if emulated else None}
         bag = arg('bag') or os.path.join('bags', time.strftime('%Y%m%d-%H%M%S'))
-        nodes.append(node('recorder', [], {
-            'output': bag, 'run_info': json.dumps(info),
-            'snapshot_nodes': ['mpc_controller', 'tension_loop', 'hw_interface']}))
+        nodes.append(Node(package='tensegrity_mpc', executable='recorder', name='recorder',
+                          namespace='/' + ns, output='screen', parameters=[{
+                              'output': bag, 'run_info': json.dumps(info),
+                              'snapshot_nodes': ['mpc_controller', 'tension_loop',
+                                                 'hw_interface']}]))
     return nodes
 
 
@@ -75,19 +107,25 @@ def generate_launch_description():
         DeclareLaunchArgument('namespace', default_value='/tensegrity'),
         DeclareLaunchArgument('params_file', default_value='',
                               description='extra ROS 2 parameter file (optional)'),
-        DeclareLaunchArgument('emulated', default_value='false',
-                              description='true: emulated drives + sensor board (virtual)'),
-        DeclareLaunchArgument('interface', default_value='socketcan',
-                              description='python-can interface of the rig'),
+        DeclareLaunchArgument('emulated', default_value='',
+                              description='true: emulated drives + sensor board (virtual); '
+                                          'default false'),
+        DeclareLaunchArgument('interface', default_value='',
+                              description='python-can interface of the rig (default '
+                                          'socketcan; emulated: virtual)'),
         DeclareLaunchArgument('channel', default_value='',
                               description='CAN channel (default can0; emulated: tensegrity_hw)'),
-        DeclareLaunchArgument('autostart', default_value='true',
-                              description='configure + activate hw_interface at start'),
-        DeclareLaunchArgument('seed', default_value='0', description='emulated plant seed'),
-        DeclareLaunchArgument('plant_profile', default_value='realistic',
-                              description='emulated plant: realistic | ideal'),
-        DeclareLaunchArgument('formulation', default_value='torque',
-                              description='torque (with tension_loop) | velocity'),
+        DeclareLaunchArgument('autostart', default_value='',
+                              description='configure + activate hw_interface at start '
+                                          '(default true)'),
+        DeclareLaunchArgument('seed', default_value='',
+                              description='emulated plant seed (default: hw.yaml, 0)'),
+        DeclareLaunchArgument('plant_profile', default_value='',
+                              description='emulated plant: realistic | ideal (default: '
+                                          'hw.yaml, realistic)'),
+        DeclareLaunchArgument('formulation', default_value='',
+                              description='torque (with tension_loop) | velocity (default: '
+                                          'the files, torque)'),
         DeclareLaunchArgument('record', default_value='false',
                               description='also run the recorder'),
         DeclareLaunchArgument('bag', default_value='', description='bag directory (record)'),
