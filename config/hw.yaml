@@ -37,7 +37,8 @@
       quick_stop_option: 6    # 0x605A: quick-stop ramp, stay in QUICK STOP ACTIVE (energised)
       quick_stop_decel: 500.0 # 0x6085, pulley rad/s^2
       profile_accel: 200.0    # 0x6083/0x6084 (PV mode), pulley rad/s^2
-    units:                    # one place for the drive's integers; pulley radius = mechanism.R
+    units:                    # one place for the drive's integers; pulley radius = mechanism.R;
+                              # motor_velocity_command is pulley rad/s, the gear is applied here
       increments_per_rev: 2048     # motor encoder (512 lines, quadrature)
       gear_ratio: 19.0             # motor rev per pulley rev
       velocity_unit_rpm: 1.0       # motor rpm per velocity unit (EPOS4 default; 0.001 finer)

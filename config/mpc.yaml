@@ -46,7 +46,7 @@
         q_diag: [7.2e+5, 7.2e+5, 0.0, 1.0, 1.0, 50.0]
         r_diag: [7.0e+7, 7.0e+7]
     velocity:
-      max_motor_velocity: 30.0       # rad/s (motor shaft)
+      max_motor_velocity: 30.0       # rad/s of the pulley shaft (alpha_dot; rho_dot = R alpha_dot)
       max_motor_acceleration: 3000.0 # rad/s^2
       # Move blocking: the cable velocity may change only at the start of each block (steps
       # of sample_time, summing to horizon_p) and is held within it: 16 increments instead
@@ -71,9 +71,9 @@
 
 /**/tension_loop:
   ros__parameters:
-    kp: 8.0                    # rad/s per N
-    ki: 80.0                   # rad/s per N s
+    kp: 8.0                    # pulley rad/s per N (motor_velocity_command: pulley shaft)
+    ki: 80.0                   # pulley rad/s per N s
     feedforward: 0.0           # share of the set-point rate fed forward (0..1); see doc/mpc.md
-    max_motor_velocity: 30.0   # rad/s
+    max_motor_velocity: 30.0   # pulley rad/s
     max_motor_acceleration: 3000.0  # rad/s^2
     antiwindup_gain: 1.0       # back-calculation gain, x ki / kp

@@ -433,7 +433,7 @@ class MPCResult(NamedTuple):
 
     u: np.ndarray                   # input to apply now (N m, or m/s for 'velocity')
     tension_setpoint: np.ndarray | None  # tau^d (N) within the limits; None for 'velocity'
-    motor_velocity_command: np.ndarray | None  # rad/s, velocity formulation only, else None
+    motor_velocity_command: np.ndarray | None  # pulley rad/s, velocity formulation only, else None
     plan: Plan | None               # None when no plan exists (hold fallback)
     status: MPCStatus
     fallback: str                   # '' (none), 'shifted' or 'hold'

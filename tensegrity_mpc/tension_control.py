@@ -39,7 +39,7 @@ class TensionControlConfig:
     kp: float = 8.0                       # rad/s per N
     ki: float = 80.0                      # rad/s per N s
     feedforward: float = 0.0              # share of the set-point rate fed forward, 0..1
-    max_motor_velocity: float = 30.0      # rad/s
+    max_motor_velocity: float = 30.0      # pulley rad/s
     max_motor_acceleration: float = 3000.0  # rad/s^2
     antiwindup_gain: float = 1.0          # back-calculation gain, in units of ki / kp
     cable_stiffness: float = 480.0        # k (N/m), for the feedforward
@@ -113,7 +113,7 @@ class TensionController:
 
     def step(self, tau_setpoint: np.ndarray, tau_measured: np.ndarray,
              velocity_feedforward: np.ndarray | None = None) -> np.ndarray:
-        """Return the motor velocity command (rad/s, (2,)) for this period.
+        """Return the motor velocity command (pulley rad/s, (2,)) for this period.
 
         ``velocity_feedforward`` (rad/s) is added before the limits, e.g. the cable velocity
         a plan predicts divided by R. Non-finite inputs stop the motors (zero command through

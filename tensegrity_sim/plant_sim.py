@@ -89,7 +89,7 @@ SCHEMA = {
                                 read_only=True, length=2),
     'watchdog_cycles': io.ParamSpec('periods a command is held before the motors are stopped',
                                     lo=1, hi=1000),
-    'max_motor_velocity': io.ParamSpec('motor velocity clamp (rad/s)', lo=0.0, hi=1000.0),
+    'max_motor_velocity': io.ParamSpec('motor velocity clamp (pulley rad/s)', lo=0.0, hi=1000.0),
     'publish_ground_truth': io.ParamSpec('publish plant_sim/ground_truth', read_only=True),
     'catch_up_max': io.ParamSpec('at most this many missed periods are simulated after a '
                                  'late tick (the rest are dropped and counted)',
