@@ -101,31 +101,27 @@ def _nodes(context):
     return nodes
 
 
+# Launch arguments whose '' means "not given": then the launch file's default (below
+# params_file) or the files' value applies, not an override (doc/ros.md, parameter precedence).
+_GIVEN_OR_DEFAULT = (
+    ('emulated', 'true: emulated drives + sensor board (virtual); default false'),
+    ('interface', 'python-can interface of the rig (default socketcan; emulated: virtual)'),
+    ('channel', 'CAN channel (default can0; emulated: tensegrity_hw)'),
+    ('autostart', 'configure + activate hw_interface at start (default true)'),
+    ('seed', 'emulated plant seed (default: hw.yaml, 0)'),
+    ('plant_profile', 'emulated plant: realistic | ideal (default: hw.yaml, realistic)'),
+    ('formulation', 'torque (with tension_loop) | velocity (default: the files, torque)'),
+)
+
+
 def generate_launch_description():
     """Return the launch description of the hardware (or emulated hardware) graph."""
     return LaunchDescription([
         DeclareLaunchArgument('namespace', default_value='/tensegrity'),
         DeclareLaunchArgument('params_file', default_value='',
                               description='extra ROS 2 parameter file (optional)'),
-        DeclareLaunchArgument('emulated', default_value='',
-                              description='true: emulated drives + sensor board (virtual); '
-                                          'default false'),
-        DeclareLaunchArgument('interface', default_value='',
-                              description='python-can interface of the rig (default '
-                                          'socketcan; emulated: virtual)'),
-        DeclareLaunchArgument('channel', default_value='',
-                              description='CAN channel (default can0; emulated: tensegrity_hw)'),
-        DeclareLaunchArgument('autostart', default_value='',
-                              description='configure + activate hw_interface at start '
-                                          '(default true)'),
-        DeclareLaunchArgument('seed', default_value='',
-                              description='emulated plant seed (default: hw.yaml, 0)'),
-        DeclareLaunchArgument('plant_profile', default_value='',
-                              description='emulated plant: realistic | ideal (default: '
-                                          'hw.yaml, realistic)'),
-        DeclareLaunchArgument('formulation', default_value='',
-                              description='torque (with tension_loop) | velocity (default: '
-                                          'the files, torque)'),
+        *[DeclareLaunchArgument(name, default_value='', description=text)
+          for name, text in _GIVEN_OR_DEFAULT],
         DeclareLaunchArgument('record', default_value='false',
                               description='also run the recorder'),
         DeclareLaunchArgument('bag', default_value='', description='bag directory (record)'),
