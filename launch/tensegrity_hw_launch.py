@@ -93,11 +93,9 @@ def _nodes(context):
                 'plant_profile': profile if emulated else None,
                 'seed': seed if emulated else None}
         bag = arg('bag') or os.path.join('bags', time.strftime('%Y%m%d-%H%M%S'))
-        nodes.append(Node(package='tensegrity_mpc', executable='recorder', name='recorder',
-                          namespace='/' + ns, output='screen', parameters=[{
-                              'output': bag, 'run_info': json.dumps(info),
-                              'snapshot_nodes': ['mpc_controller', 'tension_loop',
-                                                 'hw_interface']}]))
+        nodes.append(node('recorder', [], None, {
+            'output': bag, 'run_info': json.dumps(info),
+            'snapshot_nodes': ['mpc_controller', 'tension_loop', 'hw_interface']}))
     return nodes
 
 
