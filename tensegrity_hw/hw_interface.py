@@ -56,13 +56,38 @@ PY_LOGGERS = ('tensegrity_hw', 'tensegrity_sim')
 
 
 class _RosLogHandler(logging.Handler):
-    """Forward Python ``logging`` records to an rclpy logger (one line, same severity)."""
+    """Forward Python ``logging`` records to the newest hw_interface's rclpy logger.
 
-    def __init__(self, ros_logger) -> None:
+    One handler per process (:data:`_LOG_HANDLER`), pointed at the node built last and
+    released by its ``destroy_node``; without a node the records propagate as usual.
+    """
+
+    def __init__(self) -> None:
         super().__init__()
-        self._ros = ros_logger
+        self.owner: Optional[object] = None
+        self._ros = None
+
+    def attach(self, node) -> None:
+        self.owner, self._ros = node, node.get_logger()
+        for name in PY_LOGGERS:
+            py = logging.getLogger(name)
+            if self not in py.handlers:
+                py.addHandler(self)
+            py.setLevel(logging.INFO)
+            py.propagate = False
+
+    def detach(self, node) -> None:
+        if self.owner is not node:
+            return
+        self.owner = self._ros = None
+        for name in PY_LOGGERS:
+            py = logging.getLogger(name)
+            py.removeHandler(self)
+            py.propagate = True
 
     def emit(self, record: logging.LogRecord) -> None:
+        if self._ros is None:
+            return
         try:
             text = record.getMessage()
             if record.exc_info:
@@ -79,6 +104,9 @@ class _RosLogHandler(logging.Handler):
             self.handleError(record)
 
 
+_LOG_HANDLER = _RosLogHandler()
+
+
 def default_params() -> dict[str, Any]:
     """Return the shipped parameters (mechanism.yaml + hw.yaml) as the node would see them."""
     return load_params(NODE_NAME, [config_file('mechanism.yaml'), config_file('hw.yaml')])
@@ -89,12 +117,7 @@ class HwInterface(LifecycleNode):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        self._log_handler = _RosLogHandler(self.get_logger())
-        for name in PY_LOGGERS:
-            py = logging.getLogger(name)
-            py.addHandler(self._log_handler)
-            py.setLevel(logging.INFO)
-            py.propagate = False
+        _LOG_HANDLER.attach(self)
         self._params = io.declare_from_defaults(self, default_params(), {})
         try:
             self._cfg = RigConfig.from_params(self._params)
@@ -267,10 +290,7 @@ class HwInterface(LifecycleNode):
         if self._emu is not None:
             self._emu.close()
             self._emu = None
-        for name in PY_LOGGERS:
-            py = logging.getLogger(name)
-            py.removeHandler(self._log_handler)
-            py.propagate = True
+        _LOG_HANDLER.detach(self)
         super().destroy_node()
 
     # --- data -----------------------------------------------------------------------------

@@ -563,9 +563,13 @@ class Rig:
         if self.phase is not Phase.INACTIVE:
             return (f'rig is {self.phase.value}; tare only when inactive (after deactivate, '
                     'drives disabled, cables unloaded)')
-        s = self._last
-        if s is None or not s.fresh:
-            return 'no fresh load-cell reading (' + self._stale_names() + ')'
+        fresh: list[RigSample] = []
+        try:        # one cycle in ~15 answers late on a loaded PC: wait for a fresh one
+            self._wait(lambda x: bool(x.fresh and not fresh.append(x)), 'fresh data',
+                       self._stale_names, timeout=0.5)
+        except StateTransitionError as exc:
+            return f'no fresh load-cell reading ({exc})'
+        s = fresh[-1]
         energised = [f'drive {i + 1} in {x.value}' for i, x in enumerate(s.states)
                      if x in (State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE)]
         if energised:

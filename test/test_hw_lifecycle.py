@@ -186,5 +186,6 @@ def test_rig_log_lines_go_through_the_ros_logger(graph, capfd):
     logging.getLogger('tensegrity_hw.rig').error('safety trip: %s: %s', 'test', 'detail')
     time.sleep(0.1)
     err = capfd.readouterr().err
-    line = next(x for x in err.splitlines() if 'safety trip: test: detail' in x)
-    assert line.startswith('[ERROR] [') and '[hw_interface]: safety trip' in line, line
+    lines = [x for x in err.splitlines() if 'safety trip: test: detail' in x]
+    assert lines == ['[ERROR] ' + lines[0][len('[ERROR] '):]], err      # once, ROS format
+    assert lines[0].endswith('] [hw_interface]: safety trip: test: detail'), lines
