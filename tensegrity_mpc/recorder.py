@@ -101,6 +101,8 @@ class Recorder(Node):
     def __init__(self, node_name: str = 'recorder', namespace: str = '/tensegrity',
                  **node_kw: Any) -> None:
         super().__init__(node_name, namespace=namespace, **node_kw)
+        from tensegrity_mpc.ros_io import apply_override_order
+        apply_override_order(self)          # -p and later files win (doc/ros.md)
         desc = ParameterDescriptor
         out = self.declare_parameter(
             'output', _default_output(),
@@ -300,8 +302,14 @@ def main(args: list[str] | None = None) -> None:
     limit_blas_threads()
     from tensegrity_mpc.ros_io import pin_cpus
     pin_cpus(['recorder'])      # before rclpy.init: the DDS threads inherit it
-    from tensegrity_mpc.ros_io import stop_on_signals, warn_unknown_overrides
+    from tensegrity_mpc.ros_io import (
+        set_process_args,
+        stop_on_signals,
+        teardown_guard,
+        warn_unknown_overrides,
+    )
     stop = stop_on_signals()        # the bag is closed with the context still up
+    set_process_args(args if args is not None else sys.argv)
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     executor = None
@@ -319,11 +327,12 @@ def main(args: list[str] | None = None) -> None:
         print(f'configuration error: {exc}', file=sys.stderr)
         sys.exit(2)
     finally:
-        if executor is not None:
-            executor.shutdown()
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+        with teardown_guard():
+            if executor is not None:
+                executor.shutdown()
+            if node is not None:
+                node.destroy_node()
+            rclpy.try_shutdown()
         stop.restore()
 
 
