@@ -5,12 +5,13 @@ Writing (:class:`BagWriter`, used by the ``recorder`` node): a rosbag2 directory
 ``<name>.mcap`` file and, on a clean close, ``metadata.yaml``, laid out as Jazzy's rosbag2
 writes them (metadata version 9; each MCAP channel's metadata has ``offered_qos_profiles`` and
 ``topic_type_hash``; Jazzy message definitions and RIHS01 type hashes from ``rosbags``'
-typesys; all CRCs; :mod:`tensegrity_mpc.mcap_writer`). The open MCAP chunk is closed and
-flushed to the file every ``flush_period`` seconds, so a recorder killed with SIGKILL leaves
-an MCAP file whose complete chunks are all readable; only its summary section, footer and
-``metadata.yaml`` are missing. :func:`recover` turns such an *unfinished* bag into a complete
-one; :func:`bag_to_runlogs` reads unfinished bags transparently (through a patched temporary
-copy), so ``tensegrity-analyse`` works on them as they are.
+typesys; all CRCs; written with the ``mcap`` library's Writer). The open MCAP chunk is
+closed and flushed to the file every ``flush_period`` seconds, so a recorder killed with
+SIGKILL leaves an MCAP file whose complete chunks are all readable; only its summary
+section, footer and ``metadata.yaml`` are missing. :func:`recover` turns such an
+*unfinished* bag into a complete one; :func:`bag_to_runlogs` reads unfinished bags
+transparently (through a patched temporary copy), so ``tensegrity-analyse`` works on them as
+they are.
 
 Reading (:func:`bag_to_runlogs`): series are aligned on the ``joint_states`` stamps (the sample
 times). ``step_info`` and ``ground_truth`` carry the measurement stamp and are matched on it;
@@ -162,14 +163,35 @@ def channel(spec: TopicSpec, typestore: Any = None) -> Channel:
                    _qos(spec.qos))
 
 
+CHUNK_SIZE = 768 * 1024      # the MCAP C++ library's default chunk size, as rosbag2 uses it
+
+
+def _mcap_writer(stream: Any) -> Any:
+    """Return a started ``mcap.writer.Writer`` (profile ``ros2``) on an open binary stream.
+
+    Options: uncompressed chunks of :data:`CHUNK_SIZE` (rosbag2's default storage preset),
+    chunk, message and metadata indexes (no attachment index: a bag has no attachments),
+    every CRC (chunk ``uncompressed_crc``, data section, summary). The library keeps
+    registered schemas and channels in the open chunk and writes a chunk only when it holds
+    messages, so they reach the file with the first messages and ``flush`` never writes an
+    empty chunk (test_bag_io checks both, and a flush before the first message).
+    """
+    from mcap.writer import CompressionType, IndexType, LIBRARY_IDENTIFIER, Writer
+    writer = Writer(stream, chunk_size=CHUNK_SIZE, compression=CompressionType.NONE,
+                    index_types=IndexType.CHUNK | IndexType.MESSAGE | IndexType.METADATA,
+                    enable_crcs=True, enable_data_crcs=True)
+    writer.start(profile='ros2', library=f'tensegrity_mpc bag_io; {LIBRARY_IDENTIFIER}')
+    return writer
+
+
 class BagWriter:
     """A rosbag2 MCAP bag being written, with periodic chunk flushes for crash safety.
 
     The layout is rosbag2's (Jazzy): each MCAP channel's metadata has ``offered_qos_profiles``
     and ``topic_type_hash`` (what ``ros2 bag reindex`` reads back), the file ends with a
-    ``rosbag2`` metadata record, a summary and the footer, all CRCs are written
-    (:mod:`tensegrity_mpc.mcap_writer`), and ``metadata.yaml`` (version 9) lists each topic
-    with its QoS and ``type_description_hash``.
+    ``rosbag2`` metadata record, a summary and the footer, all CRCs are written (the ``mcap``
+    library's Writer, :func:`_mcap_writer`), and ``metadata.yaml`` (version 9) lists each
+    topic with its QoS and ``type_description_hash``.
 
     Not thread-safe: one thread (the recorder's writer thread) calls everything.
 
@@ -183,7 +205,6 @@ class BagWriter:
 
     def __init__(self, path: str | Path, topics: Sequence[TopicSpec | Channel] = TOPICS,
                  custom_data: Mapping[str, str] | None = None) -> None:
-        from tensegrity_mpc.mcap_writer import McapWriter
         self.path = Path(path)
         ts = _typestore()
         channels = [t if isinstance(t, Channel) else channel(t, ts) for t in topics]
@@ -192,11 +213,15 @@ class BagWriter:
             raise BagError(f'cannot create bag {self.path}: a topic is listed twice ({names})')
         if self.path.exists():
             raise BagError(f'cannot create bag {self.path}: it exists')
+        self._file = None
         try:
             self.path.mkdir(parents=True)
-            self._mcap = McapWriter(self.path / f'{self.path.name}.mcap',
-                                    library='tensegrity_mpc bag_io')
+            self.mcap_path = self.path / f'{self.path.name}.mcap'
+            self._file = self.mcap_path.open('xb')
+            self._mcap = _mcap_writer(self._file)
         except OSError as exc:
+            if self._file is not None:
+                self._file.close()
             raise BagError(f'cannot create bag {self.path}: {exc}') from None
         self._custom = dict(custom_data or {})
         self.channels: dict[str, Channel] = {}
@@ -205,10 +230,10 @@ class BagWriter:
         for c in channels:
             key = (c.msgtype, c.msgdef)
             if key not in schemas:
-                schemas[key] = self._mcap.add_schema(c.msgtype, c.msgdef_encoding,
-                                                     c.msgdef.encode('utf-8'))
-            self._ids[c.name] = self._mcap.add_channel(
-                schemas[key], c.name, c.serialization_format,
+                schemas[key] = self._mcap.register_schema(c.msgtype, c.msgdef_encoding,
+                                                          c.msgdef.encode('utf-8'))
+            self._ids[c.name] = self._mcap.register_channel(
+                c.name, c.serialization_format, schemas[key],
                 {'offered_qos_profiles': _yaml(c.qos), 'topic_type_hash': c.type_hash})
             self.channels[c.name] = c
         self.counts: dict[str, int] = dict.fromkeys(self.channels, 0)
@@ -221,7 +246,8 @@ class BagWriter:
         # log times must not go backwards: an unindexed (recovered) MCAP is read in file order
         stamp_ns = max(int(stamp_ns), self._last_ns)
         self._last_ns = stamp_ns
-        self._mcap.write(self._ids[topic], stamp_ns, data)
+        # sequence 0 and publish time = log time, as rosbag2 writes them
+        self._mcap.add_message(self._ids[topic], stamp_ns, data, stamp_ns)
         if self._first_ns is None:
             self._first_ns = stamp_ns
         self.counts[topic] += 1
@@ -245,7 +271,7 @@ class BagWriter:
         # rosbag2 keeps its initial time_point::max() as the start of a bag without messages
         start = self._first_ns if self._first_ns is not None else 2 ** 63 - 1
         duration = self._last_ns - start if n else 0
-        rel = self._mcap.path.name
+        rel = self.mcap_path.name
         topics = [{'topic_metadata': {'name': c.name, 'type': c.msgtype,
                                       'serialization_format': c.serialization_format,
                                       'offered_qos_profiles': c.qos,
@@ -267,9 +293,14 @@ class BagWriter:
             return
         self._closed = True
         meta = self.metadata()
-        # as rosbag2_storage_mcap's update_metadata: the metadata in the MCAP file too
-        self._mcap.add_metadata('rosbag2', {'serialized_metadata': _yaml(meta)})
-        self._mcap.close()
+        # as rosbag2_storage_mcap's update_metadata: the metadata in the MCAP file too, after
+        # the last chunk (the library's add_metadata alone would put it before the open one)
+        try:
+            self._mcap.flush()
+            self._mcap.add_metadata('rosbag2', {'serialized_metadata': _yaml(meta)})
+            self._mcap.finish()
+        finally:
+            self._file.close()
         tmp = self.path / '.metadata.yaml.tmp'
         tmp.write_text(_yaml({'rosbag2_bagfile_information': meta}) + '\n', encoding='utf-8')
         tmp.replace(self.path / 'metadata.yaml')

@@ -222,6 +222,82 @@ def test_a_bag_without_messages_has_its_channels_and_no_chunk(tmp_path):
     assert bag_io.topic_counts(tmp_path / 'bag') == {}
 
 
+def test_a_topic_without_messages_is_listed_and_a_flush_before_any_message_loses_nothing(
+        tmp_path):
+    """The MCAP library drops a chunk without messages: the schemas and channels must not go."""
+    from bagtools import ser, string
+    from mcap.records import Channel, Header, Message, Schema
+    from rosbags.rosbag2 import Reader
+    names = {t.name for t in bag_io.TOPICS}
+    w = bag_io.BagWriter(tmp_path / 'bag', topics=bag_io.TOPICS)
+    mcap = tmp_path / 'bag' / 'bag.mcap'
+    w.flush()                   # before the first message: nothing is written
+    records, chunks = mcap_records(mcap, unfinished=True)
+    assert [type(r) for r in records] == [Header] and chunks == []
+    w.write(bag_io.RUN_INFO_TOPIC, 100, ser(string('{}')))
+    w.flush()
+    w.flush()
+    killed = tmp_path / 'killed'     # SIGKILL now: run_info is the only topic with a message
+    killed.mkdir()
+    (killed / 'killed.mcap').write_bytes(mcap.read_bytes())
+    for k in range(3):
+        w.write(bag_io.RUN_INFO_TOPIC, 200 + k, ser(string(str(k))))
+        w.flush()
+    w.close()
+    # the killed file: every schema and channel in the first chunk, ahead of its message
+    _, chunks = mcap_records(killed / 'killed.mcap', unfinished=True)
+    assert len(chunks) == 1
+    inner = chunks[0][1]
+    assert {r.topic for r in inner if isinstance(r, Channel)} == names
+    assert {r.name for r in inner if isinstance(r, Schema)} == {t.msgtype for t in bag_io.TOPICS}
+    assert isinstance(inner[-1], Message) and sum(isinstance(r, Message) for r in inner) == 1
+    recovered = bag_io.recover(killed)
+    assert set(_channels(recovered / 'killed.recovered.mcap')) == names
+    assert bag_io.topic_counts(recovered) == {bag_io.RUN_INFO_TOPIC: 1}
+    # the finished bag after five flushes: one chunk per flush that had messages, all indexed
+    from mcap.reader import make_reader
+    _, chunks = mcap_records(mcap)
+    assert len(chunks) == 4
+    with open(mcap, 'rb') as f:
+        summary = make_reader(f).get_summary()
+    assert len(summary.chunk_indexes) == summary.statistics.chunk_count == 4
+    assert summary.statistics.message_count == 4
+    assert dict(summary.statistics.channel_message_counts) == {1 + [t.name for t in
+                                                               bag_io.TOPICS].index(
+        bag_io.RUN_INFO_TOPIC): 4}
+    assert set(_channels(mcap)) == names
+    info = yaml.safe_load((tmp_path / 'bag' / 'metadata.yaml').read_text())[
+        'rosbag2_bagfile_information']
+    counts = {t['topic_metadata']['name']: t['message_count']
+              for t in info['topics_with_message_count']}
+    assert counts == {n: 4 if n == bag_io.RUN_INFO_TOPIC else 0 for n in names}
+    with Reader(tmp_path / 'bag') as reader:
+        assert {c.topic for c in reader.connections} == names
+
+
+def test_the_rosbag2_metadata_record_is_metadata_yaml_after_the_last_chunk(tmp_path):
+    """As rosbag2_storage_mcap's update_metadata stores it, indexed in the summary."""
+    from mcap.reader import make_reader
+    from mcap.records import Chunk, DataEnd, Metadata
+    write_tracking_bag(tmp_path / 'bag', n=100, flush_every=30)
+    mcap = tmp_path / 'bag' / 'bag.mcap'
+    records, _ = mcap_records(mcap)
+    top = [r for r in records if isinstance(r, (Chunk, Metadata, DataEnd))]
+    assert [type(r) for r in top[-2:]] == [Metadata, DataEnd]     # after every chunk
+    with open(mcap, 'rb') as f:
+        reader = make_reader(f)
+        [index] = reader.get_summary().metadata_indexes
+        [meta] = list(reader.iter_metadata())
+    assert index.name == meta.name == 'rosbag2'
+    raw = mcap.read_bytes()
+    assert raw[index.offset] == 0x0C and \
+        struct.unpack_from('<Q', raw, index.offset + 1)[0] + 9 == index.length
+    doc = yaml.safe_load((tmp_path / 'bag' / 'metadata.yaml').read_text())
+    assert set(meta.metadata) == {'serialized_metadata'}
+    assert yaml.safe_load(meta.metadata['serialized_metadata']) == \
+        doc['rosbag2_bagfile_information']
+
+
 def test_an_unfinished_bag_is_readable_up_to_the_last_flush_and_recoverable(tmp_path):
     w, exp = write_tracking_bag(tmp_path / 'bag', n=200, close=False, flush_every=50)
     # as after SIGKILL: the file holds what reached the OS, i.e. everything up to the last
