@@ -29,7 +29,7 @@
   <exec_depend>python3-canopen</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-threadpoolctl</exec_depend>
-  <!-- Not (yet) in rosdep: install with pip (see requirements.txt): daqp, proxsuite, cantools, rosbags. -->
+  <!-- Not (yet) in rosdep: install with pip (see requirements.txt): daqp, proxsuite, cantools, rosbags, mcap. -->
 
   <test_depend>ament_flake8</test_depend>
   <test_depend>ament_pep257</test_depend>
