@@ -166,6 +166,19 @@ def channel(spec: TopicSpec, typestore: Any = None) -> Channel:
 CHUNK_SIZE = 768 * 1024      # the MCAP C++ library's default chunk size, as rosbag2 uses it
 
 
+def _mcap_writer_module() -> Any:
+    """Return ``mcap.writer``, or raise BagError when the ``mcap`` package (>= 1.6) is missing."""
+    import importlib
+    try:
+        writer = importlib.import_module('mcap.writer')
+    except ImportError as exc:
+        raise BagError(f"writing bags needs the 'mcap' package (pip install 'mcap>=1.6'): "
+                       f'{exc}') from None
+    if not hasattr(writer.Writer, 'flush'):     # public since mcap 1.6
+        raise BagError("writing bags needs 'mcap>=1.6' (Writer.flush); pip install -U mcap")
+    return writer
+
+
 def _mcap_writer(stream: Any) -> Any:
     """Return a started ``mcap.writer.Writer`` (profile ``ros2``) on an open binary stream.
 
@@ -176,11 +189,11 @@ def _mcap_writer(stream: Any) -> Any:
     messages, so they reach the file with the first messages and ``flush`` never writes an
     empty chunk (test_bag_io checks both, and a flush before the first message).
     """
-    from mcap.writer import CompressionType, IndexType, LIBRARY_IDENTIFIER, Writer
-    writer = Writer(stream, chunk_size=CHUNK_SIZE, compression=CompressionType.NONE,
-                    index_types=IndexType.CHUNK | IndexType.MESSAGE | IndexType.METADATA,
-                    enable_crcs=True, enable_data_crcs=True)
-    writer.start(profile='ros2', library=f'tensegrity_mpc bag_io; {LIBRARY_IDENTIFIER}')
+    m = _mcap_writer_module()
+    writer = m.Writer(stream, chunk_size=CHUNK_SIZE, compression=m.CompressionType.NONE,
+                      index_types=m.IndexType.CHUNK | m.IndexType.MESSAGE | m.IndexType.METADATA,
+                      enable_crcs=True, enable_data_crcs=True)
+    writer.start(profile='ros2', library=f'tensegrity_mpc bag_io; {m.LIBRARY_IDENTIFIER}')
     return writer
 
 
@@ -213,6 +226,7 @@ class BagWriter:
             raise BagError(f'cannot create bag {self.path}: a topic is listed twice ({names})')
         if self.path.exists():
             raise BagError(f'cannot create bag {self.path}: it exists')
+        _mcap_writer_module()       # a missing library: a clear error, and no directory left
         self._file = None
         try:
             self.path.mkdir(parents=True)

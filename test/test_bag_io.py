@@ -373,6 +373,15 @@ def test_bad_bags_give_a_clear_bag_error(tmp_path, case, match):
         bag_io.bag_to_runlogs(bag)
 
 
+def test_without_the_mcap_package_writing_a_bag_is_a_clear_error_and_creates_nothing(
+        tmp_path, monkeypatch):
+    import sys
+    monkeypatch.setitem(sys.modules, 'mcap.writer', None)       # import fails
+    with pytest.raises(BagError, match=r"needs the 'mcap' package .pip install 'mcap>=1.6'"):
+        bag_io.BagWriter(tmp_path / 'bag')
+    assert not (tmp_path / 'bag').exists()
+
+
 def test_csv_export_has_one_column_per_component(tmp_path):
     write_tracking_bag(tmp_path / 'bag', n=20)
     log = bag_io.bag_to_runlogs(tmp_path / 'bag')['track_test']
