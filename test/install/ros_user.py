@@ -101,15 +101,20 @@ class Proc:
     def output(self) -> str:
         return self.log.read_text(errors='replace')
 
-    def wait_for(self, pattern: str, timeout: float) -> re.Match:
-        """Wait until the output matches ``pattern`` (regex); fail if it exits or times out."""
+    def wait_for(self, pattern: str, timeout: float,
+                 fail: str = r'process has died') -> re.Match:
+        """Wait until the output matches ``pattern`` (regex).
+
+        Fail if the command exits, prints ``fail`` (ros2 launch: a node died) or times out.
+        """
         deadline = time.monotonic() + timeout
-        rx = re.compile(pattern, re.M)
+        rx, bad = re.compile(pattern, re.M), re.compile(fail, re.M)
         while True:
-            m = rx.search(self.output())
+            out = self.output()
+            m = rx.search(out)
             if m:
                 return m
-            if self.popen.poll() is not None:
+            if self.popen.poll() is not None or bad.search(out):
                 raise AssertionError(f'{self.cmd!r} exited {self.popen.returncode} before '
                                      f'{pattern!r}:\n{self.output()[-4000:]}')
             if time.monotonic() > deadline:
@@ -196,16 +201,29 @@ class RosInstall:
         return f'. {shlex.quote(str(self.setup))} && {cmd}'
 
     def run(self, cmd: str, domain: int, *, cwd: Path | None = None,
-            timeout: float = 90.0) -> subprocess.CompletedProcess:
-        """Run ``cmd`` in bash with the workspace sourced; stdout and stderr merged."""
+            timeout: float = 90.0, retries: int = 2) -> subprocess.CompletedProcess:
+        """Run ``cmd`` in bash with the workspace sourced; stdout and stderr merged.
+
+        A verb that answers ``Node not found`` is run again (up to ``retries`` times, 1 s
+        apart): the daemon's view of the graph is eventually consistent (``ros2 node list``
+        right after a node started, or a fresh daemon, can miss it), so a user who sees it
+        retries too.
+        """
         self.daemons.add(domain)
-        try:
-            return subprocess.run(['bash', '-c', self._script(cmd)], env=self.env(domain),
-                                  cwd=cwd or self.ws, stdout=subprocess.PIPE,
-                                  stderr=subprocess.STDOUT, text=True, timeout=timeout)
-        except subprocess.TimeoutExpired as e:
-            out = e.output.decode(errors='replace') if isinstance(e.output, bytes) else e.output
-            raise AssertionError(f'{cmd!r} did not finish in {timeout} s:\n{out}') from None
+        for attempt in range(retries + 1):
+            try:
+                proc = subprocess.run(['bash', '-c', self._script(cmd)], env=self.env(domain),
+                                      cwd=cwd or self.ws, stdout=subprocess.PIPE,
+                                      stderr=subprocess.STDOUT, text=True, timeout=timeout)
+            except subprocess.TimeoutExpired as e:
+                out = e.output.decode(errors='replace') if isinstance(e.output, bytes) \
+                    else e.output
+                raise AssertionError(f'{cmd!r} did not finish in {timeout} s:\n{out}') \
+                    from None
+            if 'Node not found' not in proc.stdout or attempt == retries:
+                return proc
+            time.sleep(1.0)
+        raise AssertionError('unreachable')
 
     def start(self, cmd: str, domain: int, log: Path, *, cwd: Path | None = None) -> Proc:
         """Start ``cmd`` as a terminal's foreground job (own process group, SIGINT default)."""
