@@ -87,11 +87,11 @@ LONG = [
     (r'^\.venv/bin/tensegrity-bringup .*--record',
      Long((PLANT_UP, MPC_UP, r'recording \d+ topics'))),
     (r'^\.venv/bin/tensegrity-bringup ', Long((PLANT_UP, MPC_UP))),
-    # 2 minutes of real time: up = the first experiment is past 1 s. Ctrl-C ends a run with
-    # Python's KeyboardInterrupt (killed by SIGINT: -2 here, 130 in a shell); nothing may be
-    # left running
-    (r'^\.venv/bin/tensegrity-experiment paper (?!.*--lockstep)',
-     Long((r'track_30s\s+[1-9][0-9.]* /',), codes=(0, 130, -2))),
+    # graph experiments (real time, `paper` 2 minutes): up = the first experiment is past
+    # 1 s of its trajectory. Ctrl-C ends a run with Python's KeyboardInterrupt (killed by
+    # SIGINT: -2 here, 130 in a shell); nothing may be left running
+    (r'^\.venv/bin/tensegrity-experiment (?!.*--lockstep)',
+     Long((r'^  \w+\s+[1-9][0-9.]* /',), codes=(0, 130, -2))),
     (r'^ros2 launch tensegrity_mpc tensegrity_sim_launch\.py', Long((MPC_UP,))),
     # the upstream ros2 CLI ends a verb on Ctrl-C with exit 2 (ros2cli/cli.py: rc = SIGINT)
     (r'^ros2 topic pub -r ', Long((r'publishing #10\b',), codes=(0, 2), settle=0.0)),

@@ -105,15 +105,21 @@ def test_deactivate_with_both_drives_faulted_leaves_active_or_offers_a_way_out(
         ros_install, domain, procs, tmp_path):
     """Drives in FAULT (the process stopped for 300 ms), then ``ros2 lifecycle set deactivate``.
 
+    After one stop the PC's own heartbeat check often trips first and the drives only quick
+    stop (a race on resume); five stops in a row leave both drives in FAULT (their heartbeat
+    consumer, EMCY 0x8130), as the issue's reporter had them.
+
     ROS convention: a failed transition is FAILURE (state unchanged, and then the node still
     accepts what gets it out: recover, then deactivate) or ERROR (on_error to a state with a
     way out). Never active with a rig that says it is inactive.
     """
     p = start_hw(ros_install, procs, tmp_path, domain)
     pid = hw_pid(p)
-    os.kill(pid, signal.SIGSTOP)
-    time.sleep(0.3)
-    os.kill(pid, signal.SIGCONT)
+    for _ in range(5):
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(0.3)
+        os.kill(pid, signal.SIGCONT)
+        time.sleep(0.05)
     time.sleep(1.0)
     out = ros_install.run(f'ros2 lifecycle set {HW} deactivate', domain, timeout=90).stdout
     state = lifecycle_state(ros_install, domain)
