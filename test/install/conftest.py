@@ -67,6 +67,12 @@ def procs():
     started: list[Proc] = []
     yield started
     for p in started:
+        if p.popen.poll() is None:
+            p.ctrl_c()          # a clean stop first (DDS shared memory released), then kill
+            try:
+                p.popen.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                pass
         if p.popen.poll() is None or group_members(p.pgid):
             p.kill()
 

@@ -186,6 +186,11 @@ def doc_graph(ros_install, tmp_path_factory):
                                    '/tensegrity/tension_loop'})
         yield ros_install, d, proc
     finally:
+        proc.ctrl_c()       # if the last test did not stop it already
+        try:
+            proc.popen.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            pass
         proc.kill()
         ros_install.stop_daemon(d)
 
