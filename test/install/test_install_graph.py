@@ -75,7 +75,9 @@ def test_ros2_topic_hz_joint_states_near_the_7_ms_period(graph):
     out = ros.run(f'timeout -s INT 8 ros2 topic hz {NS}/joint_states', d, timeout=60).stdout
     rates = [float(r) for r in re.findall(r'average rate: ([0-9.]+)', out)]
     assert rates, out
-    assert 100.0 < rates[-1] < 160.0, out   # 142.9 Hz nominal; a loaded machine drops ticks
+    # 142.9 Hz nominal (measured 142.8 on a machine at load 5; 91 at load 20, when plant_sim's
+    # steady timer runs late): this checks the verb on the install; test_graph_sim the rate
+    assert 50.0 < rates[-1] < 160.0, out
 
 
 def test_ros2_topic_echo_once_the_latched_mode(graph):
