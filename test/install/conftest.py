@@ -12,7 +12,6 @@ from ros_user import (
     _interpreter,
     COPY_IGNORE,
     ensure_runtime_deps,
-    group_members,
     PKG,
     Proc,
     ROOT,
@@ -67,13 +66,6 @@ def procs():
     started: list[Proc] = []
     yield started
     for p in started:
-        if p.popen.poll() is None:
-            p.ctrl_c()          # a clean stop first (DDS shared memory released), then kill
-            try:
-                p.popen.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                pass
-        if p.popen.poll() is None or group_members(p.pgid):
-            p.kill()
+        p.stop_or_kill()
 
 

@@ -147,6 +147,17 @@ class Proc:
         """Return the processes still in the command's process group (after it exited)."""
         return group_members(self.pgid)
 
+    def stop_or_kill(self, timeout: float = 20.0) -> None:
+        """Teardown: Ctrl-C if still running (DDS shared memory released), then SIGKILL."""
+        if self.popen.poll() is None:
+            self.ctrl_c()
+            try:
+                self.popen.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                pass
+        if self.popen.poll() is None or group_members(self.pgid):
+            self.kill()
+
     def kill(self) -> None:
         try:
             os.killpg(self.pgid, signal.SIGKILL)

@@ -186,12 +186,7 @@ def doc_graph(ros_install, tmp_path_factory):
                                    '/tensegrity/tension_loop'})
         yield ros_install, d, proc
     finally:
-        proc.ctrl_c()       # if the last test did not stop it already
-        try:
-            proc.popen.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            pass
-        proc.kill()
+        proc.stop_or_kill()
         ros_install.stop_daemon(d)
 
 

@@ -6,7 +6,6 @@ One graph (one domain) for the module: ``ros2 node list``, ``ros2 param list/get
 """
 
 import re
-import subprocess
 
 from graph_probe import fresh_domain_id as fresh_domain
 import pytest
@@ -29,12 +28,7 @@ def graph(ros_install, tmp_path_factory):
         yield ros_install, d, p
         assert not died(p.output()[:p.output().find('ctrl-c')])
     finally:
-        p.ctrl_c()
-        try:
-            p.popen.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            pass
-        p.kill()
+        p.stop_or_kill()
         ros_install.stop_daemon(d)
 
 
