@@ -30,21 +30,10 @@ GRAPH = next((c for c in COMMANDS if c.text == dc.GRAPH), None)
 RUN = [c for c in COMMANDS if c.text not in dc.NOT_RUN and c is not GRAPH]
 STANDALONE = [c for c in RUN if not c.needs_graph]
 ON_GRAPH = [c for c in RUN if c.needs_graph]
-# known failures on this branch: (command regex, reason); strict unless said otherwise
-KNOWN = [
-    (r'^ros2 run tensegrity_mpc hw_interface ',
-     'issue 13 items 1 and 4 (hw_interface from a colcon install; -p after the parameter '
-     'files): fixed on branch i13a'),
-]
-
-
-def marks(cmd: dc.DocCommand):
-    reasons = [why for rx, why in KNOWN if re.search(rx, cmd.text)]
-    return [pytest.mark.xfail(strict=True, reason=reasons[0])] if reasons else []
 
 
 def params(cmds):
-    return [pytest.param(c, id=f'{c.where} {c.text[:60]}', marks=marks(c)) for c in cmds]
+    return [pytest.param(c, id=f'{c.where} {c.text[:60]}') for c in cmds]
 
 
 @pytest.fixture(scope='module')
@@ -198,8 +187,6 @@ def test_doc_command_runs_as_shown_on_the_graph(cmd, tmp_path, bag_dir, doc_grap
     run_command(cmd, tmp_path, bag_dir, ros, d)
 
 
-@pytest.mark.xfail(strict=False, reason='issue 13 item 2 (Ctrl-C crashes nodes in 9 of 11 '
-                                        'tries, so not strict): fixed on branch i13a')
 def test_doc_graph_launch_stops_on_ctrl_c(doc_graph):
     ros, d, proc = doc_graph
     assert proc.popen.poll() is None, proc.output()[-3000:]

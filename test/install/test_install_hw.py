@@ -10,13 +10,11 @@ import re
 import signal
 import time
 
-import pytest
 from ros_user import died, group_members
 
 NS = '/tensegrity'
 HW = f'{NS}/hw_interface'
 ACTIVE = r'active: drives enabled'
-ITEM1 = 'issue 13 item 1: fixed on branch i13a'
 
 
 def channel(domain: int) -> str:
@@ -65,7 +63,6 @@ def hw_pid(proc) -> int:
                          f'{group_members(proc.pgid)}')
 
 
-@pytest.mark.xfail(strict=True, reason=ITEM1)
 def test_ros2_run_hw_interface_autostarts_emulated_and_is_listed_active(
         ros_install, domain, procs, tmp_path):
     p = start_hw(ros_install, procs, tmp_path, domain)
@@ -76,7 +73,6 @@ def test_ros2_run_hw_interface_autostarts_emulated_and_is_listed_active(
     assert not died(p.output()) and not p.left_running(), p.output()[-3000:]
 
 
-@pytest.mark.xfail(strict=True, reason=ITEM1)
 def test_ros2_lifecycle_set_configures_and_activates_an_unconfigured_hw_interface(
         ros_install, domain, procs, tmp_path):
     p = start_hw(ros_install, procs, tmp_path, domain, extra='',
@@ -90,8 +86,6 @@ def test_ros2_lifecycle_set_configures_and_activates_an_unconfigured_hw_interfac
     assert p.stop() == 0, p.output()[-3000:]
 
 
-@pytest.mark.xfail(strict=True, reason='issue 13 item 6 (and item 1 first): fixed on branch '
-                                       'i13a')
 def test_tare_is_refused_on_an_active_tensioned_rig(ros_install, domain, procs, tmp_path):
     start_hw(ros_install, procs, tmp_path, domain)
     ok, message = trigger(ros_install, domain, 'tare')
@@ -99,8 +93,6 @@ def test_tare_is_refused_on_an_active_tensioned_rig(ros_install, domain, procs, 
     assert lifecycle_state(ros_install, domain) == 'active'
 
 
-@pytest.mark.xfail(strict=True, reason='issue 13 item 5 (and item 1 first): fixed on branch '
-                                       'i13a')
 def test_deactivate_with_both_drives_faulted_leaves_active_or_offers_a_way_out(
         ros_install, domain, procs, tmp_path):
     """Drives in FAULT (the process stopped for 300 ms), then ``ros2 lifecycle set deactivate``.
@@ -135,7 +127,6 @@ def test_deactivate_with_both_drives_faulted_leaves_active_or_offers_a_way_out(
     assert p.stop() == 0, p.output()[-3000:]
 
 
-@pytest.mark.xfail(strict=True, reason='issue 13 items 1 and 2: fixed on branch i13a')
 def test_hw_launch_emulated_comes_up_and_stops_on_ctrl_c(ros_install, domain, procs,
                                                          tmp_path):
     p = ros_install.start('ros2 launch tensegrity_mpc tensegrity_hw_launch.py emulated:=true '

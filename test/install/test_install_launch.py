@@ -9,7 +9,6 @@ no node dies, nothing is left running, the daemon lists no node afterwards.
 import random
 import time
 
-import pytest
 from ros_user import died
 
 SIM = 'ros2 launch tensegrity_mpc tensegrity_sim_launch.py'
@@ -27,7 +26,6 @@ def wait_up(proc, timeout=90.0) -> str:
     return proc.wait_for(MPC_UP, timeout).group(1)
 
 
-@pytest.mark.xfail(strict=True, reason='issue 13 item 2: fixed on branch i13a')
 def test_ctrl_c_to_the_process_group_of_ros2_launch_20_times(ros_install, domain, procs,
                                                             tmp_path):
     ros_install.run('ros2 daemon start', domain, timeout=60)
@@ -47,7 +45,6 @@ def test_ctrl_c_to_the_process_group_of_ros2_launch_20_times(ros_install, domain
     assert not left, f'ros2 node list (daemon) after {TRIES} Ctrl-C: {sorted(left)}'
 
 
-@pytest.mark.xfail(strict=True, reason='issue 13 item 4: fixed on branch i13a')
 def test_a_user_params_file_with_a_wildcard_section_reaches_the_nodes(ros_install, domain,
                                                                       procs, tmp_path):
     """doc/ros.md and the launch docstring offer ``/**:`` sections in ``params_file``."""
@@ -59,7 +56,6 @@ def test_a_user_params_file_with_a_wildcard_section_reaches_the_nodes(ros_instal
     assert wait_up(p) == 'stiffness', p.output()[-3000:]
 
 
-@pytest.mark.xfail(strict=True, reason='issue 13 item 4: fixed on branch i13a')
 def test_ros2_run_p_overrides_the_parameter_files_before_it(ros_install, domain, procs,
                                                             tmp_path):
     cfg = ros_install.share / 'config'
