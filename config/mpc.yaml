@@ -45,6 +45,11 @@
       hold_cables:
         q_diag: [7.2e+5, 7.2e+5, 0.0, 1.0, 1.0, 50.0]
         r_diag: [7.0e+7, 7.0e+7]
+      # Identification (experiment identify): cables held stiffly and moved fast, the angle
+      # and its rate left free, so that the end effector oscillates on its own (doc/identification.md).
+      identify:
+        q_diag: [7.2e+5, 7.2e+5, 0.0, 1.0, 1.0, 0.0]
+        r_diag: [1.0e+5, 1.0e+5]
     velocity:
       max_motor_velocity: 30.0       # rad/s (motor shaft)
       max_motor_acceleration: 3000.0 # rad/s^2
@@ -68,6 +73,9 @@
         hold_cables:
           q_diag: [7.2e+5, 7.2e+5, 0.0, 50.0]
           r_diag: [1.0e+6, 1.0e+6]
+        identify:
+          q_diag: [7.2e+5, 7.2e+5, 0.0, 0.0]
+          r_diag: [1.0e+4, 1.0e+4]
 
 /**/tension_loop:
   ros__parameters:

@@ -263,7 +263,88 @@ def stiffness_probe_experiment(p: M.MechanismParams, limits: M.TensionLimits,
     )
 
 
-EXPERIMENTS = ('track_30s', 'track_5s', 'track_1s', 'stiffness_70deg', 'stiffness_probe')
+# --- identification (issue 16) -------------------------------------------------------------
+# Equilibria visited by ``identify``: (angle deg, share of the admissible pretension band).
+# They span 55-125 deg and the band at each angle, so the static relation sees different
+# theta and |tau| (what separates the load-cell offsets from the encoder and cable zeros).
+IDENTIFY_POINTS = ((90.0, 0.5), (70.0, 0.2), (70.0, 0.8), (57.0, 0.5), (90.0, 0.85),
+                   (110.0, 0.5), (122.0, 0.5), (105.0, 0.15), (90.0, 0.15), (90.0, 0.5))
+
+
+def identify_experiment(p: M.MechanismParams, limits: M.TensionLimits,
+                        tension_margin: float = 0.8, sweep_time: float = 4.0,
+                        settle: float = 1.0, step_time: float = 1.2,
+                        step_tension: float = 0.45, points=IDENTIFY_POINTS) -> Experiment:
+    """Excitation for ``tensegrity-identify``: slow sweeps, cable steps, free oscillations.
+
+    The controller holds the cables (mode ``hold_cables``: rho tracked, angle free) at the
+    cable positions of a sequence of equilibria ``points`` (angle, share of the pretension
+    band shrunk by ``tension_margin`` N on each side). Between points the cables move slowly
+    (quintic over ``sweep_time``): quasi-static data for the static relation (2)/(4). At each
+    point, after ``settle`` s, each cable in turn steps by ``step_tension / k`` (a 0.1 s
+    quintic) and back, each held ``step_time`` s: the end effector oscillates freely against
+    the held cables (bar dynamics (8)) and the drives answer fast velocity changes (motor
+    equation (9)). The planned tensions stay ``tension_margin - step_tension`` N inside the
+    limits with the nominal parameters, which absorbs a few percent of k and load-cell error.
+    """
+    for name, v in (('tension_margin', tension_margin), ('sweep_time', sweep_time),
+                    ('settle', settle), ('step_time', step_time),
+                    ('step_tension', step_tension)):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
+                or v <= 0:
+            raise ValueError(f'{name} must be a finite number > 0, got {v!r}')
+    if step_tension >= tension_margin:
+        raise ValueError(f'step_tension ({step_tension}) must be below tension_margin '
+                         f'({tension_margin}) so that the steps stay inside the limits')
+    inner = M.TensionLimits(limits.tau_min + tension_margin, limits.tau_max - tension_margin)
+    targets = []
+    for th_deg, share in points:
+        th = th_deg * DEG
+        try:
+            b = M.lambda_bounds(p, th, inner)
+        except ValueError as exc:
+            raise ValueError(f'identify point {th_deg} deg: {exc}') from None
+        lam = b.lam_min + float(share) * (b.lam_max - b.lam_min)
+        tau = M.tensions_for_lambda(p, th, lam)
+        targets.append((th, M.rho_for_tensions(p, th, tau), tau))
+    step = 0.03
+    per_point = sweep_time + settle + 4 * step_time
+    drho = step_tension / p.k
+    segments, t0 = [], 0.0
+    for i, (_, rho, _) in enumerate(targets):
+        prev = targets[i - 1][1] if i else rho
+        times = np.arange(0.0, per_point + 1e-9, REFERENCE_PERIOD)
+        s, sd = quintic(times, sweep_time, 0.0, 1.0) if i else (np.ones(times.size),
+                                                                np.zeros(times.size))
+        r = prev + s[:, None] * (rho - prev)
+        rd = sd[:, None] * (rho - prev)
+        for j in range(4):          # cable 1 up, back, cable 2 up, back
+            a = sweep_time + settle + j * step_time
+            cable, sign = j // 2, (1.0 if j % 2 == 0 else -1.0)
+            ps, vs = quintic(times - a, step, 0.0, sign * drho)
+            on = times >= a
+            r[:, cable] += np.where(on, ps, 0.0)
+            rd[:, cable] += np.where(on, vs, 0.0)
+        theta = np.array([M.equilibrium_angle(p, x) for x in r])
+        pos = np.column_stack([theta, r])
+        vel = np.column_stack([np.gradient(theta, times), rd])
+        segments.append(Segment(t0, ('theta', 'cable_1', 'cable_2'), times, pos, vel))
+        t0 += per_point
+    return Experiment(
+        name='identify', duration=t0, theta0=targets[0][0],
+        tau0=targets[0][2],
+        segments=tuple(segments),
+        phases=(Phase(PHASE_HOLD, 0.0, t0, 'identify'),),
+        description=f'identification: {len(targets)} equilibria {min(pt[0] for pt in points):g}'
+                    f'-{max(pt[0] for pt in points):g} deg, slow sweeps, cable steps of '
+                    f'{step_tension:g} N with free oscillations ({t0:g} s)',
+        extra={'identify_points': [list(pt) for pt in points],
+               'step_tension': step_tension, 'tension_margin': tension_margin},
+    )
+
+
+EXPERIMENTS = ('track_30s', 'track_5s', 'track_1s', 'stiffness_70deg', 'stiffness_probe',
+               'identify')
 GROUPS = {'paper': EXPERIMENTS[:4]}
 
 
@@ -290,5 +371,7 @@ def get_experiment(name: str, p: M.MechanismParams, limits: M.TensionLimits,
         return stiffness_experiment(p, limits, pretension)
     if name == 'stiffness_probe':
         return stiffness_probe_experiment(p, limits)
+    if name == 'identify':
+        return identify_experiment(p, limits)
     expand([name])  # raises with the list of known names
     raise ValueError(f'{name!r} is a group, not an experiment')
