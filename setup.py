@@ -40,6 +40,7 @@ setup(
             'tensegrity-experiment = tensegrity_mpc.runner:main',
             'tensegrity-bringup = tensegrity_mpc.bringup:main',
             'tensegrity-analyse = tensegrity_mpc.analyse:main',
+            'tensegrity-identify = tensegrity_mpc.identify:main',
         ],
     },
 )

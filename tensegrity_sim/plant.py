@@ -582,6 +582,33 @@ class Plant:
         """True cable tensions (N), zero for a slack cable."""
         return np.array(self._tensions(*self._s[:3]))
 
+    def truth(self) -> dict[str, float]:
+        """Return the rig's true values of what ``tensegrity-identify`` estimates (SI).
+
+        For tests and benchmarks that judge an identification: nothing in a measurement,
+        a RunLog's series or a bag carries these. The load-cell convention is the plant's,
+        ``tau_m = gain * tau + offset``; the encoders are zero-referenced (offsets 0).
+        """
+        p, mm = self.true_params, self.mismatch
+        return {
+            'k': p.k, 'm': p.m, 'J': p.J, 'I_m': p.I_m, 'C_v': p.C_v,
+            'coulomb_1': mm['coulomb_torque'][0], 'coulomb_2': mm['coulomb_torque'][1],
+            'load_cell_gain_1': mm['force_gain'][0], 'load_cell_gain_2': mm['force_gain'][1],
+            'load_cell_offset_1': mm['force_offset'][0],
+            'load_cell_offset_2': mm['force_offset'][1],
+            'encoder_offset': 0.0, 'cable_offset_1': 0.0, 'cable_offset_2': 0.0,
+            'joint_damping': float(self.cfg.mismatch.joint_damping),
+        }
+
+    @property
+    def drive_gains(self) -> tuple[float, float]:
+        """The drives' velocity-loop gains (kp N m s/rad, ki N m/rad at the pulley).
+
+        What a drive reports of its own tuning (its object dictionary); with the plant's
+        auto-tuned drives they follow the true I_m (``kp = I_m * bandwidth``).
+        """
+        return self.kp, self.ki
+
     @property
     def drive_integrators(self) -> np.ndarray:
         """Integral parts of the drives' PI (N m)."""
