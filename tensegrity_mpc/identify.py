@@ -42,10 +42,6 @@ PLAUSIBLE_OFFSET_N = 1.0
 PAPER_ANGLES_DEG = (45.0, 70.0, 90.0)
 
 
-class Refused(Exception):
-    """A fitted value makes the configuration infeasible or implausible."""
-
-
 # --- inputs ----------------------------------------------------------------------------------
 
 def load_records(paths: list[Path], experiment: str | None = 'identify') -> list[F.Record]:
@@ -99,7 +95,7 @@ def known_from_params(params_files: list[str] | None, anchor: str,
 
 
 def sim_drive_gains(seed: int, params_files: list[str] | None = None) -> tuple[float, float]:
-    """The simulated drives' gains for a seed, as a drive reports its tuning (kp, ki)."""
+    """Return the simulated drives' gains for a seed, as a drive reports its tuning."""
     from tensegrity_mpc.config import load_params
     from tensegrity_sim.plant import Plant, PlantConfig
     pr = load_params('plant_sim', params_files)
@@ -144,7 +140,7 @@ def check_plausible(res: F.FitResult, nominal: M.MechanismParams,
     for deg in PAPER_ANGLES_DEG:
         th = math.radians(deg) - e
         if not lo_f <= th <= hi_f:
-            why.append(f'the paper\'s {deg:g} deg lies outside the equilibrium range '
+            why.append(f"the paper's {deg:g} deg lies outside the equilibrium range "
                        f'{math.degrees(lo_f + e):.2f} .. {math.degrees(hi_f + e):.2f} deg '
                        f'(encoder offset {math.degrees(e):.3f} deg)')
             continue
@@ -323,7 +319,7 @@ def report_text(res: F.FitResult, nominal: M.MechanismParams, known: F.Known,
            'C_v': nominal.C_v, 'load_cell_gain_1': 1.0, 'load_cell_gain_2': 1.0}
     anchor = {'drive': f'the drive gains kp = {_fmt(known.drive_kp or 0)} N m s/rad, ki = '
                        f'{_fmt(known.drive_ki or 0)} N m/rad',
-              'load-cells': 'the load cells\' calibration (g_1 g_2 = 1)',
+              'load-cells': "the load cells' calibration (g_1 g_2 = 1)",
               'mass': f'the weighed bar mass {known.mass} kg'}[known.anchor]
     lines = ['# Identification report', '',
              f'Data: {", ".join(sources)}. Force scale from {anchor} '
@@ -366,9 +362,9 @@ def report_text(res: F.FitResult, nominal: M.MechanismParams, known: F.Known,
               'Angle and load cells, measured against the model driven by the measured cables '
               '(left: a free oscillation in the fitted part, right: held out).', '',
               '![motor](fit_motor.png)', '',
-              'Each pulley\'s lag behind its integrated velocity command: the drive\'s '
+              "Each pulley's lag behind its integrated velocity command: the drive's "
               'integrator holding R tau plus friction. Its slope against the load weighs the '
-              'cable with the drive\'s gain, which fixes the load cells\' gain.', '']
+              "cable with the drive's gain, which fixes the load cells' gain.", '']
     return '\n'.join(lines)
 
 
@@ -428,16 +424,16 @@ def run(paths: list[Path], out: Path, *, anchor: str = 'drive',
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog='tensegrity-identify',
-        description='Identify the rig\'s parameters from recorded runs of the identify '
+        description="Identify the rig's parameters from recorded runs of the identify "
                     'experiment (rosbags or lockstep RunLog .npz); no ROS needed.')
     ap.add_argument('paths', nargs='+', type=Path, metavar='BAG',
                     help='bag directories / .mcap files, or RunLog .npz files')
     ap.add_argument('--out', type=Path, required=True, help='output directory')
     ap.add_argument('--anchor', choices=F.ANCHORS, default='drive',
                     help='what sets the absolute force scale (doc/identification.md): the '
-                         'drive gains (default), the load cells\' calibration or the mass')
+                         "drive gains (default), the load cells' calibration or the mass")
     ap.add_argument('--drive-gains', type=float, nargs=2, metavar=('KP', 'KI'),
-                    help='the drives\' velocity-loop gains at the pulley (N m s/rad, N m/rad), '
+                    help="the drives' velocity-loop gains at the pulley (N m s/rad, N m/rad), "
                          'as read from the drive (anchor drive)')
     ap.add_argument('--sim-drive-gains', type=int, metavar='SEED', default=None,
                     help='simulation: take the drive gains the simulated drives of this seed '

@@ -313,11 +313,12 @@ def fit_bar(recs: list[Record], known: Known, nominal: M.MechanismParams,
             best = (cost, da)
     x[0] = best[1]
     # the load-cell noise level sets the weights: estimate it once from a first fit
-    sol = scipy.optimize.least_squares(resid, x, method='lm', x_scale=[0.01, 0.5, 0.1, 0.1, 0.5])
+    sol = scipy.optimize.least_squares(resid, x, method='lm', x_scale=[0.01, 0.5, 0.1, 0.1, 0.5],
+                                       diff_step=1e-5)
     groups, _, _ = _bar_linear(sol.x, s)
     s.sig_tau = float(np.sqrt(np.mean(np.concatenate(groups[1:]) ** 2)) * s.sig_tau) or 0.03
     sol = scipy.optimize.least_squares(resid, sol.x, method='lm',
-                                       x_scale=[0.01, 0.5, 0.1, 0.1, 0.5])
+                                       x_scale=[0.01, 0.5, 0.1, 0.1, 0.5], diff_step=1e-5)
     x = sol.x
     groups, G, o = _bar_linear(x, s)
     # full Jacobian over (x, G, o) for the covariance
@@ -494,7 +495,8 @@ def fit_motor(recs: list[Record], known: Known, nominal: M.MechanismParams,
 
     x = np.array([1.0, 1.0])
     for _ in range(3):   # the friction velocity depends on the coefficients: alternate
-        sol = scipy.optimize.least_squares(resid, x, method='lm', x_scale=[0.05, 0.2])
+        sol = scipy.optimize.least_squares(resid, x, method='lm', x_scale=[0.05, 0.2],
+                                           diff_step=1e-4)
         x = sol.x
         solve(x, delay)
     res, coefs, designs = solve(x, delay, refresh=False)
