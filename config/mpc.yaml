@@ -75,7 +75,7 @@
           r_diag: [1.0e+6, 1.0e+6]
         identify:
           q_diag: [7.2e+5, 7.2e+5, 0.0, 0.0]
-          r_diag: [1.0e+4, 1.0e+4]
+          r_diag: [3.0e+4, 3.0e+4]
 
 /**/tension_loop:
   ros__parameters:

@@ -343,6 +343,11 @@ def identify_experiment(p: M.MechanismParams, limits: M.TensionLimits,
     )
 
 
+# Formulation an experiment runs with unless one is given: identify needs the cables moved
+# faster than the torque formulation's tension loop moves them, and smooth motor commands
+# (the tension loop's steps saturate the drives, which the motor model leaves out).
+PREFERRED_FORMULATION = {'identify': 'velocity'}
+
 EXPERIMENTS = ('track_30s', 'track_5s', 'track_1s', 'stiffness_70deg', 'stiffness_probe',
                'identify')
 GROUPS = {'paper': EXPERIMENTS[:4]}

@@ -441,7 +441,7 @@ def _motor_design(recs, i, I_m, C_v, kp, ki, known, delay, skip, window_s, inv_g
 
 
 def fit_motor(recs: list[Record], known: Known, nominal: M.MechanismParams,
-              skip_s: float = 0.5, window_s: float = 2.0) -> dict[str, Any]:
+              skip_s: float = 0.5, window_s: float = 6.0) -> dict[str, Any]:
     """Fit I_m, C_v (shared), C_c and 1 / g per motor from the pulley angles.
 
     With ``known.anchor == 'drive'`` the drive gains are absolute and I_m, C_v come out in
@@ -518,9 +518,20 @@ def fit_motor(recs: list[Record], known: Known, nominal: M.MechanismParams,
     jac = np.column_stack(cols)
     n_const = sum(d[2] for d in designs)
     cov = _covariance(jac, res, extra_dof=n_const)
+    # Both motors obey one model with one I_m and C_v: fitted apart, their spread measures
+    # what the model leaves out (friction's shape, the drive's details) beyond the noise.
+    split = []
+    for i in range(2):
+        def resid_i(xi, i=i):
+            return solve(xi, delay, refresh=False)[0][i]
+        split.append(scipy.optimize.least_squares(resid_i, x, method='lm', x_scale=[0.05, 0.2],
+                                                  diff_step=1e-4).x)
+    spread = 0.5 * (split[0] - split[1])
+    cov[0, 0] += spread[0] ** 2
+    cov[1, 1] += spread[1] ** 2
     vec = np.array([x[0], x[1], coefs[0][0], coefs[0][1], coefs[1][0], coefs[1][1]])
     return {'names': ['I_rel', 'Cv_rel', 'h1', 'Cc1', 'h2', 'Cc2'], 'x': vec, 'cov': cov,
-            'delay': delay, 'absolute': absolute,
+            'delay': delay, 'absolute': absolute, 'per_motor': [v.tolist() for v in split],
             'rms_rad': [float(np.sqrt(np.mean((r * sig) ** 2))) for r in res]}
 
 

@@ -133,16 +133,18 @@ def _run_all(args: argparse.Namespace, names: list[str], formulation: str | None
     logs = {}
     t0 = time.monotonic()
     for name in names:
+        from tensegrity_mpc.experiments import PREFERRED_FORMULATION
+        form = formulation if formulation is not None else PREFERRED_FORMULATION.get(name)
         if args.lockstep:
             from tensegrity_mpc.closed_loop import run_lockstep
             log = run_lockstep(name, seed=args.seed, plant_profile=args.plant_profile,
-                               formulation=formulation, params_files=args.params_file,
+                               formulation=form, params_files=args.params_file,
                                progress=progress)
         else:
             from tensegrity_mpc.graph_runner import run_graph_experiment
             log = run_graph_experiment(name, out_dir=out, seed=args.seed,
                                        plant_profile=args.plant_profile,
-                                       formulation=formulation,
+                                       formulation=form,
                                        params_files=args.params_file, record=args.record,
                                        progress=progress, plant=plant)
         log.meta['runner'] = mode

@@ -1,0 +1,324 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Identification (issue 16): recovery, refusal, parameter file, a safe experiment.
+
+The fit recovers known parameters, refuses bad ones and writes a parameter file the
+configuration loader reads; the identify experiment stays inside the limits.
+
+The synthetic data come from a simulator written here from the model's equations (motor
+with a PI velocity drive, eq. 9; bar, eq. 8; sensors), not from the fit's own model code.
+The 11-seed acceptance is ``python -m tensegrity_mpc.identify_check`` (README).
+"""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from tensegrity_mpc import config as cfgmod
+from tensegrity_mpc import experiments as E
+from tensegrity_mpc import identify as ID
+from tensegrity_mpc import identify_fit as F
+from tensegrity_mpc import model as M
+
+P = M.MechanismParams()
+LIM = M.TensionLimits()
+TS = 0.007
+Q_ENC = 2 * math.pi / 1600
+Q_MOT = 2 * math.pi / (2048 * 19)
+
+TRUE = dict(k=500.0, m=0.09, I_m=3.8e-4, C_v=1.3e-3, g=(1.008, 0.993), o=(0.05, -0.04),
+            cc=(4e-3, 6e-3), cj=2e-4, kp=0.15, ki=15.0)
+
+
+def _synthetic(true, seconds=60.0, seed=1, noise=0.03, vs=0.05):
+    """Simulate the rig from eq. (8), (9) and a PI drive; return a Record and the cables.
+
+    Commands: each motor follows smooth moves between cable positions of several
+    equilibria, with 30 ms steps (free oscillations) and small random velocity steps.
+    RK4 at 0.5 ms (the fit integrates differently: ZOH transfer functions, RK4 at 7 ms).
+    """
+    rng = np.random.default_rng(seed)
+    k, J = true['k'], 5.0 / 3.0 * true['m'] * P.L ** 2
+    Im, Cv, kp, ki, cj = true['I_m'], true['C_v'], true['kp'], true['ki'], true['cj']
+    R, L = P.R, P.L
+    n = int(seconds / TS)
+    # planned cable positions: a few equilibria, moved between in 4 s, 0.4 N steps
+    pts = [(90, 7.0), (70, 8.0), (110, 7.5), (60, 7.5), (90, 9.0), (120, 7.5)]
+    t = np.arange(n) * TS
+    plan = np.zeros((n, 2))
+    seg = seconds / len(pts)
+    for j, (deg, mag) in enumerate(pts):
+        th = math.radians(deg)
+        tau = mag * np.array([math.cos(th / 2), math.sin(th / 2)])
+        rho = np.array([tau[0] / k - 2 * L * math.cos(th / 2) + L * math.sqrt(2),
+                        tau[1] / k - 2 * L * math.sin(th / 2) + L * math.sqrt(2)])
+        sel = t >= j * seg
+        if j == 0:
+            plan[:] = rho
+            continue
+        prev = plan[np.argmax(sel) - 1].copy()
+        s = np.clip((t[sel] - j * seg) / 4.0, 0, 1)
+        plan[sel] = prev + (10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5)[:, None] * (rho - prev)
+        for m_, a in enumerate((5.0, 6.5)):
+            on = t >= j * seg + a
+            plan[on, m_] += 0.4 / k * np.clip((t[on] - j * seg - a) / 0.03, 0, 1)
+    cmd = np.gradient(plan, TS, axis=0) / R
+    cmd += np.repeat(rng.normal(0.0, 0.15, (n // 10 + 1, 2)), 10, axis=0)[:n]
+    h = 0.0005
+    sub = int(round(TS / h))
+    th0 = M.equilibrium_angle(P, plan[0])
+    dl = np.array([plan[0, 0] + 2 * L * math.cos(th0 / 2) - L * math.sqrt(2),
+                   plan[0, 1] + 2 * L * math.sin(th0 / 2) - L * math.sqrt(2)])
+    x = np.array([plan[0, 0] / R, plan[0, 1] / R, 0, 0, R * k * dl[0], R * k * dl[1], th0, 0])
+
+    def f(x, c):
+        a1, a2, w1, w2, z1, z2, th, om = x
+        hh = th / 2
+        t1 = k * (R * a1 + 2 * L * math.cos(hh) - L * math.sqrt(2))
+        t2 = k * (R * a2 + 2 * L * math.sin(hh) - L * math.sqrt(2))
+        u1 = kp * (c[0] - w1) + z1 - true['cc'][0] * math.tanh(w1 / vs)
+        u2 = kp * (c[1] - w2) + z2 - true['cc'][1] * math.tanh(w2 / vs)
+        return np.array([w1, w2, (u1 - Cv * w1 - R * t1) / Im, (u2 - Cv * w2 - R * t2) / Im,
+                         ki * (c[0] - w1), ki * (c[1] - w2), om,
+                         (L * (math.sin(hh) * t1 - math.cos(hh) * t2) - cj * om) / J])
+
+    rows = []
+    for i in range(n):
+        a1, a2, _, _, _, _, th, _ = x
+        tau = k * np.array([R * a1 + 2 * L * math.cos(th / 2) - L * math.sqrt(2),
+                            R * a2 + 2 * L * math.sin(th / 2) - L * math.sqrt(2)])
+        rows.append([np.round(th / Q_ENC) * Q_ENC, R * np.round(a1 / Q_MOT) * Q_MOT,
+                     R * np.round(a2 / Q_MOT) * Q_MOT,
+                     *(np.array(true['g']) * tau + np.array(true['o'])
+                       + noise * rng.standard_normal(2))])
+        c = cmd[i]
+        for _ in range(sub):
+            k1 = f(x, c)
+            k2 = f(x + 0.5 * h * k1, c)
+            k3 = f(x + 0.5 * h * k2, c)
+            k4 = f(x + h * k3, c)
+            x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    a = np.array(rows)
+    return F.Record('synthetic', TS, t, a[:, 0], a[:, 1:3], a[:, 3:5], cmd)
+
+
+def _known(**kw):
+    kw.setdefault('drive_kp', TRUE['kp'])
+    kw.setdefault('drive_ki', TRUE['ki'])
+    return F.Known(L=P.L, R=P.R, encoder_step=Q_ENC, motor_step=Q_MOT, friction_velocity=0.05,
+                   **kw)
+
+
+@pytest.fixture(scope='module')
+def synthetic():
+    return _synthetic(TRUE)
+
+
+def test_fit_recovers_the_parameters_of_synthetic_data_from_the_equations(synthetic):
+    res = F.identify([synthetic], _known(), P)
+    e = {n: x.value for n, x in res.estimates.items()}
+    assert e['k'] == pytest.approx(TRUE['k'], rel=0.005)
+    assert e['m'] == pytest.approx(TRUE['m'], rel=0.01)
+    assert e['I_m'] == pytest.approx(TRUE['I_m'], rel=0.03)
+    assert e['C_v'] == pytest.approx(TRUE['C_v'], rel=0.2)
+    for i in (1, 2):
+        assert e[f'load_cell_gain_{i}'] == pytest.approx(TRUE['g'][i - 1], rel=0.003)
+        assert e[f'load_cell_offset_{i}'] == pytest.approx(TRUE['o'][i - 1], abs=0.02)
+        assert e[f'coulomb_{i}'] == pytest.approx(TRUE['cc'][i - 1], rel=0.1)
+    assert e['joint_damping'] == pytest.approx(TRUE['cj'], rel=0.1)
+    assert abs(e['encoder_offset']) < Q_ENC
+    # the 95 % intervals hold the truth for the main parameters
+    for name, t in (('k', TRUE['k']), ('m', TRUE['m']),
+                    ('load_cell_gain_1', TRUE['g'][0]), ('load_cell_offset_2', TRUE['o'][1])):
+        assert res.estimates[name].lo <= t <= res.estimates[name].hi, name
+
+
+def test_forces_are_known_only_up_to_one_factor_without_an_anchor():
+    """Scale every force by s and the load-cell gains by 1/s: no measurement changes.
+
+    doc/identification.md ("the scale"): hence the anchor.
+    """
+    s = 1.07
+    scaled = dict(TRUE, k=TRUE['k'] * s, m=TRUE['m'] * s, I_m=TRUE['I_m'] * s,
+                  C_v=TRUE['C_v'] * s, g=tuple(g / s for g in TRUE['g']),
+                  cc=tuple(c * s for c in TRUE['cc']), cj=TRUE['cj'] * s, kp=TRUE['kp'] * s,
+                  ki=TRUE['ki'] * s)
+    a = _synthetic(TRUE, seconds=8.0, noise=0.0)
+    b = _synthetic(scaled, seconds=8.0, noise=0.0)
+    # identical up to floating-point rounding (a count may flip where theta sits on an edge)
+    assert np.mean(np.abs(a.theta - b.theta) > 0.5 * Q_ENC) < 0.01
+    assert np.allclose(a.rho, b.rho, atol=1e-9)
+    assert np.allclose(a.tau, b.tau, atol=1e-9)
+    # while the mechanism itself differs: k moved by 7 %
+    assert not np.allclose(TRUE['k'], scaled['k'], rtol=0.05)
+
+
+def test_load_cell_anchor_gives_the_products_and_ratios(synthetic):
+    res = F.identify([synthetic], _known(anchor='load-cells', drive_kp=None, drive_ki=None,
+                                         bandwidth=TRUE['kp'] / TRUE['I_m'],
+                                         integral_corner=TRUE['ki'] / TRUE['kp']), P)
+    e = {n: x.value for n, x in res.estimates.items()}
+    # g1 g2 = 1 by assumption; k g_i (what the cells see) and g1 / g2 are identified
+    assert e['load_cell_gain_1'] * e['load_cell_gain_2'] == pytest.approx(1.0, abs=1e-9)
+    for i in (1, 2):
+        assert e['k'] * e[f'load_cell_gain_{i}'] == pytest.approx(
+            TRUE['k'] * TRUE['g'][i - 1], rel=0.003)
+    true_scale = math.sqrt(TRUE['g'][0] * TRUE['g'][1])
+    assert e['k'] == pytest.approx(TRUE['k'] * true_scale, rel=0.005)
+
+
+def _result(**values):
+    base = {'k': 480.0, 'm': 0.1, 'J': P.J, 'I_m': 3.6e-4, 'C_v': 1e-3, 'coulomb_1': 5e-3,
+            'coulomb_2': 5e-3, 'load_cell_gain_1': 1.0, 'load_cell_gain_2': 1.0,
+            'load_cell_offset_1': 0.0, 'load_cell_offset_2': 0.0, 'encoder_offset': 0.0,
+            'cable_offset_1': 0.0, 'cable_offset_2': 0.0, 'joint_damping': 2e-4}
+    base.update(values)
+    est = {n: F.Estimate(n, v, v * 0.99 if v > 0 else v - 1e-3, v * 1.01 if v > 0 else v + 1e-3,
+                         '') for n, v in base.items()}
+    return F.FitResult(est, bar={'rms': {'theta_rad': 1e-3, 'tau_n': 0.03}},
+                       motor={'delay': 0, 'rms_rad': [1e-4, 1e-4], 'x': np.ones(6)})
+
+
+@pytest.mark.parametrize('values, match', [
+    ({'I_m': -1e-4}, 'I_m = -0.0001 is not positive'),
+    ({'m': -0.05, 'J': -0.05 * 5 / 3 * P.L ** 2}, 'm = -0.05 is not positive'),
+    ({'k': 150.0}, 'k = 150 is 0.312 x the nominal'),
+    ({'load_cell_gain_2': 1.4}, 'load cell 2 gain 1.4'),
+    ({'encoder_offset': math.radians(3.0)}, "the paper's 45 deg lies outside the equilibrium"),
+])
+def test_implausible_or_infeasible_values_are_refused(values, match):
+    why = ID.check_plausible(_result(**values), P, LIM)
+    assert any(match in w for w in why), why
+
+
+def test_nominal_values_pass_the_checks():
+    assert ID.check_plausible(_result(), P, LIM) == []
+
+
+def test_softer_spring_that_leaves_no_stable_equilibrium_is_refused():
+    """K_theta = k L^2 - L/2 |tau| <= 0 at lambda_max: independent of the 0.5x band."""
+    lim = M.TensionLimits(4.0, 10.0)
+    th = math.radians(45)
+    tau = M.tensions_for_lambda(P, th, M.lambda_bounds(P, th, lim).lam_max)
+    k_crit = 0.5 * P.L * (math.cos(th / 2) * tau[0] + math.sin(th / 2) * tau[1]) / P.L ** 2
+    why = ID.check_plausible(_result(k=0.9 * k_crit), P, lim)
+    assert any('K_theta' in w for w in why) and any('x the nominal' in w for w in why)
+
+
+def test_cli_refuses_to_write_and_exits_non_zero(tmp_path, monkeypatch, capsys):
+    rec = _synthetic(TRUE, seconds=12.0)
+    log = _as_runlog(rec)
+    path = tmp_path / 'identify.npz'
+    log.save_npz(str(path))
+    monkeypatch.setattr(F, 'identify', lambda *a, **k: _result(I_m=-2e-4))
+    code = ID.main([str(path), '--drive-gains', '0.15', '15', '--out', str(tmp_path / 'o'),
+                    '--quiet'])
+    assert code == ID.EXIT_REFUSED
+    assert not (tmp_path / 'o' / ID.PARAMS_FILE).exists()
+    assert 'refused to write a parameter file' in capsys.readouterr().err
+    assert 'Refused' in (tmp_path / 'o' / 'report.md').read_text()
+
+
+def test_cli_needs_drive_gains_for_the_drive_anchor(tmp_path, capsys):
+    code = ID.main([str(tmp_path / 'x.npz'), '--out', str(tmp_path / 'o')])
+    assert code == 2 and 'anchor drive needs the drive gains' in capsys.readouterr().err
+
+
+def _as_runlog(rec, truth_garbage=True):
+    from tensegrity_mpc.runlog import RunLog
+    log = RunLog.allocate('identify', rec.ts, len(rec))
+    log.data['t'][:] = rec.t
+    log.data['theta_meas'][:] = rec.theta
+    log.data['rho_meas'][:] = rec.rho
+    log.data['tau_meas'][:] = rec.tau
+    log.data['motor_vel_cmd'][:] = rec.cmd
+    if truth_garbage:
+        log.data['theta_true'][:] = 1e3
+        log.data['tau_true'][:] = -1e3
+        log.meta['plant_true_params'] = {'k': -1.0}
+    return log
+
+
+def test_the_fit_reads_only_measured_series():
+    rec = _synthetic(TRUE, seconds=2.0)
+    a = F.Record.from_runlog(_as_runlog(rec, truth_garbage=False))
+    b = F.Record.from_runlog(_as_runlog(rec, truth_garbage=True))
+    for name in ('t', 'theta', 'rho', 'tau', 'cmd'):
+        assert np.array_equal(getattr(a, name), getattr(b, name))
+
+
+def test_parameter_file_round_trips_through_load_params(tmp_path):
+    res = _result(k=471.5, m=0.0953, I_m=3.48e-4, C_v=1.05e-3, load_cell_gain_1=0.994,
+                  load_cell_gain_2=1.009, load_cell_offset_1=-0.05, load_cell_offset_2=0.07,
+                  encoder_offset=2.0 * Q_ENC)
+    text = ID.param_document(res, ['bag'], ((0.02, 1.001), (0.0, 1.0)), Q_ENC)
+    f = tmp_path / ID.PARAMS_FILE
+    f.write_text(text)
+    shipped = [str(p) for p in sorted(cfgmod.config_dir().glob('*.yaml'))]
+    ctrl = cfgmod.load_params('mpc_controller', shipped + [str(f)])
+    p, _, _ = cfgmod.mechanism_from_params(ctrl)
+    assert (p.k, p.m, p.I_m, p.C_v) == (471.5, 0.0953, 3.48e-4, 1.05e-3)
+    assert p.L == P.L and p.R == P.R
+    assert cfgmod.load_params('experiment', shipped + [str(f)])['mechanism']['k'] == 471.5
+    # the simulated plant keeps the nominal mechanism it draws its rig around
+    assert cfgmod.load_params('plant_sim', shipped + [str(f)])['mechanism']['k'] == 480.0
+    hw = cfgmod.load_params('hw_interface', shipped + [str(f)])
+    assert hw['encoder']['zero_counts'] == 2
+    # the composed calibration turns a reading back into the true tension
+    for i, (o0, g0) in enumerate(((0.02, 1.001), (0.0, 1.0))):
+        g, o = (0.994, 1.009)[i], (-0.05, 0.07)[i]
+        tau_true = 7.3
+        tau_m = g * tau_true + o                  # what the fit saw (through calibration 0)
+        reading = tau_m / g0 + o0                 # the raw reading behind it
+        cal = hw['load_cells']
+        assert cal['gain'][i] * (reading - cal['offset'][i]) == pytest.approx(tau_true,
+                                                                              abs=1e-5)
+
+
+def test_unexcited_values_are_left_out_of_the_parameter_file():
+    res = _result(k=471.5)
+    res.estimates['I_m'].excited = False
+    text = ID.param_document(res, ['bag'])
+    assert 'k: 471.5' in text and 'I_m' not in text
+
+
+def test_identify_experiment_stays_inside_the_limits_and_under_two_minutes():
+    exp = E.get_experiment('identify', P, LIM)
+    assert exp.duration < 120.0
+    assert exp.mode_at(1.0) == 'identify'
+    lo, hi = M.feasible_angle_range(LIM)
+    for seg in exp.segments:
+        for rho in seg.positions[:, 1:]:
+            th = M.equilibrium_angle(P, rho)
+            assert lo < th < hi
+            tau = M.cable_tensions(P, rho, th)
+            assert LIM.tau_min + 0.3 < tau.min() and tau.max() < LIM.tau_max - 0.3
+
+
+def test_identify_experiment_runs_with_the_velocity_formulation_by_default():
+    assert E.PREFERRED_FORMULATION['identify'] == 'velocity'
+
+
+@pytest.mark.parametrize('seed', [4])
+def test_identification_on_the_simulated_plant(tmp_path, seed):
+    """Identify the realistic plant from a short identify experiment in lockstep.
+
+    Fitted from the RunLog, judged against Plant.truth() with the issue's tolerances.
+    """
+    from tensegrity_mpc.closed_loop import build_stack, ClosedLoop
+    from tensegrity_mpc.identify_check import judge, truth
+    stack = build_stack(seed, 'realistic', 'velocity')
+    exp = E.identify_experiment(stack.p, stack.limits, points=E.IDENTIFY_POINTS[:6])
+    log = ClosedLoop(stack).run(exp)
+    path = tmp_path / 'identify.npz'
+    log.save_npz(str(path))
+    assert ID.run([path], tmp_path, drive_gains=ID.sim_drive_gains(seed), quiet=True) == 0
+    doc = json.loads((tmp_path / 'identification.json').read_text())
+    judged = judge(doc['estimates'], truth(seed))
+    bad = {n: j for n, j in judged.items() if not j['ok']}
+    assert not bad
+    assert doc['validation']['identified']['tau_rms_n'][0] < 0.5 * \
+        doc['validation']['nominal']['tau_rms_n'][0]
+    assert (tmp_path / 'fit_bar.png').stat().st_size > 10_000
+    assert 'Validation on held-out data' in (tmp_path / 'report.md').read_text()
