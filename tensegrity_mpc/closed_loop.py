@@ -46,6 +46,9 @@ class Stack:
     plant: Any
     builder: StateReferenceBuilder
     meta: dict[str, Any]
+    # hw_interface's load-cell calibration (offset (2,), gain (2,)) when the parameter files
+    # give one (an identified.yaml): applied to the plant's readings as hw_interface would
+    load_cells: tuple[np.ndarray, np.ndarray] | None = None
 
 
 def build_stack(seed: int = 0, plant_profile: str = 'realistic',
@@ -78,8 +81,14 @@ def build_stack(seed: int = 0, plant_profile: str = 'realistic',
         'seed': seed,
         'plant_true_params': plant.true_params.to_dict(),
     }
+    cells = _load_params('hw_interface', params_files).get('load_cells') if params_files \
+        else None
+    if cells:
+        cells = (np.asarray(cells.get('offset', [0.0, 0.0]), float),
+                 np.asarray(cells.get('gain', [1.0, 1.0]), float))
+        meta['load_cells'] = {'offset': cells[0].tolist(), 'gain': cells[1].tolist()}
     return Stack(p, limits, ts, mpc, StateEstimator(p, ts), TensionController(tc_cfg, ts), plant,
-                 builder, meta)
+                 builder, meta, cells or None)
 
 
 _PARAMS_CACHE: dict[tuple[Any, ...], dict[str, Any]] = {}
@@ -162,6 +171,8 @@ class ClosedLoop:
             torque = exp.external_torque_at(t)
             s.plant.set_external_torque(torque)
             meas = s.plant.measure()
+            if s.load_cells is not None:
+                meas = meas._replace(tau=s.load_cells[1] * (meas.tau - s.load_cells[0]))
             t0 = time.perf_counter()
             x_hat = s.estimator.update(meas.t, meas.theta, meas.rho, meas.rho_dot, meas.tau)
             x_ref = previews[k - k_seg + 1:k - k_seg + 1 + hp]

@@ -54,11 +54,10 @@ def load_records(paths: list[Path], experiment: str | None = 'identify') -> list
     from tensegrity_mpc.runlog import RunLog
     recs: list[F.Record] = []
     for path in paths:
-        if path.suffix == '.npz':
-            logs = {path.stem: RunLog.load_npz(str(path))}
-        else:
-            from tensegrity_mpc.bag_io import bag_to_runlogs
-            logs = bag_to_runlogs(path)
+        if path.suffix != '.npz':
+            recs.append(record_from_bag(path))
+            continue
+        logs = {path.stem: RunLog.load_npz(str(path))}
         picked = {n: lg for n, lg in logs.items()
                   if experiment is None or lg.experiment == experiment or n == experiment}
         if not picked:
@@ -69,6 +68,54 @@ def load_records(paths: list[Path], experiment: str | None = 'identify') -> list
         for name, lg in picked.items():
             recs.append(F.Record.from_runlog(lg, f'{path.name}:{name}'))
     return recs
+
+
+def record_from_bag(path: Path) -> F.Record:
+    """Read joint_states and motor_velocity_command of a bag onto the rig's sample grid.
+
+    The recorder subscribes best effort and loses samples on a loaded machine (8 % in one
+    real-time run); the plant stepped through them all the same. Rows are placed by their
+    stamps on a uniform grid; a lost row is marked invalid (left out of every residual) with
+    its cables and tensions interpolated, and every row gets the last command received
+    before the next sample arrived, on the receive times interpolated over the grid (the
+    commands are recorded reliably, so a lost sample does not lose its command).
+    """
+    from tensegrity_mpc import bag_io
+    s = bag_io._decode(Path(path))   # noqa: SLF001 - the package's own decoder, no RunLog
+    if not s.js_stamp:
+        raise F.IdentificationError(f'{path}: no joint_states in the bag')
+    stamp = np.asarray(s.js_stamp, dtype=np.int64)
+    order = np.argsort(stamp, kind='stable')
+    stamp, uniq = np.unique(stamp[order], return_index=True)
+    idx = order[uniq]
+    log_ns = np.asarray(s.js_log, dtype=np.int64)[idx]
+    pos = np.asarray(s.js_pos, dtype=float)[idx]
+    tau = np.asarray(s.js_tau, dtype=float)[idx]
+    ts = float(np.median(np.diff(stamp))) * 1e-9 if stamp.size > 1 else 0.007
+    slot = np.round((stamp - stamp[0]) * 1e-9 / ts).astype(int)
+    n = int(slot[-1]) + 1
+    grid = np.arange(n)
+    valid = np.zeros(n, dtype=bool)
+    valid[slot] = True
+    log_grid = np.interp(grid, slot, log_ns.astype(float))
+
+    def fill(col):
+        return np.interp(grid, slot, col)
+    theta = fill(pos[:, 0])
+    rho = np.column_stack([fill(pos[:, 1]), fill(pos[:, 2])])
+    tau_g = np.column_stack([fill(tau[:, 0]), fill(tau[:, 1])])
+    cmd = np.zeros((n, 2))
+    key = next((k for k in s.held if k.endswith('/motor_velocity_command')), None)
+    if key is None:
+        raise F.IdentificationError(f'{path}: no motor_velocity_command in the bag')
+    ev, vals = s.held[key]
+    ev = np.asarray(ev, dtype=float)
+    vals = np.asarray(vals, dtype=float)
+    nxt = np.append(log_grid[1:], np.inf)
+    j = np.searchsorted(ev, nxt, side='left') - 1
+    ok = j >= 0
+    cmd[ok] = vals[j[ok]]
+    return F.Record(f'{Path(path).name}', ts, grid * ts, theta, rho, tau_g, cmd, valid)
 
 
 def known_from_params(params_files: list[str] | None, anchor: str,
@@ -181,8 +228,9 @@ def validate(res: F.FitResult, records: list[F.Record], known: F.Known,
         for r in records:
             skip = int(round(skip_s / r.ts))
             th, tau = _bar_prediction(r, known, **pars)
-            th_err.append(th[skip:] - r.theta[skip:])
-            tau_err.append(tau[skip:] - r.tau[skip:])
+            v = r.valid[skip:]
+            th_err.append((th[skip:] - r.theta[skip:])[v])
+            tau_err.append((tau[skip:] - r.tau[skip:])[v])
         th_all, tau_all = np.concatenate(th_err), np.concatenate(tau_err)
         out[label] = {'theta_rms_deg': float(np.degrees(np.sqrt(np.mean(th_all ** 2)))),
                       'tau_rms_n': [float(np.sqrt(np.mean(tau_all[:, i] ** 2)))

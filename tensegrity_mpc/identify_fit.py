@@ -62,9 +62,13 @@ class Record:
     rho: np.ndarray        # (n, 2) m, motor encoders
     tau: np.ndarray        # (n, 2) N, load cells
     cmd: np.ndarray        # (n, 2) pulley rad/s, command computed from sample k (held after)
+    valid: np.ndarray | None = None   # (n,) rows measured (False: a sample the recorder lost,
+    #                                   its inputs interpolated, left out of every residual)
 
     def __post_init__(self) -> None:
         n = self.t.shape[0]
+        if self.valid is None:
+            object.__setattr__(self, 'valid', np.ones(n, dtype=bool))
         for name, a, shape in (('theta', self.theta, (n,)), ('rho', self.rho, (n, 2)),
                                ('tau', self.tau, (n, 2)), ('cmd', self.cmd, (n, 2))):
             if a.shape != shape:
@@ -77,7 +81,7 @@ class Record:
     def part(self, lo: int, hi: int, name: str | None = None) -> Record:
         """Rows lo..hi-1 as a record of their own (time kept)."""
         return Record(name or self.name, self.ts, self.t[lo:hi], self.theta[lo:hi],
-                      self.rho[lo:hi], self.tau[lo:hi], self.cmd[lo:hi])
+                      self.rho[lo:hi], self.tau[lo:hi], self.cmd[lo:hi], self.valid[lo:hi])
 
     @classmethod
     def from_runlog(cls, log: Any, name: str | None = None) -> Record:
@@ -273,21 +277,15 @@ def _bar_outputs(x: np.ndarray, s: _BarSetup):
 def _bar_linear(x: np.ndarray, s: _BarSetup, sims=None):
     """Solve the linear part (G_i, o_i) for nonlinear x; return residual groups and G, o."""
     sims = sims if sims is not None else _bar_outputs(x, s)
-    e = x[4] * 1e-3
-    th_res, tau_res = [], [[], []]
     G, o = np.zeros(2), np.zeros(2)
-    dls = np.concatenate([dl[s.skip:] for _, dl in sims])
-    taus = np.concatenate([r.tau[s.skip:] for r in s.recs])
+    dls = np.concatenate([dl[s.skip:][r.valid[s.skip:]] for (_, dl), r in zip(sims, s.recs,
+                                                                                strict=True)])
+    taus = np.concatenate([r.tau[s.skip:][r.valid[s.skip:]] for r in s.recs])
     for i in range(2):
         A = np.column_stack([dls[:, i], np.ones(dls.shape[0])])
         sol, *_ = np.linalg.lstsq(A, taus[:, i], rcond=None)
         G[i], o[i] = sol
-    for (th, dl), r in zip(sims, s.recs, strict=True):
-        th_res.append((th[s.skip:] + e - r.theta[s.skip:]) / s.sig_theta)
-        for i in range(2):
-            tau_res[i].append((G[i] * dl[s.skip:, i] + o[i] - r.tau[s.skip:, i]) / s.sig_tau)
-    groups = [np.concatenate(th_res), np.concatenate(tau_res[0]), np.concatenate(tau_res[1])]
-    return groups, G, o
+    return _bar_linear_fixed(x, s, G, o, sims)
 
 
 def fit_bar(recs: list[Record], known: Known, nominal: M.MechanismParams,
@@ -331,7 +329,8 @@ def fit_bar(recs: list[Record], known: Known, nominal: M.MechanismParams,
         xp[j] += hstep
         gp, _, _ = _bar_linear_fixed(xp, s, G, o)
         cols.append((np.concatenate(gp) - full0) / hstep)
-    dls = np.concatenate([dl[skip:] for _, dl in sims])
+    dls = np.concatenate([dl[skip:][r.valid[skip:]] for (_, dl), r in zip(sims, recs,
+                                                                          strict=True)])
     n_th = groups[0].size
     for i in range(2):
         colG = np.zeros_like(full0)
@@ -351,14 +350,16 @@ def fit_bar(recs: list[Record], known: Known, nominal: M.MechanismParams,
             'sims': sims, 'skip': skip}
 
 
-def _bar_linear_fixed(x, s, G, o):
-    sims = _bar_outputs(x, s)
+def _bar_linear_fixed(x, s, G, o, sims=None):
+    sims = sims if sims is not None else _bar_outputs(x, s)
     e = x[4] * 1e-3
     th_res, tau_res = [], [[], []]
     for (th, dl), r in zip(sims, s.recs, strict=True):
-        th_res.append((th[s.skip:] + e - r.theta[s.skip:]) / s.sig_theta)
+        v = r.valid[s.skip:]
+        th_res.append(((th[s.skip:] + e - r.theta[s.skip:]) / s.sig_theta)[v])
         for i in range(2):
-            tau_res[i].append((G[i] * dl[s.skip:, i] + o[i] - r.tau[s.skip:, i]) / s.sig_tau)
+            tau_res[i].append(((G[i] * dl[s.skip:, i] + o[i] - r.tau[s.skip:, i])
+                               / s.sig_tau)[v])
     return [np.concatenate(th_res), np.concatenate(tau_res[0]),
             np.concatenate(tau_res[1])], G, o
 
@@ -432,10 +433,11 @@ def _motor_design(recs, i, I_m, C_v, kp, ki, known, delay, skip, window_s, inv_g
         alpha = r.rho[:, i] / known.R
         # one constant per window: a command the drive never got (a late sample on the
         # graph) shifts its integrator for good; windows keep that from biasing the record
-        ids = _window_ids(len(r), r.ts, window_s)[skip:]
+        v = r.valid[skip:]
+        ids = _window_ids(len(r), r.ts, window_s)[skip:][v]
         ids = ids - ids.min()
-        ys.append(_demean(alpha[skip:] - y_cmd[skip:], ids))
-        As.append(_demean(np.column_stack([-y_tau[skip:], -y_f[skip:]]), ids))
+        ys.append(_demean((alpha[skip:] - y_cmd[skip:])[v], ids))
+        As.append(_demean(np.column_stack([-y_tau[skip:], -y_f[skip:]])[v], ids))
         base += int(ids.max()) + 1
     return np.concatenate(ys), np.concatenate(As), base
 
@@ -639,7 +641,7 @@ def identify(records: list[Record], known: Known, nominal: M.MechanismParams) ->
         if len(r) < int(10.0 / r.ts):
             raise IdentificationError(f'{r.name}: {len(r) * r.ts:.1f} s of clean data; the fit '
                                       'needs at least 10 s')
-        if np.any(r.tau < 0.5):
+        if np.any(r.tau[r.valid] < 0.5):
             raise IdentificationError(f'{r.name}: a load cell reads below 0.5 N (slack cable); '
                                       'the models hold for taut cables only')
     bar = fit_bar(records, known, nominal)
