@@ -32,6 +32,8 @@ from tensegrity_mpc import identify_fit as F
 from tensegrity_mpc import model as M
 
 EXIT_REFUSED = 3
+MAX_LOST_SAMPLES = 0.02   # share of a bag's samples that may be missing
+GAP_SETTLE_S = 0.5        # s after a lost sample left out of the residuals
 PARAMS_FILE = 'identified.yaml'
 # Plausibility: identified / nominal must lie in these bands (a rig built to the drawing is
 # not off by a factor of two; a fit that says so has failed, whatever its interval).
@@ -115,6 +117,20 @@ def record_from_bag(path: Path) -> F.Record:
     j = np.searchsorted(ev, nxt, side='left') - 1
     ok = j >= 0
     cmd[ok] = vals[j[ok]]
+    lost = 1.0 - float(np.mean(valid))
+    gaps = int(np.count_nonzero(np.diff(slot) > 1))
+    if lost > MAX_LOST_SAMPLES:
+        raise F.IdentificationError(
+            f'{path}: {100 * lost:.1f} % of the samples are missing ({gaps} gaps; the graph '
+            'did not keep real time: plant_sim steps through a stall without publishing, '
+            "see its late_ticks in /diagnostics). Between lost samples the cables' motion "
+            f'is unknown and the bar model cannot follow; at most {100 * MAX_LOST_SAMPLES:g} '
+            '% may be missing. Record again on a less loaded machine (or use --lockstep)')
+    # the bar model is driven through a gap by interpolated cables: leave out what follows
+    after = np.zeros(n, dtype=bool)
+    for k in slot[1:][np.diff(slot) > 1]:
+        after[k:k + int(round(GAP_SETTLE_S / ts))] = True
+    valid &= ~after
     return F.Record(f'{Path(path).name}', ts, grid * ts, theta, rho, tau_g, cmd, valid)
 
 
@@ -262,7 +278,7 @@ def param_document(res: F.FitResult, sources: list[str],
              '# Only identified values: give this file after the shipped ones (--params-file).',
              '# 95 % intervals and what was not excited: identification.json / report.md.']
     if mech:
-        body = ', '.join(f'{n}: {mech[n]:.6g}' for n in mech)
+        body = ', '.join(f'{n}: {mech[n]:.9g}' for n in mech)
         for node in ('mpc_controller', 'experiment'):
             lines += [f'/**/{node}:', '  ros__parameters:', f'    mechanism: {{{body}}}']
     hw: list[str] = []
@@ -273,8 +289,8 @@ def param_document(res: F.FitResult, sources: list[str],
             # tau_m = g0 (r - o0) = g tau + o  ->  tau = (g0 / g) (r - (o0 + o / g0))
             off.append(o0 + o / g0)
             gain.append(g0 / g)
-        hw += ['    load_cells:', f'      offset: [{off[0]:.6g}, {off[1]:.6g}]',
-               f'      gain: [{gain[0]:.6g}, {gain[1]:.6g}]']
+        hw += ['    load_cells:', f'      offset: [{off[0]:.9g}, {off[1]:.9g}]',
+               f'      gain: [{gain[0]:.9g}, {gain[1]:.9g}]']
     counts = e['encoder_offset'].value / encoder_step
     if e['encoder_offset'].excited and abs(counts) >= 0.5:
         hw += ['    encoder:', f'      zero_counts: {int(round(counts))}']
@@ -327,6 +343,9 @@ def write_figures(res: F.FitResult, train: list[F.Record], held: list[F.Record],
     fig.savefig(p, dpi=100)
     paths.append(p)
 
+    if not (v['I_m'] > 0 and v['C_v'] >= 0 and all(v[f'load_cell_gain_{i}'] > 0
+                                                    for i in (1, 2))):
+        return paths          # a refused fit: its motor model would not even be stable
     fig = Figure(figsize=(11, 5), layout='constrained')
     axes = fig.subplots(2, 1, squeeze=False)
     r = train[0]

@@ -323,3 +323,47 @@ def test_identification_on_the_simulated_plant(tmp_path, seed):
         doc['validation']['nominal']['tau_rms_n'][0]
     assert (tmp_path / 'fit_bar.png').stat().st_size > 10_000
     assert 'Validation on held-out data' in (tmp_path / 'report.md').read_text()
+
+
+def _write_bag(path, rec, drop=()):
+    """Write rec as a recorder would: joint_states (stamped) and commands after them."""
+    import bagtools as B
+    from tensegrity_mpc.bag_io import BagWriter, NAMESPACE
+    w = BagWriter(path)
+    for k in range(len(rec)):
+        s_ns = B.T0_NS + int(round(k * TS * 1e9))
+        log_ns = 5_000_000_000 + int(round(k * TS * 1e9))
+        if k not in drop:
+            js = B.T['sensor_msgs/msg/JointState'](
+                header=B.header(s_ns), name=['theta', 'cable_1', 'cable_2'],
+                position=np.array([rec.theta[k], rec.rho[k, 0], rec.rho[k, 1]]),
+                velocity=np.zeros(3), effort=np.array([0.0, rec.tau[k, 0], rec.tau[k, 1]]))
+            w.write(f'{NAMESPACE}/joint_states', log_ns, B.ser(js))
+        # the command answering sample k arrives 2 ms after it (also when the recorder
+        # lost the sample: commands are reliable)
+        w.write(f'{NAMESPACE}/motor_velocity_command', log_ns + 2_000_000,
+                B.ser(B.array(rec.cmd[k])))
+    w.close()
+
+
+def test_a_bag_is_read_onto_the_sample_grid_with_lost_samples_marked(tmp_path):
+    rec = _synthetic(TRUE, seconds=4.0)
+    drop = {100, 101, 300}
+    _write_bag(tmp_path / 'b', rec, drop)
+    got = ID.record_from_bag(tmp_path / 'b')
+    assert len(got) == len(rec) and got.ts == pytest.approx(TS)
+    assert np.array_equal(got.cmd, rec.cmd)
+    keep = np.ones(len(rec), bool)
+    keep[list(drop)] = False
+    assert np.array_equal(got.theta[keep], rec.theta[keep])
+    assert np.allclose(got.rho[keep], rec.rho[keep]) and np.allclose(got.tau[keep], rec.tau[keep])
+    # lost rows and the half second after each gap are left out of the fit
+    assert not got.valid[100] and not got.valid[101 + 50] and got.valid[101 + 80]
+    assert not got.valid[300] and got.valid[299]
+
+
+def test_a_bag_that_lost_many_samples_is_refused_with_the_reason(tmp_path):
+    rec = _synthetic(TRUE, seconds=4.0)
+    _write_bag(tmp_path / 'b', rec, set(range(10, len(rec), 20)))
+    with pytest.raises(F.IdentificationError, match=r'4.9 % of the samples are missing \(28 gaps'):
+        ID.record_from_bag(tmp_path / 'b')
