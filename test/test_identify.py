@@ -328,6 +328,7 @@ def test_identification_on_the_simulated_plant(tmp_path, seed):
 def _write_bag(path, rec, drop=()):
     """Write rec as a recorder would: joint_states (stamped) and commands after them."""
     import bagtools as B
+
     from tensegrity_mpc.bag_io import BagWriter, NAMESPACE
     w = BagWriter(path)
     for k in range(len(rec)):
