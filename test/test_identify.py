@@ -301,6 +301,7 @@ def test_identify_experiment_runs_with_the_velocity_formulation_by_default():
     assert E.PREFERRED_FORMULATION['identify'] == 'velocity'
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('seed', [4])
 def test_identification_on_the_simulated_plant(tmp_path, seed):
     """Identify the realistic plant from a short identify experiment in lockstep.
