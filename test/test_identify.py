@@ -369,3 +369,14 @@ def test_a_bag_that_lost_many_samples_is_refused_with_the_reason(tmp_path):
     _write_bag(tmp_path / 'b', rec, set(range(10, len(rec), 20)))
     with pytest.raises(F.IdentificationError, match=r'4.9 % of the samples are missing \(28 gaps'):
         ID.record_from_bag(tmp_path / 'b')
+
+
+def test_lockstep_applies_the_hw_interface_load_cell_calibration_of_a_parameter_file(tmp_path):
+    from tensegrity_mpc.closed_loop import build_stack
+    f = tmp_path / 'cells.yaml'
+    f.write_text('/**/hw_interface:\n  ros__parameters:\n    load_cells:\n'
+                 '      offset: [0.1, -0.2]\n      gain: [0.99, 1.01]\n')
+    shipped = [str(p) for p in sorted(cfgmod.config_dir().glob('*.yaml')) if p.name != 'hw.yaml']
+    assert build_stack(0, params_files=shipped).load_cells is None
+    off, gain = build_stack(0, params_files=shipped + [str(f)]).load_cells
+    assert off.tolist() == [0.1, -0.2] and gain.tolist() == [0.99, 1.01]
