@@ -11,8 +11,13 @@ without and with a CPU hog (a bounded busy loop pinned to the last core). ``--la
 ``processes`` (default: one process per node, as deployed) and/or ``composed`` (the three
 nodes in one process on one executor, ``tensegrity_mpc.composed``; labels ``*_composed``).
 
-Every process runs with ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` in a ``ROS_DOMAIN_ID`` of
-its own (a fresh one per configuration), so no traffic leaves loopback.
+Every node runs with the loopback-only Fast DDS profile (``--transports``, default
+``loopback``: ``config/fastdds_loopback.xml``; ``rmw``: rmw_fastrtps's own transports with
+``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``, what ran before issue 17) in a ``ROS_DOMAIN_ID``
+of its own (a fresh one per configuration), so no traffic leaves loopback. The probe in this
+process keeps rmw's LOCALHOST transports whatever the nodes use (a Fast DDS process loads its
+profile once): like a ``ros2`` tool, it takes shared memory from ``rmw`` nodes and UDP from
+``loopback`` ones; ``plant p99`` is the nodes' own figure.
 
 Figures per configuration:
 
@@ -57,6 +62,9 @@ NAME = 'loop_latency'
 EXECUTORS = ('single', 'events')
 LAYOUTS = ('processes', 'composed')
 TARGET_P99_MS = 3.0
+# Fast DDS profiles of the nodes (tensegrity_mpc.dds_profile; the rig profile needs a network)
+TRANSPORTS = ('loopback', 'loopback_shm', 'rmw')
+DEFAULT_TRANSPORT = 'loopback'
 STARTUP_TIMEOUT = 30.0    # s from starting the processes to the first MPC step
 _START_NICE = os.getpriority(os.PRIO_PROCESS, 0)    # the hog's, whatever the probe's is
 _HOG = ('import time\n'
@@ -260,12 +268,14 @@ def _own_cpu() -> float:
 
 
 def config_label(executor: str, hog: bool, composed: bool = False, nice: int = 0,
-                 cpus: str = '', rt: int = 0, probe: str = 'single') -> str:
+                 cpus: str = '', rt: int = 0, probe: str = 'single',
+                 transport: str = DEFAULT_TRANSPORT) -> str:
     """Return the name of a configuration in the results (``events_composed_nice_hog``)."""
     pin = '' if cpus in ('', 'off') else '_split' if cpus == 'split' else '_pinned'
+    dds = '' if transport == DEFAULT_TRANSPORT else f'_dds-{transport}'
     return (f'{executor}{"_composed" if composed else ""}{"_nice" if nice else ""}'
             f'{"_rt" if rt else ""}{pin}{"_probe-events" if probe == "events" else ""}'
-            f'{"_hog" if hog else ""}')
+            f'{dds}{"_hog" if hog else ""}')
 
 
 def _set_probe_rt(priority: int) -> None:
@@ -281,13 +291,14 @@ def _set_probe_rt(priority: int) -> None:
 
 def run_config(executor: str, hog: bool, duration: float, domain_id: int,
                work: Path, composed: bool = False, nice: int = 0, cpus: str = '',
-               rt: int = 0, probe_executor: str = 'single') -> dict[str, Any]:
+               rt: int = 0, probe_executor: str = 'single',
+               transport: str = DEFAULT_TRANSPORT) -> dict[str, Any]:
     """Start the graph, warm up, measure ``duration`` s, stop; return the figures."""
     from tensegrity_mpc.config import load_params, mechanism_from_params
     from tensegrity_mpc.graph_runner import Graph, start_sim_graph
 
     _, _, ts = mechanism_from_params(load_params('mpc_controller'))
-    label = config_label(executor, hog, composed, nice, cpus, rt, probe_executor)
+    label = config_label(executor, hog, composed, nice, cpus, rt, probe_executor, transport)
     wdir = work / label
     hog_proc = None
     probe = None
@@ -297,11 +308,14 @@ def run_config(executor: str, hog: bool, duration: float, domain_id: int,
     if rt:
         env_extra['TENSEGRITY_RT_PRIORITY'] = str(rt)
     env_extra['TENSEGRITY_CPUS'] = cpus
+    env_extra['TENSEGRITY_DDS_PROFILE'] = transport
     graph = Graph(wdir, domain_id=domain_id, env_extra=env_extra)
-    assert graph.env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
+    # loopback only: rmw's LOCALHOST range, or a shipped loopback profile (dds_profile)
+    assert (graph.env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST' if transport == 'rmw'
+            else graph.env['FASTRTPS_DEFAULT_PROFILES_FILE'].endswith(f'fastdds_{transport}.xml'))
     out: dict[str, Any] = {'executor': executor, 'cpu_hog': hog, 'composed': composed,
                            'nice': nice, 'cpus': cpus, 'rt_priority': rt,
-                           'probe_executor': probe_executor,
+                           'probe_executor': probe_executor, 'dds_transport': transport,
                            'duration_s': duration, 'ros_domain_id': domain_id}
     t_start = time.monotonic()
     try:
@@ -399,14 +413,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--probe-executor', nargs='+', choices=EXECUTORS, default=['single'],
                     help="the probe's executor (default single; events: cheaper dispatch, "
                          'less of the probe in the latency)')
+    ap.add_argument('--transports', nargs='+', choices=TRANSPORTS, default=[DEFAULT_TRANSPORT],
+                    help="the nodes' Fast DDS profile (TENSEGRITY_DDS_PROFILE; default "
+                         f"{DEFAULT_TRANSPORT}; 'rmw loopback' A/Bs the rmw's own LOCALHOST "
+                         'transports against the shipped profile; labels *_dds-NAME)')
     ap.add_argument('--keep-logs', type=Path, default=None,
                     help='keep the node logs in this directory (default: a temp dir)')
     args = ap.parse_args(argv)
     duration = args.duration or (5.0 if args.quick else 60.0)
     hogs = {'both': (False, True), 'off': (False,), 'on': (True,)}[args.hog]
-    configs = [(e, h, lay == 'composed', n, c, r, pe) for h in hogs for n in args.nice
+    configs = [(e, h, lay == 'composed', n, c, r, pe, tr) for h in hogs for n in args.nice
                for r in args.rt for c in args.cpus for pe in args.probe_executor
-               for lay in args.layouts for e in args.executors
+               for lay in args.layouts for e in args.executors for tr in args.transports
                # Real-time priority is measured on the default executor only: the single
                # executor is the baseline, and every combination would double make bench.
                if not (r and e == 'single' and len(args.executors) > 1)]
@@ -422,8 +440,8 @@ def main(argv: list[str] | None = None) -> int:
         work = args.keep_logs
     overall = common.LoadMonitor()
     try:
-        for (ex, hog, comp, nice, cpus, rt, pe), dom in zip(configs, domains, strict=True):
-            label = config_label(ex, hog, comp, nice, cpus, rt, pe)
+        for (ex, hog, comp, nice, cpus, rt, pe, tr), dom in zip(configs, domains, strict=True):
+            label = config_label(ex, hog, comp, nice, cpus, rt, pe, tr)
             print(f'  {label}: {duration:g} s in ROS_DOMAIN_ID {dom} ...', file=sys.stderr,
                   flush=True)
             # The probe's receive time is part of the latency: it runs at the nodes' nice
@@ -437,7 +455,7 @@ def main(argv: list[str] | None = None) -> int:
                 # Same user, same privileges: if the probe got SCHED_FIFO, so did the nodes.
                 rt_applied = bool(rt) and os.sched_getscheduler(0) == os.SCHED_FIFO
                 results['configs'][label] = run_config(ex, hog, duration, dom, work, comp,
-                                                       nice, cpus, rt, pe)
+                                                       nice, cpus, rt, pe, tr)
                 results['configs'][label]['rt_applied'] = rt_applied
             except Exception as exc:  # noqa: BLE001 - report and go on with the next
                 results['configs'][label] = {'executor': ex, 'cpu_hog': hog, 'composed': comp,

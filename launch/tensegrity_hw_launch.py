@@ -19,11 +19,12 @@ import os
 import time
 
 from ament_index_python.packages import get_package_share_directory
-from launch.actions import DeclareLaunchArgument, OpaqueFunction
+from launch.actions import DeclareLaunchArgument, OpaqueFunction, SetEnvironmentVariable
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
 from launch import LaunchDescription
+from tensegrity_mpc.dds_profile import profile_env
 
 
 def _nodes(context):
@@ -69,6 +70,11 @@ def _nodes(context):
     return nodes
 
 
+def _dds_profile(_context):
+    # The shipped Fast DDS profile (doc/ros.md "Transport") unless the user set one.
+    return [SetEnvironmentVariable(k, v) for k, v in profile_env().items()]
+
+
 def generate_launch_description():
     """Return the launch description of the hardware (or emulated hardware) graph."""
     return LaunchDescription([
@@ -91,5 +97,6 @@ def generate_launch_description():
         DeclareLaunchArgument('record', default_value='false',
                               description='also run the recorder'),
         DeclareLaunchArgument('bag', default_value='', description='bag directory (record)'),
+        OpaqueFunction(function=_dds_profile),
         OpaqueFunction(function=_nodes),
     ])

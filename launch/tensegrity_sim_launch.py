@@ -17,11 +17,12 @@ from glob import glob
 import os
 
 from ament_index_python.packages import get_package_share_directory
-from launch.actions import DeclareLaunchArgument, OpaqueFunction
+from launch.actions import DeclareLaunchArgument, OpaqueFunction, SetEnvironmentVariable
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
 from launch import LaunchDescription
+from tensegrity_mpc.dds_profile import profile_env
 
 
 def _nodes(context):
@@ -47,6 +48,11 @@ def _nodes(context):
     return nodes
 
 
+def _dds_profile(_context):
+    # The shipped Fast DDS profile (doc/ros.md "Transport") unless the user set one.
+    return [SetEnvironmentVariable(k, v) for k, v in profile_env().items()]
+
+
 def generate_launch_description():
     """Return the launch description of the simulated graph."""
     return LaunchDescription([
@@ -58,5 +64,6 @@ def generate_launch_description():
                               description='realistic | ideal'),
         DeclareLaunchArgument('formulation', default_value='torque',
                               description='torque (with tension_loop) | velocity'),
+        OpaqueFunction(function=_dds_profile),
         OpaqueFunction(function=_nodes),
     ])

@@ -33,6 +33,7 @@ import uuid
 
 import yaml
 
+from tensegrity_mpc import dds_profile
 from tensegrity_mpc.config import load_params
 
 NAMESPACE = '/tensegrity'
@@ -74,6 +75,7 @@ def ros_env(domain_id: int | None = None, extra: Mapping[str, str] | None = None
     env.setdefault('RCUTILS_LOGGING_BUFFERED_STREAM', '0')
     if extra:
         env.update(extra)
+    env.update(dds_profile.profile_env(env))    # loopback-only Fast DDS profile (doc/ros.md)
     return env
 
 

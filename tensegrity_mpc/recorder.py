@@ -298,6 +298,8 @@ def main(args: list[str] | None = None) -> None:
     limit_blas_threads()
     from tensegrity_mpc.ros_io import pin_cpus
     pin_cpus(['recorder'])      # before rclpy.init: the DDS threads inherit it
+    from tensegrity_mpc import dds_profile
+    dds_profile.apply()         # the shipped Fast DDS profile unless the user set one
     from tensegrity_mpc.ros_io import stop_on_signals, warn_unknown_overrides
     stop = stop_on_signals()        # the bag is closed with the context still up
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)

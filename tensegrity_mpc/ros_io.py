@@ -56,6 +56,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
+from tensegrity_mpc import dds_profile
 from tensegrity_mpc.config import config_file, flatten, load_params, load_yaml, unflatten
 from tensegrity_mpc.model import ConfigError
 
@@ -1019,6 +1020,7 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = 
     """
     pin_cpus(list(names or ()))
     raise_priority()
+    dds_profile.apply()     # the shipped Fast DDS profile unless the user set one
     stop = stop_on_signals()
     rclpy.init(args=args if args is not None else sys.argv,
                signal_handler_options=SignalHandlerOptions.NO)

@@ -187,6 +187,10 @@ class PlantSim(io.CountsRefusedSets, Node):
         self._late_ticks = 0
         self._dropped_periods = 0
         self._tick_stats = io.TimingStats(self._ts)
+        # Longest time between two timer callbacks in the current diagnostics window (a
+        # stalled process shows here even when the catch-up hides it from the stamps).
+        self._last_tick: float | None = None
+        self._tick_gap_max = 0.0
         self._latency = io.LatencyWindow(LATENCY_WINDOW)
         # sample stamp -> first command at the actuator side (steady clock, due time of the
         # sample): issue 7's latency without an observer's own receive delay
@@ -384,6 +388,9 @@ class PlantSim(io.CountsRefusedSets, Node):
 
     def _tick(self) -> None:
         start = time.monotonic()
+        if self._last_tick is not None:
+            self._tick_gap_max = max(self._tick_gap_max, start - self._last_tick)
+        self._last_tick = start
         # Periods elapsed since the anchor; the tolerance covers the timer created a few
         # microseconds before the anchor.
         due = int((start - self._s0) / self._ts + 0.01)
@@ -467,6 +474,7 @@ class PlantSim(io.CountsRefusedSets, Node):
             'late_ticks': self._late_ticks, 'dropped_periods': self._dropped_periods,
             'deadline_misses': self._tick_stats.misses,
             'tick_ms_last': self._tick_stats.last * 1e3, 'tick_ms_max': self._tick_stats.max * 1e3,
+            'tick_gap_ms_max': self._tick_gap_max * 1e3,
             'tension_guard_limited': self._guard_limited,
             'swing_guard_limited': self._swing_limited,
             'swing_guard': self._swing is not None,
@@ -474,6 +482,7 @@ class PlantSim(io.CountsRefusedSets, Node):
         values.update(self._torque_in.counters())
         values.update(self.latency_summary())
         values.update(self._stamp_latency.summary('stamp_latency'))
+        self._tick_gap_max = 0.0
         self._diag_counts = (self._late_ticks, self._drops.count, self._guard_limited,
                              self._swing_limited)
         self._torque_counts = (self._torque_in.clamped, self._torque_in.released)

@@ -1,0 +1,158 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Which Fast DDS transport profile the package's processes use (see doc/ros.md, "Transport").
+
+Every entry point (the nodes' ``main`` through ``ros_io.run_nodes``, the recorder,
+``tensegrity-bringup``, the runner, both launch files) calls :func:`apply` or
+:func:`profile_env` before rclpy initialises. Unless the user has set a Fast DDS profile file
+of their own (``FASTRTPS_DEFAULT_PROFILES_FILE`` / ``FASTDDS_DEFAULT_PROFILES_FILE``: theirs
+wins, and nothing else is changed), they point both variables at a shipped profile:
+
+``TENSEGRITY_DDS_PROFILE=loopback`` (default)
+    ``config/fastdds_loopback.xml``: UDPv4 on 127.0.0.1 only (every socket bound to it),
+    unicast discovery towards 127.0.0.1, no multicast, no shared memory (so no
+    ``/dev/shm/fastrtps_*`` files and no shared-memory health check stalling a publisher
+    after a peer's kill -9).
+``TENSEGRITY_DDS_PROFILE=loopback_shm``
+    ``config/fastdds_loopback_shm.xml``: the same plus shared memory with a 50 ms port
+    health check (measured against the default in doc/ros.md; not the default).
+``TENSEGRITY_DDS_PROFILE=rig``
+    ``config/fastdds_rig.xml`` filled in for the two-computer set-up: UDPv4 bound to the
+    address of ``TENSEGRITY_DDS_INTERFACE`` (an interface name), discovery by unicast towards
+    ``TENSEGRITY_DDS_PEERS`` (the other PC's addresses, comma separated), no multicast. The
+    filled-in file is written to a per-user runtime directory.
+``TENSEGRITY_DDS_PROFILE=rmw``
+    no profile: rmw_fastrtps's own transports (what ran before; with
+    ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` shared memory plus UDPv4 on every interface).
+
+With a shipped profile the discovery range becomes ``SYSTEM_DEFAULT`` (``OFF`` is kept):
+with ``LOCALHOST`` Jazzy's rmw_fastrtps appends a shared-memory transport (1000 ms health
+check) and a UDPv4 transport on every interface to whatever the profile says, which undoes
+both of its points. The profile itself confines discovery to its addresses. Only for Fast
+DDS (``RMW_IMPLEMENTATION`` unset or ``rmw_fastrtps_*``); with another middleware nothing is
+changed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, MutableMapping
+import fcntl
+import ipaddress
+import os
+from pathlib import Path
+import socket
+import struct
+import sys
+import tempfile
+
+from tensegrity_mpc.config import config_file
+from tensegrity_mpc.model import ConfigError
+
+PROFILE_VARS = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE')
+RANGE_VAR = 'ROS_AUTOMATIC_DISCOVERY_RANGE'
+PROFILES = ('loopback', 'loopback_shm', 'rig', 'rmw')
+DEFAULT_PROFILE = 'loopback'
+_PEERS_MARK = '<!-- @PEERS@ -->'
+
+
+def _is_fastdds(env: Mapping[str, str]) -> bool:
+    rmw = env.get('RMW_IMPLEMENTATION', '')
+    return rmw in ('', 'rmw_fastrtps_cpp', 'rmw_fastrtps_dynamic_cpp')
+
+
+def interface_ipv4(name: str) -> str:
+    """Return the IPv4 address of network interface ``name`` (ConfigError if it has none)."""
+    if not name or len(name) >= 16 or '/' in name:
+        raise ConfigError(f'TENSEGRITY_DDS_INTERFACE: not an interface name: {name!r}')
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            req = struct.pack('256s', name.encode())
+            res = fcntl.ioctl(s.fileno(), 0x8915, req)      # SIOCGIFADDR
+        except OSError as exc:
+            raise ConfigError(f'TENSEGRITY_DDS_INTERFACE={name}: no IPv4 address on that '
+                              f'interface ({exc.strerror})') from None
+    return socket.inet_ntoa(res[20:24])
+
+
+def _peers(text: str) -> list[str]:
+    peers = [p.strip() for p in text.split(',') if p.strip()]
+    if not peers:
+        raise ConfigError('TENSEGRITY_DDS_PROFILE=rig needs TENSEGRITY_DDS_PEERS: the other '
+                          "PC's IPv4 address(es), comma separated")
+    for p in peers:
+        try:
+            ipaddress.IPv4Address(p)
+        except ValueError:
+            raise ConfigError(f'TENSEGRITY_DDS_PEERS: not an IPv4 address: {p!r}') from None
+    return peers
+
+
+def rig_profile_text(address: str, peers: list[str]) -> str:
+    """Return config/fastdds_rig.xml filled in with this PC's address and its peers."""
+    text = config_file('fastdds_rig.xml').read_text(encoding='utf-8')
+    locators = ''.join(f'\n            <locator><udpv4><address>{p}</address></udpv4></locator>'
+                       for p in peers)
+    return text.replace('@ADDRESS@', address).replace(_PEERS_MARK, locators.lstrip('\n '))
+
+
+def _runtime_dir(env: Mapping[str, str]) -> Path:
+    base = env.get('XDG_RUNTIME_DIR') or tempfile.gettempdir()
+    d = Path(base) / f'tensegrity_mpc-{os.getuid()}'
+    d.mkdir(mode=0o700, exist_ok=True)
+    return d
+
+
+def rig_profile_file(env: Mapping[str, str]) -> Path:
+    """Write the filled-in rig profile for ``env``'s interface and peers; return its path."""
+    iface = env.get('TENSEGRITY_DDS_INTERFACE', '')
+    if not iface:
+        raise ConfigError('TENSEGRITY_DDS_PROFILE=rig needs TENSEGRITY_DDS_INTERFACE: the '
+                          'name of the interface of the rig network (e.g. enp3s0)')
+    text = rig_profile_text(interface_ipv4(iface), _peers(env.get('TENSEGRITY_DDS_PEERS', '')))
+    path = _runtime_dir(env) / f'fastdds_rig_{iface}.xml'
+    tmp = path.with_suffix(f'.{os.getpid()}.tmp')
+    tmp.write_text(text, encoding='utf-8')
+    os.replace(tmp, path)
+    return path
+
+
+def selected(env: Mapping[str, str]) -> str:
+    """Return the profile name ``env`` selects (ConfigError for an unknown one)."""
+    name = env.get('TENSEGRITY_DDS_PROFILE', '') or DEFAULT_PROFILE
+    if name not in PROFILES:
+        raise ConfigError(f'TENSEGRITY_DDS_PROFILE must be one of {", ".join(PROFILES)}, '
+                          f'got {name!r}')
+    return name
+
+
+def profile_env(env: Mapping[str, str] | None = None) -> dict[str, str]:
+    """Return the variables to set so that a process started with ``env`` uses the profile.
+
+    Empty when the user set a profile file, chose ``rmw``, or runs another middleware.
+    """
+    env = os.environ if env is None else env
+    if any(env.get(v) for v in PROFILE_VARS) or not _is_fastdds(env):
+        return {}
+    name = selected(env)
+    if name == 'rmw':
+        return {}
+    path = rig_profile_file(env) if name == 'rig' else config_file(f'fastdds_{name}.xml')
+    out = dict.fromkeys(PROFILE_VARS, str(path))
+    if env.get(RANGE_VAR, '') != 'OFF':
+        out[RANGE_VAR] = 'SYSTEM_DEFAULT'
+    return out
+
+
+def apply(env: MutableMapping[str, str] | None = None) -> dict[str, str]:
+    """Set the profile for this process (before ``rclpy.init``); return what was set.
+
+    A malformed selection (unknown profile, rig without interface or peers) is reported on
+    one line and ends the process with exit code 2, as a configuration error of a node does.
+    """
+    env = os.environ if env is None else env
+    try:
+        changes = profile_env(env)
+    except ConfigError as exc:
+        print(f'configuration error: {exc}', file=sys.stderr)
+        raise SystemExit(2) from None
+    env.update(changes)
+    return changes
