@@ -36,6 +36,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, MutableMapping
 import fcntl
+import hashlib
 import ipaddress
 import os
 from pathlib import Path
@@ -107,8 +108,12 @@ def rig_profile_file(env: Mapping[str, str]) -> Path:
     if not iface:
         raise ConfigError('TENSEGRITY_DDS_PROFILE=rig needs TENSEGRITY_DDS_INTERFACE: the '
                           'name of the interface of the rig network (e.g. enp3s0)')
-    text = rig_profile_text(interface_ipv4(iface), _peers(env.get('TENSEGRITY_DDS_PEERS', '')))
-    path = _runtime_dir(env) / f'fastdds_rig_{iface}.xml'
+    address = interface_ipv4(iface)
+    text = rig_profile_text(address, _peers(env.get('TENSEGRITY_DDS_PEERS', '')))
+    # One file per content: processes with other interfaces or peers (network namespaces,
+    # a changed set-up) never read each other's.
+    digest = hashlib.sha1(text.encode()).hexdigest()[:10]
+    path = _runtime_dir(env) / f'fastdds_rig_{iface}_{address}_{digest}.xml'
     tmp = path.with_suffix(f'.{os.getpid()}.tmp')
     tmp.write_text(text, encoding='utf-8')
     os.replace(tmp, path)

@@ -234,9 +234,11 @@ def test_kill_9_of_each_peer_of_the_plant_stalls_it_for_less_than_50_ms(tmp_path
             elif victim == 'tension_loop':
                 f = write_params_file(tmp_path / 'tl_restart.yaml', victim, None)
                 g.start(victim, [f], label=victim)
+            else:
+                continue
             t_re = time.monotonic()
             probe.wait_for(lambda t_re=t_re: len([t for t, _ in probe.get(io.TOPIC_MOTOR_VELOCITY)
-                                                  if t > t_re]) > 50 or victim == 'mpc_controller',
+                                                  if t > t_re]) > 50,
                            40.0, f'commands after the restart of {victim}')
     finally:
         if probe is not None:
