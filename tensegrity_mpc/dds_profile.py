@@ -40,6 +40,7 @@ import hashlib
 import ipaddress
 import os
 from pathlib import Path
+import shlex
 import socket
 import struct
 import sys
@@ -161,3 +162,24 @@ def apply(env: MutableMapping[str, str] | None = None) -> dict[str, str]:
         raise SystemExit(2) from None
     env.update(changes)
     return changes
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Print ``export`` lines for the profile this environment selects (for ``ros2`` tools).
+
+    ``eval "$(python3 -m tensegrity_mpc.dds_profile)"`` gives a shell (and the ``ros2``
+    commands run from it) the transport the nodes choose for themselves.
+    """
+    del argv
+    try:
+        changes = profile_env()
+    except ConfigError as exc:
+        print(f'configuration error: {exc}', file=sys.stderr)
+        return 2
+    for key, value in changes.items():
+        print(f'export {key}={shlex.quote(value)}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -78,7 +78,9 @@ def test_apply_sets_the_process_environment_and_a_bad_choice_exits_2(capsys):
     assert "got 'loopbak'" in capsys.readouterr().err
 
 
-def test_graph_processes_get_the_profile_and_the_scheduling_flags_still_pass():
+def test_graph_processes_get_the_profile_and_the_scheduling_flags_still_pass(monkeypatch):
+    for var in dds_profile.PROFILE_VARS:        # an in-process run_nodes may have set them
+        monkeypatch.delenv(var, raising=False)
     env = ros_env(130, {'TENSEGRITY_CPUS': 'split'})
     assert env['FASTRTPS_DEFAULT_PROFILES_FILE'] == str(config_file('fastdds_loopback.xml'))
     assert env['TENSEGRITY_CPUS'] == 'split' and env['ROS_DOMAIN_ID'] == '130'
@@ -248,3 +250,15 @@ def test_kill_9_of_each_peer_of_the_plant_stalls_it_for_less_than_50_ms(tmp_path
           + '; '.join(f'{v}: {[round(x, 1) for x in gs]}' for v, gs in gaps.items()))
     worst = {v: max(gs) for v, gs in gaps.items()}
     assert all(w < MAX_TICK_GAP_MS for w in worst.values()), worst
+
+
+def test_the_module_prints_the_exports_for_a_shell(monkeypatch, capsys):
+    monkeypatch.delenv('FASTRTPS_DEFAULT_PROFILES_FILE', raising=False)
+    monkeypatch.delenv('FASTDDS_DEFAULT_PROFILES_FILE', raising=False)
+    monkeypatch.setenv('TENSEGRITY_DDS_PROFILE', 'loopback')
+    assert dds_profile.main() == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert f'export FASTRTPS_DEFAULT_PROFILES_FILE={config_file("fastdds_loopback.xml")}' in lines
+    monkeypatch.setenv('TENSEGRITY_DDS_PROFILE', 'rig')
+    monkeypatch.delenv('TENSEGRITY_DDS_INTERFACE', raising=False)
+    assert dds_profile.main() == 2
