@@ -75,9 +75,14 @@ _HOG = ('import time\n'
 
 
 def _domain_ids(n: int) -> list[int]:
-    """Return n distinct domain ids, none equal to the caller's ROS_DOMAIN_ID."""
+    """Return n distinct domain ids, none equal to the caller's ROS_DOMAIN_ID.
+
+    From ``TENSEGRITY_TEST_DOMAINS=LO-HI`` when set (a range of one's own on a shared
+    machine, as the tests use), else 101-230.
+    """
     own = os.environ.get('ROS_DOMAIN_ID')
-    pool = [d for d in range(101, 231) if str(d) != own]
+    lo, _, hi = (os.environ.get('TENSEGRITY_TEST_DOMAINS') or '101-230').partition('-')
+    pool = [d for d in range(int(lo), int(hi or lo) + 1) if str(d) != own]
     return random.SystemRandom().sample(pool, n)
 
 

@@ -30,6 +30,7 @@ from dds_sockets import bound_sockets
 from graph_probe import fresh_domain_id
 import numpy as np
 import pytest
+from test_graph_hw import _overloaded
 
 from tensegrity_mpc import graph_runner as gr
 
@@ -132,15 +133,6 @@ def _watcher(tmp_path: Path, name: str, rig_profile: bool) -> Path:
     path = tmp_path / f'{name}.py'
     path.write_text(_WATCHER.format(apply=apply))
     return path
-
-
-def _overloaded(log) -> str:
-    ms = log['solve_ms'][np.isfinite(log['solve_ms'])]
-    p95 = float(np.percentile(ms, 95)) if ms.size else float('nan')
-    lost = log.meta['lost_samples']
-    if p95 > 1e3 * log.sample_time or lost > 0.02 * len(log):
-        return f'MPC step p95 {p95:.1f} ms, {lost} samples lost'
-    return ''
 
 
 def test_track_5s_across_two_hosts_with_the_rig_profile_and_a_third_sees_nothing(
