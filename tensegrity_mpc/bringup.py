@@ -112,6 +112,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(str(exc))
     from tensegrity_mpc import graph_runner as gr
     from tensegrity_mpc.config import load_params
+    from tensegrity_mpc.model import ConfigError
 
     stop = threading.Event()
 
@@ -121,7 +122,10 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, _on_signal)
     signal.signal(signal.SIGTERM, _on_signal)
     params_dir = Path(tempfile.mkdtemp(prefix='tensegrity-bringup-'))
-    graph = gr.Graph(args.log_dir, domain_id=args.domain_id, env_extra=env_extra)
+    try:
+        graph = gr.Graph(args.log_dir, domain_id=args.domain_id, env_extra=env_extra)
+    except ConfigError as exc:      # TENSEGRITY_DDS_PROFILE malformed (dds_profile)
+        ap.error(str(exc))
     print(f'tensegrity-bringup: ROS_DOMAIN_ID={graph.domain_id}, namespace '
           f'{graph.namespace}, parameters in {params_dir}', file=sys.stderr)
     rc = 0

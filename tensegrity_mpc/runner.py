@@ -182,6 +182,13 @@ def main(argv: list[str] | None = None) -> int:
         print('tensegrity-experiment: --hw-emulated and --record need graph mode (no '
               '--lockstep)', file=sys.stderr)
         return 2
+    if mode == 'graph':
+        from tensegrity_mpc import dds_profile
+        try:
+            dds_profile.profile_env()       # the nodes' transport profile (doc/ros.md)
+        except ValueError as exc:
+            print(f'tensegrity-experiment: {exc}', file=sys.stderr)
+            return 2
     plant = 'hw-emulated' if args.hw_emulated else 'sim'
     if not args.quiet:
         print(f'tensegrity-experiment: {", ".join(names)} ({mode}'

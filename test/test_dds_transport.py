@@ -262,3 +262,22 @@ def test_the_module_prints_the_exports_for_a_shell(monkeypatch, capsys):
     monkeypatch.setenv('TENSEGRITY_DDS_PROFILE', 'rig')
     monkeypatch.delenv('TENSEGRITY_DDS_INTERFACE', raising=False)
     assert dds_profile.main() == 2
+
+
+def test_bringup_and_the_runner_refuse_a_malformed_selection_in_one_line(monkeypatch, capsys):
+    from tensegrity_mpc import bringup, runner
+    monkeypatch.setenv('TENSEGRITY_DDS_PROFILE', 'rig')
+    monkeypatch.delenv('TENSEGRITY_DDS_INTERFACE', raising=False)
+    for var in dds_profile.PROFILE_VARS:
+        monkeypatch.delenv(var, raising=False)
+    assert runner.main(['track_5s', '--quiet']) == 2
+    assert 'needs TENSEGRITY_DDS_INTERFACE' in capsys.readouterr().err
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with pytest.raises(SystemExit) as exc:
+            bringup.main(['--sim'])
+    finally:
+        for sig, handler in handlers.items():       # bringup took them for its children
+            signal.signal(sig, handler)
+    assert exc.value.code == 2
+    assert 'needs TENSEGRITY_DDS_INTERFACE' in capsys.readouterr().err
