@@ -96,11 +96,27 @@ def rig_profile_text(address: str, peers: list[str]) -> str:
     return text.replace('@ADDRESS@', address).replace(_PEERS_MARK, locators.lstrip('\n '))
 
 
-def _runtime_dir(env: Mapping[str, str]) -> Path:
+def _runtime_path(env: Mapping[str, str]) -> Path:
     base = env.get('XDG_RUNTIME_DIR') or tempfile.gettempdir()
-    d = Path(base) / f'tensegrity_mpc-{os.getuid()}'
+    return Path(base) / f'tensegrity_mpc-{os.getuid()}'
+
+
+def _runtime_dir(env: Mapping[str, str]) -> Path:
+    d = _runtime_path(env)
     d.mkdir(mode=0o700, exist_ok=True)
     return d
+
+
+def is_package_profile(path: str, env: Mapping[str, str]) -> bool:
+    """Return True if ``path`` is one of this package's profiles (shipped or filled in)."""
+    p = Path(path)
+    if not p.name.startswith('fastdds_') or p.suffix != '.xml':
+        return False
+    try:
+        shipped = config_file(p.name).resolve() == p.resolve()
+    except FileNotFoundError:
+        shipped = False
+    return shipped or p.parent.resolve() == _runtime_path(env).resolve()
 
 
 def rig_profile_file(env: Mapping[str, str]) -> Path:
@@ -133,10 +149,20 @@ def selected(env: Mapping[str, str]) -> str:
 def profile_env(env: Mapping[str, str] | None = None) -> dict[str, str]:
     """Return the variables to set so that a process started with ``env`` uses the profile.
 
-    Empty when the user set a profile file, chose ``rmw``, or runs another middleware.
+    Empty when the user set a profile file of their own, chose ``rmw``, or runs another
+    middleware; only the discovery range when one of the package's profiles is set already.
     """
     env = os.environ if env is None else env
-    if any(env.get(v) for v in PROFILE_VARS) or not _is_fastdds(env):
+    if not _is_fastdds(env):
+        return {}
+    chosen = next((env[v] for v in PROFILE_VARS if env.get(v)), None)
+    if chosen is not None:
+        # The user's own file wins. One of ours set already (a shell that ran the exports
+        # of main(), a parent process) still needs the range that keeps rmw from adding
+        # its transports, whatever range a launcher put back.
+        if is_package_profile(chosen, env) and env.get(RANGE_VAR) not in ('OFF',
+                                                                           'SYSTEM_DEFAULT'):
+            return {RANGE_VAR: 'SYSTEM_DEFAULT'}
         return {}
     name = selected(env)
     if name == 'rmw':

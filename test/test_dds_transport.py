@@ -281,3 +281,26 @@ def test_bringup_and_the_runner_refuse_a_malformed_selection_in_one_line(monkeyp
             signal.signal(sig, handler)
     assert exc.value.code == 2
     assert 'needs TENSEGRITY_DDS_INTERFACE' in capsys.readouterr().err
+
+
+def test_a_profile_of_ours_set_already_keeps_rmw_from_adding_its_transports(tmp_path):
+    """A shell that ran the exports, or a child of bringup: a launcher's LOCALHOST is undone."""
+    env = {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST', 'XDG_RUNTIME_DIR': str(tmp_path)}
+    env.update(dds_profile.profile_env(env))
+    assert env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'SYSTEM_DEFAULT'
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'        # what graph_runner.ros_env does
+    assert dds_profile.profile_env(env) == {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SYSTEM_DEFAULT'}
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'SYSTEM_DEFAULT'
+    assert dds_profile.profile_env(env) == {}
+    rig = dict(env, TENSEGRITY_DDS_PROFILE='rig', TENSEGRITY_DDS_INTERFACE='lo',
+               TENSEGRITY_DDS_PEERS='10.231.0.2', FASTRTPS_DEFAULT_PROFILES_FILE='',
+               FASTDDS_DEFAULT_PROFILES_FILE='')
+    filled = dds_profile.profile_env(rig)['FASTRTPS_DEFAULT_PROFILES_FILE']
+    assert dds_profile.is_package_profile(filled, rig)
+    # someone else's fastdds_*.xml is theirs: nothing changes
+    other = tmp_path / 'fastdds_loopback.xml'
+    other.write_text('<dds/>')
+    assert not dds_profile.is_package_profile(str(other), {'XDG_RUNTIME_DIR': '/nonexistent'})
+    assert dds_profile.profile_env({'FASTRTPS_DEFAULT_PROFILES_FILE': str(other),
+                                    'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
+                                    'XDG_RUNTIME_DIR': '/nonexistent'}) == {}
