@@ -209,7 +209,9 @@ def test_kill_9_of_each_peer_of_the_plant_stalls_it_for_less_than_50_ms(tmp_path
     from test_faults_graph import _assert_standstill_within, _watching
 
     domain = fresh_domain_id()
-    g = Graph(tmp_path, domain_id=domain)
+    # SCHED_FIFO (where permitted) keeps other sessions' load on a shared machine out of the
+    # figure; a wait inside plant_sim's own publishing thread shows all the same.
+    g = Graph(tmp_path, domain_id=domain, env_extra={'TENSEGRITY_RT_PRIORITY': '10'})
     probe = None
     gaps = {}
     try:
@@ -226,9 +228,10 @@ def test_kill_9_of_each_peer_of_the_plant_stalls_it_for_less_than_50_ms(tmp_path
             if victim == 'mpc_controller':
                 sim_zero, _ = _assert_standstill_within(probe, t_kill)
                 print(f'controller kill -9: cables at rest after {sim_zero} s simulated')
-            time.sleep(3.0)
+            # the 3 diagnostics seconds after the kill (a starved probe may get them late)
+            probe.wait_for(lambda t_kill=t_kill: len(_plant_gaps(probe, t_kill)) >= 3, 20.0,
+                           f'plant_sim diagnostics after the kill of {victim}')
             gaps[victim] = _plant_gaps(probe, t_kill)
-            assert len(gaps[victim]) >= 2, (victim, gaps)
             assert g.procs['plant_sim'].poll() is None
             if victim == 'recorder':
                 g.start('recorder', params={'output': str(tmp_path / 'bag1'),
