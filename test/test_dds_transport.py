@@ -8,9 +8,11 @@
   from /proc against the process's socket inodes), and a stock ``ros2``-like participant
   (this process: rmw's own LOCALHOST transports) still talks to them.
 * kill -9 of each of plant_sim's peers in turn (recorder, tension loop, controller) with the
-  recorder running, the case that stalled plant_sim for ~1 s with rmw's shared memory:
-  plant_sim's longest gap between ticks stays under 50 ms, and the controller's kill still
-  brings the cables to rest within test_faults_graph's bound.
+  recorder running and the graph at SCHED_FIFO (where permitted, so that other load on a
+  shared machine stays out of the figure), the case that stalled plant_sim for 0.7-1 s with
+  rmw's shared memory: plant_sim's longest gap between ticks stays under 50 ms, and the
+  controller's kill still brings the cables to rest within test_faults_graph's bound.
+  ``TENSEGRITY_DDS_PROFILE=rmw`` runs it on the old transport (it failed 2 runs of 5).
 
 The two-computer profile across network namespaces is test_dds_netns.py.
 """
