@@ -24,11 +24,12 @@ import os
 import time
 
 from ament_index_python.packages import get_package_share_directory
-from launch.actions import DeclareLaunchArgument, OpaqueFunction
+from launch.actions import DeclareLaunchArgument, OpaqueFunction, SetEnvironmentVariable
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
 from launch import LaunchDescription
+from tensegrity_mpc.dds_profile import profile_env
 
 
 def _truthy(text):
@@ -112,6 +113,11 @@ _GIVEN_OR_DEFAULT = (
 )
 
 
+def _dds_profile(_context):
+    # The shipped Fast DDS profile (doc/ros.md "Transport") unless the user set one.
+    return [SetEnvironmentVariable(k, v) for k, v in profile_env().items()]
+
+
 def generate_launch_description():
     """Return the launch description of the hardware (or emulated hardware) graph."""
     return LaunchDescription([
@@ -123,5 +129,6 @@ def generate_launch_description():
         DeclareLaunchArgument('record', default_value='false',
                               description='also run the recorder'),
         DeclareLaunchArgument('bag', default_value='', description='bag directory (record)'),
+        OpaqueFunction(function=_dds_profile),
         OpaqueFunction(function=_nodes),
     ])

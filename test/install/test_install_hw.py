@@ -66,7 +66,13 @@ def hw_pid(proc) -> int:
 def test_ros2_run_hw_interface_autostarts_emulated_and_is_listed_active(
         ros_install, domain, procs, tmp_path):
     p = start_hw(ros_install, procs, tmp_path, domain)
-    nodes = ros_install.run('ros2 lifecycle nodes', domain, timeout=60).stdout
+    # A freshly started daemon may not have discovered the node yet: ask again until it has.
+    deadline = time.monotonic() + 60
+    while True:
+        nodes = ros_install.run('ros2 lifecycle nodes', domain, timeout=60).stdout
+        if HW in nodes.split() or time.monotonic() > deadline:
+            break
+        time.sleep(1.0)
     assert HW in nodes.split(), nodes
     assert lifecycle_state(ros_install, domain) == 'active'
     assert p.stop() == 0, p.output()[-3000:]
