@@ -345,7 +345,7 @@ class HwInterface(LifecycleNode):
 def main(args: list[str] | None = None) -> int:
     """Run the hw_interface node (``ros2 run tensegrity_mpc hw_interface``)."""
     limit_blas_threads()
-    return io.run_node(HwInterface, args)
+    return io.run_node(HwInterface, args, NODE_NAME)
 
 
 if __name__ == '__main__':

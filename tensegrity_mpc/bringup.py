@@ -76,8 +76,9 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument('--domain-id', type=int, default=None,
                     help='ROS_DOMAIN_ID (default: the environment, else random)')
     ap.add_argument('--rt-priority', type=int, default=None, metavar='N',
-                    help='run every node SCHED_FIFO at priority N (1-99; needs privileges; '
-                         'default: TENSEGRITY_RT_PRIORITY of the environment, else none)')
+                    help='SCHED_FIFO priority of the control-path nodes (1-99, 0 = off; '
+                         'default: TENSEGRITY_RT_PRIORITY of the environment, else 50; '
+                         'refused without privileges, the nodes then say so and run on)')
     ap.add_argument('--cpus', default=None, metavar='SPEC',
                     help="CPU affinity of the nodes: 'split' (the MPC on a core of its own, "
                          "the rest on the others), a CPU list, or 'node=CPUS;...' (default: "
@@ -92,7 +93,7 @@ def node_env(args: argparse.Namespace) -> dict[str, str]:
     if args.rt_priority is not None:
         if not 0 <= args.rt_priority <= 99:
             raise ValueError(f'--rt-priority must be 0-99, got {args.rt_priority}')
-        env['TENSEGRITY_RT_PRIORITY'] = str(args.rt_priority) if args.rt_priority else ''
+        env['TENSEGRITY_RT_PRIORITY'] = str(args.rt_priority) if args.rt_priority else 'off'
     if args.cpus is not None:
         affinity_for(args.cpus, ['mpc_controller'], range(1024))   # malformed -> ValueError
         env['TENSEGRITY_CPUS'] = args.cpus

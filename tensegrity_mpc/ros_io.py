@@ -781,31 +781,94 @@ def executor_kind() -> str:
 DEFAULT_EXECUTOR = 'events'   # measured in doc/ros.md
 
 
-def raise_priority(env: Mapping[str, str] | None = None) -> str:
-    """Apply the optional scheduling of ``TENSEGRITY_NICE`` / ``TENSEGRITY_RT_PRIORITY``.
+# Control-path nodes: real-time scheduling and locked memory by default (as ros2_control's
+# controller manager); every other process (experiment, recorder) stays SCHED_OTHER.
+RT_NODES = frozenset({'plant_sim', 'hw_interface', 'mpc_controller', 'tension_loop'})
+DEFAULT_RT_PRIORITY = 50    # ros2_control's default; below the kernel's IRQ threads (50 on RT)
+_OFF = ('', '0', 'off', 'false', 'no')
 
-    ``TENSEGRITY_NICE=-10``: a lower nice value (more CPU share under contention, nobody
-    starved); ``TENSEGRITY_RT_PRIORITY=N`` (1-99): SCHED_FIFO, what a real-time rig would use
-    (the kernel's RT throttling still leaves other processes 5 %). Both need privileges (root,
-    CAP_SYS_NICE or an rlimit); without them the node runs as before and says so. Call it
-    before ``rclpy.init``: Linux schedules threads, and the DDS threads inherit from the
-    thread that creates them. Return what was applied ('' for nothing).
+# What raise_priority applied in this process (a node puts it in its diagnostics).
+SCHEDULING: dict[str, Any] = {'policy': 'SCHED_OTHER', 'priority': 0, 'memory_locked': False,
+                              'refused': ''}
+
+
+def _mlockall() -> None:
+    """Lock this process's memory (MCL_CURRENT | MCL_FUTURE); OSError if refused."""
+    import ctypes
+    import resource
+    soft, _ = resource.getrlimit(resource.RLIMIT_MEMLOCK)
+    if os.geteuid() != 0 and soft != resource.RLIM_INFINITY:
+        # Locked with a finite limit, every allocation beyond it would fail later.
+        raise OSError(f'RLIMIT_MEMLOCK is {soft // 1024} KiB, not unlimited')
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.mlockall(1 | 2) != 0:      # MCL_CURRENT | MCL_FUTURE
+        err = ctypes.get_errno()
+        raise OSError(err, os.strerror(err))
+
+
+def raise_priority(env: Mapping[str, str] | None = None,
+                   nodes: Sequence[str] = ()) -> str:
+    """Apply the scheduling of a process; return what was applied ('' for nothing).
+
+    A process running a control-path node (:data:`RT_NODES`: plant_sim, hw_interface,
+    mpc_controller, tension_loop) asks for SCHED_FIFO at ``TENSEGRITY_RT_PRIORITY``
+    (default :data:`DEFAULT_RT_PRIORITY`; ``0`` or ``off`` turns it off) and locks its memory
+    (``TENSEGRITY_MLOCK``, default on with real-time scheduling; ``0`` turns it off). Other
+    processes get SCHED_FIFO only when ``TENSEGRITY_RT_PRIORITY`` is set for them. Refused
+    (no root, CAP_SYS_NICE or ``rtprio`` / ``memlock`` in limits.conf), the process says so in
+    one line on stderr and runs on at normal priority. ``TENSEGRITY_NICE=-10``: a lower nice
+    value. Call it before ``rclpy.init``: Linux schedules threads, and the DDS threads inherit
+    from the thread that creates them. The result is kept in :data:`SCHEDULING`.
     """
     env = os.environ if env is None else env
     done = []
-    try:
-        nice = env.get('TENSEGRITY_NICE')
-        if nice:
+    refused = []
+    control = bool(RT_NODES & set(nodes))
+    nice = env.get('TENSEGRITY_NICE')
+    if nice:
+        try:
             os.setpriority(os.PRIO_PROCESS, 0, int(nice))
             done.append(f'nice {int(nice)}')
-        rt = env.get('TENSEGRITY_RT_PRIORITY')
-        if rt:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(rt)))
-            done.append(f'SCHED_FIFO {int(rt)}')
-    except (OSError, ValueError) as exc:
-        print(f'scheduling unchanged after {", ".join(done) or "nothing"}: {exc}',
-              file=sys.stderr)
+        except (OSError, ValueError) as exc:
+            refused.append(f'nice {nice}: {exc}')
+    rt_text = env.get('TENSEGRITY_RT_PRIORITY')
+    if rt_text is None:
+        rt_text = str(DEFAULT_RT_PRIORITY) if control else ''
+    rt = 0
+    if rt_text.strip().lower() not in _OFF:
+        try:
+            rt = int(rt_text)
+            if not 1 <= rt <= 99:
+                raise ValueError(f'TENSEGRITY_RT_PRIORITY must be 1-99 or off, got {rt_text!r}')
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt))
+            done.append(f'SCHED_FIFO {rt}')
+            SCHEDULING.update(policy='SCHED_FIFO', priority=rt)
+        except (OSError, ValueError) as exc:
+            refused.append(f'SCHED_FIFO {rt_text}: {exc}')
+            rt = 0
+    if rt and env.get('TENSEGRITY_MLOCK', '1').strip().lower() not in _OFF:
+        try:
+            _mlockall()
+            done.append('memory locked')
+            SCHEDULING['memory_locked'] = True
+        except OSError as exc:
+            refused.append(f'mlockall: {exc}')
+    who = ', '.join(nodes) or os.path.basename(sys.argv[0] or 'process')
+    if refused:
+        SCHEDULING['refused'] = '; '.join(refused)
+        print(f'{who}: real-time scheduling refused ({SCHEDULING["refused"]}); running on '
+              f'with {", ".join(done) or "normal priority"} (a rig needs rtprio and memlock in '
+              '/etc/security/limits.conf, see README "Real-time scheduling")', file=sys.stderr)
+    elif done:
+        print(f'{who}: {", ".join(done)}', file=sys.stderr)
     return ', '.join(done)
+
+
+def scheduling_status() -> dict[str, Any]:
+    """Return the scheduling of this process for diagnostics (policy, priority, mlock)."""
+    return {'scheduling': SCHEDULING['policy'], 'rt_priority': SCHEDULING['priority'],
+            'memory_locked': SCHEDULING['memory_locked'],
+            'scheduling_refused': SCHEDULING['refused']}
 
 
 CONTROLLER_NODES = frozenset({'mpc_controller'})
@@ -1018,7 +1081,7 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = 
     ``names`` (the nodes' names) select the CPUs of ``TENSEGRITY_CPUS`` (:func:`pin_cpus`).
     """
     pin_cpus(list(names or ()))
-    raise_priority()
+    raise_priority(nodes=list(names or ()))
     stop = stop_on_signals()
     rclpy.init(args=args if args is not None else sys.argv,
                signal_handler_options=SignalHandlerOptions.NO)

@@ -17,7 +17,7 @@ def test_no_flags_leave_the_environment_alone():
 def test_scheduling_flags_set_the_node_variables():
     assert _env('--rt-priority', '10', '--cpus', 'split') == {
         'TENSEGRITY_RT_PRIORITY': '10', 'TENSEGRITY_CPUS': 'split'}
-    assert _env('--rt-priority', '0') == {'TENSEGRITY_RT_PRIORITY': ''}   # explicitly off
+    assert _env('--rt-priority', '0') == {'TENSEGRITY_RT_PRIORITY': 'off'}   # explicitly off
     assert _env('--cpus', 'mpc_controller=1;plant_sim=0') == {
         'TENSEGRITY_CPUS': 'mpc_controller=1;plant_sim=0'}
 
