@@ -77,3 +77,7 @@
     max_motor_velocity: 30.0   # rad/s
     max_motor_acceleration: 3000.0  # rad/s^2
     antiwindup_gain: 1.0       # back-calculation gain, x ki / kp
+    recovery_time: 0.1         # s: after a gap, blend from the measured tension into the
+                               # set-point over this time (0 = servo at once; issue 18)
+    recovery_gap_cycles: 4     # a measurement more than this many periods after the last one
+                               # stepped on is a gap (the drives' watchdog: 5 periods)

@@ -8,6 +8,17 @@ integral removes what the angle's motion and the drives' friction add. The set-p
 fed forward through the same plant gain, so a ramping set-point does not need an error to
 be followed. Output: motor (pulley-shaft) velocity commands (rad/s), limited in velocity and
 acceleration, with back-calculation anti-windup against both limits.
+
+After a gap in the loop (a measurement more than ``recovery_gap_cycles`` periods after the one
+it last stepped on, or :meth:`TensionController.recover`, e.g. when set-points return after a
+stop) the loop does not servo at once onto the set-point it is given: meanwhile the drives
+held a stale velocity or stood, the set-point moved on, and the tension error is what the gap
+left, not what the controller asked for. Proportional action on it was the 10x command spike
+of a starved graph (issue 18). Instead the loop restarts from the measured tension and blends
+its set-point linearly into the given one over ``recovery_time`` seconds, then follows it as
+usual. A gap costs tracking, never a command far beyond what a trajectory needs. (A slew-rate
+limit instead would never end while the MPC asks for more than it allows: the rate-limited
+cascade went unstable after long outages.)
 """
 
 from __future__ import annotations
@@ -47,6 +58,11 @@ class TensionControlConfig:
     tau_min: float = 4.0                  # N, tension limits (from the limits section)
     tau_max: float = 10.0
     yield_at_limits: bool = True          # hold the motor when the set-point sits on a limit
+    # After a gap: blend from the measured tension into the set-point over this time (s)
+    recovery_time: float = 0.1
+    # a measurement more than this many periods (+ half a period of jitter) after the last
+    # one stepped on starts a recovery; 4: the drives' watchdog (5 periods) has stopped them
+    recovery_gap_cycles: float = 4.0
 
     def __post_init__(self) -> None:
         for name, lo, strict in (('kp', 0.0, True), ('ki', 0.0, False),
@@ -55,7 +71,9 @@ class TensionControlConfig:
                                  ('max_motor_acceleration', 0.0, True),
                                  ('antiwindup_gain', 0.0, False),
                                  ('cable_stiffness', 0.0, True), ('pulley_radius', 0.0, True),
-                                 ('tau_min', 0.0, True), ('tau_max', 0.0, True)):
+                                 ('tau_min', 0.0, True), ('tau_max', 0.0, True),
+                                 ('recovery_time', 0.0, False),
+                                 ('recovery_gap_cycles', 1.0, False)):
             object.__setattr__(self, name, _num(name, getattr(self, name), lo, strict))
         if self.tau_min >= self.tau_max:
             raise ConfigError(f'tension_loop: tau_min ({self.tau_min}) must be < tau_max '
@@ -70,7 +88,7 @@ class TensionControlConfig:
     def from_params(cls, params: Mapping[str, Any]) -> TensionControlConfig:
         """Build from ``load_params('tension_loop')``; k and R come from ``mechanism``."""
         known = ('kp', 'ki', 'feedforward', 'max_motor_velocity', 'max_motor_acceleration',
-                 'antiwindup_gain', 'yield_at_limits')
+                 'antiwindup_gain', 'yield_at_limits', 'recovery_time', 'recovery_gap_cycles')
         kw = {k: params[k] for k in known if k in params}
         mech = MechanismParams.from_dict(params.get('mechanism') or {})
         lim = params.get('limits') or {}
@@ -97,6 +115,7 @@ class TensionController:
         self.cfg = cfg
         self.ts = float(sample_time)
         self._plant_gain = cfg.cable_stiffness * cfg.pulley_radius   # N/s per rad/s
+        self.recoveries = 0          # recoveries started (gaps), over the controller's life
         self.reset()
 
     def reset(self, motor_velocity: np.ndarray | None = None) -> None:
@@ -105,6 +124,19 @@ class TensionController:
         self._prev_out = (np.zeros(2) if motor_velocity is None
                           else np.asarray(motor_velocity, dtype=float).copy())
         self._prev_sp: np.ndarray | None = None
+        self._last_t: float | None = None
+        self._sp_from: np.ndarray | None = None  # measured tension at the recovery's start
+        self._blend = 0                           # recovery steps done
+        self._recover_next = False
+
+    def recover(self) -> None:
+        """Restart the next step from the measured tension (a gap in the loop), see module."""
+        self._recover_next = True
+
+    @property
+    def recovering(self) -> bool:
+        """True while the set-point is slewed after a gap."""
+        return self._sp_from is not None or self._recover_next
 
     @property
     def integral(self) -> np.ndarray:
@@ -112,16 +144,25 @@ class TensionController:
         return self._integral.copy()
 
     def step(self, tau_setpoint: np.ndarray, tau_measured: np.ndarray,
-             velocity_feedforward: np.ndarray | None = None) -> np.ndarray:
+             velocity_feedforward: np.ndarray | None = None,
+             t: float | None = None) -> np.ndarray:
         """Return the motor velocity command (rad/s, (2,)) for this period.
 
         ``velocity_feedforward`` (rad/s) is added before the limits, e.g. the cable velocity
         a plan predicts divided by R. Non-finite inputs stop the motors (zero command through
-        the acceleration limit) and leave the integrators untouched.
+        the acceleration limit) and leave the integrators untouched. ``t`` (s), the
+        measurement's time: a gap of more than ``recovery_gap_cycles`` periods since the last
+        step starts a recovery (module docstring).
         """
         cfg = self.cfg
         sp = np.asarray(tau_setpoint, dtype=float).reshape(2)
         meas = np.asarray(tau_measured, dtype=float).reshape(2)
+        if t is not None:
+            if (self._last_t is not None
+                    and t - self._last_t > (cfg.recovery_gap_cycles + 0.5) * self.ts):
+                self._recover_next = True
+            self._last_t = t
+        sp = self._slewed(sp, meas)
         ff = np.zeros(2)
         if velocity_feedforward is not None:
             ff = np.asarray(velocity_feedforward, dtype=float).reshape(2)
@@ -162,6 +203,25 @@ class TensionController:
         self._integral[0] = i0 + self.ts * (cfg.ki * e0 + aw * (float(out[0]) - r0))
         self._integral[1] = i1 + self.ts * (cfg.ki * e1 + aw * (float(out[1]) - r1))
         return out
+
+    def _slewed(self, sp: np.ndarray, meas: np.ndarray) -> np.ndarray:
+        """Return the set-point to servo on: ``sp``, or the recovery's blend into it."""
+        n = int(math.ceil(self.cfg.recovery_time / self.ts - 1e-9))
+        if self._recover_next and math.isfinite(float(meas[0] + meas[1])):
+            self._recover_next = False
+            if n > 0:
+                self.recoveries += 1
+                self._sp_from = np.clip(meas, self.cfg.tau_min, self.cfg.tau_max)
+                self._blend = 0
+                self._prev_sp = None       # no feedforward of the jump
+        if self._sp_from is None or not math.isfinite(float(sp[0] + sp[1])):
+            return sp
+        self._blend += 1
+        if self._blend >= n:
+            self._sp_from = None           # blended in: follow the set-point again
+            return sp
+        w = self._blend / n
+        return (1.0 - w) * self._sp_from + w * sp
 
     def _limit(self, v: np.ndarray) -> np.ndarray:
         cfg = self.cfg

@@ -7,7 +7,11 @@ period, the set-point the MPC computed from it closes it (step, publish). If a n
 arrives before that set-point (MPC late), the open period is closed with the held set-point
 and counted as a late set-point. After ``setpoint_timeout_cycles`` measurements without any
 set-point, the node stops commanding (diagnostics ERROR) so that the actuator side's watchdog
-stops the motors; it resumes, with a reset integrator, when set-points return.
+stops the motors; it resumes, with a reset integrator, when set-points return. After such a
+stop, and after a gap in the measurements (more than ``recovery_gap_cycles`` periods: this
+process or the plant was starved), the loop restarts from the measured tension and blends into
+the set-point over ``recovery_time`` (``TensionController``, counted as ``recoveries``): the
+tension error a gap leaves behind costs tracking, not a command spike.
 
 A set-point outside the tension limits ``[limits.tau_min, limits.tau_max]`` is clamped into
 them (counted as ``clamped_setpoints``, diagnostics WARN), so whatever the MPC publishes, the
@@ -86,6 +90,7 @@ class TensionLoop(io.CountsRefusedSets, Node):
         self._stamps = io.StampGate()
         self._since_setpoint = 0         # measurements since the last set-point
         self._stopped = False
+        self._stops = 0
         self._steps = 0
         self._late = 0
         self._cmd = np.zeros(2)
@@ -130,6 +135,7 @@ class TensionLoop(io.CountsRefusedSets, Node):
         self._since_setpoint += 1
         if self._since_setpoint > self._timeout and not self._stopped:
             self._stopped = True
+            self._stops += 1
             self._pending = None
             self.get_logger().error(
                 f'no tension set-point for {self._since_setpoint} measurements: stopped '
@@ -156,6 +162,7 @@ class TensionLoop(io.CountsRefusedSets, Node):
         if self._stopped:
             self._stopped = False
             self._tc.reset()
+            self._tc.recover()
             self.get_logger().info('tension set-points are back: commanding again')
         if self._pending is not None:
             self._step(self._pending, sp)
@@ -163,7 +170,7 @@ class TensionLoop(io.CountsRefusedSets, Node):
 
     def _step(self, s: io.JointSample, sp: np.ndarray) -> None:
         t0 = time.perf_counter()
-        cmd = np.asarray(self._tc.step(sp, s.tau), dtype=float)
+        cmd = np.asarray(self._tc.step(sp, s.tau, t=s.t), dtype=float)
         if not (math.isfinite(float(cmd[0])) and math.isfinite(float(cmd[1]))):
             self._drops.drop('tension controller output', f'not finite: {cmd.tolist()} '
                                                           '(controller reset)')
@@ -192,6 +199,7 @@ class TensionLoop(io.CountsRefusedSets, Node):
         else:
             level, text = io.OK, 'running'
         values = {'steps': self._steps, 'late_setpoints': self._late,
+                  'recoveries': self._tc.recoveries, 'stops': self._stops,
                   'deadline_misses': self._step_stats.misses,
                   'step_ms_last': self._step_stats.last * 1e3,
                   'step_ms_max': self._step_stats.max * 1e3,
@@ -203,6 +211,7 @@ class TensionLoop(io.CountsRefusedSets, Node):
                   'stamp_resyncs': self._stamps.resyncs,
                   'tension_limits': [self._tau_lo, self._tau_hi]}
         values.update(self.latency_summary())
+        values.update(io.scheduling_status())
         self._diag_drops = self._drops.count
         self._diag_clamped = self._clamped
         st = io.diagnostic_status(f'{self.get_name()}: tension loop', 'controller', level, text,

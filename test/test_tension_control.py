@@ -127,3 +127,62 @@ def test_non_finite_inputs_stop_the_motors_through_the_acceleration_limit():
 def test_bad_gains_fail_naming_the_field(kw, field):
     with pytest.raises(ConfigError, match=f'tension_loop.{field}'):
         TensionControlConfig(**kw)
+
+
+# --- recovery after a gap (issue 18) ---------------------------------------------------------
+
+def _gap_case(recovery_time):
+    """Settle at 6 N, then a measurement 10 periods late with 1.5 N of error left by the gap."""
+    cfg = TensionControlConfig(recovery_time=recovery_time)
+    tc = TensionController(cfg, TS)
+    for k in range(50):
+        tc.step([6.0, 6.0], [6.0, 6.0], t=k * TS)
+    t_gap = 60 * TS
+    first = tc.step([6.0, 6.0], [7.5, 4.5], t=t_gap)
+    return tc, first, t_gap
+
+
+def test_after_a_gap_the_loop_blends_in_instead_of_servoing_the_left_error_at_once():
+    _, plain, _ = _gap_case(0.0)        # the loop before issue 18
+    # proportional action on what the gap left: kp * 1.5 N = 12 rad/s at once
+    assert np.allclose(np.abs(plain), 8.0 * 1.5, rtol=0.05)
+    tc, first, t_gap = _gap_case(0.1)
+    n = math.ceil(0.1 / TS)
+    assert tc.recoveries == 1
+    # the set-point starts at the measured tension and moves 1/n of the way per period
+    assert np.all(np.abs(first) <= 8.0 * 1.5 / n * 1.01)
+    cmds = [first]
+    for k in range(1, n + 2):
+        cmds.append(tc.step([6.0, 6.0], [7.5, 4.5], t=t_gap + k * TS))
+    mags = np.abs(np.array(cmds))[:, 0]
+    assert np.all(np.diff(mags[:n]) > 0.0)          # ramps up ...
+    assert not tc.recovering                         # ... and servos on the set-point again
+    assert mags[-1] >= 8.0 * 1.5                     # (plus the integral meanwhile)
+
+
+def test_a_regular_stream_never_recovers_and_commands_exactly_as_without_recovery():
+    a = TensionController(TensionControlConfig(recovery_time=0.1), TS)
+    b = TensionController(TensionControlConfig(recovery_time=0.0), TS)
+    rng = np.random.default_rng(1)
+    for k in range(400):
+        # every period, and a few periods missing (no more than recovery_gap_cycles)
+        t = k * TS + (3 * TS if k > 200 else 0.0)
+        sp = 6.0 + np.sin(k * TS * 3.0) * np.array([2.0, -2.0])
+        meas = sp + rng.normal(0.0, 0.2, 2)
+        assert np.array_equal(a.step(sp, meas, t=t), b.step(sp, meas, t=t))
+    assert a.recoveries == 0
+
+
+def test_recover_restarts_from_the_measured_tension_and_config_checks_the_new_fields():
+    tc = TensionController(TensionControlConfig(), TS)
+    tc.step([6.0, 6.0], [6.0, 6.0])
+    tc.recover()
+    assert tc.recovering
+    cmd = tc.step([8.0, 8.0], [6.0, 6.0])
+    assert np.all(np.abs(cmd) < 8.0 * 2.0 / 5)      # far less than kp * 2 N
+    with pytest.raises(ConfigError, match='recovery_time'):
+        TensionControlConfig(recovery_time=-1.0)
+    with pytest.raises(ConfigError, match='recovery_gap_cycles'):
+        TensionControlConfig(recovery_gap_cycles=0.5)
+    shipped = TensionControlConfig.from_params(load_params('tension_loop'))
+    assert shipped.recovery_time == 0.1 and shipped.recovery_gap_cycles == 4
