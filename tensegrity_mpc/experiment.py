@@ -24,7 +24,14 @@ experiment --ros-args -p experiment:=track_5s``):
    ``external_torque_timeout`` (a dead experiment must not leave its push on); 0 at the end
    and when the node is destroyed (Ctrl-C); log it as ``ext_torque`` (and check it against
    the torque plant_sim reports in its ground truth: ``meta['ext_torque_mismatch']``);
-5. meanwhile collect a :class:`~tensegrity_mpc.runlog.RunLog` (measurements, ground truth,
+5. note how the loop ran (issue 18): the counters of plant_sim, mpc_controller and
+   tension_loop in ``/diagnostics`` from just before the start (the experiment starts once
+   each has reported since the graph came up) to just after the end (it waits for their
+   next report), in ``meta['loop']`` (:mod:`tensegrity_mpc.loop_quality`); a run whose loop
+   did not run as designed (watchdog trips, controller holds, commands after their period,
+   ...) is *degraded*: ``meta['degraded']`` lists why, the log says so in an ERROR line and
+   the node's own status in ``/diagnostics`` (``experiment: loop quality``) turns WARN;
+6. meanwhile collect a :class:`~tensegrity_mpc.runlog.RunLog` (measurements, ground truth,
    set-points, commands, step_info, mode) indexed by sample time, exactly like the lockstep
    loop fills it; save it (``output``, .npz) and exit 0. Exit 1 if the graph never came up, a
    mode switch was refused, or the controller refused a reference segment (its diagnostics'
@@ -38,6 +45,7 @@ counted (``meta['dropped_inputs']``, throttled warning), never fatal: one sample
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -63,6 +71,7 @@ from tensegrity_mpc import model as M
 from tensegrity_mpc import ros_io as io
 from tensegrity_mpc._threads import limit_blas_threads
 from tensegrity_mpc.config import load_params, mechanism_from_params
+from tensegrity_mpc.loop_quality import degraded_reasons, loop_summary, role_of, ROLE_SUFFIXES
 from tensegrity_mpc.runlog import PHASES, RunLog
 
 NODE_NAME = 'experiment'
@@ -128,6 +137,9 @@ def _check_writable(output: str) -> None:
 # s: the scheduled torque is re-sent at least this often while samples pause (plant_sim's
 # external_torque_timeout is 0.5 s)
 _TORQUE_KEEPALIVE = 0.1
+# s: at the start and the end, wait at most this long for the loop nodes' next diagnostics
+# (published every second) so that the run's counters cover it all
+_LOOP_REPORT_WAIT = 1.5
 
 
 class ExperimentNode(Node):
@@ -238,6 +250,15 @@ class ExperimentNode(Node):
         self._ctrl_status = f'{params["controller"].rsplit("/", 1)[-1]}: MPC'
         self._ctrl_refused: int | None = None   # the controller's refused_references
         self._diag: dict[str, dict[str, str]] = {}
+        # loop quality: role -> values of its latest status, the baseline, receive times
+        self._loop_last: dict[str, dict[str, str]] = {}
+        self._loop_first: dict[str, dict[str, str]] = {}
+        self._loop_rx: dict[str, float] = {}
+        self._ready_at: float | None = None
+        self._pub_diag = self.create_publisher(DiagnosticArray, io.TOPIC_DIAGNOSTICS,
+                                               io.DIAGNOSTICS_QOS)
+        self.create_timer(1.0, self._publish_loop_status,
+                          clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._received = np.zeros(self._n, dtype=bool)
         self._end_wall: float | None = None
         self._step_ms: list[float] = []
@@ -263,7 +284,10 @@ class ExperimentNode(Node):
             missing = self._missing_nodes()
             if (self._last_js_t is not None and self._infos >= 3
                     and self._params.services_are_ready() and not missing):
-                self._start()
+                if self._ready_at is None:
+                    self._ready_at = time.monotonic()
+                if self._loop_reported_since(self._ready_at):
+                    self._start()
             elif time.monotonic() - self._t_wait0 > self._ready_timeout:
                 self.get_logger().error(
                     f'graph not up after {self._ready_timeout:g} s (joint_states: '
@@ -292,8 +316,18 @@ class ExperimentNode(Node):
             self._next_phase += 1
         if self._k_last >= self._n - 1 and self._end_wall is None:
             self._end_wall = time.monotonic()
-        if self._end_wall is not None and time.monotonic() - self._end_wall >= self._tail:
+        if (self._end_wall is not None and time.monotonic() - self._end_wall >= self._tail
+                and self._loop_reported_since(self._end_wall)):
             self._finish(1 if self._mode_refused or self._ref_refused else 0)
+
+    def _loop_reported_since(self, t0: float) -> bool:
+        """Return True once each loop node reported since ``t0`` (or 1.5 s passed).
+
+        A graph without one of them (hw_interface instead of plant_sim) waits the 1.5 s.
+        """
+        if time.monotonic() - t0 > _LOOP_REPORT_WAIT:
+            return True
+        return all(self._loop_rx.get(role, -math.inf) > t0 for role in ROLE_SUFFIXES)
 
     def _missing_nodes(self) -> list[str]:
         """Return the ``wait_for_nodes`` not yet subscribed to joint_states and reference."""
@@ -311,6 +345,7 @@ class ExperimentNode(Node):
         self._t_start_ns = self._last_js_ns + periods * int(round(self._ts * 1e9))
         self._t_start = self._t_start_ns * 1e-9
         self._k_last = -1
+        self._loop_first = {r: dict(v) for r, v in self._loop_last.items()}
         self.get_logger().info(f'graph up: experiment starts at rig time {self._t_start:.3f} s')
 
     def _publish_segment(self, i: int) -> None:
@@ -479,6 +514,10 @@ class ExperimentNode(Node):
                 continue
             vals['message'] = st.message
             self._diag[st.name] = vals
+            role = role_of(st.name)
+            if role is not None:
+                self._loop_last[role] = vals
+                self._loop_rx[role] = time.monotonic()
             if st.name == self._ctrl_status:
                 self._watch_references(vals)
 
@@ -496,6 +535,28 @@ class ExperimentNode(Node):
             self.get_logger().error(f'the controller refused a reference segment: {why}')
         self._ctrl_refused = refused
 
+    def loop(self) -> dict:
+        """Return the loop's figures since the start (:func:`loop_quality.loop_summary`)."""
+        lost = None
+        if self._t_start is not None:
+            k = min(self._k_last + 1, self._n)
+            lost = int(np.count_nonzero(~self._received[:k]))
+        return loop_summary(self._loop_first, self._loop_last, self._ts, lost)
+
+    def _publish_loop_status(self) -> None:
+        if self._t_start is None or self.done.done():
+            return
+        self._pub_diag.publish(io.diagnostic_array(self, [self._loop_status(self.loop())]))
+
+    def _loop_status(self, loop: dict):
+        why = degraded_reasons(loop)
+        level, text = ((io.WARN, 'degraded: ' + '; '.join(why)) if why else
+                       (io.OK, 'loop ran as designed'))
+        values = {k: v for k, v in loop.items() if not isinstance(v, (dict, list))}
+        values['experiment'] = self._exp.name
+        return io.diagnostic_status(f'{self.get_name()}: loop quality', 'experiment', level,
+                                    text, values)
+
     # --- the end ----------------------------------------------------------------------------
 
     def _finish(self, code: int, save: bool = True) -> None:
@@ -510,6 +571,10 @@ class ExperimentNode(Node):
             mismatch = self._torque_mismatch()
             filled = _fill_gaps(log, keep)
             log.deadline_misses = int(sum(ms > self._ts * 1e3 for ms in self._step_ms))
+            loop = self.loop()
+            degraded = degraded_reasons(loop)
+            with contextlib.suppress(RCLError):
+                self._pub_diag.publish(io.diagnostic_array(self, [self._loop_status(loop)]))
             log.meta.update({
                 'lost_samples': lost,
                 # which ones: a sample plant_sim never published (late tick, caught up) is
@@ -519,6 +584,8 @@ class ExperimentNode(Node):
                 'start_stamp_ns': self._t_start_ns,
                 'ext_torque_mismatch': mismatch,
                 'filled_rows': filled,
+                'loop': loop,
+                'degraded': degraded,
                 'mode_requests': self._mode_requests,
                 'mode_refused': self._mode_refused,
                 'reference_refused': self._ref_refused,
@@ -532,6 +599,9 @@ class ExperimentNode(Node):
             log.save_npz(self._output)
             self.get_logger().info(f'saved {self._output} ({self._n} samples, {lost} lost, '
                                    f'{log.deadline_misses} deadline misses)')
+            if degraded:
+                self.get_logger().error(f'{self._exp.name}: DEGRADED run, the loop did not run '
+                                        f'as designed: {"; ".join(degraded)}')
         self.exit_code = code
         self.done.set_result(code)
 

@@ -254,11 +254,22 @@ def is_stiffness_experiment(log: RunLog) -> bool:
     return log.experiment.startswith('stiffness') or bool(_phase_index(log, PHASE_STIFFNESS).size)
 
 
+def _loop_metrics(log: RunLog) -> dict[str, Any]:
+    """How the loop ran (graph runs, :mod:`tensegrity_mpc.loop_quality`); {} in lockstep."""
+    loop = log.meta.get('loop')
+    if not isinstance(loop, dict):
+        return {}
+    reasons = list(log.meta.get('degraded') or [])
+    return {'loop': loop, 'degraded': bool(reasons), 'degraded_reasons': reasons}
+
+
 def compute(log: RunLog) -> dict[str, Any]:
     """Metrics of one experiment run (one entry of ``metrics.json['experiments']``).
 
     Every run gets the tracking metrics (RMSE over the whole run incl. hold, on the measured
-    angle; static error over the last second; tension ranges; MPC timing). Runs with a
+    angle; static error over the last second; tension ranges; MPC timing; the largest motor
+    velocity command). A graph run also gets how its loop ran (``loop``) and whether it was
+    ``degraded`` (with ``degraded_reasons``). Runs with a
     stiffness phase (``stiffness_*``) also get the stiffness metrics of that phase.
     """
     if len(log) == 0:
@@ -291,6 +302,10 @@ def compute(log: RunLog) -> dict[str, Any]:
         'tau_min_n': lim.tau_min, 'tau_max_n': lim.tau_max,
     })
     out.update(_solve_stats(log))
+    cmd = np.asarray(log.data.get('motor_vel_cmd', np.zeros(0)), dtype=float)
+    cmd = np.abs(cmd[np.isfinite(cmd)])
+    out['motor_cmd_max_abs'] = float(cmd.max()) if cmd.size else None   # rad/s
+    out.update(_loop_metrics(log))
     if log.experiment == 'stiffness_probe':
         out['kind'] = 'probe'
         out.update(probe_metrics(log))

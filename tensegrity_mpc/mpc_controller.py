@@ -469,6 +469,7 @@ class MPCController(io.CountsRefusedSets, Node):
             'preview_chunks': self._previews.chunks_built,
             **self._rx_latency.summary('input_latency'),
             **self._tx_latency.summary('setpoint_latency'),
+            **io.scheduling_status(),
         }
         self._diag_drops = self._drops.count
         self._diag_softened = self._softened

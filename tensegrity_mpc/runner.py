@@ -46,6 +46,13 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument('--record', action='store_true',
                     help='graph mode: record one rosbag per experiment under OUT/bags/')
     ap.add_argument('--quiet', action='store_true', help='no progress output')
+    ap.add_argument('--fail-on-degraded', action='store_true',
+                    help='graph mode: exit 3 if a run was degraded (its loop did not keep its '
+                         'period: watchdog trips, controller holds, late commands, ...; '
+                         'metrics.json "degraded_reasons")')
+    ap.add_argument('--rt-priority', default=None, metavar='N',
+                    help='graph mode: SCHED_FIFO priority of the control-path nodes (1-99, '
+                         '0 = off; default: TENSEGRITY_RT_PRIORITY, else 50)')
     return ap
 
 
@@ -104,8 +111,10 @@ def table(metrics: dict) -> str:
     lines = [f'source: {metrics["source"]} (not hardware), formulation: '
              f'{metrics["formulation"]}',
              f'{"experiment":<16} {"RMSE deg":>9} {"paper MPC":>9} {"static deg":>10} '
-             f'{"tau min..max N":>15} {"solve p99 ms":>12}']
+             f'{"tau min..max N":>15} {"solve p99 ms":>12}  loop']
     for name, m in metrics['experiments'].items():
+        loop = ('' if 'degraded' not in m else
+                '  DEGRADED' if m['degraded'] else '  ok')
         tau = f'{f(m.get("tension_min_n"))}..{f(m.get("tension_max_n"))}'
         p99 = f(m.get('solve_ms_p99'), 3)
         if m.get('kind') == 'probe':
@@ -117,11 +126,16 @@ def table(metrics: dict) -> str:
             lines.append(f'{name:<16} K_theta {f(m["k_theta_start"], 3)} -> '
                          f'{f(m["k_theta_end"], 3)} N m/rad (paper {PAPER_K_THETA[0]} -> '
                          f'{PAPER_K_THETA[1]}), max dev {f(m.get("theta_max_dev_deg"), 3)} deg'
-                         f'  {tau:>15} {p99:>12}')
+                         f'  {tau:>15} {p99:>12}{loop}')
         else:
             paper = PAPER_RMSE_DEG.get(name, (None, None))[1]
             lines.append(f'{name:<16} {f(m.get("rmse_deg")):>9} {f(paper):>9} '
-                         f'{f(m.get("static_err_deg"), 3):>10} {tau:>15} {p99:>12}')
+                         f'{f(m.get("static_err_deg"), 3):>10} {tau:>15} {p99:>12}{loop}')
+    for name, m in metrics['experiments'].items():
+        if m.get('degraded'):
+            lines.append(f'DEGRADED {name}: the loop did not run as designed, its figures '
+                         f'measure the machine as much as the controller: '
+                         f'{"; ".join(m.get("degraded_reasons") or [])}')
     return '\n'.join(lines)
 
 
@@ -150,6 +164,8 @@ def _run_all(args: argparse.Namespace, names: list[str], formulation: str | None
         logs[name] = log
     wall = time.monotonic() - t0
     metrics = metrics_mod.summarise(logs)
+    metrics['degraded'] = sorted(n for n, m in metrics['experiments'].items()
+                                 if m.get('degraded'))
     metrics['runner'] = {'mode': mode, 'seed': args.seed, 'plant_profile': args.plant_profile,
                          'plant': None if args.lockstep else plant,
                          'wall_time_s': wall,
@@ -183,6 +199,17 @@ def main(argv: list[str] | None = None) -> int:
               '--lockstep)', file=sys.stderr)
         return 2
     plant = 'hw-emulated' if args.hw_emulated else 'sim'
+    if args.rt_priority is not None:
+        # the graph's nodes inherit this process's environment (graph_runner.ros_env)
+        try:
+            rt = int(args.rt_priority)
+        except ValueError:
+            rt = -1
+        if not 0 <= rt <= 99:
+            print(f'tensegrity-experiment: --rt-priority must be 0-99, got '
+                  f'{args.rt_priority!r}', file=sys.stderr)
+            return 2
+        os.environ['TENSEGRITY_RT_PRIORITY'] = str(rt) if rt else 'off'
     if not args.quiet:
         print(f'tensegrity-experiment: {", ".join(names)} ({mode}'
               f'{", " + plant if mode == "graph" else ""}, plant {args.plant_profile}, seed '
@@ -197,10 +224,20 @@ def main(argv: list[str] | None = None) -> int:
         report.write_report([(f, m) for f, m, _ in runs], {f: lg for f, _, lg in runs}, out)
         print(f'wrote {out}/report.md (torque and velocity side by side) and '
               f'{out}/<formulation>/metrics.json')
-        return 0
+        return _exit_code(args, [m for _, m, _ in runs])
     metrics, logs = _run_all(args, names, args.formulation, out, mode, plant, progress)
     if os.environ.get('TENSEGRITY_PRINT_METRICS'):
         print(json.dumps(metrics, indent=2))
+    return _exit_code(args, [metrics])
+
+
+def _exit_code(args: argparse.Namespace, metrics: list[dict]) -> int:
+    """0, or 3 with --fail-on-degraded when a run was degraded."""
+    degraded = [n for m in metrics for n in m.get('degraded', [])]
+    if degraded and args.fail_on_degraded:
+        print(f'tensegrity-experiment: degraded run(s): {", ".join(degraded)} '
+              '(--fail-on-degraded)', file=sys.stderr)
+        return 3
     return 0
 
 

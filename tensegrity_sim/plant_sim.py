@@ -186,6 +186,8 @@ class PlantSim(io.CountsRefusedSets, Node):
         self._k = 0                    # samples published
         self._late_ticks = 0
         self._dropped_periods = 0
+        self._held_periods = 0          # periods stepped without a fresh command
+        self._late_commands = 0         # commands that came after their sample's period
         self._tick_stats = io.TimingStats(self._ts)
         self._latency = io.LatencyWindow(LATENCY_WINDOW)
         # sample stamp -> first command at the actuator side (steady clock, due time of the
@@ -202,6 +204,7 @@ class PlantSim(io.CountsRefusedSets, Node):
         self._timer = self.create_timer(self._ts, self._tick, clock=steady)
         self._t0_ns = self.get_clock().now().nanoseconds
         self._s0 = time.monotonic()
+        self._steady_start = self._s0   # not re-anchored: the real-time factor's base
         self._publish_sample()
         self.create_timer(1.0, self._publish_diagnostics, clock=steady)
         self.get_logger().info(
@@ -310,6 +313,8 @@ class PlantSim(io.CountsRefusedSets, Node):
             now = time.monotonic()
             self._latency.append(now - self._last_pub_steady)
             self._stamp_latency.append(now - self._last_due)
+            if now - self._last_due > self._ts:
+                self._late_commands += 1
             self._latency_pending = False
         clamped = np.clip(cmd, -self._vmax, self._vmax)
         if np.any(clamped != cmd):
@@ -358,6 +363,8 @@ class PlantSim(io.CountsRefusedSets, Node):
                 self.get_logger().info('motor commands are back; watchdog cleared')
         else:
             self._cycles_without_cmd += 1
+            if self._have_cmd:
+                self._held_periods += 1     # this period runs on an old command (or none)
         if not self._have_cmd:
             return np.zeros(2)
         if self._cycles_without_cmd >= self._watchdog_cycles:
@@ -465,6 +472,11 @@ class PlantSim(io.CountsRefusedSets, Node):
             'dropped_inputs': self._drops.count, 'last_drop': self._drops.last_reason,
             'rejected_parameter_sets': self.rejected_parameter_sets,
             'late_ticks': self._late_ticks, 'dropped_periods': self._dropped_periods,
+            'held_periods': self._held_periods, 'late_commands': self._late_commands,
+            # simulated vs steady time since the first tick: the plant's real-time factor
+            # over any window is d(simulated_s) / d(elapsed_s) (dropped periods lower it)
+            'simulated_s': self._k * self._ts,
+            'elapsed_s': time.monotonic() - self._steady_start,
             'deadline_misses': self._tick_stats.misses,
             'tick_ms_last': self._tick_stats.last * 1e3, 'tick_ms_max': self._tick_stats.max * 1e3,
             'tension_guard_limited': self._guard_limited,
@@ -474,6 +486,7 @@ class PlantSim(io.CountsRefusedSets, Node):
         values.update(self._torque_in.counters())
         values.update(self.latency_summary())
         values.update(self._stamp_latency.summary('stamp_latency'))
+        values.update(io.scheduling_status())
         self._diag_counts = (self._late_ticks, self._drops.count, self._guard_limited,
                              self._swing_limited)
         self._torque_counts = (self._torque_in.clamped, self._torque_in.released)
