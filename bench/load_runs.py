@@ -155,7 +155,8 @@ def _table(rows: list[dict[str, Any]]) -> str:
            f'{"late %":>6} {"p99 ms":>7} {"load":>5}  flag']
     for r in rows:
         if 'rmse_deg' not in r:
-            out.append(f'{r["experiment"]:<10} {r["condition"]:<8} FAILED ({r.get("error", "")[:60]})')
+            out.append(f'{r["experiment"]:<10} {r["condition"]:<8} FAILED '
+                       f'({r.get("error", "")[:60]})')
             continue
 
         def f(v, fmt):

@@ -33,7 +33,7 @@ from tensegrity_mpc import ros_io as io
 
 
 def domain_range() -> tuple[int, int]:
-    """The domain ids this test run may use: ``TENSEGRITY_TEST_DOMAINS=LO-HI``, else 20-200.
+    """Return the domain ids this test run may use: ``TENSEGRITY_TEST_DOMAINS=LO-HI``, else 20-200.
 
     Several suites running at once on one machine (developers' worktrees) give each its own
     range, so that two graphs never share a domain by chance.
