@@ -19,6 +19,14 @@ its set-point linearly into the given one over ``recovery_time`` seconds, then f
 usual. A gap costs tracking, never a command far beyond what a trajectory needs. (A slew-rate
 limit instead would never end while the MPC asks for more than it allows: the rate-limited
 cascade went unstable after long outages.)
+
+A command that acts late weakens the loop's margin: with crossover ``k R kp`` (38 rad/s) a
+command applied one period late (the nominal case) leaves ~65 deg of phase margin, one applied
+four periods late ~15 deg, and beyond that the loop oscillates; on a starved graph it did.
+``step(..., delay_periods=D)``: the command will act ``D`` periods after its measurement
+(the node counts them from the measurement's age); ``kp`` and ``ki`` are divided by ``D``,
+which keeps the crossover times the delay, and so the margin, as designed. D = 1 (the
+default) is the loop as designed.
 """
 
 from __future__ import annotations
@@ -145,14 +153,15 @@ class TensionController:
 
     def step(self, tau_setpoint: np.ndarray, tau_measured: np.ndarray,
              velocity_feedforward: np.ndarray | None = None,
-             t: float | None = None) -> np.ndarray:
+             t: float | None = None, delay_periods: int = 1) -> np.ndarray:
         """Return the motor velocity command (rad/s, (2,)) for this period.
 
         ``velocity_feedforward`` (rad/s) is added before the limits, e.g. the cable velocity
         a plan predicts divided by R. Non-finite inputs stop the motors (zero command through
         the acceleration limit) and leave the integrators untouched. ``t`` (s), the
         measurement's time: a gap of more than ``recovery_gap_cycles`` periods since the last
-        step starts a recovery (module docstring).
+        step starts a recovery; ``delay_periods``: periods between the measurement and the
+        period this command acts in, the gains are divided by it (module docstring).
         """
         cfg = self.cfg
         sp = np.asarray(tau_setpoint, dtype=float).reshape(2)
@@ -179,7 +188,9 @@ class TensionController:
         self._prev_sp = sp
         i0, i1 = float(self._integral[0]), float(self._integral[1])
         e0, e1 = s0 - m0, s1 - m1
-        r0, r1 = cfg.kp * e0 + i0 + f0, cfg.kp * e1 + i1 + f1
+        slow = 1.0 / max(1, int(delay_periods))
+        kp, ki = cfg.kp * slow, cfg.ki * slow
+        r0, r1 = kp * e0 + i0 + f0, kp * e1 + i1 + f1
         if cfg.yield_at_limits:
             # A set-point on a limit means the MPC asks for more than the cables may give.
             # Servoing the tension back onto the limit would then cancel the springs'
@@ -200,8 +211,8 @@ class TensionController:
         # Back-calculation: while a limit cuts the output, bleed the integrator towards
         # what the limit allows instead of letting it wind up.
         aw = cfg.antiwindup_gain * cfg.ki / cfg.kp
-        self._integral[0] = i0 + self.ts * (cfg.ki * e0 + aw * (float(out[0]) - r0))
-        self._integral[1] = i1 + self.ts * (cfg.ki * e1 + aw * (float(out[1]) - r1))
+        self._integral[0] = i0 + self.ts * (ki * e0 + aw * (float(out[0]) - r0))
+        self._integral[1] = i1 + self.ts * (ki * e1 + aw * (float(out[1]) - r1))
         return out
 
     def _slewed(self, sp: np.ndarray, meas: np.ndarray) -> np.ndarray:

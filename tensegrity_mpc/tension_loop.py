@@ -11,7 +11,10 @@ stops the motors; it resumes, with a reset integrator, when set-points return. A
 stop, and after a gap in the measurements (more than ``recovery_gap_cycles`` periods: this
 process or the plant was starved), the loop restarts from the measured tension and blends into
 the set-point over ``recovery_time`` (``TensionController``, counted as ``recoveries``): the
-tension error a gap leaves behind costs tracking, not a command spike.
+tension error a gap leaves behind costs tracking, not a command spike. A measurement answered
+more than a period after its stamp (this process or the plant was late) means a command that
+acts late: the step runs with its gains divided by the periods of delay (``slowed_steps``),
+so that a late loop stays as damped as an on-time one.
 
 A set-point outside the tension limits ``[limits.tau_min, limits.tau_max]`` is clamped into
 them (counted as ``clamped_setpoints``, diagnostics WARN), so whatever the MPC publishes, the
@@ -55,6 +58,7 @@ SCHEMA = {
 }
 
 LATENCY_WINDOW = 20000
+MAX_DELAY_PERIODS = 10   # the gains are divided by at most this (a stale sample: a gap)
 
 
 class TensionLoop(io.CountsRefusedSets, Node):
@@ -91,6 +95,7 @@ class TensionLoop(io.CountsRefusedSets, Node):
         self._since_setpoint = 0         # measurements since the last set-point
         self._stopped = False
         self._stops = 0
+        self._slowed = 0                 # steps answered late, with reduced gains
         self._steps = 0
         self._late = 0
         self._cmd = np.zeros(2)
@@ -170,7 +175,13 @@ class TensionLoop(io.CountsRefusedSets, Node):
 
     def _step(self, s: io.JointSample, sp: np.ndarray) -> None:
         t0 = time.perf_counter()
-        cmd = np.asarray(self._tc.step(sp, s.tau, t=s.t), dtype=float)
+        # The command acts at the plant's first tick after it arrives: a measurement older
+        # than a period when it is answered means a command one or more periods late.
+        age = self._clock.now().nanoseconds * 1e-9 - s.t
+        delay = min(int(age / self._ts) + 1, MAX_DELAY_PERIODS) if age > self._ts else 1
+        if delay > 1:
+            self._slowed += 1
+        cmd = np.asarray(self._tc.step(sp, s.tau, t=s.t, delay_periods=delay), dtype=float)
         if not (math.isfinite(float(cmd[0])) and math.isfinite(float(cmd[1]))):
             self._drops.drop('tension controller output', f'not finite: {cmd.tolist()} '
                                                           '(controller reset)')
@@ -200,6 +211,7 @@ class TensionLoop(io.CountsRefusedSets, Node):
             level, text = io.OK, 'running'
         values = {'steps': self._steps, 'late_setpoints': self._late,
                   'recoveries': self._tc.recoveries, 'stops': self._stops,
+                  'slowed_steps': self._slowed,
                   'deadline_misses': self._step_stats.misses,
                   'step_ms_last': self._step_stats.last * 1e3,
                   'step_ms_max': self._step_stats.max * 1e3,
