@@ -186,3 +186,14 @@ def test_recover_restarts_from_the_measured_tension_and_config_checks_the_new_fi
         TensionControlConfig(recovery_gap_cycles=0.5)
     shipped = TensionControlConfig.from_params(load_params('tension_loop'))
     assert shipped.recovery_time == 0.1 and shipped.recovery_gap_cycles == 4
+
+
+def test_a_late_command_is_computed_with_the_gains_divided_by_its_delay():
+    a = TensionController(TensionControlConfig(), TS)
+    b = TensionController(TensionControlConfig(), TS)
+    c = TensionController(TensionControlConfig(kp=8.0 / 3, ki=80.0 / 3), TS)
+    for k in range(20):
+        sp, meas = [7.0, 5.0], [6.0 + 0.02 * k, 6.0 - 0.03 * k]
+        assert np.array_equal(a.step(sp, meas), b.step(sp, meas, delay_periods=1))
+        assert np.allclose(a.step(sp, meas, delay_periods=3), c.step(sp, meas), rtol=1e-12)
+        b.step(sp, meas, delay_periods=1)

@@ -1,0 +1,211 @@
+# SPDX-License-Identifier: Apache-2.0
+"""A busy rig PC (issue 18): the loop keeps its quality, or says loudly that it did not.
+
+In process (deterministic), the two causes of the violent runs of a starved graph. First,
+commands that act late: the tension loop's crossover (k R kp = 38 rad/s) leaves it ~65 deg of
+phase margin with the nominal one-period delay and none with three or four more, so a
+starved graph's loop oscillated (17-30 rad/s commands); the tension loop now divides its
+gains by the delay it sees. Second, gaps: the drives
+get no command for a while (the tension loop's process starved: the drives hold the last
+velocity for ``watchdog_cycles`` periods, then stop) while the MPC runs on; when commands
+come back, the tension loop faces the tension error the gap left. Servoing it at once (the
+loop before issue 18, ``recovery_time: 0``) commanded several times the idle peak; the
+recovery blend keeps it within twice the idle peak at a small cost in tracking.
+
+On the graph: both cores busy for the whole run (one ``while True: pass`` per CPU, nice 0),
+with and without real-time scheduling. With it (the default) the run keeps its idle quality;
+without it the commands stay bounded, and a run that lost accuracy is flagged as degraded.
+The idle references are the lockstep loop's (the graph on an idle machine is within a few
+hundredths of a degree of it).
+"""
+
+import dataclasses
+import os
+import subprocess
+import sys
+
+from graph_probe import fresh_domain_id
+import numpy as np
+import pytest
+
+from tensegrity_mpc.closed_loop import _exp_kwargs, build_stack, ClosedLoop, reference_of
+from tensegrity_mpc.experiments import get_experiment
+
+WATCHDOG = 5        # plant_sim.watchdog_cycles
+
+
+def _run_with_drive_outages(outages, recovery_time=None, name='track_5s'):
+    """Lockstep loop where the drives get no command in ``outages`` [(k0, periods)].
+
+    Return (RMSE deg, largest motor command rad/s).
+    """
+    s = build_stack()
+    if recovery_time is not None:
+        s.tension.cfg = dataclasses.replace(s.tension.cfg, recovery_time=recovery_time)
+    exp = get_experiment(name, s.p, s.limits, **_exp_kwargs(s))
+    n = int(round(exp.duration / s.ts))
+    s.plant.reset_equilibrium(exp.theta0, np.asarray(exp.tau0, dtype=float))
+    s.mpc.request_mode(exp.phases[0].mode)
+    seg = exp.segments[0]
+    loop = ClosedLoop(s)
+    loop._clamped = 0
+    previews = loop._segment_previews(reference_of(seg), seg, exp, 0)
+    out = {k for k0, m in outages for k in range(k0, k0 + m)}
+    held, since, ref_now = np.zeros(2), 0, previews[0]
+    err, peak = [], 0.0
+    for k in range(n):
+        meas = s.plant.measure()
+        err.append(meas.theta - ref_now[2])
+        x_ref = previews[k + 1:k + 1 + s.mpc.hp]
+        ref_now = x_ref[0]
+        x_hat = s.estimator.update(meas.t, meas.theta, meas.rho, meas.rho_dot, meas.tau)
+        res = s.mpc.step(x_hat, x_ref, meas.tau, s.estimator.bias_torque)
+        if k in out:
+            # the tension loop's process is starved: no step, the drives hold, then stop
+            since += 1
+            applied = held if since < WATCHDOG else np.zeros(2)
+        else:
+            held = s.tension.step(res.tension_setpoint, meas.tau, t=meas.t)
+            since, applied = 0, held
+        peak = max(peak, float(np.max(np.abs(applied))))
+        s.plant.step(np.asarray(applied, dtype=float))
+    return float(np.degrees(np.sqrt(np.mean(np.square(err))))), peak
+
+
+@pytest.fixture(scope='module')
+def lockstep_idle():
+    return _run_with_drive_outages([])
+
+
+def test_a_drive_outage_costs_tracking_not_a_command_spike(lockstep_idle):
+    rmse0, peak0 = lockstep_idle
+    # six outages of 40 periods (0.28 s) during the 5 s trajectory
+    outages = [(k, 40) for k in range(100, 900, 150)]
+    rmse_old, peak_old = _run_with_drive_outages(outages, recovery_time=0.0)
+    rmse, peak = _run_with_drive_outages(outages)
+    print(f'idle RMSE {rmse0:.3f} deg, peak {peak0:.2f} rad/s; outages: servo at once '
+          f'{rmse_old:.3f} deg, {peak_old:.2f} rad/s; recovery {rmse:.3f} deg, {peak:.2f} rad/s')
+    assert peak_old > 3.0 * peak0            # the cause: the spike the issue measured
+    assert peak <= 2.0 * peak0               # the fix: bounded ...
+    assert rmse <= 1.2 * rmse_old            # ... at no real cost in tracking
+    assert rmse > rmse0                      # (a gap does cost accuracy)
+
+
+def test_without_gaps_the_recovery_changes_nothing(lockstep_idle):
+    assert _run_with_drive_outages([], recovery_time=0.0) == lockstep_idle
+
+
+def _run_with_late_commands(delay, window, scale_gains, name='track_5s'):
+    """Lockstep loop whose motor commands act ``delay`` periods late in ``window`` (k0, k1).
+
+    As on a starved graph: every command still comes, but after its period. The tension
+    loop is told the delay (``delay_periods``, what the node counts from the measurement's
+    age) when ``scale_gains``. Return (RMSE deg, largest motor command rad/s).
+    """
+    s = build_stack()
+    exp = get_experiment(name, s.p, s.limits, **_exp_kwargs(s))
+    n = int(round(exp.duration / s.ts))
+    s.plant.reset_equilibrium(exp.theta0, np.asarray(exp.tau0, dtype=float))
+    s.mpc.request_mode(exp.phases[0].mode)
+    seg = exp.segments[0]
+    loop = ClosedLoop(s)
+    loop._clamped = 0
+    previews = loop._segment_previews(reference_of(seg), seg, exp, 0)
+    pending = []                   # (period it acts in, command)
+    applied, ref_now = np.zeros(2), previews[0]
+    err, peak = [], 0.0
+    for k in range(n):
+        meas = s.plant.measure()
+        err.append(meas.theta - ref_now[2])
+        x_ref = previews[k + 1:k + 1 + s.mpc.hp]
+        ref_now = x_ref[0]
+        x_hat = s.estimator.update(meas.t, meas.theta, meas.rho, meas.rho_dot, meas.tau)
+        res = s.mpc.step(x_hat, x_ref, meas.tau, s.estimator.bias_torque)
+        d = delay if window[0] <= k < window[1] else 1
+        cmd = s.tension.step(res.tension_setpoint, meas.tau,
+                             delay_periods=d if scale_gains else 1)
+        pending.append((k + d, cmd))
+        due = [c for kk, c in pending if kk <= k + 1]
+        if due:
+            applied = due[-1]           # the newest command that has arrived (ZOH)
+        pending = [(kk, c) for kk, c in pending if kk > k + 1]
+        peak = max(peak, float(np.max(np.abs(applied))))
+        s.plant.step(np.asarray(applied, dtype=float))
+    return float(np.degrees(np.sqrt(np.mean(np.square(err))))), peak
+
+
+def test_late_commands_made_the_tension_loop_oscillate_and_slower_gains_keep_it_damped(
+        lockstep_idle):
+    # The root cause of the violent starts: commands acting 3 periods late for 2.1 s.
+    rmse0, peak0 = lockstep_idle
+    rmse_old, peak_old = _run_with_late_commands(3, (100, 400), scale_gains=False)
+    rmse, peak = _run_with_late_commands(3, (100, 400), scale_gains=True)
+    print(f'idle RMSE {rmse0:.3f} deg, peak {peak0:.2f} rad/s; commands 3 periods late: gains '
+          f'as designed {rmse_old:.3f} deg, {peak_old:.2f} rad/s; divided by the delay '
+          f'{rmse:.3f} deg, {peak:.2f} rad/s')
+    assert peak_old > 5.0 * peak0 and rmse_old > 3.0 * rmse0     # violent, as measured
+    assert peak <= 1.2 * peak0 and rmse <= 1.2 * rmse0           # as if on time
+
+
+# --- on the graph, both cores busy ---------------------------------------------------------
+
+def _can_rt():
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+    except (OSError, AttributeError):
+        return False
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    return True
+
+
+@pytest.fixture
+def busy_cores():
+    hogs = [subprocess.Popen([sys.executable, '-c', 'while True: pass'])
+            for _ in range(os.cpu_count() or 2)]
+    yield
+    for h in hogs:
+        h.kill()
+        h.wait()
+
+
+@pytest.fixture(scope='module')
+def idle_track_1s():
+    from tensegrity_mpc import metrics
+    from tensegrity_mpc.closed_loop import run_lockstep
+    m = metrics.compute(run_lockstep('track_1s'))
+    return m['rmse_deg'], m['motor_cmd_max_abs']
+
+
+def _graph_run(tmp_path, monkeypatch, rt):
+    from tensegrity_mpc import metrics
+    from tensegrity_mpc.graph_runner import run_graph_experiment
+    monkeypatch.setenv('TENSEGRITY_RT_PRIORITY', rt)
+    log = run_graph_experiment('track_1s', tmp_path, domain_id=fresh_domain_id())
+    m = metrics.compute(log)
+    print(f'RT {rt}: RMSE {m["rmse_deg"]:.3f} deg, peak {m["motor_cmd_max_abs"]:.2f} rad/s, '
+          f'degraded {m["degraded_reasons"]}, scheduling {m["loop"]["scheduling"]}')
+    return m
+
+
+@pytest.mark.graph
+@pytest.mark.slow
+@pytest.mark.skipif(not _can_rt(), reason='SCHED_FIFO not allowed here')
+def test_with_real_time_scheduling_a_busy_machine_keeps_the_idle_quality(
+        tmp_path, monkeypatch, idle_track_1s, busy_cores):
+    rmse0, peak0 = idle_track_1s
+    m = _graph_run(tmp_path, monkeypatch, '50')
+    assert set(m['loop']['scheduling'].values()) == {'SCHED_FIFO 50, memory locked'}
+    assert m['rmse_deg'] <= 1.2 * rmse0
+    assert m['motor_cmd_max_abs'] <= 1.2 * peak0
+
+
+@pytest.mark.graph
+@pytest.mark.slow
+def test_without_it_the_commands_stay_bounded_and_a_run_that_lost_accuracy_is_flagged(
+        tmp_path, monkeypatch, idle_track_1s, busy_cores):
+    rmse0, peak0 = idle_track_1s
+    m = _graph_run(tmp_path, monkeypatch, 'off')
+    assert set(m['loop']['scheduling'].values()) == {'SCHED_OTHER 0'}
+    assert m['motor_cmd_max_abs'] <= 2.0 * peak0
+    if m['rmse_deg'] > 1.2 * rmse0:
+        assert m['degraded'], m['loop']
