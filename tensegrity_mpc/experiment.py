@@ -5,7 +5,9 @@ This is how a user scripts the paper's protocol on the rig (``ros2 run tensegrit
 experiment --ros-args -p experiment:=track_5s``):
 
 1. wait until the graph runs (``joint_states`` and ``mpc_controller/step_info`` flowing, the
-   controller's parameter services up), then fix the experiment's start at the stamp of the
+   controller's parameter services up) and its loop has settled (between two reports of
+   plant_sim, mpc_controller and tension_loop in ``/diagnostics`` the loop ran as designed,
+   see 5.; at most 10 s), then fix the experiment's start at the stamp of the
    latest sample plus ``start_delay`` (rounded to whole sample periods, so that sample k of
    the run is stamped exactly start + k Ts, as the bag analysis aligns it); with
    ``wait_for_nodes`` (comma-separated, e.g. ``recorder``) also wait until those nodes
@@ -140,6 +142,7 @@ _TORQUE_KEEPALIVE = 0.1
 # s: at the start and the end, wait at most this long for the loop nodes' next diagnostics
 # (published every second) so that the run's counters cover it all
 _LOOP_REPORT_WAIT = 1.5
+_SETTLE_TIMEOUT = 10.0     # s: start at most this long after the graph is up
 
 
 class ExperimentNode(Node):
@@ -255,6 +258,7 @@ class ExperimentNode(Node):
         self._loop_first: dict[str, dict[str, str]] = {}
         self._loop_rx: dict[str, float] = {}
         self._ready_at: float | None = None
+        self._settle_base: tuple[dict, float] | None = None
         self._pub_diag = self.create_publisher(DiagnosticArray, io.TOPIC_DIAGNOSTICS,
                                                io.DIAGNOSTICS_QOS)
         self.create_timer(1.0, self._publish_loop_status,
@@ -286,7 +290,7 @@ class ExperimentNode(Node):
                     and self._params.services_are_ready() and not missing):
                 if self._ready_at is None:
                     self._ready_at = time.monotonic()
-                if self._loop_reported_since(self._ready_at):
+                if self._loop_settled():
                     self._start()
             elif time.monotonic() - self._t_wait0 > self._ready_timeout:
                 self.get_logger().error(
@@ -319,6 +323,32 @@ class ExperimentNode(Node):
         if (self._end_wall is not None and time.monotonic() - self._end_wall >= self._tail
                 and self._loop_reported_since(self._end_wall)):
             self._finish(1 if self._mode_refused or self._ref_refused else 0)
+
+    def _loop_settled(self) -> bool:
+        """Return True once the loop ran as designed between two reports of its nodes.
+
+        The first steps of a fresh graph are slow (imports, first solves, DDS discovery): a
+        trajectory started then began on a loop that was not keeping its period yet. Waits
+        at most ``_SETTLE_TIMEOUT`` s, then starts anyway (the run is then flagged).
+        """
+        if self._settle_base is None:
+            if self._loop_reported_since(self._ready_at):
+                self._settle_base = ({r: dict(v) for r, v in self._loop_last.items()},
+                                     time.monotonic())
+            return False
+        base, t_base = self._settle_base
+        if not self._loop_reported_since(t_base):
+            return False
+        why = degraded_reasons(loop_summary(base, self._loop_last, self._ts))
+        if not why:
+            return True
+        if time.monotonic() - self._ready_at > _SETTLE_TIMEOUT:
+            self.get_logger().warning(f'the loop has not settled after {_SETTLE_TIMEOUT:g} s '
+                                      f'({"; ".join(why)}): starting anyway')
+            return True
+        self._settle_base = ({r: dict(v) for r, v in self._loop_last.items()},
+                             time.monotonic())
+        return False
 
     def _loop_reported_since(self, t0: float) -> bool:
         """Return True once each loop node reported since ``t0`` (or 1.5 s passed).

@@ -189,11 +189,12 @@ def test_recover_restarts_from_the_measured_tension_and_config_checks_the_new_fi
 
 
 def test_a_late_command_is_computed_with_the_gains_divided_by_its_delay():
-    a = TensionController(TensionControlConfig(), TS)
-    b = TensionController(TensionControlConfig(), TS)
-    c = TensionController(TensionControlConfig(kp=8.0 / 3, ki=80.0 / 3), TS)
+    plain = TensionController(TensionControlConfig(), TS)
+    on_time = TensionController(TensionControlConfig(), TS)
+    late = TensionController(TensionControlConfig(), TS)
+    third = TensionController(TensionControlConfig(kp=8.0 / 3, ki=80.0 / 3), TS)
     for k in range(20):
         sp, meas = [7.0, 5.0], [6.0 + 0.02 * k, 6.0 - 0.03 * k]
-        assert np.array_equal(a.step(sp, meas), b.step(sp, meas, delay_periods=1))
-        assert np.allclose(a.step(sp, meas, delay_periods=3), c.step(sp, meas), rtol=1e-12)
-        b.step(sp, meas, delay_periods=1)
+        assert np.array_equal(plain.step(sp, meas), on_time.step(sp, meas, delay_periods=1))
+        assert np.allclose(late.step(sp, meas, delay_periods=3), third.step(sp, meas),
+                           rtol=1e-12)
