@@ -81,8 +81,10 @@ def summary_rows(out_dir: Path) -> list[list[Any]]:
                 continue
             rows.append([f'Graph {label}: latency p99, ms / misses',
                          f'{c["latency_ms"]["p99"]} / {c["deadline_misses"]}',
-                         '<= 3 / 0' if not c['cpu_hog'] else 'report', c['target_met']
-                         if not c['cpu_hog'] else '', c['load']['contaminated']])
+                         # with real-time priority the hog must not matter (issue 18)
+                         '<= 3 / 0' if not c['cpu_hog'] or c.get('rt_priority') else 'report',
+                         c['target_met'] if not c['cpu_hog'] or c.get('rt_priority') else '',
+                         c['load']['contaminated']])
     return rows
 
 
@@ -215,9 +217,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.quick:
             cmd.append('--quick')
         if name == 'loop_latency':
-            # SingleThreadedExecutor vs EventsExecutor, and EventsExecutor at SCHED_FIFO 10
-            # (what a rig would run; unprivileged, the row says rt_applied false).
-            cmd += ['--rt', '0', '10']
+            # SingleThreadedExecutor vs EventsExecutor at normal priority, and EventsExecutor
+            # at SCHED_FIFO 50 (the nodes' default since issue 18, what a rig runs;
+            # unprivileged, the row says rt_applied false).
+            cmd += ['--rt', '0', '50']
             if args.duration is not None:
                 cmd += ['--duration', str(args.duration)]
         print(f'== {name} ({" ".join(cmd[1:])})', flush=True)

@@ -294,8 +294,8 @@ def run_config(executor: str, hog: bool, duration: float, domain_id: int,
     env_extra = {'TENSEGRITY_EXECUTOR': executor}
     if nice:
         env_extra['TENSEGRITY_NICE'] = str(nice)
-    if rt:
-        env_extra['TENSEGRITY_RT_PRIORITY'] = str(rt)
+    # rt 0: SCHED_OTHER explicitly (the nodes' default is SCHED_FIFO 50 since issue 18)
+    env_extra['TENSEGRITY_RT_PRIORITY'] = str(rt) if rt else 'off'
     env_extra['TENSEGRITY_CPUS'] = cpus
     graph = Graph(wdir, domain_id=domain_id, env_extra=env_extra)
     assert graph.env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
