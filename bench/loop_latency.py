@@ -69,7 +69,11 @@ _HOG = ('import time\n'
 def _domain_ids(n: int) -> list[int]:
     """Return n distinct domain ids, none equal to the caller's ROS_DOMAIN_ID."""
     own = os.environ.get('ROS_DOMAIN_ID')
-    pool = [d for d in range(101, 231) if str(d) != own]
+    lo, hi = 101, 230
+    spec = os.environ.get('TENSEGRITY_TEST_DOMAINS', '')     # LO-HI: a range of one's own
+    if spec.count('-') == 1 and all(p.strip().isdigit() for p in spec.split('-')):
+        lo, hi = (int(p) for p in spec.split('-'))
+    pool = [d for d in range(lo, hi + 1) if str(d) != own]
     return random.SystemRandom().sample(pool, n)
 
 

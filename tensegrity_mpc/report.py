@@ -222,10 +222,41 @@ def markdown(runs: list[Run], figures: Sequence[str] = ()) -> str:
                 _fmt(_get(r, e, 'deadline_ms'), 1),
                 _fmt(_get(r, e, 'deadline_misses'))])
     lines += _table(header, rows) + ['']
+    lines += _loop_lines(runs, exps)
     if figures:
         lines += ['## Figures', ''] + [f'![{Path(f).stem}]({Path(f).name})' for f in figures]
         lines.append('')
     return '\n'.join(lines)
+
+
+def _loop_lines(runs: list[Run], exps: list[str]) -> list[str]:
+    """Return the loop-quality table of graph runs (issue 18); none for lockstep runs."""
+    rows = []
+    for e in exps:
+        for r in runs:
+            m = r.metrics.get('experiments', {}).get(e)
+            if not m or 'degraded' not in m:
+                continue
+            lp = m.get('loop') or {}
+            late = lp.get('late_command_fraction')
+            rows.append([
+                e, r.label, '**DEGRADED**' if m['degraded'] else 'ok',
+                _fmt(lp.get('real_time_factor'), 3),
+                '-' if late is None else f'{100 * late:.1f} %',
+                f"{_fmt(lp.get('command_latency_p99_ms'), 1)} / "
+                f"{_fmt(lp.get('sample_time_ms'), 0)}",
+                _fmt(lp.get('watchdog_trips')), _fmt(lp.get('controller_holds')),
+                _fmt(lp.get('tension_loop_recoveries')),
+                '; '.join(m.get('degraded_reasons') or []) or '-'])
+    if not rows:
+        return []
+    header = ['experiment', 'run', 'loop', 'plant x real time', 'commands late',
+              'latency p99 / period (ms)', 'watchdog trips', 'controller holds',
+              'gap recoveries', 'why']
+    return (['## Loop quality (graph runs)', '',
+             'A degraded run did not keep its period (a busy machine): its figures measure the '
+             'machine as much as the controller. Thresholds: tensegrity_mpc/loop_quality.py.',
+             ''] + _table(header, rows) + [''])
 
 
 # --- figures ---------------------------------------------------------------------------------
