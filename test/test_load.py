@@ -34,6 +34,33 @@ from tensegrity_mpc.experiments import get_experiment
 WATCHDOG = 5        # plant_sim.watchdog_cycles
 
 
+def _closed_loop(s, name, actuate):
+    """Run experiment ``name`` on stack ``s`` in lockstep; return (RMSE deg, peak rad/s).
+
+    ``actuate(k, meas, res)`` returns the command the drives apply in period k.
+    """
+    exp = get_experiment(name, s.p, s.limits, **_exp_kwargs(s))
+    s.plant.reset_equilibrium(exp.theta0, np.asarray(exp.tau0, dtype=float))
+    s.mpc.request_mode(exp.phases[0].mode)
+    seg = exp.segments[0]
+    loop = ClosedLoop(s)
+    loop._clamped = 0
+    previews = loop._segment_previews(reference_of(seg), seg, exp, 0)
+    ref_now = previews[0]
+    err, peak = [], 0.0
+    for k in range(int(round(exp.duration / s.ts))):
+        meas = s.plant.measure()
+        err.append(meas.theta - ref_now[2])
+        x_ref = previews[k + 1:k + 1 + s.mpc.hp]
+        ref_now = x_ref[0]
+        x_hat = s.estimator.update(meas.t, meas.theta, meas.rho, meas.rho_dot, meas.tau)
+        res = s.mpc.step(x_hat, x_ref, meas.tau, s.estimator.bias_torque)
+        applied = actuate(k, meas, res)
+        peak = max(peak, float(np.max(np.abs(applied))))
+        s.plant.step(np.asarray(applied, dtype=float))
+    return float(np.degrees(np.sqrt(np.mean(np.square(err))))), peak
+
+
 def _run_with_drive_outages(outages, recovery_time=None, name='track_5s'):
     """Lockstep loop where the drives get no command in ``outages`` [(k0, periods)].
 
@@ -42,34 +69,18 @@ def _run_with_drive_outages(outages, recovery_time=None, name='track_5s'):
     s = build_stack()
     if recovery_time is not None:
         s.tension.cfg = dataclasses.replace(s.tension.cfg, recovery_time=recovery_time)
-    exp = get_experiment(name, s.p, s.limits, **_exp_kwargs(s))
-    n = int(round(exp.duration / s.ts))
-    s.plant.reset_equilibrium(exp.theta0, np.asarray(exp.tau0, dtype=float))
-    s.mpc.request_mode(exp.phases[0].mode)
-    seg = exp.segments[0]
-    loop = ClosedLoop(s)
-    loop._clamped = 0
-    previews = loop._segment_previews(reference_of(seg), seg, exp, 0)
     out = {k for k0, m in outages for k in range(k0, k0 + m)}
-    held, since, ref_now = np.zeros(2), 0, previews[0]
-    err, peak = [], 0.0
-    for k in range(n):
-        meas = s.plant.measure()
-        err.append(meas.theta - ref_now[2])
-        x_ref = previews[k + 1:k + 1 + s.mpc.hp]
-        ref_now = x_ref[0]
-        x_hat = s.estimator.update(meas.t, meas.theta, meas.rho, meas.rho_dot, meas.tau)
-        res = s.mpc.step(x_hat, x_ref, meas.tau, s.estimator.bias_torque)
+    state = {'held': np.zeros(2), 'since': 0}
+
+    def actuate(k, meas, res):
         if k in out:
             # the tension loop's process is starved: no step, the drives hold, then stop
-            since += 1
-            applied = held if since < WATCHDOG else np.zeros(2)
-        else:
-            held = s.tension.step(res.tension_setpoint, meas.tau, t=meas.t)
-            since, applied = 0, held
-        peak = max(peak, float(np.max(np.abs(applied))))
-        s.plant.step(np.asarray(applied, dtype=float))
-    return float(np.degrees(np.sqrt(np.mean(np.square(err))))), peak
+            state['since'] += 1
+            return state['held'] if state['since'] < WATCHDOG else np.zeros(2)
+        state['held'] = s.tension.step(res.tension_setpoint, meas.tau, t=meas.t)
+        state['since'] = 0
+        return state['held']
+    return _closed_loop(s, name, actuate)
 
 
 @pytest.fixture(scope='module')
@@ -103,35 +114,19 @@ def _run_with_late_commands(delay, window, scale_gains, name='track_5s'):
     age) when ``scale_gains``. Return (RMSE deg, largest motor command rad/s).
     """
     s = build_stack()
-    exp = get_experiment(name, s.p, s.limits, **_exp_kwargs(s))
-    n = int(round(exp.duration / s.ts))
-    s.plant.reset_equilibrium(exp.theta0, np.asarray(exp.tau0, dtype=float))
-    s.mpc.request_mode(exp.phases[0].mode)
-    seg = exp.segments[0]
-    loop = ClosedLoop(s)
-    loop._clamped = 0
-    previews = loop._segment_previews(reference_of(seg), seg, exp, 0)
-    pending = []                   # (period it acts in, command)
-    applied, ref_now = np.zeros(2), previews[0]
-    err, peak = [], 0.0
-    for k in range(n):
-        meas = s.plant.measure()
-        err.append(meas.theta - ref_now[2])
-        x_ref = previews[k + 1:k + 1 + s.mpc.hp]
-        ref_now = x_ref[0]
-        x_hat = s.estimator.update(meas.t, meas.theta, meas.rho, meas.rho_dot, meas.tau)
-        res = s.mpc.step(x_hat, x_ref, meas.tau, s.estimator.bias_torque)
+    state = {'pending': [], 'applied': np.zeros(2)}     # pending: (period it acts in, cmd)
+
+    def actuate(k, meas, res):
         d = delay if window[0] <= k < window[1] else 1
         cmd = s.tension.step(res.tension_setpoint, meas.tau,
                              delay_periods=d if scale_gains else 1)
-        pending.append((k + d, cmd))
-        due = [c for kk, c in pending if kk <= k + 1]
+        state['pending'].append((k + d, cmd))
+        due = [c for kk, c in state['pending'] if kk <= k + 1]
         if due:
-            applied = due[-1]           # the newest command that has arrived (ZOH)
-        pending = [(kk, c) for kk, c in pending if kk > k + 1]
-        peak = max(peak, float(np.max(np.abs(applied))))
-        s.plant.step(np.asarray(applied, dtype=float))
-    return float(np.degrees(np.sqrt(np.mean(np.square(err))))), peak
+            state['applied'] = due[-1]       # the newest command that has arrived (ZOH)
+        state['pending'] = [(kk, c) for kk, c in state['pending'] if kk > k + 1]
+        return state['applied']
+    return _closed_loop(s, name, actuate)
 
 
 def test_late_commands_made_the_tension_loop_oscillate_and_slower_gains_keep_it_damped(
