@@ -96,6 +96,8 @@ class TensionLoop(io.CountsRefusedSets, Node):
         self._stopped = False
         self._stops = 0
         self._slowed = 0                 # steps answered late, with reduced gains
+        self._offset_min = self._offset_prev = math.inf   # least receive - stamp (s)
+        self._offset_n = 0
         self._steps = 0
         self._late = 0
         self._cmd = np.zeros(2)
@@ -177,8 +179,7 @@ class TensionLoop(io.CountsRefusedSets, Node):
         t0 = time.perf_counter()
         # The command acts at the plant's first tick after it arrives: a measurement older
         # than a period when it is answered means a command one or more periods late.
-        age = self._clock.now().nanoseconds * 1e-9 - s.t
-        delay = min(int(age / self._ts) + 1, MAX_DELAY_PERIODS) if age > self._ts else 1
+        delay = self._delay_periods(self._clock.now().nanoseconds * 1e-9 - s.t)
         if delay > 1:
             self._slowed += 1
         cmd = np.asarray(self._tc.step(sp, s.tau, t=s.t, delay_periods=delay), dtype=float)
@@ -193,6 +194,23 @@ class TensionLoop(io.CountsRefusedSets, Node):
         self._latency.append(self._clock.now().nanoseconds * 1e-9 - s.t)
         self._cmd = cmd
         self._steps += 1
+
+    def _delay_periods(self, offset: float) -> int:
+        """Return the periods between a measurement and the period its command acts in.
+
+        ``offset``: receive time minus stamp. Its least value over the last ~2000 samples is
+        the stream's own latency; outside [0, Ts] it is a sender on another time base (a
+        clock offset, sim time), whose samples then read as on time, not as late for good.
+        """
+        if not math.isfinite(offset):
+            return 1
+        self._offset_min = min(self._offset_min, offset)
+        self._offset_n += 1
+        if self._offset_n >= 1000:
+            self._offset_prev, self._offset_min, self._offset_n = self._offset_min, offset, 0
+        base = min(self._offset_min, self._offset_prev)
+        age = offset - base + (base if 0.0 <= base <= self._ts else 0.0)
+        return min(int(age / self._ts) + 1, MAX_DELAY_PERIODS) if age > self._ts else 1
 
     def latency_summary(self) -> dict:
         """Return measurement-stamp -> command latency statistics (ms)."""

@@ -204,3 +204,20 @@ def test_without_it_the_commands_stay_bounded_and_a_run_that_lost_accuracy_is_fl
     assert m['motor_cmd_max_abs'] <= 2.0 * peak0
     if m['rmse_deg'] > 1.2 * rmse0:
         assert m['degraded'], m['loop']
+
+
+def test_the_tension_loop_counts_the_periods_a_command_is_late_on_any_time_base():
+    import math
+    from types import SimpleNamespace
+    from tensegrity_mpc.tension_loop import TensionLoop
+
+    def node():
+        return SimpleNamespace(_ts=0.007, _offset_min=math.inf, _offset_prev=math.inf,
+                               _offset_n=0)
+    n = node()
+    # receive - stamp: 2 ms on time, 9 ms one period late, 30 ms four periods late
+    assert [TensionLoop._delay_periods(n, x) for x in (0.002, 0.003, 0.009, 0.03, 0.002)] == [
+        1, 1, 2, 5, 1]
+    n = node()      # a sender 1e9 s off this clock: only the lateness against the stream
+    assert [TensionLoop._delay_periods(n, 1e9 + x) for x in (0.0, 0.002, 0.009, 0.02)] == [
+        1, 1, 2, 3]
