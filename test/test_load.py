@@ -209,6 +209,7 @@ def test_without_it_the_commands_stay_bounded_and_a_run_that_lost_accuracy_is_fl
 def test_the_tension_loop_counts_the_periods_a_command_is_late_on_any_time_base():
     import math
     from types import SimpleNamespace
+
     from tensegrity_mpc.tension_loop import TensionLoop
 
     def node():
