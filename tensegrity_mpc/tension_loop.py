@@ -97,6 +97,8 @@ class TensionLoop(io.CountsRefusedSets, Node):
         self._stops = 0
         self._slowed = 0                 # steps answered late, with reduced gains
         self._offset_min = self._offset_prev = math.inf   # least receive - stamp (s)
+        # False: commands never count as late (a synchronous in-process loop, tests)
+        self.measure_lateness = True
         self._offset_n = 0
         self._steps = 0
         self._late = 0
@@ -179,7 +181,8 @@ class TensionLoop(io.CountsRefusedSets, Node):
         t0 = time.perf_counter()
         # The command acts at the plant's first tick after it arrives: a measurement older
         # than a period when it is answered means a command one or more periods late.
-        delay = self._delay_periods(self._clock.now().nanoseconds * 1e-9 - s.t)
+        delay = (self._delay_periods(self._clock.now().nanoseconds * 1e-9 - s.t)
+                 if self.measure_lateness else 1)
         if delay > 1:
             self._slowed += 1
         cmd = np.asarray(self._tc.step(sp, s.tau, t=s.t, delay_periods=delay), dtype=float)

@@ -220,6 +220,9 @@ class InProcessLoop:
         self.plant = PlantSim(context=ctx, parameter_overrides=list(plant_overrides))
         self.mpc = MPCController(context=ctx, parameter_overrides=list(mpc_overrides))
         self.loop = TensionLoop(context=ctx, parameter_overrides=list(loop_overrides))
+        # Synchronous: every command acts in the next period, however long the test machine
+        # took for it (stamps then drift from the wall clock): none is late.
+        self.loop.measure_lateness = False
         self._wire()
 
     def _wire(self) -> None:
