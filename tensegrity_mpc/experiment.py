@@ -683,7 +683,7 @@ def _fill_gaps(log: RunLog, keep_nan: tuple[str, ...] = ()) -> dict[str, int]:
 def main(args: list[str] | None = None) -> int:
     """Run the experiment node (``ros2 run tensegrity_mpc experiment``); exit code 0 = ok."""
     limit_blas_threads()
-    return io.run_node(ExperimentNode, args)
+    return io.run_node(ExperimentNode, args, NODE_NAME)
 
 
 if __name__ == '__main__':

@@ -785,6 +785,11 @@ DEFAULT_EXECUTOR = 'events'   # measured in doc/ros.md
 # controller manager); every other process (experiment, recorder) stays SCHED_OTHER.
 RT_NODES = frozenset({'plant_sim', 'hw_interface', 'mpc_controller', 'tension_loop'})
 DEFAULT_RT_PRIORITY = 50    # ros2_control's default; below the kernel's IRQ threads (50 on RT)
+# The experiment logs every sample and sends the simulated external torque per sample: it
+# runs real-time too, 10 below the loop, so that the loop always comes first but a busy
+# machine does not starve the run's record (it lost 10 % of the samples otherwise).
+OBSERVER_NODES = frozenset({'experiment'})
+OBSERVER_BELOW = 10
 _OFF = ('', '0', 'off', 'false', 'no')
 
 # What raise_priority applied in this process (a node puts it in its diagnostics).
@@ -813,7 +818,8 @@ def raise_priority(env: Mapping[str, str] | None = None,
     A process running a control-path node (:data:`RT_NODES`: plant_sim, hw_interface,
     mpc_controller, tension_loop) asks for SCHED_FIFO at ``TENSEGRITY_RT_PRIORITY``
     (default :data:`DEFAULT_RT_PRIORITY`; ``0`` or ``off`` turns it off) and locks its memory
-    (``TENSEGRITY_MLOCK``, default on with real-time scheduling; ``0`` turns it off). Other
+    (``TENSEGRITY_MLOCK``, default on with real-time scheduling; ``0`` turns it off). The
+    experiment node (:data:`OBSERVER_NODES`) gets the same, ``OBSERVER_BELOW`` lower. Other
     processes get SCHED_FIFO only when ``TENSEGRITY_RT_PRIORITY`` is set for them. Refused
     (no root, CAP_SYS_NICE or ``rtprio`` / ``memlock`` in limits.conf), the process says so in
     one line on stderr and runs on at normal priority. ``TENSEGRITY_NICE=-10``: a lower nice
@@ -824,6 +830,7 @@ def raise_priority(env: Mapping[str, str] | None = None,
     done = []
     refused = []
     control = bool(RT_NODES & set(nodes))
+    observer = not control and bool(OBSERVER_NODES & set(nodes))
     nice = env.get('TENSEGRITY_NICE')
     if nice:
         try:
@@ -833,11 +840,13 @@ def raise_priority(env: Mapping[str, str] | None = None,
             refused.append(f'nice {nice}: {exc}')
     rt_text = env.get('TENSEGRITY_RT_PRIORITY')
     if rt_text is None:
-        rt_text = str(DEFAULT_RT_PRIORITY) if control else ''
+        rt_text = str(DEFAULT_RT_PRIORITY) if control or observer else ''
     rt = 0
     if rt_text.strip().lower() not in _OFF:
         try:
             rt = int(rt_text)
+            if observer and 1 <= rt <= 99:
+                rt = max(1, rt - OBSERVER_BELOW)
             if not 1 <= rt <= 99:
                 raise ValueError(f'TENSEGRITY_RT_PRIORITY must be 1-99 or off, got {rt_text!r}')
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt))

@@ -43,8 +43,16 @@ def test_the_priority_is_configurable_and_can_be_turned_off(sched, env, want):
     assert sched == want
 
 
+def test_the_experiment_runs_real_time_below_the_loop(sched):
+    io.raise_priority({}, ['experiment'])
+    io.raise_priority({'TENSEGRITY_RT_PRIORITY': '30'}, ['experiment'])
+    io.raise_priority({'TENSEGRITY_RT_PRIORITY': 'off'}, ['experiment'])
+    below = io.DEFAULT_RT_PRIORITY - io.OBSERVER_BELOW
+    assert [c for c in sched if c[0] == 'fifo'] == [('fifo', below), ('fifo', 20)]
+
+
 def test_other_processes_keep_normal_scheduling_unless_asked(sched):
-    assert io.raise_priority({}, ['experiment']) == ''
+    assert io.raise_priority({}, ['recorder']) == ''
     assert io.raise_priority({}, []) == ''
     assert sched == []
     io.raise_priority({'TENSEGRITY_RT_PRIORITY': '10'}, ['recorder'])
