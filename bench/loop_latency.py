@@ -81,8 +81,11 @@ def _domain_ids(n: int) -> list[int]:
     machine, as the tests use), else 101-230.
     """
     own = os.environ.get('ROS_DOMAIN_ID')
-    lo, _, hi = (os.environ.get('TENSEGRITY_TEST_DOMAINS') or '101-230').partition('-')
-    pool = [d for d in range(int(lo), int(hi or lo) + 1) if str(d) != own]
+    lo, hi = 101, 230
+    spec = os.environ.get('TENSEGRITY_TEST_DOMAINS', '')     # LO-HI: a range of one's own
+    if spec.count('-') == 1 and all(p.strip().isdigit() for p in spec.split('-')):
+        lo, hi = (int(p) for p in spec.split('-'))
+    pool = [d for d in range(lo, hi + 1) if str(d) != own]
     return random.SystemRandom().sample(pool, n)
 
 
@@ -310,8 +313,8 @@ def run_config(executor: str, hog: bool, duration: float, domain_id: int,
     env_extra = {'TENSEGRITY_EXECUTOR': executor}
     if nice:
         env_extra['TENSEGRITY_NICE'] = str(nice)
-    if rt:
-        env_extra['TENSEGRITY_RT_PRIORITY'] = str(rt)
+    # rt 0: SCHED_OTHER explicitly (the nodes' default is SCHED_FIFO 50 since issue 18)
+    env_extra['TENSEGRITY_RT_PRIORITY'] = str(rt) if rt else 'off'
     env_extra['TENSEGRITY_CPUS'] = cpus
     env_extra['TENSEGRITY_DDS_PROFILE'] = transport
     graph = Graph(wdir, domain_id=domain_id, env_extra=env_extra)

@@ -7,7 +7,14 @@ period, the set-point the MPC computed from it closes it (step, publish). If a n
 arrives before that set-point (MPC late), the open period is closed with the held set-point
 and counted as a late set-point. After ``setpoint_timeout_cycles`` measurements without any
 set-point, the node stops commanding (diagnostics ERROR) so that the actuator side's watchdog
-stops the motors; it resumes, with a reset integrator, when set-points return.
+stops the motors; it resumes, with a reset integrator, when set-points return. After such a
+stop, and after a gap in the measurements (more than ``recovery_gap_cycles`` periods: this
+process or the plant was starved), the loop restarts from the measured tension and blends into
+the set-point over ``recovery_time`` (``TensionController``, counted as ``recoveries``): the
+tension error a gap leaves behind costs tracking, not a command spike. A measurement answered
+more than a period after its stamp (this process or the plant was late) means a command that
+acts late: the step runs with its gains divided by the periods of delay (``slowed_steps``),
+so that a late loop stays as damped as an on-time one.
 
 A set-point outside the tension limits ``[limits.tau_min, limits.tau_max]`` is clamped into
 them (counted as ``clamped_setpoints``, diagnostics WARN), so whatever the MPC publishes, the
@@ -51,6 +58,7 @@ SCHEMA = {
 }
 
 LATENCY_WINDOW = 20000
+MAX_DELAY_PERIODS = 10   # the gains are divided by at most this (a stale sample: a gap)
 
 
 class TensionLoop(io.CountsRefusedSets, Node):
@@ -86,6 +94,12 @@ class TensionLoop(io.CountsRefusedSets, Node):
         self._stamps = io.StampGate()
         self._since_setpoint = 0         # measurements since the last set-point
         self._stopped = False
+        self._stops = 0
+        self._slowed = 0                 # steps answered late, with reduced gains
+        self._offset_min = self._offset_prev = math.inf   # least receive - stamp (s)
+        # False: commands never count as late (a synchronous in-process loop, tests)
+        self.measure_lateness = True
+        self._offset_n = 0
         self._steps = 0
         self._late = 0
         self._cmd = np.zeros(2)
@@ -130,6 +144,7 @@ class TensionLoop(io.CountsRefusedSets, Node):
         self._since_setpoint += 1
         if self._since_setpoint > self._timeout and not self._stopped:
             self._stopped = True
+            self._stops += 1
             self._pending = None
             self.get_logger().error(
                 f'no tension set-point for {self._since_setpoint} measurements: stopped '
@@ -156,6 +171,7 @@ class TensionLoop(io.CountsRefusedSets, Node):
         if self._stopped:
             self._stopped = False
             self._tc.reset()
+            self._tc.recover()
             self.get_logger().info('tension set-points are back: commanding again')
         if self._pending is not None:
             self._step(self._pending, sp)
@@ -163,7 +179,13 @@ class TensionLoop(io.CountsRefusedSets, Node):
 
     def _step(self, s: io.JointSample, sp: np.ndarray) -> None:
         t0 = time.perf_counter()
-        cmd = np.asarray(self._tc.step(sp, s.tau), dtype=float)
+        # The command acts at the plant's first tick after it arrives: a measurement older
+        # than a period when it is answered means a command one or more periods late.
+        delay = (self._delay_periods(self._clock.now().nanoseconds * 1e-9 - s.t)
+                 if self.measure_lateness else 1)
+        if delay > 1:
+            self._slowed += 1
+        cmd = np.asarray(self._tc.step(sp, s.tau, t=s.t, delay_periods=delay), dtype=float)
         if not (math.isfinite(float(cmd[0])) and math.isfinite(float(cmd[1]))):
             self._drops.drop('tension controller output', f'not finite: {cmd.tolist()} '
                                                           '(controller reset)')
@@ -175,6 +197,23 @@ class TensionLoop(io.CountsRefusedSets, Node):
         self._latency.append(self._clock.now().nanoseconds * 1e-9 - s.t)
         self._cmd = cmd
         self._steps += 1
+
+    def _delay_periods(self, offset: float) -> int:
+        """Return the periods between a measurement and the period its command acts in.
+
+        ``offset``: receive time minus stamp. Its least value over the last ~2000 samples is
+        the stream's own latency; outside [0, Ts] it is a sender on another time base (a
+        clock offset, sim time), whose samples then read as on time, not as late for good.
+        """
+        if not math.isfinite(offset):
+            return 1
+        self._offset_min = min(self._offset_min, offset)
+        self._offset_n += 1
+        if self._offset_n >= 1000:
+            self._offset_prev, self._offset_min, self._offset_n = self._offset_min, offset, 0
+        base = min(self._offset_min, self._offset_prev)
+        age = offset - base + (base if 0.0 <= base <= self._ts else 0.0)
+        return min(int(age / self._ts) + 1, MAX_DELAY_PERIODS) if age > self._ts else 1
 
     def latency_summary(self) -> dict:
         """Return measurement-stamp -> command latency statistics (ms)."""
@@ -192,6 +231,8 @@ class TensionLoop(io.CountsRefusedSets, Node):
         else:
             level, text = io.OK, 'running'
         values = {'steps': self._steps, 'late_setpoints': self._late,
+                  'recoveries': self._tc.recoveries, 'stops': self._stops,
+                  'slowed_steps': self._slowed,
                   'deadline_misses': self._step_stats.misses,
                   'step_ms_last': self._step_stats.last * 1e3,
                   'step_ms_max': self._step_stats.max * 1e3,
@@ -203,6 +244,7 @@ class TensionLoop(io.CountsRefusedSets, Node):
                   'stamp_resyncs': self._stamps.resyncs,
                   'tension_limits': [self._tau_lo, self._tau_hi]}
         values.update(self.latency_summary())
+        values.update(io.scheduling_status())
         self._diag_drops = self._drops.count
         self._diag_clamped = self._clamped
         st = io.diagnostic_status(f'{self.get_name()}: tension loop', 'controller', level, text,
