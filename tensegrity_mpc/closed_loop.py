@@ -50,8 +50,13 @@ class Stack:
 
 def build_stack(seed: int = 0, plant_profile: str = 'realistic',
                 formulation: str | None = None,
-                params_files: list[str] | None = None) -> Stack:
-    """Build controller and plant from parameter files (defaults: the shipped config)."""
+                params_files: list[str] | None = None,
+                variation: dict[str, float] | None = None) -> Stack:
+    """Build controller and plant from parameter files (defaults: the shipped config).
+
+    ``variation`` (tensegrity_sim.variation) sets some plant errors instead of the seed's
+    draws; its scenario keys (``gap_ms``, ``gap_at``) are kept for :class:`ClosedLoop`.
+    """
     from tensegrity_mpc.estimator import StateEstimator
     from tensegrity_mpc.mpc import MPC, MPCConfig
     from tensegrity_mpc.tension_control import TensionControlConfig, TensionController
@@ -66,7 +71,9 @@ def build_stack(seed: int = 0, plant_profile: str = 'realistic',
     plant_cfg = PlantConfig.from_params(_load_params('plant_sim', params_files),
                                         profile=plant_profile)
     mpc = MPC(p, limits, mpc_cfg)
-    plant = Plant(p, plant_cfg, seed=seed)
+    variation = dict(variation or {})
+    plant_var = {k: v for k, v in variation.items() if k not in ('gap_ms', 'gap_at')}
+    plant = Plant(p, plant_cfg, seed=seed, variation=plant_var)
     builder = StateReferenceBuilder(p, limits, ts, mpc_cfg.horizon_p,
                                     **_pretension_kwargs(ctrl_params))
     meta = {
@@ -77,6 +84,7 @@ def build_stack(seed: int = 0, plant_profile: str = 'realistic',
         'plant_profile': plant_profile,
         'seed': seed,
         'plant_true_params': plant.true_params.to_dict(),
+        'variation': variation,
     }
     return Stack(p, limits, ts, mpc, StateEstimator(p, ts), TensionController(tc_cfg, ts), plant,
                  builder, meta)
@@ -119,11 +127,25 @@ def _jsonable(d: Any) -> Any:
     return d
 
 
+# plant_sim's command watchdog (``watchdog_cycles``): a command is held this many periods
+# without a new one, then the motors get zero velocity.
+WATCHDOG_CYCLES = 5
+
+
 class ClosedLoop:
-    """Run experiments on a :class:`Stack`, filling a RunLog step by step."""
+    """Run experiments on a :class:`Stack`, filling a RunLog step by step.
+
+    A measurement gap (``gap_ms`` from ``gap_at`` s on, from the stack's variation) is what a
+    lost link looks like on the graph: no sample reaches the estimator, the MPC or the
+    tension loop; the plant holds the last command for ``WATCHDOG_CYCLES`` periods, then
+    commands zero velocity, as plant_sim's watchdog does.
+    """
 
     def __init__(self, stack: Stack) -> None:
         self.s = stack
+        var = stack.meta.get('variation') or {}
+        gap = float(var.get('gap_ms', 0.0)) * 1e-3
+        self.gap = (float(var.get('gap_at', 0.0)), gap) if gap > 0.0 else None
 
     def run(self, exp: Experiment, progress: Progress | None = None) -> RunLog:
         """Play the experiment from rest; return its RunLog."""
@@ -149,6 +171,10 @@ class ClosedLoop:
                                     [exp.theta0, 0.0, 0.0, 0.0]])
         deadline = s.ts
         misses = 0
+        gap_lo, gap_hi = ((self.gap[0], self.gap[0] + self.gap[1]) if self.gap
+                          else (math.inf, math.inf))
+        held = 0
+        cmd = np.zeros(2)
         for k in range(n):
             t = k * s.ts
             phase = exp.phase_at(t)
@@ -159,6 +185,17 @@ class ClosedLoop:
             if new_seg is not seg:
                 seg, ref = new_seg, reference_of(new_seg)
                 previews, k_seg = self._segment_previews(ref, seg, exp, k), k
+            if gap_lo - 1e-9 <= t < gap_hi - 1e-9:
+                # Nothing reaches the controller: the plant holds, then its watchdog stops.
+                held += 1
+                if held > WATCHDOG_CYCLES:
+                    cmd = np.zeros(2)
+                s.plant.set_external_torque(exp.external_torque_at(t))
+                self._log_gap(d, k, t, cmd, x_ref_now, modes, mode, exp)
+                x_ref_now = previews[k - k_seg + 1]
+                s.plant.step(cmd)
+                continue
+            held = 0
             torque = exp.external_torque_at(t)
             s.plant.set_external_torque(torque)
             meas = s.plant.measure()
@@ -191,13 +228,35 @@ class ClosedLoop:
             d['qp_iter'][k] = res.iterations
             d['phase'][k] = PHASES.index(phase.name)
             d['mode'][k] = modes.index(mode) if mode in modes else -1
-            s.plant.step(np.asarray(cmd, dtype=float))
+            cmd = np.asarray(cmd, dtype=float)
+            s.plant.step(cmd)
             if progress is not None and (k % 200 == 0 or k == n - 1):
                 progress(exp.name, (k + 1) * s.ts, exp.duration)
         log.deadline_misses = int(misses)
         log.meta['reference_clamped'] = int(self._clamped)
         return log
 
+    def _log_gap(self, d: dict, k: int, t: float, cmd: np.ndarray, x_ref_now: np.ndarray,
+                 modes: list[str], mode: str | None, exp: Experiment) -> None:
+        """Log a sample no one measured: the truth and the held command, no measurement."""
+        s = self.s
+        d['t'][k] = t
+        d['theta_ref'][k] = x_ref_now[2]
+        d['rho_ref'][k] = x_ref_now[:2]
+        meas = s.plant.measure()     # what the rig would have shown, for the log only
+        d['theta_meas'][k] = meas.theta
+        d['theta_true'][k] = s.plant.true_state[2]
+        d['rho_meas'][k] = meas.rho
+        d['tau_meas'][k] = meas.tau
+        d['tau_true'][k] = s.plant.true_tensions
+        d['tau_cmd'][k] = np.nan
+        d['motor_vel_cmd'][k] = cmd
+        d['k_theta'][k] = M.angular_stiffness(s.p, meas.theta, meas.tau)
+        d['ext_torque'][k] = exp.external_torque_at(t)
+        d['solve_ms'][k] = 0.0
+        d['qp_iter'][k] = 0
+        d['phase'][k] = PHASES.index(exp.phase_at(t).name)
+        d['mode'][k] = modes.index(mode) if mode in modes else -1
 
     def _segment_previews(self, ref: ReferenceTrajectory, seg: Segment, exp: Experiment,
                           k0: int) -> np.ndarray:
@@ -224,9 +283,10 @@ class ClosedLoop:
 
 def run_lockstep(name: str, seed: int = 0, plant_profile: str = 'realistic',
                  formulation: str | None = None, params_files: list[str] | None = None,
-                 progress: Progress | None = None) -> RunLog:
+                 progress: Progress | None = None,
+                 variation: dict[str, float] | None = None) -> RunLog:
     """Run one named experiment in lockstep on a freshly built stack."""
-    stack = build_stack(seed, plant_profile, formulation, params_files)
+    stack = build_stack(seed, plant_profile, formulation, params_files, variation)
     exp = get_experiment(name, stack.p, stack.limits, **_exp_kwargs(stack))
     return ClosedLoop(stack).run(exp, progress)
 

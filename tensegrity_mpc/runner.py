@@ -26,7 +26,8 @@ def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog='tensegrity-experiment',
         description='Run named experiments of the paper on the simulated rig and report.',
-        epilog=f'experiments: {", ".join(EXPERIMENTS)}; groups: {", ".join(GROUPS)}')
+        epilog=f'experiments: {", ".join(EXPERIMENTS)}; groups: {", ".join(GROUPS)}. '
+               'Many seeds and plant variations at once: tensegrity-experiment sweep -h')
     ap.add_argument('names', nargs='+', metavar='NAME', help='experiment or group name')
     ap.add_argument('--lockstep', action='store_true',
                     help='run the core in this process (deterministic, faster than real time) '
@@ -45,8 +46,31 @@ def _parser() -> argparse.ArgumentParser:
                          'board (same plant, seed, profile) in place of plant_sim')
     ap.add_argument('--record', action='store_true',
                     help='graph mode: record one rosbag per experiment under OUT/bags/')
+    ap.add_argument('--vary', action='append', default=[], metavar='NAME=VALUE',
+                    help="lockstep: set one plant error instead of the seed's draw, e.g. "
+                         'k=-5%% or offset1=0.1 (repeatable; tensegrity_sim/variation.py); '
+                         'grids of them: tensegrity-experiment sweep')
     ap.add_argument('--quiet', action='store_true', help='no progress output')
     return ap
+
+
+def _variation(args: argparse.Namespace) -> dict[str, float] | None:
+    """Return the --vary values as a variation (ConfigError / ValueError on bad input)."""
+    if not args.vary:
+        return None
+    from tensegrity_mpc import config as cfgmod
+    from tensegrity_sim import variation as V
+    from tensegrity_sim.plant import PlantConfig
+    texts = {}
+    for spec in args.vary:
+        name, values = V.parse_axis(spec)
+        if len(values) != 1:
+            raise ValueError(f'--vary {spec}: one value here (grids: tensegrity-experiment '
+                             'sweep)')
+        texts[name] = values[0]
+    pcfg = PlantConfig.from_params(cfgmod.load_params('plant_sim', args.params_file),
+                                   profile=args.plant_profile)
+    return V.resolve(texts, pcfg.drive, pcfg.delay_samples)
 
 
 def _out_dir(arg: Path | None) -> Path:
@@ -137,7 +161,7 @@ def _run_all(args: argparse.Namespace, names: list[str], formulation: str | None
             from tensegrity_mpc.closed_loop import run_lockstep
             log = run_lockstep(name, seed=args.seed, plant_profile=args.plant_profile,
                                formulation=formulation, params_files=args.params_file,
-                               progress=progress)
+                               progress=progress, variation=args.variation)
         else:
             from tensegrity_mpc.graph_runner import run_graph_experiment
             log = run_graph_experiment(name, out_dir=out, seed=args.seed,
@@ -151,6 +175,7 @@ def _run_all(args: argparse.Namespace, names: list[str], formulation: str | None
     wall = time.monotonic() - t0
     metrics = metrics_mod.summarise(logs)
     metrics['runner'] = {'mode': mode, 'seed': args.seed, 'plant_profile': args.plant_profile,
+                         'variation': args.variation or {},
                          'plant': None if args.lockstep else plant,
                          'wall_time_s': wall,
                          'simulated_time_s': sum(len(lg) * lg.sample_time for lg in logs.values())}
@@ -167,12 +192,20 @@ def _run_all(args: argparse.Namespace, names: list[str], formulation: str | None
 def main(argv: list[str] | None = None) -> int:
     """Run the experiments named on the command line; return the exit code."""
     limit_blas_threads()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ['sweep']:
+        from tensegrity_mpc import sweep
+        return sweep.main(argv[1:])
     args = _parser().parse_args(argv)
     from tensegrity_mpc import report
     from tensegrity_mpc.experiments import expand
+    from tensegrity_mpc.model import ConfigError
     try:
         names = expand(args.names)
-    except ValueError as exc:
+        args.variation = _variation(args)
+        if args.variation and not args.lockstep:
+            raise ValueError('--vary needs --lockstep')
+    except (ValueError, ConfigError) as exc:
         print(f'tensegrity-experiment: {exc}', file=sys.stderr)
         return 2
     out = _out_dir(args.out)

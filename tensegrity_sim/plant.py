@@ -262,26 +262,41 @@ class Plant:
     position stiffness ``ki`` on the motor, see :meth:`locked_angular_stiffness`).
     """
 
-    def __init__(self, params_nominal: MechanismParams, cfg: PlantConfig, seed: int = 0):
+    def __init__(self, params_nominal: MechanismParams, cfg: PlantConfig, seed: int = 0,
+                 variation: Mapping[str, float] | None = None):
+        """``variation`` (tensegrity_sim.variation) replaces some of the seed's draws."""
         if not isinstance(params_nominal, MechanismParams):
             raise TypeError(f'params_nominal must be MechanismParams, got {params_nominal!r}')
         if not isinstance(cfg, PlantConfig):
             raise TypeError(f'cfg must be PlantConfig, got {cfg!r}')
+        var = dict(variation or {})
+        if var:
+            from tensegrity_sim import variation as variation_mod
+            variation_mod.check(var)
+            cfg = variation_mod.plant_config(cfg, var)
         self.params_nominal = params_nominal
         self.cfg = cfg
         self.seed = int(seed)
+        self.variation = var
         ss = np.random.SeedSequence([self.seed, 0x7e5e])
         rng_params, rng_noise = (np.random.default_rng(s) for s in ss.spawn(2))
         prof = cfg.mismatch
 
         # Draw order is fixed so a seed always gives the same rig.
         errs = _signed_draw(rng_params, 1.0, len(MISMATCHED_PARAMS))
-        rel = {n: float(e * prof.param_error[n]) for n, e in zip(MISMATCHED_PARAMS, errs,
-                                                                      strict=True)}
+        rel = {n: float(var.get(n, e * prof.param_error[n]))
+               for n, e in zip(MISMATCHED_PARAMS, errs, strict=True)}
         self.true_params = params_nominal.scaled(**{n: 1.0 + e for n, e in rel.items()})
         coulomb = prof.coulomb_torque * (1.0 + _signed_draw(rng_params, prof.coulomb_spread, 2))
         offset = _signed_draw(rng_params, prof.force_offset_max, 2)
         gain = 1.0 + _signed_draw(rng_params, prof.force_gain_error, 2)
+        # The draws above happen whatever the variation, so the rest of the rig stays the
+        # seed's: a variation changes only what it names.
+        if 'coulomb' in var:
+            coulomb = np.full(2, var['coulomb'])
+        for i in (0, 1):
+            offset[i] = var.get(f'offset{i + 1}', var.get('offset', offset[i]))
+            gain[i] = 1.0 + var.get(f'gain{i + 1}', var.get('gain', gain[i] - 1.0))
         self.mismatch = {
             'profile': cfg.profile, 'seed': self.seed,
             'param_rel_error': rel,
@@ -290,6 +305,7 @@ class Plant:
             'force_offset': [float(o) for o in offset],
             'force_gain': [float(g) for g in gain],
             'force_noise_std': prof.force_noise_std,
+            'variation': dict(var),
         }
         self._rng_noise = rng_noise
 
@@ -432,7 +448,9 @@ class Plant:
         if not np.all(np.isfinite(x)):
             raise ValueError(f'state must be finite, got {x!r}')
         tau = model.cable_tensions(self.true_params, x[:2], x[2], slack=True)
-        z = self.true_params.R * tau if self._drive_on else np.zeros(2)
+        # A drive without integral action (integral_corner 0) has no integrator to hold
+        # the static torque: it starts at zero and the cable creeps until commanded.
+        z = self.true_params.R * tau if self._drive_on and self.ki > 0.0 else np.zeros(2)
         z = np.clip(z, -self.cfg.drive.torque_limit, self.cfg.drive.torque_limit)
         self._s = [float(v) for v in x] + [float(z[0]), float(z[1])]
         self._k = 0
