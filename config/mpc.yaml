@@ -16,6 +16,13 @@
     tension_lookahead: 1
     tension_constraints: false # torque formulation: also constrain predicted tensions
     tension_margin: 0.0        # N, tightening of predicted-tension constraints
+    # Torque formulation: N the set-points may pass the tension limits. The limits hold for
+    # the true tensions, the set-points are servoed on load cells that read up to 0.1 N +
+    # 1 % off; at 45 deg the band (tau2 in [4, 4.14] N) is narrower than that, so without
+    # this allowance the band is empty in readings on some rigs and the MPC rides a limit
+    # short of the reference (doc/mpc.md "Robust on every plant"). Keep equal to
+    # tension_loop.sensor_tolerance.
+    sensor_tolerance: 0.2
     reference:                 # cable references of angle-only trajectories (reference.py)
       pretension: 8.6          # nominal |tau| (N): K_theta = 0.985 N m/rad at 70 deg
       margin_fraction: 0.25    # keep this share of the tension band free on each side ...
@@ -34,8 +41,8 @@
       tracking:
         q_diag: [1.0e-3, 1.0e-3, 8.0e+4, 1.0e-3, 1.0e-3, 50.0]
         r_diag: [9.0e+8, 9.0e+8]
-      tracking_fast:
-        q_diag: [1.0e-3, 1.0e-3, 2.1e+5, 1.0e-3, 1.0e-3, 8.0]
+      tracking_fast:           # Q_theta 1e6 (was 2.1e5): track_1s 0.94-1.06 -> 0.61-0.75 deg
+        q_diag: [1.0e-3, 1.0e-3, 1.0e+6, 1.0e-3, 1.0e-3, 8.0]   # over 20 seeds (issue 15)
         r_diag: [9.0e+8, 9.0e+8]
       stiffness:
         q_diag: [7.2e+5, 7.2e+5, 8.0e+4, 1.0, 1.0, 1.0e-3]
@@ -77,3 +84,4 @@
     max_motor_velocity: 30.0   # rad/s
     max_motor_acceleration: 3000.0  # rad/s^2
     antiwindup_gain: 1.0       # back-calculation gain, x ki / kp
+    sensor_tolerance: 0.2      # N: yield only at the limits widened by this (as the MPC's)

@@ -24,6 +24,10 @@ from tensegrity_mpc import model as M
 ENCODER_RESOLUTION = 2.0 * math.pi / 1600.0   # rad, 0.225 deg
 
 
+# A sample later than this many periods after the previous one follows a measurement gap.
+_GAP_PERIODS = 2.5
+
+
 @dataclass(frozen=True)
 class EstimatorConfig:
     """Noise model of the angle filter (SI)."""
@@ -130,10 +134,17 @@ class StateEstimator:
                 F, G = self._transition(dt)
             else:
                 F, G = self._F, self._G
-            # The torque measured at the previous sample acted over the period.
-            self._z = F @ self._z + G * self._gamma
-            if math.isfinite(theta):
-                self._z += self.gain * (theta - self._z[0])
+            if dt > _GAP_PERIODS * self.ts and math.isfinite(theta):
+                # After a gap in the measurements the torque read before it says nothing of
+                # the motion since (0.03 N of load-cell noise held for 140 ms predicts 2 deg
+                # that never happened, and the MPC kicked the cables to undo it): restart the
+                # angle at the encoder, keep the velocity and the bias.
+                self._z[0] = theta
+            else:
+                # The torque measured at the previous sample acted over the period.
+                self._z = F @ self._z + G * self._gamma
+                if math.isfinite(theta):
+                    self._z += self.gain * (theta - self._z[0])
         self._t = t
         # Slack cables carry nothing; a negative load-cell reading is offset or noise.
         gamma = M.cable_torque(self.p, np.maximum(tau, 0.0), float(self._z[0]))

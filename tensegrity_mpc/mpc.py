@@ -120,6 +120,10 @@ class MPCConfig:
     tension_margin: float = 0.0
     offset_free: bool = True           # correct the model with measured tensions + bias torque
     offset_filter_time: float = 0.1    # s, low-pass on the tension correction (sensor noise)
+    #: torque formulation: the load cells' uncertainty (N). Input bounds and set-points may
+    #: pass the tension limits by this much, because the limits hold for the true tensions
+    #: and the set-points are servoed on readings (see doc/mpc.md, "sensor tolerance").
+    sensor_tolerance: float = 0.0
     velocity: VelocityLimits = VelocityLimits()
     solver: QPSettings = QPSettings()
     #: velocity formulation: move blocking, block lengths in steps (one increment per block,
@@ -192,6 +196,10 @@ class MPCConfig:
                       p.get('offset_filter_time', cls.offset_filter_time))
         if oft < 0.0:
             raise ConfigError(f'{pre}.offset_filter_time must be >= 0 (s), got {oft!r}')
+        tol = _number(f'{pre}.sensor_tolerance',
+                      p.get('sensor_tolerance', cls.sensor_tolerance))
+        if tol < 0.0:
+            raise ConfigError(f'{pre}.sensor_tolerance must be >= 0 (N), got {tol!r}')
         vl = VelocityLimits(
             _positive(f'{pre}.velocity.max_motor_velocity',
                       vel.get('max_motor_velocity', VelocityLimits.max_motor_velocity)),
@@ -239,7 +247,8 @@ class MPCConfig:
         return cls(sample_time=ts, formulation=form, horizon_p=hp, horizon_u=hu, mode=mode,
                    presets=presets, tension_conversion=conv, tension_lookahead=look,
                    tension_constraints=tc, tension_margin=margin, offset_free=of,
-                   offset_filter_time=oft, velocity=vl, solver=solver, move_blocks=blocks)
+                   offset_filter_time=oft, sensor_tolerance=tol, velocity=vl, solver=solver,
+                   move_blocks=blocks)
 
 
 # --- formulations ----------------------------------------------------------------------------
@@ -313,7 +322,8 @@ class Formulation(abc.ABC):
         return None
 
     @abc.abstractmethod
-    def initial_input(self, x: np.ndarray) -> np.ndarray:
+    def initial_input(self, x: np.ndarray, tau_measured: np.ndarray | None = None
+                      ) -> np.ndarray:
         """u_{k-1} to assume at the first step (bumpless start from the state x)."""
 
     def input_scale(self) -> np.ndarray:
@@ -341,14 +351,23 @@ class TorqueFormulation(Formulation):
 
     def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Torque limits from the tension limits: at rest R C_i = R^2 tau_i (eq. 9)."""
-        R = self.p.R
-        return (np.full(self.nu, R * self.limits.tau_min),
-                np.full(self.nu, R * self.limits.tau_max))
+        R, tol = self.p.R, self.cfg.sensor_tolerance
+        return (np.full(self.nu, R * (self.limits.tau_min - tol)),
+                np.full(self.nu, R * (self.limits.tau_max + tol)))
 
-    def initial_input(self, x: np.ndarray) -> np.ndarray:
-        """Return the static torque that holds the present tensions."""
+    def initial_input(self, x: np.ndarray, tau_measured: np.ndarray | None = None
+                      ) -> np.ndarray:
+        """Return the static torque that holds the present tensions.
+
+        With readings, the tensions read: the set-point C / R is servoed on the load cells,
+        so starting from the model's tensions (nominal k) would step every set-point by the
+        spring and load-cell error (0.3 N on some seeds, as large as the band at 45 deg) and
+        kick the end effector at the start.
+        """
         lo, hi = self.input_bounds()
         tau = M.cable_tensions(self.p, x[:2], x[2])
+        if tau_measured is not None and np.all(np.isfinite(tau_measured)):
+            tau = np.asarray(tau_measured, dtype=float)
         return np.clip(self.p.R * tau + self.p.C_v * x[3:5] / self.p.R, lo, hi)
 
 
@@ -385,7 +404,8 @@ class VelocityFormulation(Formulation):
         """Cable velocity change per step from the motor acceleration limit."""
         return np.full(self.nu, self.p.R * self.cfg.velocity.max_motor_acceleration * self.ts)
 
-    def initial_input(self, x: np.ndarray) -> np.ndarray:
+    def initial_input(self, x: np.ndarray, tau_measured: np.ndarray | None = None
+                      ) -> np.ndarray:
         """Return the measured cable velocities."""
         lo, hi = self.input_bounds()
         return np.clip(x[3:5], lo, hi)
@@ -663,7 +683,7 @@ class MPC:
                disturbance: float, timings: dict[str, float], t0: float) -> MPCResult:
         f = self.form
         if self._u_prev is None:
-            self._u_prev = f.initial_input(x)
+            self._u_prev = f.initial_input(x, tau_measured)
         u_prev = self._u_prev
         xs = f.state(x)
 
@@ -823,7 +843,8 @@ class MPC:
     def _tension_setpoint(self, plan: Plan, shift: int) -> np.ndarray | None:
         if self.form.name == 'velocity':
             return None
-        lo, hi = self.limits.tau_min, self.limits.tau_max
+        tol = self.cfg.sensor_tolerance
+        lo, hi = self.limits.tau_min - tol, self.limits.tau_max + tol
         if self.form.name == 'torque' and self.cfg.tension_conversion == 'static':
             u0, u1 = plan.u[min(shift, self.hp - 1)].tolist()
             t0, t1 = u0 / self.p.R, u1 / self.p.R

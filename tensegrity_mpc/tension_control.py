@@ -47,6 +47,7 @@ class TensionControlConfig:
     tau_min: float = 4.0                  # N, tension limits (from the limits section)
     tau_max: float = 10.0
     yield_at_limits: bool = True          # hold the motor when the set-point sits on a limit
+    sensor_tolerance: float = 0.0         # N the set-points may pass the limits (mpc.py)
 
     def __post_init__(self) -> None:
         for name, lo, strict in (('kp', 0.0, True), ('ki', 0.0, False),
@@ -55,7 +56,8 @@ class TensionControlConfig:
                                  ('max_motor_acceleration', 0.0, True),
                                  ('antiwindup_gain', 0.0, False),
                                  ('cable_stiffness', 0.0, True), ('pulley_radius', 0.0, True),
-                                 ('tau_min', 0.0, True), ('tau_max', 0.0, True)):
+                                 ('tau_min', 0.0, True), ('tau_max', 0.0, True),
+                                 ('sensor_tolerance', 0.0, False)):
             object.__setattr__(self, name, _num(name, getattr(self, name), lo, strict))
         if self.tau_min >= self.tau_max:
             raise ConfigError(f'tension_loop: tau_min ({self.tau_min}) must be < tau_max '
@@ -70,7 +72,7 @@ class TensionControlConfig:
     def from_params(cls, params: Mapping[str, Any]) -> TensionControlConfig:
         """Build from ``load_params('tension_loop')``; k and R come from ``mechanism``."""
         known = ('kp', 'ki', 'feedforward', 'max_motor_velocity', 'max_motor_acceleration',
-                 'antiwindup_gain', 'yield_at_limits')
+                 'antiwindup_gain', 'yield_at_limits', 'sensor_tolerance')
         kw = {k: params[k] for k in known if k in params}
         mech = MechanismParams.from_dict(params.get('mechanism') or {})
         lim = params.get('limits') or {}
@@ -146,7 +148,8 @@ class TensionController:
             # narrow (45 deg) and the load cells a little off, the mechanism falls away.
             # Hold the motor instead and let the spring carry the excursion.
             eps = 1e-6 * cfg.tau_max
-            hi, lo = cfg.tau_max - eps, cfg.tau_min + eps
+            tol = cfg.sensor_tolerance
+            hi, lo = cfg.tau_max + tol - eps, cfg.tau_min - tol + eps
             if s0 >= hi and m0 > s0:            # would unwind
                 r0, e0 = max(r0, 0.0), 0.0
             elif s0 <= lo and m0 < s0:          # would wind in
