@@ -20,6 +20,8 @@ setup(
     # ROS packages (rclpy, messages) come from the system in a ROS install and from the
     # ros-jazzy-* wheels in the venv (requirements.txt); they are not forced on anyone here.
     install_requires=['setuptools'],
+    # `tensegrity-experiment sweep --scheduler tcp://HOST:PORT` runs on a Dask cluster.
+    extras_require={'cluster': ['dask[distributed]']},
     zip_safe=True,
     maintainer='tensegrity_mpc maintainers',
     maintainer_email='maintainers@tensegrity-mpc.invalid',

@@ -85,3 +85,6 @@
     max_motor_acceleration: 3000.0  # rad/s^2
     antiwindup_gain: 1.0       # back-calculation gain, x ki / kp
     sensor_tolerance: 0.2      # N: yield only at the limits widened by this (as the MPC's)
+    yield_band: 0.1            # N: a reading further than this beyond a limit set-point is
+                               # servoed back instead of yielded to (after a measurement gap
+                               # the end effector swings and the tension runs away)

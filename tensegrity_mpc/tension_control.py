@@ -48,6 +48,7 @@ class TensionControlConfig:
     tau_max: float = 10.0
     yield_at_limits: bool = True          # hold the motor when the set-point sits on a limit
     sensor_tolerance: float = 0.0         # N the set-points may pass the limits (mpc.py)
+    yield_band: float = 1e9               # N beyond a limit set-point the loop still yields
 
     def __post_init__(self) -> None:
         for name, lo, strict in (('kp', 0.0, True), ('ki', 0.0, False),
@@ -57,7 +58,7 @@ class TensionControlConfig:
                                  ('antiwindup_gain', 0.0, False),
                                  ('cable_stiffness', 0.0, True), ('pulley_radius', 0.0, True),
                                  ('tau_min', 0.0, True), ('tau_max', 0.0, True),
-                                 ('sensor_tolerance', 0.0, False)):
+                                 ('sensor_tolerance', 0.0, False), ('yield_band', 0.0, False)):
             object.__setattr__(self, name, _num(name, getattr(self, name), lo, strict))
         if self.tau_min >= self.tau_max:
             raise ConfigError(f'tension_loop: tau_min ({self.tau_min}) must be < tau_max '
@@ -72,7 +73,7 @@ class TensionControlConfig:
     def from_params(cls, params: Mapping[str, Any]) -> TensionControlConfig:
         """Build from ``load_params('tension_loop')``; k and R come from ``mechanism``."""
         known = ('kp', 'ki', 'feedforward', 'max_motor_velocity', 'max_motor_acceleration',
-                 'antiwindup_gain', 'yield_at_limits', 'sensor_tolerance')
+                 'antiwindup_gain', 'yield_at_limits', 'sensor_tolerance', 'yield_band')
         kw = {k: params[k] for k in known if k in params}
         mech = MechanismParams.from_dict(params.get('mechanism') or {})
         lim = params.get('limits') or {}
@@ -150,13 +151,14 @@ class TensionController:
             eps = 1e-6 * cfg.tau_max
             tol = cfg.sensor_tolerance
             hi, lo = cfg.tau_max + tol - eps, cfg.tau_min - tol + eps
-            if s0 >= hi and m0 > s0:            # would unwind
+            yb = cfg.yield_band
+            if s0 >= hi and s0 < m0 < s0 + yb:            # would unwind
                 r0, e0 = max(r0, 0.0), 0.0
-            elif s0 <= lo and m0 < s0:          # would wind in
+            elif s0 <= lo and s0 - yb < m0 < s0:          # would wind in
                 r0, e0 = min(r0, 0.0), 0.0
-            if s1 >= hi and m1 > s1:
+            if s1 >= hi and s1 < m1 < s1 + yb:
                 r1, e1 = max(r1, 0.0), 0.0
-            elif s1 <= lo and m1 < s1:
+            elif s1 <= lo and s1 - yb < m1 < s1:
                 r1, e1 = min(r1, 0.0), 0.0
         out = self._limit(np.array([r0, r1]))
         # Back-calculation: while a limit cuts the output, bleed the integrator towards
