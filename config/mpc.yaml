@@ -23,6 +23,11 @@
     # short of the reference (doc/mpc.md "Robust on every plant"). Keep equal to
     # tension_loop.sensor_tolerance.
     sensor_tolerance: 0.2
+    # N more while the end effector is outside the angle range the limits can hold (torque:
+    # the limits +- sensor_tolerance, 40.9-139.1 deg; velocity: the limits, 43.6-136.4 deg):
+    # out there every tension inside them pushes it further out, so only a wider band
+    # brings it back (a start outside, a push, a long gap).
+    recovery_margin: 0.3
     reference:                 # cable references of angle-only trajectories (reference.py)
       pretension: 8.6          # nominal |tau| (N): K_theta = 0.985 N m/rad at 70 deg
       margin_fraction: 0.25    # keep this share of the tension band free on each side ...

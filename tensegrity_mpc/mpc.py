@@ -124,6 +124,10 @@ class MPCConfig:
     #: pass the tension limits by this much, because the limits hold for the true tensions
     #: and the set-points are servoed on readings (see doc/mpc.md, "sensor tolerance").
     sensor_tolerance: float = 0.0
+    #: torque formulation: N more the set-points may use while the end effector is outside
+    #: the angle range the (tolerance-widened) limits can hold. Out there no tension inside
+    #: the limits brings it back (the cables push it further out); with this it returns.
+    recovery_margin: float = 0.0
     velocity: VelocityLimits = VelocityLimits()
     solver: QPSettings = QPSettings()
     #: velocity formulation: move blocking, block lengths in steps (one increment per block,
@@ -200,6 +204,9 @@ class MPCConfig:
                       p.get('sensor_tolerance', cls.sensor_tolerance))
         if tol < 0.0:
             raise ConfigError(f'{pre}.sensor_tolerance must be >= 0 (N), got {tol!r}')
+        rec = _number(f'{pre}.recovery_margin', p.get('recovery_margin', cls.recovery_margin))
+        if rec < 0.0:
+            raise ConfigError(f'{pre}.recovery_margin must be >= 0 (N), got {rec!r}')
         vl = VelocityLimits(
             _positive(f'{pre}.velocity.max_motor_velocity',
                       vel.get('max_motor_velocity', VelocityLimits.max_motor_velocity)),
@@ -247,7 +254,8 @@ class MPCConfig:
         return cls(sample_time=ts, formulation=form, horizon_p=hp, horizon_u=hu, mode=mode,
                    presets=presets, tension_conversion=conv, tension_lookahead=look,
                    tension_constraints=tc, tension_margin=margin, offset_free=of,
-                   offset_filter_time=oft, sensor_tolerance=tol, velocity=vl, solver=solver,
+                   offset_filter_time=oft, sensor_tolerance=tol, recovery_margin=rec,
+                   velocity=vl, solver=solver,
                    move_blocks=blocks)
 
 
@@ -560,6 +568,14 @@ class MPC:
         self._last_tau_sp: np.ndarray | None = None
         self._tau_err: np.ndarray | None = None   # filtered measured-minus-model tension (N)
         self.steps = 0
+        # Recovery: the angle range the limits in force can hold (the torque formulation's
+        # set-points may pass them by sensor_tolerance, the velocity one's tensions not).
+        tol = cfg.sensor_tolerance if f.name == 'torque' else 0.0
+        self._theta_range = M.feasible_angle_range(
+            M.TensionLimits(limits.tau_min - tol, limits.tau_max + tol))
+        self._recovering = False
+        self.recoveries = 0      # times the end effector was found outside that range
+        self.recovery_steps = 0  # velocity formulation: steps with the widened band
 
     # --- weights and modes ---------------------------------------------------------------
 
@@ -682,6 +698,8 @@ class MPC:
     def _solve(self, x: np.ndarray, x_ref: np.ndarray, tau_measured: np.ndarray | None,
                disturbance: float, timings: dict[str, float], t0: float) -> MPCResult:
         f = self.form
+        if self._absolute and self.cfg.recovery_margin > 0.0:
+            self._recovery_bounds(float(x[2]))
         if self._u_prev is None:
             self._u_prev = f.initial_input(x, tau_measured)
         u_prev = self._u_prev
@@ -753,6 +771,12 @@ class MPC:
             self._C[row + nt:row + 2 * nt, :n_u] = self._C[row:row + nt, :n_u]
             # A hair inside, so that the solver's tolerance cannot put the plan outside.
             m = self.cfg.tension_margin + 1e-6
+            lo_t, hi_t = self._theta_range
+            if not lo_t <= x[2] <= hi_t:
+                # Outside the range the limits hold, the slack alone would only keep the
+                # violation least, never bring the end effector back.
+                m -= self.cfg.recovery_margin
+                self.recovery_steps += 1
             self._l[row:row + nt] = self.limits.tau_min + m - tau_free
             self._u[row + nt:row + 2 * nt] = self.limits.tau_max - m - tau_free
         elif not self._absolute:
@@ -801,6 +825,23 @@ class MPC:
         return MPCResult(self._u_prev.copy(), tau_sp, self._motor_velocity(self._u_prev), plan,
                          MPCStatus.OK, '', sol.iterations, timings)
 
+    def _recovery_bounds(self, theta: float) -> None:
+        """Widen the input box by recovery_margin while theta is outside the holdable range."""
+        tol = self.cfg.sensor_tolerance
+        lo, hi = self._theta_range
+        outside = not lo <= theta <= hi
+        if outside == self._recovering:
+            return
+        self._recovering = outside
+        extra = self.cfg.recovery_margin if outside else 0.0
+        R, lim = self.p.R, self.limits
+        self._u_lo = np.full(self.nu, R * (lim.tau_min - tol - extra))
+        self._u_hi = np.full(self.nu, R * (lim.tau_max + tol + extra))
+        n_u = self.hu * self.nu
+        self._l[:n_u] = np.tile(self._u_lo, self.hu)
+        self._u[:n_u] = np.tile(self._u_hi, self.hu)
+        self.recoveries += outside
+
     def _offset_correction(self, x: np.ndarray, tau_measured: np.ndarray | None,
                            disturbance: float) -> tuple[np.ndarray | None, float]:
         """Low-pass the model's tension error so load-cell noise does not reach the plan."""
@@ -843,8 +884,7 @@ class MPC:
     def _tension_setpoint(self, plan: Plan, shift: int) -> np.ndarray | None:
         if self.form.name == 'velocity':
             return None
-        tol = self.cfg.sensor_tolerance
-        lo, hi = self.limits.tau_min - tol, self.limits.tau_max + tol
+        lo, hi = self._u_lo[0] / self.p.R, self._u_hi[0] / self.p.R
         if self.form.name == 'torque' and self.cfg.tension_conversion == 'static':
             u0, u1 = plan.u[min(shift, self.hp - 1)].tolist()
             t0, t1 = u0 / self.p.R, u1 / self.p.R

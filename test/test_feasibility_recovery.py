@@ -124,3 +124,30 @@ def test_the_first_set_point_is_the_measured_tension():
     res = stack.mpc.step(x, x_ref, meas.tau, 0.0)
     assert loop is not None
     np.testing.assert_allclose(res.tension_setpoint, meas.tau, atol=0.02)
+
+
+@pytest.mark.parametrize('formulation', ['torque', 'velocity'])
+@pytest.mark.parametrize('integral_corner', [0.0, 100.0])
+def test_a_start_outside_the_feasible_range_is_brought_back(formulation, integral_corner):
+    """Bring the end effector back from 40 deg, cable 1 at 10 N.
+
+    There every tension inside the limits pushes it further out (tau2 / tau1 >= 0.38 >
+    tan 20 deg); before the recovery margin the torque cascade fell through to the other side
+    and the velocity MPC stayed at 42.5-43 deg.
+    """
+    import dataclasses
+
+    from tensegrity_mpc.experiments import tracking_experiment
+    stack = build_stack(0, formulation=formulation,
+                        variation={'integral_corner': integral_corner})
+    exp = tracking_experiment('track_1s', 1.0, stack.p, stack.limits, start_deg=40.0,
+                              end_deg=45.0)
+    h = math.radians(40.0) / 2
+    exp = dataclasses.replace(exp, tau0=10.0 / math.cos(h) * np.array([math.cos(h),
+                                                                       math.sin(h)]))
+    assert math.tan(h) < 4.0 / 10.0
+    log = ClosedLoop(stack).run(exp)
+    m = metrics.compute(log)
+    assert abs(math.degrees(log.data['theta_true'][-1]) - 45.0) <= STATIC
+    assert m['static_err_deg'] <= STATIC
+    assert BAND[0] <= m['tension_min_n'] and m['tension_max_n'] <= BAND[1]
