@@ -16,15 +16,15 @@
     tension_lookahead: 1
     tension_constraints: false # torque formulation: also constrain predicted tensions
     tension_margin: 0.0        # N, tightening of predicted-tension constraints
-    # Torque formulation: N the set-points may pass the tension limits. The limits hold for
-    # the true tensions, the set-points are servoed on load cells that read up to 0.1 N +
-    # 1 % off; at 45 deg the band (tau2 in [4, 4.14] N) is narrower than that, so without
-    # this allowance the band is empty in readings on some rigs and the MPC rides a limit
-    # short of the reference (doc/mpc.md "Robust on every plant"). Keep equal to
-    # tension_loop.sensor_tolerance.
-    sensor_tolerance: 0.2
-    # N more while the end effector is outside the angle range the limits can hold (torque:
-    # the limits +- sensor_tolerance, 40.9-139.1 deg; velocity: the limits, 43.6-136.4 deg):
+    # Torque formulation: N the set-points may pass the tension limits (the load cells'
+    # uncertainty: the limits hold for the true tensions, the set-points are servoed on
+    # readings up to 0.1 N + 1 % off). 0.2 gives static error 0.000-0.02 deg on 20 seeds, but
+    # under combined faults (a push, an infeasible reference) the rig was then trapped near
+    # 137 deg; kept at 0 until that is understood (doc/mpc.md "Robust on every plant").
+    # Keep equal to tension_loop.sensor_tolerance.
+    sensor_tolerance: 0.0
+    # N more while the end effector is outside the angle range the limits can hold (43.6-
+    # 136.4 deg; torque: the limits +- sensor_tolerance):
     # out there every tension inside them pushes it further out, so only a wider band
     # brings it back (a start outside, a push, a long gap).
     recovery_margin: 0.3
@@ -89,7 +89,4 @@
     max_motor_velocity: 30.0   # rad/s
     max_motor_acceleration: 3000.0  # rad/s^2
     antiwindup_gain: 1.0       # back-calculation gain, x ki / kp
-    sensor_tolerance: 0.2      # N: yield only at the limits widened by this (as the MPC's)
-    yield_band: 0.1            # N: a reading further than this beyond a limit set-point is
-                               # servoed back instead of yielded to (after a measurement gap
-                               # the end effector swings and the tension runs away)
+    sensor_tolerance: 0.0      # N: yield only at the limits widened by this (as the MPC's)

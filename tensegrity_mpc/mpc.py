@@ -571,8 +571,9 @@ class MPC:
         # Recovery: the angle range the limits in force can hold (the torque formulation's
         # set-points may pass them by sensor_tolerance, the velocity one's tensions not).
         tol = cfg.sensor_tolerance if f.name == 'torque' else 0.0
-        self._theta_range = M.feasible_angle_range(
-            M.TensionLimits(limits.tau_min - tol, limits.tau_max + tol))
+        lo_t = max(limits.tau_min - tol, 1e-9)
+        ratio = lo_t / (limits.tau_max + tol)        # tan(theta / 2) at the low end
+        self._theta_range = (2.0 * math.atan(ratio), 2.0 * math.atan(1.0 / ratio))
         self._recovering = False
         self.recoveries = 0      # times the end effector was found outside that range
         self.recovery_steps = 0  # velocity formulation: steps with the widened band

@@ -94,7 +94,11 @@ def test_commanded_tensions_stay_within_the_limits_under_combined_faults(ctx):
     sp, tau, clamped, fallbacks, _ = _combined_faults_run(ctx)
     assert len(sp) > 380
     assert np.all(np.isfinite(sp))
-    assert np.all((sp >= 4.0 - 1e-9) & (sp <= 10.0 + 1e-9)), (sp.min(), sp.max())
+    # Pushed out of the range the limits hold, the MPC may use recovery_margin more to bring
+    # the rig back (issue 15); never more than that.
+    from tensegrity_mpc.config import load_params
+    m = float(load_params('mpc_controller').get('recovery_margin', 0.0))
+    assert np.all((sp >= 4.0 - m - 1e-9) & (sp <= 10.0 + m + 1e-9)), (sp.min(), sp.max())
     # The inner loop only ever tracks clamped set-points (the rogue ones were clamped).
     assert clamped > 0 and fallbacks > 20
     print(f'combined faults: set-points [{sp.min():.2f}, {sp.max():.2f}] N, true '
