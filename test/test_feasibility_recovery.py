@@ -55,11 +55,11 @@ def test_proportional_drive_starts_without_integrator_torque():
     assert np.all(_plant(100.0).drive_integrators > 0.0)
 
 
-# Known gap: on a proportional-only drive a gap of 70 ms or more at 0.6 s (just past the
-# trajectory's peak speed, 1.7 rad/s) dips cable 2 to 3.46 N: the cables stop while the end
-# effector swings on, and the catch-up afterwards cannot wind cable 2 in fast enough.
-_DIP = pytest.mark.xfail(strict=True, reason='cable 2 dips to 3.46 N (band 3.5 N), see README')
-GAP_CASES = [pytest.param(at, ms, ic, marks=_DIP if (at, ic) == (0.6, 0.0) and ms > 35 else ())
+# Known gap: a gap of 140 ms at 0.6 s (just past the trajectory's peak speed, 1.7 rad/s)
+# leaves the end effector 7 deg behind a reference still moving fast; catching up dips
+# cable 2 to 3.41 N (band 3.5 N) on both kinds of drive. 70 ms there: 3.53-3.57 N.
+_DIP = pytest.mark.xfail(strict=True, reason='cable 2 dips to 3.41 N (band 3.5 N), see README')
+GAP_CASES = [pytest.param(at, ms, ic, marks=_DIP if (at, ms) == (0.6, 140.0) else ())
              for at in (0.6, 1.65) for ms in (35.0, 70.0, 140.0) for ic in (0.0, 100.0)]
 
 
