@@ -46,7 +46,7 @@
       tracking:
         q_diag: [1.0e-3, 1.0e-3, 8.0e+4, 1.0e-3, 1.0e-3, 50.0]
         r_diag: [9.0e+8, 9.0e+8]
-      tracking_fast:           # Q_theta 1e6 (was 2.1e5): track_1s 0.94-1.06 -> 0.61-0.75 deg
+      tracking_fast:           # Q_theta 1e6 (was 2.1e5): track_1s 0.89-1.77 -> 0.63-0.81 deg
         q_diag: [1.0e-3, 1.0e-3, 1.0e+6, 1.0e-3, 1.0e-3, 8.0]   # over 20 seeds (issue 15)
         r_diag: [9.0e+8, 9.0e+8]
       stiffness:
