@@ -16,6 +16,18 @@
     tension_lookahead: 1
     tension_constraints: false # torque formulation: also constrain predicted tensions
     tension_margin: 0.0        # N, tightening of predicted-tension constraints
+    # Torque formulation: N the set-points may pass the tension limits (the load cells'
+    # uncertainty: the limits hold for the true tensions, the set-points are servoed on
+    # readings up to 0.1 N + 1 % off). 0.2 gives static error 0.000-0.02 deg on 20 seeds, but
+    # under combined faults (a push, an infeasible reference) the rig was then trapped near
+    # 137 deg; kept at 0 until that is understood (doc/mpc.md "Robust on every plant").
+    # Keep equal to tension_loop.sensor_tolerance.
+    sensor_tolerance: 0.0
+    # N more while the end effector is outside the angle range the limits can hold (43.6-
+    # 136.4 deg; torque: the limits +- sensor_tolerance):
+    # out there every tension inside them pushes it further out, so only a wider band
+    # brings it back (a start outside, a push, a long gap).
+    recovery_margin: 0.3
     reference:                 # cable references of angle-only trajectories (reference.py)
       pretension: 8.6          # nominal |tau| (N): K_theta = 0.985 N m/rad at 70 deg
       margin_fraction: 0.25    # keep this share of the tension band free on each side ...
@@ -34,8 +46,8 @@
       tracking:
         q_diag: [1.0e-3, 1.0e-3, 8.0e+4, 1.0e-3, 1.0e-3, 50.0]
         r_diag: [9.0e+8, 9.0e+8]
-      tracking_fast:
-        q_diag: [1.0e-3, 1.0e-3, 2.1e+5, 1.0e-3, 1.0e-3, 8.0]
+      tracking_fast:           # Q_theta 1e6 (was 2.1e5): track_1s 0.89-1.77 -> 0.63-0.81 deg
+        q_diag: [1.0e-3, 1.0e-3, 1.0e+6, 1.0e-3, 1.0e-3, 8.0]   # over 20 seeds (issue 15)
         r_diag: [9.0e+8, 9.0e+8]
       stiffness:
         q_diag: [7.2e+5, 7.2e+5, 8.0e+4, 1.0, 1.0, 1.0e-3]
@@ -89,3 +101,4 @@
                                # set-point over this time (0 = servo at once; issue 18)
     recovery_gap_cycles: 4     # a measurement more than this many periods after the last one
                                # stepped on is a gap (the drives' watchdog: 5 periods)
+    sensor_tolerance: 0.0      # N: yield only at the limits widened by this (as the MPC's)

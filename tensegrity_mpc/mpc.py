@@ -120,6 +120,14 @@ class MPCConfig:
     tension_margin: float = 0.0
     offset_free: bool = True           # correct the model with measured tensions + bias torque
     offset_filter_time: float = 0.1    # s, low-pass on the tension correction (sensor noise)
+    #: torque formulation: the load cells' uncertainty (N). Input bounds and set-points may
+    #: pass the tension limits by this much, because the limits hold for the true tensions
+    #: and the set-points are servoed on readings (see doc/mpc.md, "sensor tolerance").
+    sensor_tolerance: float = 0.0
+    #: torque formulation: N more the set-points may use while the end effector is outside
+    #: the angle range the (tolerance-widened) limits can hold. Out there no tension inside
+    #: the limits brings it back (the cables push it further out); with this it returns.
+    recovery_margin: float = 0.0
     velocity: VelocityLimits = VelocityLimits()
     solver: QPSettings = QPSettings()
     #: velocity formulation: move blocking, block lengths in steps (one increment per block,
@@ -192,6 +200,13 @@ class MPCConfig:
                       p.get('offset_filter_time', cls.offset_filter_time))
         if oft < 0.0:
             raise ConfigError(f'{pre}.offset_filter_time must be >= 0 (s), got {oft!r}')
+        tol = _number(f'{pre}.sensor_tolerance',
+                      p.get('sensor_tolerance', cls.sensor_tolerance))
+        if tol < 0.0:
+            raise ConfigError(f'{pre}.sensor_tolerance must be >= 0 (N), got {tol!r}')
+        rec = _number(f'{pre}.recovery_margin', p.get('recovery_margin', cls.recovery_margin))
+        if rec < 0.0:
+            raise ConfigError(f'{pre}.recovery_margin must be >= 0 (N), got {rec!r}')
         vl = VelocityLimits(
             _positive(f'{pre}.velocity.max_motor_velocity',
                       vel.get('max_motor_velocity', VelocityLimits.max_motor_velocity)),
@@ -239,7 +254,9 @@ class MPCConfig:
         return cls(sample_time=ts, formulation=form, horizon_p=hp, horizon_u=hu, mode=mode,
                    presets=presets, tension_conversion=conv, tension_lookahead=look,
                    tension_constraints=tc, tension_margin=margin, offset_free=of,
-                   offset_filter_time=oft, velocity=vl, solver=solver, move_blocks=blocks)
+                   offset_filter_time=oft, sensor_tolerance=tol, recovery_margin=rec,
+                   velocity=vl, solver=solver,
+                   move_blocks=blocks)
 
 
 # --- formulations ----------------------------------------------------------------------------
@@ -313,7 +330,8 @@ class Formulation(abc.ABC):
         return None
 
     @abc.abstractmethod
-    def initial_input(self, x: np.ndarray) -> np.ndarray:
+    def initial_input(self, x: np.ndarray, tau_measured: np.ndarray | None = None
+                      ) -> np.ndarray:
         """u_{k-1} to assume at the first step (bumpless start from the state x)."""
 
     def input_scale(self) -> np.ndarray:
@@ -341,14 +359,23 @@ class TorqueFormulation(Formulation):
 
     def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Torque limits from the tension limits: at rest R C_i = R^2 tau_i (eq. 9)."""
-        R = self.p.R
-        return (np.full(self.nu, R * self.limits.tau_min),
-                np.full(self.nu, R * self.limits.tau_max))
+        R, tol = self.p.R, self.cfg.sensor_tolerance
+        return (np.full(self.nu, R * (self.limits.tau_min - tol)),
+                np.full(self.nu, R * (self.limits.tau_max + tol)))
 
-    def initial_input(self, x: np.ndarray) -> np.ndarray:
-        """Return the static torque that holds the present tensions."""
+    def initial_input(self, x: np.ndarray, tau_measured: np.ndarray | None = None
+                      ) -> np.ndarray:
+        """Return the static torque that holds the present tensions.
+
+        With readings, the tensions read: the set-point C / R is servoed on the load cells,
+        so starting from the model's tensions (nominal k) would step every set-point by the
+        spring and load-cell error (0.3 N on some seeds, as large as the band at 45 deg) and
+        kick the end effector at the start.
+        """
         lo, hi = self.input_bounds()
         tau = M.cable_tensions(self.p, x[:2], x[2])
+        if tau_measured is not None and np.all(np.isfinite(tau_measured)):
+            tau = np.asarray(tau_measured, dtype=float)
         return np.clip(self.p.R * tau + self.p.C_v * x[3:5] / self.p.R, lo, hi)
 
 
@@ -385,7 +412,8 @@ class VelocityFormulation(Formulation):
         """Cable velocity change per step from the motor acceleration limit."""
         return np.full(self.nu, self.p.R * self.cfg.velocity.max_motor_acceleration * self.ts)
 
-    def initial_input(self, x: np.ndarray) -> np.ndarray:
+    def initial_input(self, x: np.ndarray, tau_measured: np.ndarray | None = None
+                      ) -> np.ndarray:
         """Return the measured cable velocities."""
         lo, hi = self.input_bounds()
         return np.clip(x[3:5], lo, hi)
@@ -540,6 +568,15 @@ class MPC:
         self._last_tau_sp: np.ndarray | None = None
         self._tau_err: np.ndarray | None = None   # filtered measured-minus-model tension (N)
         self.steps = 0
+        # Recovery: the angle range the limits in force can hold (the torque formulation's
+        # set-points may pass them by sensor_tolerance, the velocity one's tensions not).
+        tol = cfg.sensor_tolerance if f.name == 'torque' else 0.0
+        lo_t = max(limits.tau_min - tol, 1e-9)
+        ratio = lo_t / (limits.tau_max + tol)        # tan(theta / 2) at the low end
+        self._theta_range = (2.0 * math.atan(ratio), 2.0 * math.atan(1.0 / ratio))
+        self._recovering = False
+        self.recoveries = 0      # times the end effector was found outside that range
+        self.recovery_steps = 0  # velocity formulation: steps with the widened band
 
     # --- weights and modes ---------------------------------------------------------------
 
@@ -662,8 +699,10 @@ class MPC:
     def _solve(self, x: np.ndarray, x_ref: np.ndarray, tau_measured: np.ndarray | None,
                disturbance: float, timings: dict[str, float], t0: float) -> MPCResult:
         f = self.form
+        if self._absolute and self.cfg.recovery_margin > 0.0:
+            self._recovery_bounds(float(x[2]))
         if self._u_prev is None:
-            self._u_prev = f.initial_input(x)
+            self._u_prev = f.initial_input(x, tau_measured)
         u_prev = self._u_prev
         xs = f.state(x)
 
@@ -733,6 +772,12 @@ class MPC:
             self._C[row + nt:row + 2 * nt, :n_u] = self._C[row:row + nt, :n_u]
             # A hair inside, so that the solver's tolerance cannot put the plan outside.
             m = self.cfg.tension_margin + 1e-6
+            lo_t, hi_t = self._theta_range
+            if not lo_t <= x[2] <= hi_t:
+                # Outside the range the limits hold, the slack alone would only keep the
+                # violation least, never bring the end effector back.
+                m -= self.cfg.recovery_margin
+                self.recovery_steps += 1
             self._l[row:row + nt] = self.limits.tau_min + m - tau_free
             self._u[row + nt:row + 2 * nt] = self.limits.tau_max - m - tau_free
         elif not self._absolute:
@@ -781,6 +826,23 @@ class MPC:
         return MPCResult(self._u_prev.copy(), tau_sp, self._motor_velocity(self._u_prev), plan,
                          MPCStatus.OK, '', sol.iterations, timings)
 
+    def _recovery_bounds(self, theta: float) -> None:
+        """Widen the input box by recovery_margin while theta is outside the holdable range."""
+        tol = self.cfg.sensor_tolerance
+        lo, hi = self._theta_range
+        outside = not lo <= theta <= hi
+        if outside == self._recovering:
+            return
+        self._recovering = outside
+        extra = self.cfg.recovery_margin if outside else 0.0
+        R, lim = self.p.R, self.limits
+        self._u_lo = np.full(self.nu, R * (lim.tau_min - tol - extra))
+        self._u_hi = np.full(self.nu, R * (lim.tau_max + tol + extra))
+        n_u = self.hu * self.nu
+        self._l[:n_u] = np.tile(self._u_lo, self.hu)
+        self._u[:n_u] = np.tile(self._u_hi, self.hu)
+        self.recoveries += outside
+
     def _offset_correction(self, x: np.ndarray, tau_measured: np.ndarray | None,
                            disturbance: float) -> tuple[np.ndarray | None, float]:
         """Low-pass the model's tension error so load-cell noise does not reach the plan."""
@@ -823,7 +885,7 @@ class MPC:
     def _tension_setpoint(self, plan: Plan, shift: int) -> np.ndarray | None:
         if self.form.name == 'velocity':
             return None
-        lo, hi = self.limits.tau_min, self.limits.tau_max
+        lo, hi = self._u_lo[0] / self.p.R, self._u_hi[0] / self.p.R
         if self.form.name == 'torque' and self.cfg.tension_conversion == 'static':
             u0, u1 = plan.u[min(shift, self.hp - 1)].tolist()
             t0, t1 = u0 / self.p.R, u1 / self.p.R

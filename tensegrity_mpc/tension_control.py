@@ -71,6 +71,8 @@ class TensionControlConfig:
     # a measurement more than this many periods (+ half a period of jitter) after the last
     # one stepped on starts a recovery; 4: the drives' watchdog (5 periods) has stopped them
     recovery_gap_cycles: float = 4.0
+    sensor_tolerance: float = 0.0         # N the set-points may pass the limits (mpc.py)
+    yield_band: float = 1e9               # N beyond a limit set-point the loop still yields
 
     def __post_init__(self) -> None:
         for name, lo, strict in (('kp', 0.0, True), ('ki', 0.0, False),
@@ -81,7 +83,8 @@ class TensionControlConfig:
                                  ('cable_stiffness', 0.0, True), ('pulley_radius', 0.0, True),
                                  ('tau_min', 0.0, True), ('tau_max', 0.0, True),
                                  ('recovery_time', 0.0, False),
-                                 ('recovery_gap_cycles', 1.0, False)):
+                                 ('recovery_gap_cycles', 1.0, False),
+                                 ('sensor_tolerance', 0.0, False), ('yield_band', 0.0, False)):
             object.__setattr__(self, name, _num(name, getattr(self, name), lo, strict))
         if self.tau_min >= self.tau_max:
             raise ConfigError(f'tension_loop: tau_min ({self.tau_min}) must be < tau_max '
@@ -96,7 +99,8 @@ class TensionControlConfig:
     def from_params(cls, params: Mapping[str, Any]) -> TensionControlConfig:
         """Build from ``load_params('tension_loop')``; k and R come from ``mechanism``."""
         known = ('kp', 'ki', 'feedforward', 'max_motor_velocity', 'max_motor_acceleration',
-                 'antiwindup_gain', 'yield_at_limits', 'recovery_time', 'recovery_gap_cycles')
+                 'antiwindup_gain', 'yield_at_limits', 'recovery_time', 'recovery_gap_cycles',
+                 'sensor_tolerance', 'yield_band')
         kw = {k: params[k] for k in known if k in params}
         mech = MechanismParams.from_dict(params.get('mechanism') or {})
         lim = params.get('limits') or {}
@@ -198,14 +202,16 @@ class TensionController:
             # narrow (45 deg) and the load cells a little off, the mechanism falls away.
             # Hold the motor instead and let the spring carry the excursion.
             eps = 1e-6 * cfg.tau_max
-            hi, lo = cfg.tau_max - eps, cfg.tau_min + eps
-            if s0 >= hi and m0 > s0:            # would unwind
+            tol = cfg.sensor_tolerance
+            hi, lo = cfg.tau_max + tol - eps, cfg.tau_min - tol + eps
+            yb = cfg.yield_band
+            if s0 >= hi and s0 < m0 < s0 + yb:            # would unwind
                 r0, e0 = max(r0, 0.0), 0.0
-            elif s0 <= lo and m0 < s0:          # would wind in
+            elif s0 <= lo and s0 - yb < m0 < s0:          # would wind in
                 r0, e0 = min(r0, 0.0), 0.0
-            if s1 >= hi and m1 > s1:
+            if s1 >= hi and s1 < m1 < s1 + yb:
                 r1, e1 = max(r1, 0.0), 0.0
-            elif s1 <= lo and m1 < s1:
+            elif s1 <= lo and s1 - yb < m1 < s1:
                 r1, e1 = min(r1, 0.0), 0.0
         out = self._limit(np.array([r0, r1]))
         # Back-calculation: while a limit cuts the output, bleed the integrator towards
