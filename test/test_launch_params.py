@@ -81,7 +81,9 @@ def _launch(prefix, tmp_path, launch_file, *args):
     env = dict(os.environ)
     env.update(ROS_DOMAIN_ID=str(fresh_domain_id()), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
                AMENT_PREFIX_PATH=f'{prefix}:{env.get("AMENT_PREFIX_PATH", "")}'.rstrip(':'),
-               PYTHONPATH=str(ROOT))       # the launch files import tensegrity_mpc.config
+               # the launch files import tensegrity_mpc.config; keep the client's path (it
+               # holds composition_interfaces, which launch_ros imports)
+               PYTHONPATH=os.pathsep.join(p for p in (str(ROOT), env.get('PYTHONPATH')) if p))
     cmd = ['ros2', 'launch', 'tensegrity_mpc', launch_file, *args]
     if shutil.which('ros2') is None:       # the client's environment, as its README says
         cmd = ['bash', '-c', f'. {CLIENT / "env.sh"} && exec "$@"', 'ros2'] + cmd

@@ -44,8 +44,8 @@ def bag_dir(tmp_path_factory) -> Path:
     write_tracking_bag(d / 'track_1s', run_info={'experiment': 'track_1s'}, move_s=0.5)
     write_tracking_bag(d / 'velocity', run_info={'experiment': 'track_5s',
                                                  'formulation': 'velocity'})
-    w, _ = write_tracking_bag(d / 'full', n=200, close=False, flush_every=50)
-    w._writer.storage.bio.flush()               # SIGKILL: nothing after the last flush
+    write_tracking_bag(d / 'full', n=200, close=False, flush_every=50)
+    # as after SIGKILL: the file holds what the writer's flushes handed to the OS
     (d / 'killed').mkdir()
     (d / 'killed' / 'killed.mcap').write_bytes((d / 'full' / 'full.mcap').read_bytes())
     return d
