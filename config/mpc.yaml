@@ -46,8 +46,11 @@
       tracking:
         q_diag: [1.0e-3, 1.0e-3, 8.0e+4, 1.0e-3, 1.0e-3, 50.0]
         r_diag: [9.0e+8, 9.0e+8]
-      tracking_fast:           # Q_theta 1e6 (was 2.1e5): track_1s 0.89-1.77 -> 0.63-0.81 deg
-        q_diag: [1.0e-3, 1.0e-3, 1.0e+6, 1.0e-3, 1.0e-3, 8.0]   # over 20 seeds (issue 15)
+      # Q_theta 2.1e5. 1e6 gave track_1s 0.63-0.81 deg over 20 seeds in lockstep (issue 15),
+      # but through hw_interface (one sample more transport delay, as on the rig) track_5s
+      # oscillated to 1.1 deg RMSE (0.38 with 2.1e5): not robust to the delay a rig has.
+      tracking_fast:
+        q_diag: [1.0e-3, 1.0e-3, 2.1e+5, 1.0e-3, 1.0e-3, 8.0]
         r_diag: [9.0e+8, 9.0e+8]
       stiffness:
         q_diag: [7.2e+5, 7.2e+5, 8.0e+4, 1.0, 1.0, 1.0e-3]
