@@ -68,6 +68,17 @@ NOT_RUN = {
     'ros2 run tensegrity_mpc hw_interface --ros-args -r __ns:=/tensegrity -p '
     'emulate_devices:=false -p interface:=socketcan -p channel:=can0': 'needs the real rig on '
                                                                       'can0',
+    'ros2 run tensegrity_mpc hw_interface --ros-args -r __ns:=/tensegrity -p autostart:=true '
+    '-p emulate_devices:=false -p interface:=socketcan -p channel:=can0 &':
+        'the rig PC of the two-computer setup (can0, enp3s0); test/test_dds_netns.py runs '
+        'this split in network namespaces with plant_sim in place of hw_interface',
+    'ros2 run tensegrity_mpc tension_loop --ros-args -r __ns:=/tensegrity':
+        'the rig PC of the two-computer setup (test/test_dds_netns.py)',
+    'ros2 run tensegrity_mpc mpc_controller --ros-args -r __ns:=/tensegrity &':
+        'the operator PC of the two-computer setup (test/test_dds_netns.py)',
+    '.venv/bin/tensegrity-experiment sweep paper --seeds 0-19 --out /tmp/sweep20':
+        "issue 15's 20-seed acceptance (160 runs, 2 min on 2 cores); the README's next sweep "
+        'command runs the same tool on 50 runs',
 }
 
 
@@ -90,7 +101,7 @@ LONG = [
     # graph experiments (real time, `paper` 2 minutes): up = the first experiment is past
     # 1 s of its trajectory. Ctrl-C ends a run with Python's KeyboardInterrupt (killed by
     # SIGINT: -2 here, 130 in a shell); nothing may be left running
-    (r'^\.venv/bin/tensegrity-experiment (?!.*--lockstep)',
+    (r'^\.venv/bin/tensegrity-experiment (?!sweep )(?!.*--lockstep)',
      Long((r'^  \w+\s+[1-9][0-9.]* /',), codes=(0, 130, -2))),
     (r'^ros2 launch tensegrity_mpc tensegrity_sim_launch\.py', Long((MPC_UP,))),
     # the upstream ros2 CLI ends a verb on Ctrl-C with exit 2 (ros2cli/cli.py: rc = SIGINT)
