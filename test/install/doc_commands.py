@@ -122,7 +122,8 @@ SUCCEEDED = [             # (command regex, what its output must show)
     (r'^ros2 param set ', r'Set parameter successful'),
     (r'^ros2 param get ', r'(value is|values are):'),
     (r'^ros2 run tensegrity_mpc experiment ', r'saved .* samples'),
-    (r'^\.venv/bin/tensegrity-experiment ', r'wrote \S+metrics\.json'),
+    (r'^\.venv/bin/tensegrity-experiment (?!sweep )', r'wrote \S+metrics\.json'),
+    (r'^\.venv/bin/tensegrity-experiment sweep ', r'wrote \S+sweep\.csv, report\.md'),
 ]
 
 
