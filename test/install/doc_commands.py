@@ -79,6 +79,14 @@ NOT_RUN = {
     '.venv/bin/tensegrity-experiment sweep paper --seeds 0-19 --out /tmp/sweep20':
         "issue 15's 20-seed acceptance (160 runs, 2 min on 2 cores); the README's next sweep "
         'command runs the same tool on 50 runs',
+    '.venv/bin/tensegrity-experiment identify --record --out runs/id':
+        'issue 16 open: the graph identification is not yet reliable on this machine (its fit '
+        'refuses runs that lost samples); test/test_identify.py covers the experiment and fit',
+    '.venv/bin/tensegrity-identify runs/id/bags/identify --sim-drive-gains 0 --out runs/id/fit':
+        'needs the bag of the identify run above (issue 16 open)',
+    '.venv/bin/tensegrity-experiment paper --lockstep --params-file config/mechanism.yaml '
+    '--params-file config/mpc.yaml --params-file config/plant.yaml --params-file '
+    'runs/id/fit/identified.yaml --out runs/paper_id': 'needs the fit above (issue 16 open)',
 }
 
 
