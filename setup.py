@@ -31,18 +31,18 @@ setup(
         'console_scripts': [
             # ROS nodes (ros2 run tensegrity_mpc <name>)
             'plant_sim = tensegrity_sim.plant_sim:main',
-            'mpc_controller = tensegrity_mpc.mpc_controller:main',
-            'tension_loop = tensegrity_mpc.tension_loop:main',
-            'experiment = tensegrity_mpc.experiment:main',
-            'recorder = tensegrity_mpc.recorder:main',
+            'mpc_controller = tensegrity_mpc.nodes.mpc_controller:main',
+            'tension_loop = tensegrity_mpc.nodes.tension_loop:main',
+            'experiment = tensegrity_mpc.nodes.experiment:main',
+            'recorder = tensegrity_mpc.nodes.recorder:main',
             'hw_interface = tensegrity_hw.hw_interface:main',
             # plant_sim, mpc_controller, tension_loop in one process (composition)
-            'composed = tensegrity_mpc.composed:main',
+            'composed = tensegrity_mpc.nodes.composed:main',
             # Tools
-            'tensegrity-experiment = tensegrity_mpc.runner:main',
-            'tensegrity-bringup = tensegrity_mpc.bringup:main',
-            'tensegrity-analyse = tensegrity_mpc.analyse:main',
-            'tensegrity-identify = tensegrity_mpc.identify:main',
+            'tensegrity-experiment = tensegrity_mpc.experiments.runner:main',
+            'tensegrity-bringup = tensegrity_mpc.experiments.bringup:main',
+            'tensegrity-analyse = tensegrity_mpc.analysis.analyse:main',
+            'tensegrity-identify = tensegrity_mpc.identification.identify:main',
         ],
     },
 )

@@ -17,7 +17,7 @@ import sys
 import time
 from typing import Any
 
-from tensegrity_mpc._threads import limit_blas_threads
+from tensegrity_mpc.ros._threads import limit_blas_threads
 
 limit_blas_threads()
 

@@ -2,14 +2,15 @@
 """The ROS 2 graph on this machine: sensor-stamp -> motor-command latency, jitter, misses.
 
 The simulated graph (``plant_sim``, ``mpc_controller``, ``tension_loop``; started with
-``tensegrity_mpc.graph_runner.start_sim_graph``, the process launching the experiment runner
+``tensegrity_mpc.experiments.graph_runner.start_sim_graph``, the process launching the
+experiment runner
 uses) runs for ``--duration`` s (default 60) per configuration, tracking a reference that
 swings theta 90 -> 45 -> 90 deg in 5 s quintics (``tracking_fast``, the QPs of track_5s).
 Configurations: executor ``single`` (SingleThreadedExecutor) and ``events`` (EventsExecutor),
-chosen through the nodes' ``TENSEGRITY_EXECUTOR`` variable (``tensegrity_mpc.ros_io``), each
+chosen through the nodes' ``TENSEGRITY_EXECUTOR`` variable (``tensegrity_mpc.ros.io``), each
 without and with a CPU hog (a bounded busy loop pinned to the last core). ``--layouts``
 ``processes`` (default: one process per node, as deployed) and/or ``composed`` (the three
-nodes in one process on one executor, ``tensegrity_mpc.composed``; labels ``*_composed``).
+nodes in one process on one executor, ``tensegrity_mpc.nodes.composed``; labels ``*_composed``).
 
 Every node runs with the loopback-only Fast DDS profile (``--transports``, default
 ``loopback``: ``config/fastdds_loopback.xml``; ``rmw``: rmw_fastrtps's own transports with
@@ -50,7 +51,7 @@ import threading
 import time
 from typing import Any
 
-from tensegrity_mpc._threads import limit_blas_threads
+from tensegrity_mpc.ros._threads import limit_blas_threads
 
 limit_blas_threads()
 
@@ -62,7 +63,7 @@ NAME = 'loop_latency'
 EXECUTORS = ('single', 'events')
 LAYOUTS = ('processes', 'composed')
 TARGET_P99_MS = 3.0
-# Fast DDS profiles of the nodes (tensegrity_mpc.dds_profile; the rig profile needs a network)
+# Fast DDS profiles of the nodes (tensegrity_mpc.ros.dds_profile; the rig profile needs a network)
 TRANSPORTS = ('loopback', 'loopback_shm', 'rmw')
 DEFAULT_TRANSPORT = 'loopback'
 STARTUP_TIMEOUT = 30.0    # s from starting the processes to the first MPC step
@@ -91,8 +92,8 @@ def _domain_ids(n: int) -> list[int]:
 
 def reference_msg(duration: float):
     """Return a JointTrajectory swinging theta 90 -> 45 -> 90 deg in 5 s quintics."""
-    from tensegrity_mpc import ros_io as io
-    from tensegrity_mpc.experiments import DEG, quintic, REFERENCE_PERIOD
+    from tensegrity_mpc.experiments.definitions import DEG, quintic, REFERENCE_PERIOD
+    from tensegrity_mpc.ros import io as io
     leg = 5.0
     n_legs = int(math.ceil((duration + 20.0) / leg))
     times, pos, vel = [], [], []
@@ -122,7 +123,7 @@ class Probe:
         from std_msgs.msg import Float64MultiArray
         from trajectory_msgs.msg import JointTrajectory
 
-        from tensegrity_mpc import ros_io as io
+        from tensegrity_mpc.ros import io as io
 
         self.io = io
         self.ctx = Context()
@@ -303,7 +304,7 @@ def run_config(executor: str, hog: bool, duration: float, domain_id: int,
                transport: str = DEFAULT_TRANSPORT) -> dict[str, Any]:
     """Start the graph, warm up, measure ``duration`` s, stop; return the figures."""
     from tensegrity_mpc.config import load_params, mechanism_from_params
-    from tensegrity_mpc.graph_runner import Graph, start_sim_graph
+    from tensegrity_mpc.experiments.graph_runner import Graph, start_sim_graph
 
     _, _, ts = mechanism_from_params(load_params('mpc_controller'))
     label = config_label(executor, hog, composed, nice, cpus, rt, probe_executor, transport)

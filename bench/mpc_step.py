@@ -12,7 +12,7 @@ closed loop, with active constraints, for every formulation and horizon:
   its own: the sequence's torques mean nothing to it, so each window starts bumpless);
 * a BLAS-threading baseline: torque Hp = 40 with threadpoolctl at one thread (what every
   process sets) and at the default (one per core), interleaved window by window, and their
-  ratio. This is the regression ``tensegrity_mpc._threads`` exists for.
+  ratio. This is the regression ``tensegrity_mpc.ros._threads`` exists for.
 
 The sequence is replayed in windows of contiguous steps spread over every experiment (warm
 start works as in the loop; each window starts from the recorded u_prev). Each configuration
@@ -28,7 +28,7 @@ import sys
 import time
 from typing import Any
 
-from tensegrity_mpc._threads import limit_blas_threads
+from tensegrity_mpc.ros._threads import limit_blas_threads
 
 limit_blas_threads()
 
@@ -42,10 +42,12 @@ HMAX = max(HORIZONS)
 PAPER = ('track_30s', 'track_5s', 'track_1s', 'stiffness_70deg')
 QUICK = ('track_1s',)
 # Sources whose change makes a recorded sequence stale.
-_SOURCES = ('tensegrity_mpc/mpc.py', 'tensegrity_mpc/prediction.py', 'tensegrity_mpc/qp.py',
-            'tensegrity_mpc/model.py', 'tensegrity_mpc/estimator.py',
-            'tensegrity_mpc/reference.py', 'tensegrity_mpc/closed_loop.py',
-            'tensegrity_mpc/tension_control.py', 'tensegrity_mpc/experiments.py',
+_SOURCES = ('tensegrity_mpc/control/mpc.py', 'tensegrity_mpc/control/prediction.py',
+            'tensegrity_mpc/control/qp.py',
+            'tensegrity_mpc/model.py', 'tensegrity_mpc/control/estimator.py',
+            'tensegrity_mpc/control/reference.py', 'tensegrity_mpc/experiments/lockstep.py',
+            'tensegrity_mpc/control/tension_control.py',
+            'tensegrity_mpc/experiments/definitions.py',
             'tensegrity_sim/plant.py')
 SEQUENCE_FILE = 'mpc_sequence.npz'
 
@@ -67,9 +69,14 @@ def _source_key(experiments: tuple[str, ...]) -> str:
 
 def record_sequence(experiments: tuple[str, ...]) -> dict[str, Any]:
     """Run the experiments in lockstep (torque, seed 0) and record every MPC step's inputs."""
-    from tensegrity_mpc.closed_loop import _exp_kwargs, build_stack, ClosedLoop, reference_of
-    from tensegrity_mpc.experiments import get_experiment
-    from tensegrity_mpc.reference import StateReferenceBuilder
+    from tensegrity_mpc.control.reference import StateReferenceBuilder
+    from tensegrity_mpc.experiments.definitions import get_experiment
+    from tensegrity_mpc.experiments.lockstep import (
+        _exp_kwargs,
+        build_stack,
+        ClosedLoop,
+        reference_of,
+    )
 
     xs, xrefs, uprevs, modes, exps, wall = [], [], [], [], [], {}
     extras: list[dict[str, Any]] = []
@@ -191,7 +198,7 @@ def velocity_available() -> tuple[bool, str]:
 def make_mpc(formulation: str, hp: int, hu: int):
     """Build an MPC from the shipped config with another formulation/horizons."""
     from tensegrity_mpc import config as cfgmod
-    from tensegrity_mpc.mpc import MPC, MPCConfig
+    from tensegrity_mpc.control.mpc import MPC, MPCConfig
     params = cfgmod.load_params('mpc_controller')
     params.update(formulation=formulation, horizon_p=int(hp), horizon_u=int(hu))
     params['tension_lookahead'] = min(int(params.get('tension_lookahead', 1)), int(hp))

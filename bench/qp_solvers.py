@@ -3,7 +3,8 @@
 
 The QPs are captured from the ``mpc_step`` replay (torque formulation, Hp = Hu = 40, the
 recorded ``paper`` lockstep states; see bench/mpc_step.py): exactly the
-``min 1/2 x'Hx + g'x, l <= Cx <= u`` that ``tensegrity_mpc.qp.DenseQP`` receives, in the order
+``min 1/2 x'Hx + g'x, l <= Cx <= u`` that ``tensegrity_mpc.control.qp.DenseQP`` receives, in the
+order
 the loop solves them. Every solver gets the same scaled, normalised problem ``DenseQP`` hands
 proxsuite (variables scaled by ``x_scale``, cost divided by its largest diagonal entry, so that
 one absolute tolerance means the same for all), with the same tolerance (``eps_abs`` 1e-8 of
@@ -13,7 +14,7 @@ config/mpc.yaml where the solver has one; DAQP's ``primal_tol``; quadprog is exa
   previous solution exactly as the MPC does (cold guess when nothing was active);
 * ``proxsuite_cold``: the same object, always the equality-constrained initial guess;
 * ``proxsuite_warm_gap``: as ``proxsuite_warm`` with ``check_duality_gap`` (gap <= eps_abs);
-* ``proxsuite_densqp``: ``tensegrity_mpc.qp.DenseQP.solve`` with the proxsuite backend
+* ``proxsuite_densqp``: ``tensegrity_mpc.control.qp.DenseQP.solve`` with the proxsuite backend
   (scaling included), as the MPC would call it with ``solver.backend: proxsuite``;
 * ``daqp``: dual active set, one call per QP (``daqp.solve``), cold, every row general;
 * ``densqp_mpc``: ``DenseQP.solve`` exactly as the shipped MPC calls it (DAQP backend, one
@@ -34,7 +35,7 @@ import sys
 import time
 from typing import Any, NamedTuple
 
-from tensegrity_mpc._threads import limit_blas_threads
+from tensegrity_mpc.ros._threads import limit_blas_threads
 
 limit_blas_threads()
 
@@ -154,7 +155,7 @@ def run_proxsuite(qps: list[CapturedQP], settings, warm: bool, gap: bool = False
 
 
 def run_densqp(qps: list[CapturedQP], settings) -> list[Result]:
-    from tensegrity_mpc.qp import DenseQP, QPStatus
+    from tensegrity_mpc.control.qp import DenseQP, QPStatus
     qp = DenseQP(qps[0].Hs.shape[0], qps[0].Cs.shape[0], settings, qps[0].s)
     res = []
     prev_c = None
@@ -172,7 +173,7 @@ def run_densqp(qps: list[CapturedQP], settings) -> list[Result]:
 def _accepts_none() -> bool:
     import inspect
 
-    from tensegrity_mpc.qp import DenseQP
+    from tensegrity_mpc.control.qp import DenseQP
     return 'None' in str(inspect.signature(DenseQP.solve).parameters['C'].annotation)
 
 

@@ -1,7 +1,7 @@
 # SPDX-License-Identifier: Apache-2.0
 """Lockstep real-time factor of the ``paper`` experiments, of the plant alone, and where it goes.
 
-* ``lockstep``: ``tensegrity_mpc.closed_loop.run_lockstep`` per experiment (what
+* ``lockstep``: ``tensegrity_mpc.experiments.lockstep.run_lockstep`` per experiment (what
   ``tensegrity-experiment paper --lockstep`` runs, without the report): simulated time over
   wall time. Target: >= 20x for the whole group (7 ms / 20 = 0.35 ms per loop step).
 * ``plant``: ``Plant.step`` + ``Plant.measure`` alone (realistic profile, 1 kHz RK4, seven
@@ -19,7 +19,7 @@ import sys
 import time
 from typing import Any
 
-from tensegrity_mpc._threads import limit_blas_threads
+from tensegrity_mpc.ros._threads import limit_blas_threads
 
 limit_blas_threads()
 
@@ -34,7 +34,7 @@ TARGET_RTF = 20.0
 
 def lockstep(names: tuple[str, ...]) -> dict[str, Any]:
     """Run each experiment in lockstep; return wall, simulated time and RTF."""
-    from tensegrity_mpc.closed_loop import run_lockstep
+    from tensegrity_mpc.experiments.lockstep import run_lockstep
     out: dict[str, Any] = {}
     sim_total = wall_total = 0.0
     cpu_total = 0.0
@@ -97,8 +97,8 @@ class _Timed:
 
 def breakdown(name: str) -> dict[str, Any]:
     """Run one experiment with each loop stage timed; return per-stage stats and shares."""
-    from tensegrity_mpc.closed_loop import _exp_kwargs, build_stack, ClosedLoop
-    from tensegrity_mpc.experiments import get_experiment
+    from tensegrity_mpc.experiments.definitions import get_experiment
+    from tensegrity_mpc.experiments.lockstep import _exp_kwargs, build_stack, ClosedLoop
     stack = build_stack(seed=0)
     stages = {
         'estimator': (stack.estimator, 'update'),

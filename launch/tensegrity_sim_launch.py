@@ -24,7 +24,7 @@ from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
 from launch import LaunchDescription
-from tensegrity_mpc.dds_profile import profile_env
+from tensegrity_mpc.ros.dds_profile import profile_env
 
 
 def _nodes(context):

@@ -43,10 +43,10 @@ from std_srvs.srv import Trigger
 
 from tensegrity_hw.errors import HwConfigError, HwError
 from tensegrity_hw.rig import Phase, Rig, RigConfig, RigSample
-from tensegrity_mpc import ros_io as io
-from tensegrity_mpc._threads import limit_blas_threads
 from tensegrity_mpc.config import config_file, load_params
 from tensegrity_mpc.model import ConfigError
+from tensegrity_mpc.ros import io as io
+from tensegrity_mpc.ros._threads import limit_blas_threads
 from tensegrity_sim.disturbance import ExternalTorqueInput
 
 NODE_NAME = 'hw_interface'
@@ -162,7 +162,7 @@ class HwInterface(LifecycleNode):
 
     def _start_emulation(self) -> None:
         from tensegrity_mpc.model import MechanismParams
-        from tensegrity_sim.emulated_rig import EmulatedRig, EmulationConfig
+        from tensegrity_sim.emulated.rig import EmulatedRig, EmulationConfig
         from tensegrity_sim.plant import Plant, PlantConfig
         if self._params['interface'] != 'virtual':
             raise HwError(f"emulate_devices needs interface 'virtual', got "

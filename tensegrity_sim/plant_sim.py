@@ -49,9 +49,9 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
 
 from tensegrity_mpc import model as M
-from tensegrity_mpc import ros_io as io
-from tensegrity_mpc._threads import limit_blas_threads
 from tensegrity_mpc.config import load_params
+from tensegrity_mpc.ros import io as io
+from tensegrity_mpc.ros._threads import limit_blas_threads
 from tensegrity_sim.disturbance import ExternalTorqueInput
 
 NODE_NAME = 'plant_sim'
@@ -227,7 +227,7 @@ class PlantSim(io.CountsRefusedSets, Node):
         theta0 = float(params['initial_theta'])
         tau0 = np.asarray(params['initial_tau'], dtype=float)
         if not np.any(tau0):
-            from tensegrity_mpc.experiments import pretension_lambda
+            from tensegrity_mpc.experiments.definitions import pretension_lambda
             tau0 = M.tensions_for_lambda(p, theta0, pretension_lambda(p, theta0, limits))
         elif not (np.all(np.isfinite(tau0)) and np.all(tau0 > 0.0)
                   and np.all(tau0 <= 2.0 * limits.tau_max)):

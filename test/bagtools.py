@@ -7,7 +7,7 @@ import math
 import numpy as np
 from rosbags.typesys import get_typestore, Stores
 
-from tensegrity_mpc.bag_io import BagWriter, NAMESPACE, RUN_INFO_TOPIC
+from tensegrity_mpc.analysis.bag_io import BagWriter, NAMESPACE, RUN_INFO_TOPIC
 
 TS = get_typestore(Stores.ROS2_JAZZY)
 T = TS.types

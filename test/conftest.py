@@ -13,6 +13,6 @@ from graph_probe import domain_range  # noqa: E402
 os.environ.setdefault('ROS_DOMAIN_ID', str(random.SystemRandom().randint(*domain_range())))
 os.environ.setdefault('MPLBACKEND', 'Agg')
 
-from tensegrity_mpc._threads import limit_blas_threads  # noqa: E402
+from tensegrity_mpc.ros._threads import limit_blas_threads  # noqa: E402
 
 limit_blas_threads(1)

@@ -29,7 +29,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, String
 
-from tensegrity_mpc import ros_io as io
+from tensegrity_mpc.ros import io as io
 
 
 def domain_range() -> tuple[int, int]:
@@ -207,8 +207,8 @@ class InProcessLoop:
     """
 
     def __init__(self, ctx, plant_overrides=(), mpc_overrides=(), loop_overrides=()) -> None:
-        from tensegrity_mpc.mpc_controller import MPCController
-        from tensegrity_mpc.tension_loop import TensionLoop
+        from tensegrity_mpc.nodes.mpc_controller import MPCController
+        from tensegrity_mpc.nodes.tension_loop import TensionLoop
         from tensegrity_sim.plant_sim import PlantSim
         self.sent: dict[str, list] = defaultdict(list)
         self.applied: list[np.ndarray] = []    # motor command the plant applied, per step

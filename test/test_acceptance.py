@@ -15,11 +15,11 @@ import sys
 import numpy as np
 import pytest
 
-from tensegrity_mpc import metrics
 from tensegrity_mpc import model as M
-from tensegrity_mpc.closed_loop import run_lockstep
-from tensegrity_mpc.experiments import GROUPS
-from tensegrity_mpc.runlog import RunLog
+from tensegrity_mpc.analysis import metrics
+from tensegrity_mpc.analysis.runlog import RunLog
+from tensegrity_mpc.experiments.definitions import GROUPS
+from tensegrity_mpc.experiments.lockstep import run_lockstep
 
 REFERENCE = Path(__file__).parent / 'data' / 'paper_lockstep_metrics.json'
 PAPER_RMSE = {'track_30s': 0.47, 'track_5s': 1.28, 'track_1s': 4.36}
@@ -76,7 +76,7 @@ def test_metrics_match_the_stored_reference_run(runs):
 def _lockstep_in_a_fresh_process(tmp_path, seed, name='track_1s'):
     out = tmp_path / f'{name}-{seed}-{len(list(tmp_path.iterdir()))}'
     proc = subprocess.run(
-        [sys.executable, '-m', 'tensegrity_mpc.runner', name, '--lockstep', '--seed',
+        [sys.executable, '-m', 'tensegrity_mpc.experiments.runner', name, '--lockstep', '--seed',
          str(seed), '--out', str(out), '--quiet'], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     return RunLog.load_npz(str(out / f'{name}.npz'))
@@ -104,7 +104,7 @@ KEYS = ('rmse_deg', 'rmse_true_deg', 'tension_min_n', 'tension_max_n', 'k_theta_
         'k_theta_end')
 
 if __name__ == '__main__':
-    from tensegrity_mpc._threads import limit_blas_threads
+    from tensegrity_mpc.ros._threads import limit_blas_threads
     limit_blas_threads()
     out = {}
     for name in GROUPS['paper']:

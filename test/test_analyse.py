@@ -8,7 +8,7 @@ import sys
 from bagtools import DEG, write_tracking_bag
 import pytest
 
-from tensegrity_mpc import analyse, bag_io, metrics
+from tensegrity_mpc.analysis import analyse, bag_io, metrics
 
 
 def test_one_bag_gives_the_runner_document_report_figures_and_csv(tmp_path):
@@ -86,8 +86,8 @@ def test_the_same_experiment_twice_with_labels(tmp_path):
 def test_bad_bags_give_one_line_errors_and_no_traceback(tmp_path, make, match):
     bag = tmp_path / 'bag'
     make(bag)
-    proc = subprocess.run([sys.executable, '-m', 'tensegrity_mpc.analyse', str(bag), '--out',
-                           str(tmp_path / 'out')], capture_output=True, text=True)
+    proc = subprocess.run([sys.executable, '-m', 'tensegrity_mpc.analysis.analyse', str(bag),
+                           '--out', str(tmp_path / 'out')], capture_output=True, text=True)
     assert proc.returncode == 1
     assert 'Traceback' not in proc.stderr
     assert match in proc.stderr and proc.stderr.startswith('tensegrity-analyse: error:')

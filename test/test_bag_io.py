@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import yaml
 
-from tensegrity_mpc import bag_io, metrics
-from tensegrity_mpc.bag_io import BagError, NAMESPACE
-from tensegrity_mpc.runlog import PHASES
+from tensegrity_mpc.analysis import bag_io, metrics
+from tensegrity_mpc.analysis.bag_io import BagError, NAMESPACE
+from tensegrity_mpc.analysis.runlog import PHASES
 
 
 def test_a_synthetic_bag_reads_back_into_an_aligned_runlog(tmp_path):

@@ -3,7 +3,7 @@
 
 import pytest
 
-from tensegrity_mpc import bringup
+from tensegrity_mpc.experiments import bringup
 
 
 def _env(*argv):

@@ -5,13 +5,13 @@ import pytest
 import rclpy
 from rclpy.context import Context
 
-from tensegrity_mpc.composed import COMPOSABLE, node_classes
-from tensegrity_mpc.graph_runner import write_composed_params_file
+from tensegrity_mpc.experiments.graph_runner import write_composed_params_file
+from tensegrity_mpc.nodes.composed import COMPOSABLE, node_classes
 
 
 def test_node_classes_are_the_nodes_own_and_unknown_names_are_refused():
-    from tensegrity_mpc.mpc_controller import MPCController
-    from tensegrity_mpc.tension_loop import TensionLoop
+    from tensegrity_mpc.nodes.mpc_controller import MPCController
+    from tensegrity_mpc.nodes.tension_loop import TensionLoop
     from tensegrity_sim.plant_sim import PlantSim
     assert node_classes(['plant_sim', 'mpc_controller', 'tension_loop']) == [
         PlantSim, MPCController, TensionLoop]

@@ -32,7 +32,7 @@ import numpy as np
 import pytest
 from test_graph_hw import _overloaded
 
-from tensegrity_mpc import graph_runner as gr
+from tensegrity_mpc.experiments import graph_runner as gr
 
 pytestmark = [pytest.mark.graph, pytest.mark.slow]
 
@@ -137,9 +137,9 @@ def _watcher(tmp_path: Path, name: str, rig_profile: bool) -> Path:
 
 def test_track_5s_across_two_hosts_with_the_rig_profile_and_a_third_sees_nothing(
         tmp_path, link, monkeypatch):
+    from tensegrity_mpc.analysis.runlog import RunLog
     from tensegrity_mpc.config import load_params, mechanism_from_params
-    from tensegrity_mpc.experiment import CONTROLLER_KEYS, NODE_DEFAULTS
-    from tensegrity_mpc.runlog import RunLog
+    from tensegrity_mpc.nodes.experiment import CONTROLLER_KEYS, NODE_DEFAULTS
 
     domain = fresh_domain_id()
     orig = gr.node_command

@@ -1,7 +1,7 @@
 # SPDX-License-Identifier: Apache-2.0
 """The DDS transport (issue 17): loopback means loopback, and a dead node stalls nobody.
 
-* Profile selection (``tensegrity_mpc.dds_profile``): the shipped loopback profile by default,
+* Profile selection (``tensegrity_mpc.ros.dds_profile``): the shipped loopback profile by default,
   a user's own profile file wins, the rig profile is filled in from an interface and peers.
 * Every node of ``tensegrity-bringup --sim --record`` and ``--hw-emulated``, and a node run
   on its own as ``ros2 run`` does, holds only loopback sockets and no shared memory (read
@@ -28,11 +28,16 @@ from dds_sockets import bound_sockets, children, cmdline, shm_files
 from graph_probe import fresh_domain_id, Probe, start_bringup
 import pytest
 
-from tensegrity_mpc import dds_profile
-from tensegrity_mpc import ros_io as io
 from tensegrity_mpc.config import config_file
-from tensegrity_mpc.graph_runner import Graph, ros_env, start_sim_graph, write_params_file
+from tensegrity_mpc.experiments.graph_runner import (
+    Graph,
+    ros_env,
+    start_sim_graph,
+    write_params_file,
+)
 from tensegrity_mpc.model import ConfigError
+from tensegrity_mpc.ros import dds_profile
+from tensegrity_mpc.ros import io as io
 
 NS = '{http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles}'
 MAX_TICK_GAP_MS = 50.0
@@ -270,7 +275,7 @@ def test_the_module_prints_the_exports_for_a_shell(monkeypatch, capsys):
 
 
 def test_bringup_and_the_runner_refuse_a_malformed_selection_in_one_line(monkeypatch, capsys):
-    from tensegrity_mpc import bringup, runner
+    from tensegrity_mpc.experiments import bringup, runner
     monkeypatch.setenv('TENSEGRITY_DDS_PROFILE', 'rig')
     monkeypatch.delenv('TENSEGRITY_DDS_INTERFACE', raising=False)
     for var in dds_profile.PROFILE_VARS:

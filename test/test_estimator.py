@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from tensegrity_mpc import model as M
-from tensegrity_mpc.estimator import ENCODER_RESOLUTION, StateEstimator
+from tensegrity_mpc.control.estimator import ENCODER_RESOLUTION, StateEstimator
 from tensegrity_mpc.model import MechanismParams
 
 P = MechanismParams()

@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from tensegrity_mpc import experiments as E
 from tensegrity_mpc import model as M
+from tensegrity_mpc.experiments import definitions as E
 
 P = M.MechanismParams()
 LIM = M.TensionLimits()
@@ -74,7 +74,7 @@ def test_unknown_experiment_names_list_the_known_ones():
 
 def test_lockstep_parameter_cache_rereads_an_edited_file_and_hands_out_copies(tmp_path):
     from tensegrity_mpc import config as cfgmod
-    from tensegrity_mpc.closed_loop import _load_params
+    from tensegrity_mpc.experiments.lockstep import _load_params
     shipped = sorted(str(p) for p in cfgmod.config_dir().glob('*.yaml') if p.name != 'hw.yaml')
     extra = tmp_path / 'override.yaml'
     files = shipped + [str(extra)]

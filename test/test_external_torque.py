@@ -19,7 +19,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from std_msgs.msg import Float64, String
 
-from tensegrity_mpc import ros_io as io
+from tensegrity_mpc.ros import io as io
 from tensegrity_sim.disturbance import ExternalTorqueInput
 
 PROBE_ARGS = '{"levels": 2, "settle": 1.0, "step_time": 1.5}'
@@ -81,7 +81,7 @@ def test_bad_limits_are_refused_with_the_name_and_value(max_torque, timeout, wor
 
 def test_the_stiffness_probe_and_the_fault_suite_push_within_the_shipped_maximum():
     from tensegrity_mpc.config import load_params
-    from tensegrity_mpc.experiments import get_experiment
+    from tensegrity_mpc.experiments.definitions import get_experiment
     from tensegrity_mpc.model import MechanismParams, TensionLimits
     params = load_params('plant_sim')
     p = MechanismParams.from_dict(params['mechanism'])
@@ -230,7 +230,7 @@ def test_the_emulated_rig_clamps_and_releases_the_external_torque(ctx):
 # --- the experiment node -----------------------------------------------------------------------
 
 def _experiment(ctx, tmp_path, experiment='stiffness_probe', args=PROBE_ARGS):
-    from tensegrity_mpc.experiment import ExperimentNode
+    from tensegrity_mpc.nodes.experiment import ExperimentNode
     node = ExperimentNode(context=ctx, parameter_overrides=[
         Parameter('experiment', value=experiment), Parameter('experiment_args', value=args),
         Parameter('output', value=str(tmp_path / 'run.npz'))])
@@ -279,7 +279,7 @@ def test_the_experiment_re_sends_its_torque_every_sample_and_releases_it_when_de
 def test_the_experiment_keeps_its_push_alive_while_samples_pause(ctx, tmp_path):
     # joint_states are best effort: while none come, the poll timer re-sends the torque in
     # effect, faster than the rig side's external_torque_timeout.
-    from tensegrity_mpc.experiment import _TORQUE_KEEPALIVE
+    from tensegrity_mpc.nodes.experiment import _TORQUE_KEEPALIVE
     node = _experiment(ctx, tmp_path)
     sent = []
     node._pub_torque.publish = lambda m: sent.append(m.data)

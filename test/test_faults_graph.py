@@ -22,10 +22,10 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory
 
-from tensegrity_mpc import bag_io
-from tensegrity_mpc import ros_io as io
+from tensegrity_mpc.analysis import bag_io
 from tensegrity_mpc.config import load_params
-from tensegrity_mpc.graph_runner import Graph, start_sim_graph, write_params_file
+from tensegrity_mpc.experiments.graph_runner import Graph, start_sim_graph, write_params_file
+from tensegrity_mpc.ros import io as io
 
 pytestmark = pytest.mark.graph
 

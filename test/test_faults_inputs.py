@@ -17,8 +17,8 @@ from rclpy.exceptions import ParameterNotDeclaredException
 from rclpy.parameter import Parameter
 
 from tensegrity_mpc import model as M
-from tensegrity_mpc import ros_io as io
 from tensegrity_mpc.model import ConfigError
+from tensegrity_mpc.ros import io as io
 
 TS = 0.007
 
@@ -42,7 +42,7 @@ def _future(t):
 
 
 def _controller(ctx, **overrides):
-    from tensegrity_mpc.mpc_controller import MPCController
+    from tensegrity_mpc.nodes.mpc_controller import MPCController
     node = MPCController(context=ctx, parameter_overrides=[
         Parameter(k, value=v) for k, v in overrides.items()])
     out = {'cmd': [], 'info': [], 'diag': []}
@@ -77,7 +77,7 @@ def test_a_future_stamped_sample_is_dropped_and_the_controller_keeps_stepping(ct
 
 
 def test_a_future_stamped_sample_is_dropped_and_the_tension_loop_keeps_stepping(ctx):
-    from tensegrity_mpc.tension_loop import TensionLoop
+    from tensegrity_mpc.nodes.tension_loop import TensionLoop
     node = TensionLoop(context=ctx)
     sent = []
     node._pub.publish = lambda m: sent.append(list(m.data))
@@ -135,7 +135,7 @@ def test_a_stream_whose_time_base_steps_back_is_followed_again(ctx):
     ('reference.pretension', 0.0),
 ])
 def test_a_bad_reference_start_value_refuses_to_start_naming_the_parameter(ctx, name, value):
-    from tensegrity_mpc.mpc_controller import MPCController
+    from tensegrity_mpc.nodes.mpc_controller import MPCController
     with pytest.raises(ConfigError, match=name.replace('.', r'\.')):
         MPCController(context=ctx, parameter_overrides=[Parameter(name, value=value)])
 
@@ -252,7 +252,7 @@ LOOP_REFUSALS = [
 def _node(ctx, which):
     if which == 'mpc_controller':
         return _controller(ctx)[0]
-    from tensegrity_mpc.tension_loop import TensionLoop
+    from tensegrity_mpc.nodes.tension_loop import TensionLoop
     return TensionLoop(context=ctx)
 
 
@@ -276,7 +276,7 @@ def test_every_refused_parameter_set_is_counted(ctx, which, kind, params):
 
 
 def test_accepted_and_undeclared_sets_count_right_and_diagnostics_show_it(ctx):
-    from tensegrity_mpc.tension_loop import TensionLoop
+    from tensegrity_mpc.nodes.tension_loop import TensionLoop
     node, out = _controller(ctx)
     loop = TensionLoop(context=ctx)
     diags = []
@@ -361,7 +361,7 @@ def _garbage_samples(t):
 
 
 def test_garbage_joint_states_never_raise_and_never_lock_the_loop_out(ctx):
-    from tensegrity_mpc.tension_loop import TensionLoop
+    from tensegrity_mpc.nodes.tension_loop import TensionLoop
     node, out = _controller(ctx)
     loop = TensionLoop(context=ctx)
     cmds = []
@@ -411,7 +411,7 @@ def test_a_garbage_angle_restarts_the_estimator_instead_of_holding_for_good(ctx)
 
 
 def test_malformed_references_and_setpoints_never_raise(ctx):
-    from tensegrity_mpc.tension_loop import TensionLoop
+    from tensegrity_mpc.nodes.tension_loop import TensionLoop
     node, _ = _controller(ctx)
     loop = TensionLoop(context=ctx)
     loop._pub.publish = lambda m: None

@@ -20,8 +20,8 @@ from rclpy.context import Context
 from rclpy.parameter import Parameter
 
 from tensegrity_hw.safety import SafetyLimits, SafetyMonitor, TensionGuard
-from tensegrity_mpc import ros_io as io
-from tensegrity_mpc.qp import QPSolution, QPStatus
+from tensegrity_mpc.control.qp import QPSolution, QPStatus
+from tensegrity_mpc.ros import io as io
 
 
 @pytest.fixture

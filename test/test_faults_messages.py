@@ -15,7 +15,7 @@ import rclpy
 from rclpy.context import Context
 from std_msgs.msg import Float64
 
-from tensegrity_mpc import ros_io as io
+from tensegrity_mpc.ros import io as io
 
 TS = 0.007
 
@@ -66,7 +66,7 @@ def _bad_joint_states():
                          ids=[c[0] for c in _bad_joint_states()])
 def test_mpc_controller_drops_bad_joint_states_and_keeps_its_last_valid_sample(
         ctx, label, msg, words):
-    from tensegrity_mpc.mpc_controller import MPCController
+    from tensegrity_mpc.nodes.mpc_controller import MPCController
     node = MPCController(context=ctx)
     sent = []
     node._pub_cmd.publish = lambda m: sent.append(list(m.data))
@@ -135,7 +135,7 @@ def _bad_references():
 
 @pytest.mark.parametrize('label', [c[0] for c in _bad_references()[1]])
 def test_mpc_controller_refuses_bad_references_and_keeps_the_previous_one(ctx, label):
-    from tensegrity_mpc.mpc_controller import MPCController
+    from tensegrity_mpc.nodes.mpc_controller import MPCController
     good, cases = _bad_references()
     _, msg, words = next(c for c in cases if c[0] == label)
     node = MPCController(context=ctx)
@@ -158,7 +158,7 @@ def test_mpc_controller_refuses_bad_references_and_keeps_the_previous_one(ctx, l
 
 def test_reference_outside_the_feasible_angle_range_is_clamped_and_reported(ctx):
     """Clamped (not rejected): the preview holds the nearest angle the cables allow."""
-    from tensegrity_mpc.mpc_controller import MPCController
+    from tensegrity_mpc.nodes.mpc_controller import MPCController
     node = MPCController(context=ctx)
     sent = []
     diags = []
@@ -186,7 +186,7 @@ def test_reference_outside_the_feasible_angle_range_is_clamped_and_reported(ctx)
 
 
 def test_a_flood_of_bad_messages_is_counted_with_a_throttled_warning(ctx):
-    from tensegrity_mpc.mpc_controller import MPCController
+    from tensegrity_mpc.nodes.mpc_controller import MPCController
     node = MPCController(context=ctx)
     log = WarningLog()
     node._drops._node = log
@@ -217,7 +217,7 @@ def test_a_flood_of_bad_messages_is_counted_with_a_throttled_warning(ctx):
     ([50.0, 6.0], 'clamped'), ([-3.0, 0.0], 'clamped'), ([1e300, -1e300], 'clamped'),
 ])
 def test_tension_loop_drops_malformed_and_clamps_out_of_range_setpoints(ctx, data, what):
-    from tensegrity_mpc.tension_loop import TensionLoop
+    from tensegrity_mpc.nodes.tension_loop import TensionLoop
     node = TensionLoop(context=ctx)
     sent = []
     node._pub.publish = lambda m: sent.append(list(m.data))
@@ -241,7 +241,7 @@ def test_tension_loop_drops_malformed_and_clamps_out_of_range_setpoints(ctx, dat
 
 
 def test_tension_loop_drops_bad_joint_states(ctx):
-    from tensegrity_mpc.tension_loop import TensionLoop
+    from tensegrity_mpc.nodes.tension_loop import TensionLoop
     node = TensionLoop(context=ctx)
     node._pub.publish = lambda m: None
     try:

@@ -21,10 +21,10 @@ from rclpy.context import Context
 from rclpy.exceptions import ParameterException
 from rclpy.parameter import Parameter
 
-from tensegrity_mpc import ros_io as io
 from tensegrity_mpc.config import load_params
-from tensegrity_mpc.graph_runner import node_command, ros_env
+from tensegrity_mpc.experiments.graph_runner import node_command, ros_env
 from tensegrity_mpc.model import ConfigError
+from tensegrity_mpc.ros import io as io
 
 
 @pytest.fixture
@@ -41,10 +41,10 @@ def _make(name, ctx, overrides=()):
         from tensegrity_sim.plant_sim import PlantSim
         return PlantSim(**kw)
     if name == 'mpc_controller':
-        from tensegrity_mpc.mpc_controller import MPCController
+        from tensegrity_mpc.nodes.mpc_controller import MPCController
         return MPCController(**kw)
     if name == 'tension_loop':
-        from tensegrity_mpc.tension_loop import TensionLoop
+        from tensegrity_mpc.nodes.tension_loop import TensionLoop
         return TensionLoop(**kw)
     if name == 'hw_interface':
         from tensegrity_hw.hw_interface import HwInterface
@@ -52,12 +52,12 @@ def _make(name, ctx, overrides=()):
                                      Parameter('autostart', value=False)] + list(overrides)
         return HwInterface(**kw)
     if name == 'recorder':
-        from tensegrity_mpc.recorder import Recorder
+        from tensegrity_mpc.nodes.recorder import Recorder
         bag = Path(tempfile.mkdtemp(prefix='faults_params_')) / 'bag'
         kw['parameter_overrides'] = [Parameter('output', value=str(bag))] + list(overrides)
         return Recorder(**kw)
     if name == 'experiment':
-        from tensegrity_mpc.experiment import ExperimentNode
+        from tensegrity_mpc.nodes.experiment import ExperimentNode
         out = Path(tempfile.mkdtemp(prefix='faults_params_')) / 'run.npz'
         kw['parameter_overrides'] = [Parameter('output', value=str(out))] + list(overrides)
         return ExperimentNode(**kw)

@@ -1,8 +1,8 @@
 # SPDX-License-Identifier: Apache-2.0
 """Fault suite, solver: limit-violating states, failed solves, singular points -> safe output.
 
-Against the MPC core (tensegrity_mpc/mpc.py) with crafted states and a sabotaged QP, and the
-node's reporting of fallbacks. Extends test_mpc.py (solver basics).
+Against the MPC core (tensegrity_mpc/control/mpc.py) with crafted states and a sabotaged QP, and
+the node's reporting of fallbacks. Extends test_mpc.py (solver basics).
 """
 
 import math
@@ -16,10 +16,10 @@ from rclpy.context import Context
 import yaml
 
 from tensegrity_mpc import model as M
-from tensegrity_mpc import ros_io as io
-from tensegrity_mpc.closed_loop import build_stack
-from tensegrity_mpc.mpc import MPCStatus
-from tensegrity_mpc.qp import QPSolution, QPStatus
+from tensegrity_mpc.control.mpc import MPCStatus
+from tensegrity_mpc.control.qp import QPSolution, QPStatus
+from tensegrity_mpc.experiments.lockstep import build_stack
+from tensegrity_mpc.ros import io as io
 
 FORMULATIONS = ('torque', 'velocity')
 
@@ -341,7 +341,7 @@ def ctx():
 
 def _captured_controller(ctx):
     """Return an mpc_controller whose set-points, step_info and diagnostics go to lists."""
-    from tensegrity_mpc.mpc_controller import MPCController
+    from tensegrity_mpc.nodes.mpc_controller import MPCController
     node = MPCController(context=ctx)
     sent, info, diags = [], [], []
     node._pub_cmd.publish = lambda m: sent.append(list(m.data))
@@ -378,7 +378,7 @@ def test_the_node_counts_fallbacks_in_diagnostics_and_publishes_no_nan(ctx):
 
 
 def test_an_exception_in_the_mpc_step_is_a_counted_fallback_not_a_crash(ctx):
-    from tensegrity_mpc.mpc_controller import MPCController
+    from tensegrity_mpc.nodes.mpc_controller import MPCController
     node = MPCController(context=ctx)
     sent = []
     node._pub_cmd.publish = lambda m: sent.append(list(m.data))

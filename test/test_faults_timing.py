@@ -16,7 +16,7 @@ import pytest
 import rclpy
 from rclpy.context import Context
 
-from tensegrity_mpc import ros_io as io
+from tensegrity_mpc.ros import io as io
 
 TS = 0.007
 
@@ -179,7 +179,7 @@ def test_stale_samples_measured_on_the_steady_clock_hold_then_the_plant_stops(ct
 
 
 def test_after_a_stale_hold_a_lone_sample_does_not_restart_the_controller(ctx):
-    from tensegrity_mpc.mpc_controller import MPCController
+    from tensegrity_mpc.nodes.mpc_controller import MPCController
     node = MPCController(context=ctx)
     sent = []
     node._pub_cmd.publish = lambda m: sent.append(list(m.data))

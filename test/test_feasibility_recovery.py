@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from tensegrity_mpc import metrics
-from tensegrity_mpc.closed_loop import build_stack, ClosedLoop, run_lockstep
+from tensegrity_mpc.analysis import metrics
 from tensegrity_mpc.config import load_params
+from tensegrity_mpc.experiments.lockstep import build_stack, ClosedLoop, run_lockstep
 from tensegrity_mpc.model import MechanismParams
 from tensegrity_sim.plant import Plant, PlantConfig
 
@@ -121,7 +121,7 @@ def test_the_first_set_point_is_the_measured_tension():
     """Bumpless start: the loop servoes readings, so u_{-1} = R x the readings."""
     stack = build_stack(10, formulation='torque')
     loop = ClosedLoop(stack)
-    from tensegrity_mpc.experiments import get_experiment
+    from tensegrity_mpc.experiments.definitions import get_experiment
     exp = get_experiment('track_30s', stack.p, stack.limits)
     stack.plant.reset_equilibrium(exp.theta0, exp.tau0)
     meas = stack.plant.measure()
@@ -143,7 +143,7 @@ def test_a_start_outside_the_feasible_range_is_brought_back(formulation, integra
     """
     import dataclasses
 
-    from tensegrity_mpc.experiments import tracking_experiment
+    from tensegrity_mpc.experiments.definitions import tracking_experiment
     stack = build_stack(0, formulation=formulation,
                         variation={'integral_corner': integral_corner})
     exp = tracking_experiment('track_1s', 1.0, stack.p, stack.limits, start_deg=40.0,

@@ -11,7 +11,7 @@ import sys
 from graph_probe import Probe, start_bringup
 import pytest
 
-from tensegrity_mpc import ros_io as io
+from tensegrity_mpc.ros import io as io
 
 pytestmark = pytest.mark.graph
 
@@ -73,7 +73,7 @@ def test_bringup_composed_is_refused_for_the_real_rig():
 def test_bringup_record_closes_its_bag_on_sigint(tmp_path):
     import json
 
-    from tensegrity_mpc import bag_io
+    from tensegrity_mpc.analysis import bag_io
     bag = tmp_path / 'bag'
     proc, domain = start_bringup(tmp_path / 'logs', '--sim', '--seed', '3', '--record',
                                  '--bag', str(bag))

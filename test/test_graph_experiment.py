@@ -12,7 +12,7 @@ from graph_probe import fresh_domain_id, Probe
 import numpy as np
 import pytest
 
-from tensegrity_mpc import ros_io as io
+from tensegrity_mpc.ros import io as io
 
 pytestmark = [pytest.mark.graph, pytest.mark.slow]
 
@@ -24,8 +24,8 @@ def _rmse_deg(log):
 
 
 def test_track_5s_on_the_graph_is_within_twice_its_lockstep_rmse(tmp_path):
-    from tensegrity_mpc.closed_loop import run_lockstep
-    from tensegrity_mpc.graph_runner import run_graph_experiment
+    from tensegrity_mpc.experiments.graph_runner import run_graph_experiment
+    from tensegrity_mpc.experiments.lockstep import run_lockstep
     graph = run_graph_experiment('track_5s', tmp_path, seed=0, domain_id=fresh_domain_id())
     lock = run_lockstep('track_5s', seed=0)
     assert len(graph) == len(lock)
@@ -40,8 +40,8 @@ def test_track_5s_on_the_graph_is_within_twice_its_lockstep_rmse(tmp_path):
 
 
 def test_stiffness_experiment_switches_mode_through_the_parameter_service(tmp_path):
-    from tensegrity_mpc.graph_runner import run_graph_experiment
-    from tensegrity_mpc.runlog import PHASES
+    from tensegrity_mpc.analysis.runlog import PHASES
+    from tensegrity_mpc.experiments.graph_runner import run_graph_experiment
     log = run_graph_experiment('stiffness_70deg', tmp_path, domain_id=fresh_domain_id())
     reqs = log.meta['mode_requests']
     assert [r['mode'] for r in reqs] == ['stiffness'] and reqs[0]['accepted']
@@ -57,9 +57,9 @@ def test_stiffness_experiment_switches_mode_through_the_parameter_service(tmp_pa
 def test_stiffness_probe_applies_its_torque_schedule_and_gives_the_probe_metrics(tmp_path):
     # A short probe (2 pretension levels, 1.5 s steps: 17 s) against the lockstep loop
     # playing the same protocol.
-    from tensegrity_mpc import metrics
-    from tensegrity_mpc.closed_loop import build_stack, ClosedLoop
-    from tensegrity_mpc.graph_runner import build_experiment, run_graph_experiment
+    from tensegrity_mpc.analysis import metrics
+    from tensegrity_mpc.experiments.graph_runner import build_experiment, run_graph_experiment
+    from tensegrity_mpc.experiments.lockstep import build_stack, ClosedLoop
     args = {'levels': 2, 'settle': 1.0, 'step_time': 1.5}
     log = run_graph_experiment('stiffness_probe', tmp_path, domain_id=fresh_domain_id(),
                                experiment_args=args)
@@ -92,14 +92,14 @@ def test_kill_9_of_the_experiment_mid_push_releases_the_torque_and_a_restart_run
     # cannot send 0, so plant_sim releases the torque once it is not re-sent for
     # external_torque_timeout. The controller must not notice (no fallback, set-points in the
     # limits, cables taut), and a new experiment node runs on the same graph.
+    from tensegrity_mpc.analysis.runlog import RunLog
     from tensegrity_mpc.config import load_params, mechanism_from_params
-    from tensegrity_mpc.graph_runner import (
+    from tensegrity_mpc.experiments.graph_runner import (
         build_experiment,
         Graph,
         start_sim_graph,
         write_params_file,
     )
-    from tensegrity_mpc.runlog import RunLog
     ctrl = load_params('mpc_controller')
     p, limits, ts = mechanism_from_params(ctrl)
     timeout = float(load_params('plant_sim')['external_torque_timeout'])

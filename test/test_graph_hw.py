@@ -17,7 +17,7 @@ from graph_probe import fresh_domain_id, Probe, start_bringup
 import numpy as np
 import pytest
 
-from tensegrity_mpc import ros_io as io
+from tensegrity_mpc.ros import io as io
 
 pytestmark = [pytest.mark.graph, pytest.mark.slow]
 
@@ -94,7 +94,7 @@ def _overloaded(log) -> str:
 
 
 def test_track_5s_through_hw_interface_is_within_twice_the_plant_sim_rmse(tmp_path):
-    from tensegrity_mpc.graph_runner import run_graph_experiment
+    from tensegrity_mpc.experiments.graph_runner import run_graph_experiment
     sim = run_graph_experiment('track_5s', tmp_path / 'sim', seed=0, plant_profile='realistic',
                                domain_id=fresh_domain_id())
     rmse_sim = _rmse_deg(sim)

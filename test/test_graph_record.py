@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from test_analyse import metrics_differences
 
-from tensegrity_mpc import bag_io, metrics
+from tensegrity_mpc.analysis import bag_io, metrics
 
 pytestmark = pytest.mark.graph
 
@@ -28,7 +28,7 @@ STEP_INFO_KEYS = {'solve_ms_median', 'solve_ms_p99', 'solve_ms_max', 'solve_ms_o
 
 @pytest.fixture(scope='module')
 def run(tmp_path_factory):
-    from tensegrity_mpc.graph_runner import run_graph_experiment
+    from tensegrity_mpc.experiments.graph_runner import run_graph_experiment
     out = tmp_path_factory.mktemp('record')
     log = run_graph_experiment(NAME, out, seed=0, record=True, domain_id=fresh_domain_id())
     return out, log

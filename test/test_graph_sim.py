@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 from rclpy.parameter import Parameter
 
-from tensegrity_mpc import ros_io as io
-from tensegrity_mpc import tension_loop
 from tensegrity_mpc.config import load_params
-from tensegrity_mpc.graph_runner import Graph, SIM_NODES, start_sim_graph
+from tensegrity_mpc.experiments.graph_runner import Graph, SIM_NODES, start_sim_graph
+from tensegrity_mpc.nodes import tension_loop
+from tensegrity_mpc.ros import io as io
 
 pytestmark = pytest.mark.graph
 

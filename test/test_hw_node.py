@@ -18,7 +18,7 @@ from std_srvs.srv import Trigger
 from tensegrity_hw.cia402 import State
 from tensegrity_hw.hw_interface import HwInterface
 from tensegrity_hw.rig import Phase
-from tensegrity_mpc import ros_io as io
+from tensegrity_mpc.ros import io as io
 
 
 @pytest.fixture

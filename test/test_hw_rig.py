@@ -20,7 +20,7 @@ from tensegrity_hw.errors import DeviceMissingError, HwError
 from tensegrity_hw.rig import Phase, Rig, RigConfig
 from tensegrity_hw.safety import SafetyLimits, TripReason
 from tensegrity_hw.units import DriveUnits
-from tensegrity_sim.emulated_rig import EmulatedRig, EmulationConfig, time_to_standstill
+from tensegrity_sim.emulated.rig import EmulatedRig, EmulationConfig, time_to_standstill
 
 UNITS = DriveUnits(2048, 19.0, 0.01, 1.0)
 REACTIONS: dict[str, float] = {}

@@ -6,7 +6,7 @@ configuration loader reads; the identify experiment stays inside the limits.
 
 The synthetic data come from a simulator written here from the model's equations (motor
 with a PI velocity drive, eq. 9; bar, eq. 8; sensors), not from the fit's own model code.
-The 11-seed acceptance is ``python -m tensegrity_mpc.identify_check`` (README).
+The 11-seed acceptance is ``python -m tensegrity_mpc.identification.check`` (README).
 """
 
 import json
@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 
 from tensegrity_mpc import config as cfgmod
-from tensegrity_mpc import experiments as E
-from tensegrity_mpc import identify as ID
-from tensegrity_mpc import identify_fit as F
 from tensegrity_mpc import model as M
+from tensegrity_mpc.experiments import definitions as E
+from tensegrity_mpc.identification import fit as F
+from tensegrity_mpc.identification import identify as ID
 
 P = M.MechanismParams()
 LIM = M.TensionLimits()
@@ -227,7 +227,7 @@ def test_cli_needs_drive_gains_for_the_drive_anchor(tmp_path, capsys):
 
 
 def _as_runlog(rec, truth_garbage=True):
-    from tensegrity_mpc.runlog import RunLog
+    from tensegrity_mpc.analysis.runlog import RunLog
     log = RunLog.allocate('identify', rec.ts, len(rec))
     log.data['t'][:] = rec.t
     log.data['theta_meas'][:] = rec.theta
@@ -308,8 +308,8 @@ def test_identification_on_the_simulated_plant(tmp_path, seed):
 
     Fitted from the RunLog, judged against Plant.truth() with the issue's tolerances.
     """
-    from tensegrity_mpc.closed_loop import build_stack, ClosedLoop
-    from tensegrity_mpc.identify_check import judge, truth
+    from tensegrity_mpc.experiments.lockstep import build_stack, ClosedLoop
+    from tensegrity_mpc.identification.check import judge, truth
     stack = build_stack(seed, 'realistic', 'velocity')
     exp = E.identify_experiment(stack.p, stack.limits, points=E.IDENTIFY_POINTS[:6])
     log = ClosedLoop(stack).run(exp)
@@ -330,7 +330,7 @@ def _write_bag(path, rec, drop=()):
     """Write rec as a recorder would: joint_states (stamped) and commands after them."""
     import bagtools as B
 
-    from tensegrity_mpc.bag_io import BagWriter, NAMESPACE
+    from tensegrity_mpc.analysis.bag_io import BagWriter, NAMESPACE
     w = BagWriter(path)
     for k in range(len(rec)):
         s_ns = B.T0_NS + int(round(k * TS * 1e9))
@@ -372,7 +372,7 @@ def test_a_bag_that_lost_many_samples_is_refused_with_the_reason(tmp_path):
 
 
 def test_lockstep_applies_the_hw_interface_load_cell_calibration_of_a_parameter_file(tmp_path):
-    from tensegrity_mpc.closed_loop import build_stack
+    from tensegrity_mpc.experiments.lockstep import build_stack
     f = tmp_path / 'cells.yaml'
     f.write_text('/**/hw_interface:\n  ros__parameters:\n    load_cells:\n'
                  '      offset: [0.1, -0.2]\n      gain: [0.99, 1.01]\n')

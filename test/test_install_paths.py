@@ -34,7 +34,7 @@ def test_rig_and_emulation_find_eds_and_dbc_in_an_install(tmp_path):
         'import os, sys\n'
         'from tensegrity_hw.hw_interface import default_params\n'
         'from tensegrity_hw.rig import RigConfig\n'
-        'from tensegrity_sim.emulated_rig import EmulationConfig\n'
+        'from tensegrity_sim.emulated.rig import EmulationConfig\n'
         'import tensegrity_hw.rig as rig\n'
         'assert rig.__file__.startswith(sys.argv[1]), rig.__file__\n'
         'cfg = RigConfig.from_params(default_params())\n'

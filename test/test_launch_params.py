@@ -30,15 +30,15 @@ pytestmark = [pytest.mark.graph, pytest.mark.skipif(
 EXECUTABLES = {
     'hw_interface': ('tensegrity_hw.hw_interface', 'HwInterface',
                      'autostart,channel,interface,emulate_devices,emulation.seed'),
-    'mpc_controller': ('tensegrity_mpc.mpc_controller', 'MPCController', 'mode,formulation'),
-    'tension_loop': ('tensegrity_mpc.tension_loop', 'TensionLoop', 'kp'),
+    'mpc_controller': ('tensegrity_mpc.nodes.mpc_controller', 'MPCController', 'mode,formulation'),
+    'tension_loop': ('tensegrity_mpc.nodes.tension_loop', 'TensionLoop', 'kp'),
     'plant_sim': ('tensegrity_sim.plant_sim', 'PlantSim', 'seed,profile'),
 }
 
 PRINTER = textwrap.dedent("""
     import importlib, json, sys
     from rclpy.task import Future
-    from tensegrity_mpc import ros_io as io
+    from tensegrity_mpc.ros import io as io
 
     exe, module, cls, names = sys.argv[1:5]
     base = getattr(importlib.import_module(module), cls)

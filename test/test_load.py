@@ -29,8 +29,8 @@ from graph_probe import fresh_domain_id
 import numpy as np
 import pytest
 
-from tensegrity_mpc.closed_loop import _exp_kwargs, build_stack, ClosedLoop, reference_of
-from tensegrity_mpc.experiments import get_experiment
+from tensegrity_mpc.experiments.definitions import get_experiment
+from tensegrity_mpc.experiments.lockstep import _exp_kwargs, build_stack, ClosedLoop, reference_of
 
 WATCHDOG = 5        # plant_sim.watchdog_cycles
 
@@ -166,15 +166,15 @@ def busy_cores():
 
 @pytest.fixture(scope='module')
 def idle_track_1s():
-    from tensegrity_mpc import metrics
-    from tensegrity_mpc.closed_loop import run_lockstep
+    from tensegrity_mpc.analysis import metrics
+    from tensegrity_mpc.experiments.lockstep import run_lockstep
     m = metrics.compute(run_lockstep('track_1s'))
     return m['rmse_deg'], m['motor_cmd_max_abs']
 
 
 def _graph_run(tmp_path, monkeypatch, rt):
-    from tensegrity_mpc import metrics
-    from tensegrity_mpc.graph_runner import run_graph_experiment
+    from tensegrity_mpc.analysis import metrics
+    from tensegrity_mpc.experiments.graph_runner import run_graph_experiment
     monkeypatch.setenv('TENSEGRITY_RT_PRIORITY', rt)
     log = run_graph_experiment('track_1s', tmp_path, domain_id=fresh_domain_id())
     m = metrics.compute(log)
@@ -215,7 +215,7 @@ def test_the_tension_loop_counts_the_periods_a_command_is_late_on_any_time_base(
     import math
     from types import SimpleNamespace
 
-    from tensegrity_mpc.tension_loop import TensionLoop
+    from tensegrity_mpc.nodes.tension_loop import TensionLoop
 
     def node():
         return SimpleNamespace(_ts=0.007, _offset_min=math.inf, _offset_prev=math.inf,

@@ -3,7 +3,12 @@
 
 import pytest
 
-from tensegrity_mpc.loop_quality import degraded_reasons, loop_summary, role_of, THRESHOLDS
+from tensegrity_mpc.analysis.loop_quality import (
+    degraded_reasons,
+    loop_summary,
+    role_of,
+    THRESHOLDS,
+)
 
 TS = 0.007
 

@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from tensegrity_mpc import metrics
+from tensegrity_mpc.analysis import metrics
+from tensegrity_mpc.analysis.runlog import PHASES, RunLog
 from tensegrity_mpc.model import (
     angular_stiffness,
     lambda_bounds,
@@ -15,7 +16,6 @@ from tensegrity_mpc.model import (
     TensionLimits,
     tensions_for_lambda,
 )
-from tensegrity_mpc.runlog import PHASES, RunLog
 
 TS = 0.007
 DEG = math.pi / 180.0
@@ -189,7 +189,7 @@ def test_mechanism_and_limits_come_from_the_log_meta():
 
 
 def test_probe_recovers_a_known_stiffness_from_torque_steps():
-    from tensegrity_mpc.experiments import stiffness_probe_experiment
+    from tensegrity_mpc.experiments.definitions import stiffness_probe_experiment
     p, lim = MechanismParams(), TensionLimits()
     exp = stiffness_probe_experiment(p, lim, levels=3)
     ts = 0.007

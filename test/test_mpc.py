@@ -9,11 +9,11 @@ import pytest
 
 from tensegrity_mpc import model as M
 from tensegrity_mpc.config import load_params
+from tensegrity_mpc.control.mpc import MPC, MPCConfig, MPCStatus, tension_map
+from tensegrity_mpc.control.prediction import AbsoluteInputPredictor, matrix_powers, Predictor
+from tensegrity_mpc.control.qp import QPSolution, QPStatus
+from tensegrity_mpc.control.reference import ReferenceTrajectory, StateReferenceBuilder
 from tensegrity_mpc.model import ConfigError, MechanismParams, TensionLimits
-from tensegrity_mpc.mpc import MPC, MPCConfig, MPCStatus, tension_map
-from tensegrity_mpc.prediction import AbsoluteInputPredictor, matrix_powers, Predictor
-from tensegrity_mpc.qp import QPSolution, QPStatus
-from tensegrity_mpc.reference import ReferenceTrajectory, StateReferenceBuilder
 
 P = MechanismParams()
 LIM = TensionLimits(4.0, 10.0)
@@ -553,7 +553,7 @@ def _random_qp(rng, n=12, m=20):
 
 
 def test_daqp_and_proxsuite_agree_on_the_same_qp():
-    from tensegrity_mpc.qp import DenseQP, QPSettings
+    from tensegrity_mpc.control.qp import DenseQP, QPSettings
     rng = np.random.default_rng(3)
     for _ in range(5):
         H, g, C, lo, hi = _random_qp(rng)
@@ -574,7 +574,7 @@ def test_daqp_and_proxsuite_agree_on_the_same_qp():
 @pytest.mark.parametrize('backend', ['daqp', 'proxsuite'])
 def test_unconstrained_first_returns_the_same_optimum_and_leaves_binding_qps_to_the_solver(
         backend):
-    from tensegrity_mpc.qp import DenseQP, QPSettings
+    from tensegrity_mpc.control.qp import DenseQP, QPSettings
     rng = np.random.default_rng(5)
     H, g, C, lo, hi = _random_qp(rng)
     x_free = np.linalg.solve(H, -g)
@@ -592,7 +592,7 @@ def test_unconstrained_first_returns_the_same_optimum_and_leaves_binding_qps_to_
 
 
 def test_bounds_the_unconstrained_minimiser_violates_start_daqp_nearer_the_optimum():
-    from tensegrity_mpc.qp import DenseQP, QPSettings
+    from tensegrity_mpc.control.qp import DenseQP, QPSettings
     rng = np.random.default_rng(1)
     n = 40
     L = rng.standard_normal((n, n))
@@ -615,7 +615,7 @@ def test_bounds_only_qps_solved_on_the_checks_factor_match_quadprog_and_the_kkt_
     # and without the first working set from the unconstrained minimiser.
     import quadprog
 
-    from tensegrity_mpc.qp import DenseQP, QPSettings
+    from tensegrity_mpc.control.qp import DenseQP, QPSettings
     rng = np.random.default_rng(11)
     n = 30
     scale = rng.uniform(0.01, 0.1, n)
@@ -647,7 +647,7 @@ def test_bounds_only_qps_solved_on_the_checks_factor_match_quadprog_and_the_kkt_
 
 
 def test_daqp_reuses_its_model_and_a_changed_layout_is_set_up_anew():
-    from tensegrity_mpc.qp import DenseQP, QPSettings
+    from tensegrity_mpc.control.qp import DenseQP, QPSettings
     rng = np.random.default_rng(4)
     H, g, C, lo, hi = _random_qp(rng)
     qp = DenseQP(H.shape[0], C.shape[0], QPSettings(backend='daqp'))
@@ -718,8 +718,8 @@ def test_velocity_backends_agree_and_keep_tensions_inside_on_a_binding_state(bac
 
 
 def test_velocity_closed_loop_plans_and_plant_stay_inside_the_tension_limits():
-    from tensegrity_mpc.closed_loop import build_stack, ClosedLoop
-    from tensegrity_mpc.experiments import get_experiment
+    from tensegrity_mpc.experiments.definitions import get_experiment
+    from tensegrity_mpc.experiments.lockstep import build_stack, ClosedLoop
     s = build_stack(formulation='velocity')
     worst = []
     step = s.mpc.step

@@ -4,7 +4,7 @@
 A Ctrl-C in the terminal running ``ros2 launch`` sends SIGINT to every process of the group,
 and launch then forwards its own SIGINT to each node, a moment later. Launch escalates to
 SIGTERM ``sigterm_timeout`` (5 s) after its SIGINT and to SIGKILL after as much again. The
-contract (tensegrity_mpc.ros_io._SignalStop): SIGINT is idempotent; the first SIGINT or
+contract (tensegrity_mpc.ros.io._SignalStop): SIGINT is idempotent; the first SIGINT or
 SIGTERM stops the node cleanly with exit 0; a SIGTERM during the teardown ends a hung process
 at once; the teardown is bounded in any case.
 """
@@ -26,7 +26,7 @@ pytestmark = [pytest.mark.graph]
 HUNG = textwrap.dedent("""
     import sys, time
     from rclpy.node import Node
-    from tensegrity_mpc import ros_io as io
+    from tensegrity_mpc.ros import io as io
 
     class Hung(Node):
         def __init__(self):
@@ -123,7 +123,7 @@ def test_hw_interface_survives_a_second_sigint_during_its_teardown(tmp_path, gap
 
 def test_recorder_survives_a_second_sigint_and_closes_its_bag(tmp_path):
     bag = tmp_path / 'bag'
-    proc = _start([sys.executable, '-m', 'tensegrity_mpc.recorder', '--ros-args',
+    proc = _start([sys.executable, '-m', 'tensegrity_mpc.nodes.recorder', '--ros-args',
                    '-p', f'output:={bag}'], _env(), tmp_path)
     before = _wait_line(proc, 'recording', 60.0)
     time.sleep(0.3)

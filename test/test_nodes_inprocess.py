@@ -9,7 +9,7 @@ import rclpy
 from rclpy.context import Context
 from rclpy.parameter import Parameter
 
-from tensegrity_mpc import ros_io as io
+from tensegrity_mpc.ros import io as io
 
 
 @pytest.fixture
@@ -77,7 +77,7 @@ def test_plant_sim_clamps_and_drops_bad_commands(ctx):
 
 
 def test_tension_loop_steps_once_per_period_and_stops_without_setpoints(ctx):
-    from tensegrity_mpc.tension_loop import TensionLoop
+    from tensegrity_mpc.nodes.tension_loop import TensionLoop
     node = TensionLoop(context=ctx)
     sent = []
     node._pub.publish = lambda msg: sent.append(list(msg.data))
@@ -119,7 +119,7 @@ def test_tension_loop_steps_once_per_period_and_stops_without_setpoints(ctx):
     (Parameter('limits.tau_max', Parameter.Type.DOUBLE, 20.0), False),
 ])
 def test_mpc_controller_parameters_are_validated_and_applied_at_the_next_step(ctx, prm, ok):
-    from tensegrity_mpc.mpc_controller import MPCController
+    from tensegrity_mpc.nodes.mpc_controller import MPCController
     node = MPCController(context=ctx)
     try:
         w0 = node._mpc.weights
@@ -140,7 +140,7 @@ def test_mpc_controller_parameters_are_validated_and_applied_at_the_next_step(ct
 
 
 def test_mpc_controller_drops_malformed_inputs_and_keeps_stepping(ctx):
-    from tensegrity_mpc.mpc_controller import MPCController
+    from tensegrity_mpc.nodes.mpc_controller import MPCController
     node = MPCController(context=ctx)
     sent = []
     node._pub_cmd.publish = lambda msg: sent.append(list(msg.data))

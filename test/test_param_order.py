@@ -21,7 +21,7 @@ import textwrap
 from graph_probe import fresh_domain_id
 import pytest
 
-from tensegrity_mpc import ros_io as io
+from tensegrity_mpc.ros import io as io
 
 ROOT = Path(__file__).resolve().parent.parent
 CFG = ROOT / 'config'
@@ -30,7 +30,7 @@ CFG = ROOT / 'config'
 PRINT = textwrap.dedent("""
     import importlib, json, sys
     from rclpy.task import Future
-    from tensegrity_mpc import ros_io as io
+    from tensegrity_mpc.ros import io as io
 
     module, cls, names = sys.argv[1], sys.argv[2], sys.argv[3].split(',')
     base = getattr(importlib.import_module(module), cls)
@@ -72,7 +72,7 @@ def test_p_after_the_hw_files_wins(tmp_path):
 
 
 def test_p_mode_after_the_shipped_files_starts_mpc_controller_in_that_mode(tmp_path):
-    got = _params(tmp_path, 'tensegrity_mpc.mpc_controller', 'MPCController', ['mode'],
+    got = _params(tmp_path, 'tensegrity_mpc.nodes.mpc_controller', 'MPCController', ['mode'],
                   ['-r', '__ns:=/tensegrity']
                   + _shipped('mechanism.yaml', 'mpc.yaml', 'plant.yaml')
                   + ['-p', 'mode:=stiffness'])
@@ -86,12 +86,12 @@ def test_a_later_wildcard_file_beats_an_earlier_node_section_and_p_beats_both(tm
     later = tmp_path / 'later.yaml'
     later.write_text('/tensegrity/mpc_controller:\n  ros__parameters:\n    stale_cycles: 9\n')
     args = ['-r', '__ns:=/tensegrity'] + _shipped('mechanism.yaml', 'mpc.yaml', 'plant.yaml')
-    got = _params(tmp_path, 'tensegrity_mpc.mpc_controller', 'MPCController',
+    got = _params(tmp_path, 'tensegrity_mpc.nodes.mpc_controller', 'MPCController',
                   ['mode', 'stale_cycles'],
                   args + ['--params-file', str(user), '--params-file', str(later)])
     assert got == {'mode': 'stiffness', 'stale_cycles': 9}
     # -p wins wherever it stands, here before the files
-    got = _params(tmp_path, 'tensegrity_mpc.mpc_controller', 'MPCController',
+    got = _params(tmp_path, 'tensegrity_mpc.nodes.mpc_controller', 'MPCController',
                   ['mode', 'stale_cycles'],
                   ['-p', 'stale_cycles:=4'] + args
                   + ['--params-file', str(user), '--params-file', str(later)])

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from tensegrity_mpc.config import load_params, mechanism_from_params
-from tensegrity_mpc.preview_cache import PreviewCache
-from tensegrity_mpc.reference import ReferenceTrajectory, StateReferenceBuilder
+from tensegrity_mpc.control.preview_cache import PreviewCache
+from tensegrity_mpc.control.reference import ReferenceTrajectory, StateReferenceBuilder
 
 DEG = math.pi / 180.0
 

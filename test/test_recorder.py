@@ -25,7 +25,7 @@ from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import Float64MultiArray, String  # noqa: E402
 
 from tensegrity_mpc import bag_io  # noqa: E402
-from tensegrity_mpc.recorder import Recorder  # noqa: E402
+from tensegrity_mpc.nodes.recorder import Recorder  # noqa: E402
 
 NS = '/tensegrity'
 RELIABLE = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
@@ -178,7 +178,7 @@ def test_the_recorded_type_hashes_are_those_rclpy_reports(context, tmp_path):
 
 def _start_recorder(bag, flush_period=0.2):
     env = dict(os.environ)
-    cmd = [sys.executable, '-m', 'tensegrity_mpc.recorder', '--ros-args',
+    cmd = [sys.executable, '-m', 'tensegrity_mpc.nodes.recorder', '--ros-args',
            '-p', f'output:={bag}', '-p', f'flush_period:={flush_period}',
            '-p', 'snapshot_nodes:=[""]']
     return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
@@ -246,8 +246,8 @@ def test_sigkill_leaves_a_bag_readable_up_to_the_last_flush(context, tmp_path):
     # the documented command keeps all of it: every channel with its QoS and type hash
     # (rosbag2's channel metadata), every message byte for byte, valid CRCs
     out = tmp_path / 'out'
-    res = subprocess.run([sys.executable, '-m', 'tensegrity_mpc.bag_io', 'recover', str(bag),
-                          str(out)], capture_output=True, text=True, timeout=60)
+    res = subprocess.run([sys.executable, '-m', 'tensegrity_mpc.analysis.bag_io', 'recover',
+                          str(bag), str(out)], capture_output=True, text=True, timeout=60)
     assert res.returncode == 0, res.stderr
     assert f'recovered {sum(counts.values())} messages into {out}' in res.stdout
     assert list(bag_io.iter_messages(out)) == list(bag_io.iter_messages(bag))

@@ -7,14 +7,14 @@ import numpy as np
 import pytest
 
 from tensegrity_mpc import model as M
-from tensegrity_mpc.model import MechanismParams, TensionLimits
-from tensegrity_mpc.reference import (
+from tensegrity_mpc.control.reference import (
     equilibrium_angles,
     lambda_band,
     pretension_lambda,
     ReferenceTrajectory,
     StateReferenceBuilder,
 )
+from tensegrity_mpc.model import MechanismParams, TensionLimits
 
 P = MechanismParams()
 LIM = TensionLimits(4.0, 10.0)
@@ -212,7 +212,7 @@ def test_infeasible_cable_references_are_refused_naming_the_point(names, pos, ma
 
 
 def test_feasible_references_pass_the_check_including_the_shipped_experiments():
-    from tensegrity_mpc import experiments as E
+    from tensegrity_mpc.experiments import definitions as E
     b = StateReferenceBuilder(P, LIM, TS, 10)
     b.check_reference(ReferenceTrajectory([0.0], ['theta'], [[170.0 * DEG]]))  # clamped
     exps = [E.stiffness_experiment(P, LIM), E.stiffness_probe_experiment(P, LIM)]

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from test_metrics import stiffness_log, synthetic_log
 
-from tensegrity_mpc import metrics, report
+from tensegrity_mpc.analysis import metrics, report
 
 
 @pytest.fixture

@@ -17,7 +17,7 @@ from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from tensegrity_mpc import ros_io as io
+from tensegrity_mpc.ros import io as io
 
 
 def test_joint_state_round_trip_keeps_every_field():

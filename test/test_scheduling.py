@@ -9,7 +9,7 @@ import os
 
 import pytest
 
-from tensegrity_mpc import ros_io as io
+from tensegrity_mpc.ros import io as io
 
 
 @pytest.fixture

@@ -7,7 +7,7 @@ import shlex
 
 import pytest
 
-from tensegrity_mpc import runner, sweep
+from tensegrity_mpc.experiments import runner, sweep
 from tensegrity_sim import variation as V
 
 
@@ -65,7 +65,7 @@ def test_a_run_is_deterministic_per_seed_and_variation():
 
 
 def test_variation_sets_exactly_what_it_names_and_keeps_the_rest_of_the_seed():
-    from tensegrity_mpc.closed_loop import build_stack
+    from tensegrity_mpc.experiments.lockstep import build_stack
     base = build_stack(4).plant.mismatch
     var = build_stack(4, variation={'k': 0.05, 'offset2': -0.1, 'gain': 0.01}).plant.mismatch
     assert var['param_rel_error']['k'] == 0.05

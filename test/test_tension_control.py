@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from tensegrity_mpc.config import load_params
+from tensegrity_mpc.control.tension_control import TensionControlConfig, TensionController
 from tensegrity_mpc.model import ConfigError
-from tensegrity_mpc.tension_control import TensionControlConfig, TensionController
 
 TS = 0.007
 K, R = 480.0, 0.01

@@ -23,9 +23,9 @@ from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray
 
 from tensegrity_hw.hw_interface import default_params, HwInterface
-from tensegrity_mpc import ros_io as io
 from tensegrity_mpc.config import config_file, load_params
 from tensegrity_mpc.model import MechanismParams
+from tensegrity_mpc.ros import io as io
 from tensegrity_sim.plant import Plant, PlantConfig
 
 COMMAND = (0.5, 0.3)          # pulley rad/s: winds both cables in, slowly (a few mm)

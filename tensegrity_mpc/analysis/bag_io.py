@@ -40,7 +40,13 @@ import zlib
 
 import numpy as np
 
-from tensegrity_mpc.runlog import PHASE_HOLD, PHASE_STIFFNESS, PHASE_TRACKING, PHASES, RunLog
+from tensegrity_mpc.analysis.runlog import (
+    PHASE_HOLD,
+    PHASE_STIFFNESS,
+    PHASE_TRACKING,
+    PHASES,
+    RunLog,
+)
 
 NAMESPACE = '/tensegrity'
 RUN_INFO_TOPIC = f'{NAMESPACE}/run_info'
@@ -930,10 +936,10 @@ def write_csv(log: RunLog, path: str | Path) -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m tensegrity_mpc.bag_io recover BAG [OUT]``: repair an unfinished bag."""
+    """``python -m tensegrity_mpc.analysis.bag_io recover BAG [OUT]``: repair an unfinished bag."""
     import argparse
     import sys
-    ap = argparse.ArgumentParser(prog='python -m tensegrity_mpc.bag_io',
+    ap = argparse.ArgumentParser(prog='python -m tensegrity_mpc.analysis.bag_io',
                                  description='Repair a bag whose recorder was killed.')
     sub = ap.add_subparsers(dest='cmd', required=True)
     rec = sub.add_parser('recover', help='rewrite an unfinished bag as a complete one')

@@ -9,14 +9,16 @@ simulation and on the rig.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 import math
+from typing import Any
 
 import numpy as np
 
 from tensegrity_mpc import model as M
-from tensegrity_mpc import reference
-from tensegrity_mpc.runlog import PHASE_HOLD, PHASE_STIFFNESS, PHASE_TRACKING
+from tensegrity_mpc.analysis.runlog import PHASE_HOLD, PHASE_STIFFNESS, PHASE_TRACKING
+from tensegrity_mpc.control import reference
 
 DEG = math.pi / 180.0
 # Nominal pretension |tau| (N) the rig starts at and the tracking references keep where the
@@ -380,3 +382,27 @@ def get_experiment(name: str, p: M.MechanismParams, limits: M.TensionLimits,
         return identify_experiment(p, limits)
     expand([name])  # raises with the list of known names
     raise ValueError(f'{name!r} is a group, not an experiment')
+
+
+# Experiments whose protocol can be shortened with keyword arguments (``experiment_args``).
+_EXPERIMENT_FACTORIES = {
+    'stiffness_probe': 'stiffness_probe_experiment',
+}
+
+
+def build_experiment(name: str, p, limits, pretension: float = 8.6,
+                     args: Mapping[str, Any] | None = None):
+    """Return the named Experiment; ``args`` are keyword arguments of its factory.
+
+    Without ``args`` this is :func:`get_experiment`. With them
+    (only ``stiffness_probe``: ``levels``, ``torque``, ``settle``, ``step_time``, ...) the
+    protocol is built by its factory, e.g. a short probe for a test. The experiment node and
+    the runner call this with the same values, so both see the same protocol.
+    """
+    pre = {} if math.isclose(pretension, 8.6) else {'pretension': pretension}
+    if not args:
+        return get_experiment(name, p, limits, **pre)
+    if name not in _EXPERIMENT_FACTORIES:
+        raise ValueError(f'experiment_args are supported for {sorted(_EXPERIMENT_FACTORIES)}, '
+                         f'not {name!r}')
+    return globals()[_EXPERIMENT_FACTORIES[name]](p, limits, **dict(args))

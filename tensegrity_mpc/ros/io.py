@@ -56,9 +56,9 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from tensegrity_mpc import dds_profile
 from tensegrity_mpc.config import config_file, flatten, load_params, load_yaml, unflatten
 from tensegrity_mpc.model import ConfigError
+from tensegrity_mpc.ros import dds_profile
 
 # --- names ----------------------------------------------------------------------------------
 

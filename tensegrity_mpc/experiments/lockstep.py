@@ -21,9 +21,9 @@ import numpy as np
 
 from tensegrity_mpc import config as cfgmod
 from tensegrity_mpc import model as M
-from tensegrity_mpc.experiments import Experiment, get_experiment, Segment
-from tensegrity_mpc.reference import ReferenceTrajectory, StateReferenceBuilder
-from tensegrity_mpc.runlog import PHASES, RunLog
+from tensegrity_mpc.analysis.runlog import PHASES, RunLog
+from tensegrity_mpc.control.reference import ReferenceTrajectory, StateReferenceBuilder
+from tensegrity_mpc.experiments.definitions import Experiment, get_experiment, Segment
 
 Progress = Callable[[str, float, float], None]
 
@@ -60,9 +60,9 @@ def build_stack(seed: int = 0, plant_profile: str = 'realistic',
     ``variation`` (tensegrity_sim.variation) sets some plant errors instead of the seed's
     draws; its scenario keys (``gap_ms``, ``gap_at``) are kept for :class:`ClosedLoop`.
     """
-    from tensegrity_mpc.estimator import StateEstimator
-    from tensegrity_mpc.mpc import MPC, MPCConfig
-    from tensegrity_mpc.tension_control import TensionControlConfig, TensionController
+    from tensegrity_mpc.control.estimator import StateEstimator
+    from tensegrity_mpc.control.mpc import MPC, MPCConfig
+    from tensegrity_mpc.control.tension_control import TensionControlConfig, TensionController
     from tensegrity_sim.plant import Plant, PlantConfig
 
     ctrl_params = _load_params('mpc_controller', params_files)

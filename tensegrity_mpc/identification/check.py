@@ -1,7 +1,7 @@
 # SPDX-License-Identifier: Apache-2.0
 """Acceptance check of the identification over seeds (issue 16), in lockstep.
 
-``python -m tensegrity_mpc.identify_check --seeds 0-10 --out /tmp/idcheck [--paper]``
+``python -m tensegrity_mpc.identification.check --seeds 0-10 --out /tmp/idcheck [--paper]``
 
 For each seed: the ``identify`` experiment in lockstep, ``tensegrity-identify`` on its RunLog
 (measured series only), then the estimates against the plant's true values
@@ -67,9 +67,9 @@ def judge(est: dict[str, Any], true: dict[str, float]) -> dict[str, Any]:
 def paper_metrics(seed: int, params_files: list[str] | None, formulation: str = 'torque',
                   ) -> dict[str, dict[str, float]]:
     """Run the paper's experiments in lockstep; RMSE, static error, tension extremes."""
-    from tensegrity_mpc import metrics
-    from tensegrity_mpc.closed_loop import run_lockstep
-    from tensegrity_mpc.experiments import expand
+    from tensegrity_mpc.analysis import metrics
+    from tensegrity_mpc.experiments.definitions import expand
+    from tensegrity_mpc.experiments.lockstep import run_lockstep
     out = {}
     for name in expand(['paper']):
         log = run_lockstep(name, seed=seed, formulation=formulation, params_files=params_files)
@@ -82,8 +82,8 @@ def paper_metrics(seed: int, params_files: list[str] | None, formulation: str = 
 
 def check_seed(seed: int, out: Path, formulation: str, paper: bool) -> dict[str, Any]:
     """Identify one seed and judge it; optionally compare the paper's runs."""
-    from tensegrity_mpc import identify
-    from tensegrity_mpc.closed_loop import run_lockstep
+    from tensegrity_mpc.experiments.lockstep import run_lockstep
+    from tensegrity_mpc.identification import identify
     d = out / f'seed{seed}'
     d.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
@@ -150,9 +150,9 @@ def print_tables(rows: list[dict[str, Any]]) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the check; exit 0 when every seed meets every tolerance."""
-    from tensegrity_mpc._threads import limit_blas_threads
+    from tensegrity_mpc.ros._threads import limit_blas_threads
     limit_blas_threads()
-    ap = argparse.ArgumentParser(prog='python -m tensegrity_mpc.identify_check',
+    ap = argparse.ArgumentParser(prog='python -m tensegrity_mpc.identification.check',
                                  description=__doc__.split('\n\n')[0])
     ap.add_argument('--seeds', default='0-10', help='e.g. 0-10 or 0,3,10 (default 0-10)')
     ap.add_argument('--out', type=Path, default=Path('/tmp/identify_check'))

@@ -19,13 +19,13 @@ from __future__ import annotations
 import importlib
 import sys
 
-from tensegrity_mpc._threads import limit_blas_threads
+from tensegrity_mpc.ros._threads import limit_blas_threads
 
 # name -> (module, class) of the nodes that may share a process
 COMPOSABLE = {
     'plant_sim': ('tensegrity_sim.plant_sim', 'PlantSim'),
-    'mpc_controller': ('tensegrity_mpc.mpc_controller', 'MPCController'),
-    'tension_loop': ('tensegrity_mpc.tension_loop', 'TensionLoop'),
+    'mpc_controller': ('tensegrity_mpc.nodes.mpc_controller', 'MPCController'),
+    'tension_loop': ('tensegrity_mpc.nodes.tension_loop', 'TensionLoop'),
 }
 
 
@@ -47,7 +47,7 @@ def main(args: list[str] | None = None) -> int:
     limit_blas_threads()
     from rclpy.utilities import remove_ros_args
 
-    from tensegrity_mpc import ros_io as io
+    from tensegrity_mpc.ros import io as io
     argv = list(sys.argv if args is None else args)
     names = remove_ros_args(argv)[1:]
     try:

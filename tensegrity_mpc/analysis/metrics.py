@@ -1,7 +1,7 @@
 # SPDX-License-Identifier: Apache-2.0
 """Metrics of experiment runs (the ``metrics.json`` contract) computed from RunLogs only.
 
-Everything here reads a :class:`~tensegrity_mpc.runlog.RunLog`, so the lockstep runner and
+Everything here reads a :class:`~tensegrity_mpc.analysis.runlog.RunLog`, so the lockstep runner and
 ``tensegrity-analyse`` (which rebuilds RunLogs from bags) give the same numbers for the same
 data. Angles are reported in degrees, tensions in N, stiffness in N m/rad, times in ms.
 
@@ -23,8 +23,14 @@ from typing import Any
 
 import numpy as np
 
+from tensegrity_mpc.analysis.runlog import (
+    PHASE_HOLD,
+    PHASE_STIFFNESS,
+    PHASE_TRACKING,
+    PHASES,
+    RunLog,
+)
 from tensegrity_mpc.model import angular_stiffness, MechanismParams, TensionLimits
-from tensegrity_mpc.runlog import PHASE_HOLD, PHASE_STIFFNESS, PHASE_TRACKING, PHASES, RunLog
 
 # Window (s) averaged at the start and at the end of the stiffness phase for k_theta_start/end.
 K_WINDOW_S = 0.25
@@ -255,7 +261,7 @@ def is_stiffness_experiment(log: RunLog) -> bool:
 
 
 def _loop_metrics(log: RunLog) -> dict[str, Any]:
-    """How the loop ran (graph runs, :mod:`tensegrity_mpc.loop_quality`); {} in lockstep."""
+    """How the loop ran (graph runs, :mod:`.loop_quality`); {} in lockstep."""
     loop = log.meta.get('loop')
     if not isinstance(loop, dict):
         return {}

@@ -33,8 +33,9 @@ import uuid
 
 import yaml
 
-from tensegrity_mpc import dds_profile
 from tensegrity_mpc.config import load_params
+from tensegrity_mpc.experiments.definitions import build_experiment  # noqa: F401 (API)
+from tensegrity_mpc.ros import dds_profile
 
 NAMESPACE = '/tensegrity'
 SIM_NODES = ('plant_sim', 'mpc_controller', 'tension_loop')
@@ -43,12 +44,12 @@ HW_NODES = ('hw_interface', 'mpc_controller', 'tension_loop')
 PLANTS = ('sim', 'hw-emulated', 'hw')
 _MODULES = {
     'plant_sim': 'tensegrity_sim.plant_sim',
-    'mpc_controller': 'tensegrity_mpc.mpc_controller',
-    'tension_loop': 'tensegrity_mpc.tension_loop',
-    'experiment': 'tensegrity_mpc.experiment',
-    'recorder': 'tensegrity_mpc.recorder',
+    'mpc_controller': 'tensegrity_mpc.nodes.mpc_controller',
+    'tension_loop': 'tensegrity_mpc.nodes.tension_loop',
+    'experiment': 'tensegrity_mpc.nodes.experiment',
+    'recorder': 'tensegrity_mpc.nodes.recorder',
     'hw_interface': 'tensegrity_hw.hw_interface',
-    'composed': 'tensegrity_mpc.composed',
+    'composed': 'tensegrity_mpc.nodes.composed',
 }
 # Label of the one process that runs the simulated graph's nodes with ``composed=True``.
 COMPOSED = 'composed'
@@ -297,7 +298,7 @@ def start_sim_graph(graph: Graph, params_dir: Path, params_files=None, seed: int
     """Start plant_sim, mpc_controller and (torque formulation) tension_loop.
 
     One process per node, or with ``composed`` all of them in one process on one executor
-    (``tensegrity_mpc.composed``, labelled ``COMPOSED``).
+    (``tensegrity_mpc.nodes.composed``, labelled ``COMPOSED``).
     """
     plant_extra: dict[str, Any] = {'seed': int(seed), 'profile': plant_profile}
     if initial_theta is not None:
@@ -497,30 +498,6 @@ def snapshot_nodes_for(plant: str) -> list[str]:
 
 # --- experiments -----------------------------------------------------------------------------
 
-# Experiments whose protocol can be shortened with keyword arguments (``experiment_args``).
-_EXPERIMENT_FACTORIES = {
-    'stiffness_probe': 'stiffness_probe_experiment',
-}
-
-
-def build_experiment(name: str, p, limits, pretension: float = 8.6,
-                     args: Mapping[str, Any] | None = None):
-    """Return the named Experiment; ``args`` are keyword arguments of its factory.
-
-    Without ``args`` this is :func:`tensegrity_mpc.experiments.get_experiment`. With them
-    (only ``stiffness_probe``: ``levels``, ``torque``, ``settle``, ``step_time``, ...) the
-    protocol is built by its factory, e.g. a short probe for a test. The experiment node and
-    the runner call this with the same values, so both see the same protocol.
-    """
-    from tensegrity_mpc import experiments
-    pre = {} if math.isclose(pretension, 8.6) else {'pretension': pretension}
-    if not args:
-        return experiments.get_experiment(name, p, limits, **pre)
-    if name not in _EXPERIMENT_FACTORIES:
-        raise ValueError(f'experiment_args are supported for {sorted(_EXPERIMENT_FACTORIES)}, '
-                         f'not {name!r}')
-    return getattr(experiments, _EXPERIMENT_FACTORIES[name])(p, limits, **dict(args))
-
 def run_graph_experiment(name: str, out_dir: str | os.PathLike, seed: int = 0,
                          plant_profile: str = 'realistic', formulation: str | None = None,
                          params_files: Sequence[str] | None = None, record: bool = False,
@@ -546,8 +523,8 @@ def run_graph_experiment(name: str, out_dir: str | os.PathLike, seed: int = 0,
     ``external_torque`` of ``stiffness_probe``, as plant_sim does; on the real rig
     (``'hw'``) the RunLog's ``theta_true``/``tau_true`` stay NaN.
     """
+    from tensegrity_mpc.analysis.runlog import RunLog
     from tensegrity_mpc.config import mechanism_from_params
-    from tensegrity_mpc.runlog import RunLog
 
     if plant not in PLANTS:
         raise ValueError(f'plant must be one of {PLANTS}, got {plant!r}')
@@ -595,7 +572,7 @@ def run_graph_experiment(name: str, out_dir: str | os.PathLike, seed: int = 0,
             exp_extra['wait_for_nodes'] = ','.join(wait_for)
         if experiment_args:
             exp_extra['experiment_args'] = json.dumps(_plain(dict(experiment_args)))
-        from tensegrity_mpc.experiment import CONTROLLER_KEYS, NODE_DEFAULTS
+        from tensegrity_mpc.experiments.node_params import CONTROLLER_KEYS, NODE_DEFAULTS
         exp_file = write_params_file(work / 'experiment.yaml', 'mpc_controller', files,
                                      exp_extra, keys=(*CONTROLLER_KEYS, *NODE_DEFAULTS))
         proc = graph.start('experiment', [exp_file])

@@ -29,18 +29,18 @@ experiment --ros-args -p experiment:=track_5s``):
 5. note how the loop ran (issue 18): the counters of plant_sim, mpc_controller and
    tension_loop in ``/diagnostics`` from just before the start (the experiment starts once
    each has reported since the graph came up) to just after the end (it waits for their
-   next report), in ``meta['loop']`` (:mod:`tensegrity_mpc.loop_quality`); a run whose loop
+   next report), in ``meta['loop']`` (:mod:`..analysis.loop_quality`); a run whose loop
    did not run as designed (watchdog trips, controller holds, commands after their period,
    ...) is *degraded*: ``meta['degraded']`` lists why, the log says so in an ERROR line and
    the node's own status in ``/diagnostics`` (``experiment: loop quality``) turns WARN;
-6. meanwhile collect a :class:`~tensegrity_mpc.runlog.RunLog` (measurements, ground truth,
+6. meanwhile collect a :class:`~tensegrity_mpc.analysis.runlog.RunLog` (measurements, ground truth,
    set-points, commands, step_info, mode) indexed by sample time, exactly like the lockstep
    loop fills it; save it (``output``, .npz) and exit 0. Exit 1 if the graph never came up, a
    mode switch was refused, or the controller refused a reference segment (its diagnostics'
    ``refused_references`` rose: ``meta['reference_refused']``).
 
 Malformed input (NaN/inf, wrong length, a joint_states stamp not newer than the last one or
-ahead of the stream, :class:`tensegrity_mpc.ros_io.StampGate`) is dropped and
+ahead of the stream, :class:`tensegrity_mpc.ros.io.StampGate`) is dropped and
 counted (``meta['dropped_inputs']``, throttled warning), never fatal: one sample stamped in
 2038 would otherwise end the run at once.
 """
@@ -70,34 +70,22 @@ from std_msgs.msg import Float64, Float64MultiArray, String
 from trajectory_msgs.msg import JointTrajectory
 
 from tensegrity_mpc import model as M
-from tensegrity_mpc import ros_io as io
-from tensegrity_mpc._threads import limit_blas_threads
+from tensegrity_mpc.analysis.loop_quality import (
+    degraded_reasons,
+    loop_summary,
+    role_of,
+    ROLE_SUFFIXES,
+)
+from tensegrity_mpc.analysis.runlog import PHASES, RunLog
 from tensegrity_mpc.config import load_params, mechanism_from_params
-from tensegrity_mpc.loop_quality import degraded_reasons, loop_summary, role_of, ROLE_SUFFIXES
-from tensegrity_mpc.runlog import PHASES, RunLog
+from tensegrity_mpc.experiments.node_params import CONTROLLER_KEYS, NODE_DEFAULTS
+from tensegrity_mpc.ros import io as io
+from tensegrity_mpc.ros._threads import limit_blas_threads
 
 NODE_NAME = 'experiment'
 
-NODE_DEFAULTS = {
-    'experiment': 'track_5s',
-    'output': '',                  # .npz path; '' = <experiment>.npz in the working directory
-    'controller': 'mpc_controller',  # node name (relative to this node's namespace)
-    'start_delay': 0.2,            # s after the graph is up
-    'lead': 0.021,                 # s: request modes this early
-    'reference_lead': 0.25,        # s: publish reference segments this early (the controller
-                                   # holds a segment until its stamp)
-    'ready_timeout': 60.0,         # s to wait for the graph
-    'tail': 0.1,                   # s to wait after the end for late messages
-    'source': 'simulation',        # RunLog source: simulation (plant_sim, emulated rig) or
-                                   # hardware (the real rig)
-    'wait_for_nodes': '',          # comma-separated node names that must subscribe to
-                                   # joint_states and reference before the start (recorder)
-    'experiment_args': '',         # JSON object: keyword arguments of the experiment's
-                                   # factory (a shortened stiffness_probe), '' = as named
-}
-
 SCHEMA = {
-    'experiment': io.ParamSpec('named experiment (tensegrity_mpc.experiments)',
+    'experiment': io.ParamSpec('named experiment (tensegrity_mpc.experiments.definitions)',
                                read_only=True),
     'output': io.ParamSpec('RunLog output (.npz)', read_only=True),
     'controller': io.ParamSpec('name of the MPC node', read_only=True),
@@ -119,11 +107,6 @@ SCHEMA = {
     'experiment_args': io.ParamSpec('JSON keyword arguments of the experiment factory',
                                     read_only=True),
 }
-
-# What the experiment needs from the controller's configuration (same files as the nodes).
-CONTROLLER_KEYS = ('mechanism', 'limits', 'sample_time', 'horizon_p', 'reference', 'presets',
-                    'formulation')
-
 
 def _check_writable(output: str) -> None:
     """Refuse at start an output the run could not be saved to (not after the run)."""
@@ -150,8 +133,8 @@ class ExperimentNode(Node):
 
     def __init__(self, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        from tensegrity_mpc.graph_runner import build_experiment
-        from tensegrity_mpc.reference import StateReferenceBuilder
+        from tensegrity_mpc.control.reference import StateReferenceBuilder
+        from tensegrity_mpc.experiments.definitions import build_experiment
         ctrl = load_params('mpc_controller')
         defaults = io.merge_defaults(NODE_DEFAULTS,
                                      {k: v for k, v in ctrl.items() if k in CONTROLLER_KEYS})
@@ -274,7 +257,7 @@ class ExperimentNode(Node):
 
     @staticmethod
     def _reference_of(seg):
-        from tensegrity_mpc.reference import ReferenceTrajectory
+        from tensegrity_mpc.control.reference import ReferenceTrajectory
         return ReferenceTrajectory(seg.times, seg.joint_names, seg.positions, seg.velocities)
 
     # --- time bookkeeping -------------------------------------------------------------------

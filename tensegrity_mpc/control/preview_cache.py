@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tensegrity_mpc.reference import ReferenceTrajectory, StateReferenceBuilder
+from tensegrity_mpc.control.reference import ReferenceTrajectory, StateReferenceBuilder
 
 # A stamp this close to the grid (s) is on it. Float seconds of ROS time (~1.8e9 s) resolve
 # 0.24 us; a window taken at the grid time differs from one at the stamp by the reference's

@@ -19,7 +19,7 @@ driven by the plant model with ``--seed``/``--plant-profile``; ``--hw`` talks to
 
 Each node runs in its own process (own session) in the ``/tensegrity`` namespace with
 loopback-only discovery; ``--composed`` puts plant_sim, mpc_controller and tension_loop into
-one process on one executor instead (``tensegrity_mpc.composed``; same nodes, names, topics
+one process on one executor instead (``tensegrity_mpc.nodes.composed``; same nodes, names, topics
 and parameters, see doc/ros.md for what it buys). Ctrl-C or SIGTERM stops all of them
 cleanly (SIGINT to each, in reverse start order, then SIGTERM/SIGKILL for stragglers); if one
 node dies, the others are stopped too and the exit code is 1.
@@ -40,7 +40,7 @@ import tempfile
 import threading
 import time
 
-from tensegrity_mpc._threads import limit_blas_threads
+from tensegrity_mpc.ros._threads import limit_blas_threads
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -88,7 +88,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def node_env(args: argparse.Namespace) -> dict[str, str]:
     """Return the environment variables the scheduling flags set for the nodes."""
-    from tensegrity_mpc.ros_io import affinity_for
+    from tensegrity_mpc.ros.io import affinity_for
     env = {}
     if args.rt_priority is not None:
         if not 0 <= args.rt_priority <= 99:
@@ -111,8 +111,8 @@ def main(argv: list[str] | None = None) -> int:
         env_extra = node_env(args)
     except ValueError as exc:
         ap.error(str(exc))
-    from tensegrity_mpc import graph_runner as gr
     from tensegrity_mpc.config import load_params
+    from tensegrity_mpc.experiments import graph_runner as gr
     from tensegrity_mpc.model import ConfigError
 
     stop = threading.Event()

@@ -30,9 +30,9 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from tensegrity_mpc import model as M
+from tensegrity_mpc.control.prediction import AbsoluteInputPredictor, input_integrator, Predictor
+from tensegrity_mpc.control.qp import BACKENDS, DenseQP, QPSettings, QPStatus
 from tensegrity_mpc.model import ConfigError
-from tensegrity_mpc.prediction import AbsoluteInputPredictor, input_integrator, Predictor
-from tensegrity_mpc.qp import BACKENDS, DenseQP, QPSettings, QPStatus
 
 FORMULATIONS = ('torque', 'velocity')
 _FAR = 1.0e4            # far bound of one-sided tension rows (N)

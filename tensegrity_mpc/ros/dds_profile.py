@@ -193,7 +193,7 @@ def apply(env: MutableMapping[str, str] | None = None) -> dict[str, str]:
 def main(argv: list[str] | None = None) -> int:
     """Print ``export`` lines for the profile this environment selects (for ``ros2`` tools).
 
-    ``eval "$(python3 -m tensegrity_mpc.dds_profile)"`` gives a shell (and the ``ros2``
+    ``eval "$(python3 -m tensegrity_mpc.ros.dds_profile)"`` gives a shell (and the ``ros2``
     commands run from it) the transport the nodes choose for themselves.
     """
     del argv

@@ -27,7 +27,7 @@ import sys
 import time
 from typing import Any, NamedTuple
 
-from tensegrity_mpc._threads import limit_blas_threads
+from tensegrity_mpc.ros._threads import limit_blas_threads
 
 FORMULATIONS = ('torque', 'velocity')
 # Deterministic columns (equal between runs and backends); wall_s is the only timing column.
@@ -131,8 +131,8 @@ def _duration(name: str) -> float:
 
 def run_task(task: Task) -> dict[str, Any]:
     """Run one task in this process and return its row (deterministic but for wall_s)."""
-    from tensegrity_mpc import metrics
-    from tensegrity_mpc.closed_loop import run_lockstep
+    from tensegrity_mpc.analysis import metrics
+    from tensegrity_mpc.experiments.lockstep import run_lockstep
     limit_blas_threads()
     t0 = time.perf_counter()
     log = run_lockstep(task.experiment, seed=task.seed, plant_profile=task.plant_profile,
@@ -233,7 +233,7 @@ def _vals(rows: Sequence[dict[str, Any]], col: str) -> list[float]:
 
 def holds(row: dict[str, Any]) -> dict[str, bool]:
     """Which of the paper's hardware numbers a tracking row holds (RMSE, static, band)."""
-    from tensegrity_mpc.report import PAPER_RMSE_DEG
+    from tensegrity_mpc.analysis.report import PAPER_RMSE_DEG
     paper = PAPER_RMSE_DEG.get(row['experiment'], (None, None))[1]
     rmse = row.get('rmse_deg')
     out = {}
@@ -249,7 +249,7 @@ def holds(row: dict[str, Any]) -> dict[str, bool]:
 
 def report_md(rows: Sequence[dict[str, Any]], meta: dict[str, Any]) -> str:
     """Return the report: distributions, where the paper's numbers hold, worst cases."""
-    from tensegrity_mpc.report import PAPER_RMSE_DEG
+    from tensegrity_mpc.analysis.report import PAPER_RMSE_DEG
     lines = ['# Sweep (simulation, lockstep)', '',
              f'{meta["runs"]} runs: experiments {", ".join(meta["experiments"])}; '
              f'formulations {", ".join(meta["formulations"])}; seeds {meta["seeds"]}; '
@@ -301,7 +301,7 @@ def report_md(rows: Sequence[dict[str, Any]], meta: dict[str, Any]) -> str:
 
 def variation_table(rows: Sequence[dict[str, Any]]) -> str:
     """Per variation and formulation: worst RMSE per tracking experiment, static, band."""
-    from tensegrity_mpc.report import PAPER_RMSE_DEG
+    from tensegrity_mpc.analysis.report import PAPER_RMSE_DEG
     exps = [e for e in PAPER_RMSE_DEG if any(r['experiment'] == e for r in rows)]
     if not exps:
         return ''
@@ -406,7 +406,7 @@ def main(argv: list[str] | None = None) -> int:
     limit_blas_threads()
     args = _parser().parse_args(argv)
     from tensegrity_mpc import config as cfgmod
-    from tensegrity_mpc.experiments import expand
+    from tensegrity_mpc.experiments.definitions import expand
     from tensegrity_mpc.model import ConfigError
     from tensegrity_sim import variation as V
     from tensegrity_sim.plant import PlantConfig

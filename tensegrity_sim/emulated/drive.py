@@ -16,7 +16,7 @@ What it does, as a drive of this class does (and what the PC side must cope with
   FAULT. Fault injection (:meth:`inject_fault`) -> EMCY, 0x603F, FAULT; ``silence`` stops
   all transmission (a dead node).
 
-The physics is not here: :class:`tensegrity_sim.emulated_rig.EmulatedRig` calls
+The physics is not here: :class:`tensegrity_sim.emulated.rig.EmulatedRig` calls
 :meth:`sync_sample` / :meth:`sync_apply` around one ``Plant.step`` per SYNC.
 """
 

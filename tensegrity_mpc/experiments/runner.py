@@ -18,11 +18,11 @@ from pathlib import Path
 import sys
 import time
 
-from tensegrity_mpc._threads import limit_blas_threads
+from tensegrity_mpc.ros._threads import limit_blas_threads
 
 
 def _parser() -> argparse.ArgumentParser:
-    from tensegrity_mpc.experiments import EXPERIMENTS, GROUPS
+    from tensegrity_mpc.experiments.definitions import EXPERIMENTS, GROUPS
     ap = argparse.ArgumentParser(
         prog='tensegrity-experiment',
         description='Run named experiments of the paper on the simulated rig and report.',
@@ -128,7 +128,7 @@ class _Progress:
 
 def table(metrics: dict) -> str:
     """Return a compact text table of the metrics, with the paper's hardware numbers."""
-    from tensegrity_mpc.report import PAPER_K_THETA, PAPER_RMSE_DEG
+    from tensegrity_mpc.analysis.report import PAPER_K_THETA, PAPER_RMSE_DEG
 
     def f(v, d=2):
         return '-' if v is None else f'{v:.{d}f}'
@@ -166,20 +166,20 @@ def table(metrics: dict) -> str:
 def _run_all(args: argparse.Namespace, names: list[str], formulation: str | None, out: Path,
              mode: str, plant: str, progress: _Progress) -> tuple[dict, dict]:
     """Run the experiments with one formulation; write metrics, report and RunLogs to out."""
-    from tensegrity_mpc import metrics as metrics_mod
-    from tensegrity_mpc import report
+    from tensegrity_mpc.analysis import metrics as metrics_mod
+    from tensegrity_mpc.analysis import report
     logs = {}
     t0 = time.monotonic()
     for name in names:
-        from tensegrity_mpc.experiments import PREFERRED_FORMULATION
+        from tensegrity_mpc.experiments.definitions import PREFERRED_FORMULATION
         form = formulation if formulation is not None else PREFERRED_FORMULATION.get(name)
         if args.lockstep:
-            from tensegrity_mpc.closed_loop import run_lockstep
+            from tensegrity_mpc.experiments.lockstep import run_lockstep
             log = run_lockstep(name, seed=args.seed, plant_profile=args.plant_profile,
                                formulation=form, params_files=args.params_file,
                                progress=progress, variation=args.variation)
         else:
-            from tensegrity_mpc.graph_runner import run_graph_experiment
+            from tensegrity_mpc.experiments.graph_runner import run_graph_experiment
             log = run_graph_experiment(name, out_dir=out, seed=args.seed,
                                        plant_profile=args.plant_profile,
                                        formulation=form,
@@ -212,11 +212,11 @@ def main(argv: list[str] | None = None) -> int:
     limit_blas_threads()
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ['sweep']:
-        from tensegrity_mpc import sweep
+        from tensegrity_mpc.experiments import sweep
         return sweep.main(argv[1:])
     args = _parser().parse_args(argv)
-    from tensegrity_mpc import report
-    from tensegrity_mpc.experiments import expand
+    from tensegrity_mpc.analysis import report
+    from tensegrity_mpc.experiments.definitions import expand
     from tensegrity_mpc.model import ConfigError
     try:
         names = expand(args.names)
@@ -234,7 +234,7 @@ def main(argv: list[str] | None = None) -> int:
               '--lockstep)', file=sys.stderr)
         return 2
     if mode == 'graph':
-        from tensegrity_mpc import dds_profile
+        from tensegrity_mpc.ros import dds_profile
         try:
             dds_profile.profile_env()       # the nodes' transport profile (doc/ros.md)
         except ValueError as exc:

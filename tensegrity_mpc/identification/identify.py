@@ -3,7 +3,7 @@
 
 Reads rosbags (or lockstep RunLog ``.npz``) of the ``identify`` experiment, fits the model's
 equations to what a rig records (encoder, motor encoders, load cells, motor commands; see
-:mod:`tensegrity_mpc.identify_fit`), validates the result on held-out data and writes
+:mod:`tensegrity_mpc.identification.fit`), validates the result on held-out data and writes
 
 * ``identified.yaml``: a ROS 2 parameter file with only the identified values, for
   ``--params-file`` (the controller's and the experiment's ``mechanism``; the hardware
@@ -28,8 +28,8 @@ from typing import Any
 
 import numpy as np
 
-from tensegrity_mpc import identify_fit as F
 from tensegrity_mpc import model as M
+from tensegrity_mpc.identification import fit as F
 
 EXIT_REFUSED = 3
 MAX_LOST_SAMPLES = 0.02   # share of a bag's samples that may be missing
@@ -53,7 +53,7 @@ def load_records(paths: list[Path], experiment: str | None = 'identify') -> list
     RunLog contributes its measured columns only. ``experiment`` picks runs by name when a
     file holds several (None: all).
     """
-    from tensegrity_mpc.runlog import RunLog
+    from tensegrity_mpc.analysis.runlog import RunLog
     recs: list[F.Record] = []
     for path in paths:
         if path.suffix != '.npz':
@@ -82,7 +82,7 @@ def record_from_bag(path: Path) -> F.Record:
     before the next sample arrived, on the receive times interpolated over the grid (the
     commands are recorded reliably, so a lost sample does not lose its command).
     """
-    from tensegrity_mpc import bag_io
+    from tensegrity_mpc.analysis import bag_io
     s = bag_io._decode(Path(path))   # noqa: SLF001 - the package's own decoder, no RunLog
     if not s.js_stamp:
         raise F.IdentificationError(f'{path}: no joint_states in the bag')
@@ -521,7 +521,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Console entry point; returns the exit status (2 bad input, 3 refused)."""
-    from tensegrity_mpc._threads import limit_blas_threads
+    from tensegrity_mpc.ros._threads import limit_blas_threads
     limit_blas_threads()
     args = _parser().parse_args(argv)
     gains = tuple(args.drive_gains) if args.drive_gains else None

@@ -1,7 +1,8 @@
 # SPDX-License-Identifier: Apache-2.0
 """``mpc_controller`` node: one MPC step per measurement, tension set-point out.
 
-Thin wrapper of :class:`tensegrity_mpc.mpc.MPC`: on each new ``joint_states`` sample it runs
+Thin wrapper of :class:`~tensegrity_mpc.control.mpc.MPC`:
+on each new ``joint_states`` sample it runs
 estimator -> reference preview -> MPC step and publishes ``tension_setpoint`` (torque
 formulation; the velocity formulation publishes ``motor_velocity_command`` directly),
 ``mpc_controller/step_info`` and ``stiffness`` (eq. 5 from the measured tensions).
@@ -57,10 +58,10 @@ from std_msgs.msg import Float64, Float64MultiArray, String
 from trajectory_msgs.msg import JointTrajectory
 
 from tensegrity_mpc import model as M
-from tensegrity_mpc import ros_io as io
-from tensegrity_mpc._threads import limit_blas_threads
 from tensegrity_mpc.config import load_params, mechanism_from_params
 from tensegrity_mpc.model import ConfigError
+from tensegrity_mpc.ros import io as io
+from tensegrity_mpc.ros._threads import limit_blas_threads
 
 NODE_NAME = 'mpc_controller'
 
@@ -103,10 +104,10 @@ class MPCController(io.CountsRefusedSets, Node):
 
     def __init__(self, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        from tensegrity_mpc.estimator import StateEstimator
-        from tensegrity_mpc.mpc import MPC, MPCConfig
-        from tensegrity_mpc.preview_cache import PreviewCache
-        from tensegrity_mpc.reference import StateReferenceBuilder
+        from tensegrity_mpc.control.estimator import StateEstimator
+        from tensegrity_mpc.control.mpc import MPC, MPCConfig
+        from tensegrity_mpc.control.preview_cache import PreviewCache
+        from tensegrity_mpc.control.reference import StateReferenceBuilder
 
         defaults = io.merge_defaults(NODE_DEFAULTS, load_params(NODE_NAME))
         params = io.declare_from_defaults(self, defaults, SCHEMA)
@@ -213,7 +214,7 @@ class MPCController(io.CountsRefusedSets, Node):
     # --- parameters -------------------------------------------------------------------------
 
     def _check_start_weights(self, weights: dict) -> None:
-        from tensegrity_mpc.mpc import validate_weights
+        from tensegrity_mpc.control.mpc import validate_weights
         w = validate_weights(NODE_NAME, weights['q_diag'], weights['r_diag'], self._nx,
                              self._nu)
         if w != self._mpc.weights:
@@ -234,7 +235,7 @@ class MPCController(io.CountsRefusedSets, Node):
 
     def _on_set(self, parameters: list[Parameter]):
         """Validate a change as a whole; refuse with a reason naming the value."""
-        from tensegrity_mpc.mpc import validate_weights
+        from tensegrity_mpc.control.mpc import validate_weights
         q = r = None
         for prm in parameters:
             # stale_cycles needs no check here: its descriptor's range (>= 1) refuses first.
@@ -256,7 +257,7 @@ class MPCController(io.CountsRefusedSets, Node):
         return io.accepted()
 
     def _pending_weights(self):
-        from tensegrity_mpc.mpc import Weights
+        from tensegrity_mpc.control.mpc import Weights
         return Weights(tuple(self.get_parameter('q_diag').value),
                        tuple(self.get_parameter('r_diag').value))
 
@@ -281,7 +282,7 @@ class MPCController(io.CountsRefusedSets, Node):
     # --- inputs -----------------------------------------------------------------------------
 
     def _on_reference(self, msg: JointTrajectory) -> None:
-        from tensegrity_mpc.reference import ReferenceTrajectory
+        from tensegrity_mpc.control.reference import ReferenceTrajectory
         try:
             tr = io.trajectory_from_msg(msg)
             ref = ReferenceTrajectory(tr.times, tr.names, tr.positions, tr.velocities)
@@ -337,7 +338,7 @@ class MPCController(io.CountsRefusedSets, Node):
         return prev is not None and 0.0 < s.t - prev <= 1.5 * self._ts
 
     def _step(self, s: io.JointSample) -> None:
-        from tensegrity_mpc.reference import ReferenceTrajectory
+        from tensegrity_mpc.control.reference import ReferenceTrajectory
         t0 = time.perf_counter()
         if self._stale and not self._resume_ok(s):
             return      # a lone or out-of-rhythm sample does not restart the motors

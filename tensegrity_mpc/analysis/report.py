@@ -16,8 +16,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from tensegrity_mpc import metrics as M
-from tensegrity_mpc.runlog import PHASE_STIFFNESS, PHASES, RunLog
+from tensegrity_mpc.analysis import metrics as M
+from tensegrity_mpc.analysis.runlog import PHASE_STIFFNESS, PHASES, RunLog
 
 # The paper's hardware results (Table 1 and section 4).
 PAPER_RMSE_DEG = {  # trajectory: (PID [10], paper MPC)
@@ -255,7 +255,8 @@ def _loop_lines(runs: list[Run], exps: list[str]) -> list[str]:
               'gap recoveries', 'why']
     return (['## Loop quality (graph runs)', '',
              'A degraded run did not keep its period (a busy machine): its figures measure the '
-             'machine as much as the controller. Thresholds: tensegrity_mpc/loop_quality.py.',
+             'machine as much as the controller. Thresholds: '
+             'tensegrity_mpc/analysis/loop_quality.py.',
              ''] + _table(header, rows) + [''])
 
 
@@ -378,7 +379,7 @@ def write_report(metrics: Any, logs: Any = None, out_dir: str | Path = '.') -> l
 
     See :func:`as_runs` for the accepted forms of ``metrics`` and ``logs``; figures are drawn
     only for runs whose RunLogs are given. metrics.json is written by the caller
-    (:func:`tensegrity_mpc.metrics.write_json`).
+    (:func:`tensegrity_mpc.analysis.metrics.write_json`).
     """
     runs = as_runs(metrics, logs)
     out = Path(out_dir)

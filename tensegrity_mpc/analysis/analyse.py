@@ -2,7 +2,8 @@
 """``tensegrity-analyse BAG [BAG...] --out DIR [--csv]``: metrics, report and figures from bags.
 
 Reads bags with ``rosbags`` only (no ROS needed), rebuilds one RunLog per experiment
-(:func:`tensegrity_mpc.bag_io.bag_to_runlogs`) and writes what the experiment runner writes:
+(:func:`tensegrity_mpc.analysis.bag_io.bag_to_runlogs`) and writes what the experiment runner
+writes:
 ``metrics.json``, ``report.md`` and the PNG figures.
 
 Several bags: bags of the same configuration (source and formulation, or the same ``--label``)
@@ -20,7 +21,7 @@ import re
 import sys
 from typing import Any
 
-from tensegrity_mpc._threads import limit_blas_threads
+from tensegrity_mpc.ros._threads import limit_blas_threads
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -62,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     """Analyse the bags named on the command line; return the exit code."""
     limit_blas_threads()
     args = _parser().parse_args(argv)
-    from tensegrity_mpc import bag_io, metrics, report
+    from tensegrity_mpc.analysis import bag_io, metrics, report
     if args.label and len(args.label) != len(args.bags):
         print(f'tensegrity-analyse: error: {len(args.label)} --label for {len(args.bags)} '
               f'bags', file=sys.stderr)

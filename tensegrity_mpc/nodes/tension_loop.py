@@ -1,7 +1,8 @@
 # SPDX-License-Identifier: Apache-2.0
 """``tension_loop`` node: the inner tension loop, tension set-point -> motor velocity command.
 
-Thin wrapper of :class:`tensegrity_mpc.tension_control.TensionController`. The controller is
+Thin wrapper of :class:`tensegrity_mpc.control.tension_control.TensionController`.
+The controller is
 stepped exactly once per measurement period, as in the lockstep loop: a measurement opens the
 period, the set-point the MPC computed from it closes it (step, publish). If a new measurement
 arrives before that set-point (MPC late), the open period is closed with the held set-point
@@ -41,9 +42,9 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from tensegrity_mpc import ros_io as io
-from tensegrity_mpc._threads import limit_blas_threads
 from tensegrity_mpc.config import load_params
+from tensegrity_mpc.ros import io as io
+from tensegrity_mpc.ros._threads import limit_blas_threads
 
 NODE_NAME = 'tension_loop'
 
@@ -66,7 +67,7 @@ class TensionLoop(io.CountsRefusedSets, Node):
 
     def __init__(self, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        from tensegrity_mpc.tension_control import TensionControlConfig, TensionController
+        from tensegrity_mpc.control.tension_control import TensionControlConfig, TensionController
         defaults = io.merge_defaults(NODE_DEFAULTS, load_params(NODE_NAME))
         params = io.declare_from_defaults(self, defaults, SCHEMA)
         self._ts = float(params['sample_time'])

@@ -25,7 +25,7 @@ alpha_dot)``. doc/identification.md derives which combinations each block determ
   gains (``drive``), the load cells' calibration (``load-cells``: g_1 g_2 = 1) or the bars'
   weighed mass (``mass``).
 
-Plain numpy/scipy; no ROS. :mod:`tensegrity_mpc.identify` is the CLI and the report.
+Plain numpy/scipy; no ROS. :mod:`tensegrity_mpc.identification.identify` is the CLI and the report.
 """
 
 from __future__ import annotations

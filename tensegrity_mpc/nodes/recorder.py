@@ -3,14 +3,16 @@
 
 Subscriptions are ``raw``: the callback gets the CDR bytes as they came off the wire, stamps
 them with the receive time and puts them into a bounded queue; a writer thread drains the queue
-into :class:`tensegrity_mpc.bag_io.BagWriter` (the layout of Jazzy's ``ros2 bag record``: MCAP
+into :class:`tensegrity_mpc.analysis.bag_io.BagWriter` (the layout of Jazzy's
+``ros2 bag record``: MCAP
 channels with QoS and type hash, CRCs, metadata.yaml version 9). A full queue drops the
 message and counts it (``recorder_stats`` in metadata.yaml, /diagnostics), it never blocks the
 executor.
 
 Crash safety: the writer closes the open MCAP chunk and flushes it every ``flush_period`` s;
 after SIGKILL the bag holds everything up to the last flush (no metadata.yaml; read it as is
-with ``tensegrity-analyse`` or repair it with ``python -m tensegrity_mpc.bag_io recover BAG``).
+with ``tensegrity-analyse`` or repair it with
+``python -m tensegrity_mpc.analysis.bag_io recover BAG``).
 SIGINT/SIGTERM shut rclpy down, ``destroy_node`` drains the queue and closes the bag.
 
 Run information: the ``run_info`` parameter (a JSON object, e.g. experiment, plant profile,
@@ -50,8 +52,7 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.validate_node_name import validate_node_name
 from std_msgs.msg import String
 
-from tensegrity_mpc._threads import limit_blas_threads
-from tensegrity_mpc.bag_io import (
+from tensegrity_mpc.analysis.bag_io import (
     BagError,
     BagWriter,
     CUSTOM_DATA_RUN_INFO,
@@ -61,6 +62,7 @@ from tensegrity_mpc.bag_io import (
     TopicSpec,
 )
 from tensegrity_mpc.model import ConfigError
+from tensegrity_mpc.ros._threads import limit_blas_threads
 
 STOP = object()
 
@@ -101,7 +103,7 @@ class Recorder(Node):
     def __init__(self, node_name: str = 'recorder', namespace: str = '/tensegrity',
                  **node_kw: Any) -> None:
         super().__init__(node_name, namespace=namespace, **node_kw)
-        from tensegrity_mpc.ros_io import apply_override_order
+        from tensegrity_mpc.ros.io import apply_override_order
         apply_override_order(self)          # -p and later files win (doc/ros.md)
         desc = ParameterDescriptor
         out = self.declare_parameter(
@@ -300,11 +302,11 @@ class Recorder(Node):
 def main(args: list[str] | None = None) -> None:
     """Run the recorder until Ctrl-C / SIGTERM, then close the bag."""
     limit_blas_threads()
-    from tensegrity_mpc.ros_io import pin_cpus
+    from tensegrity_mpc.ros.io import pin_cpus
     pin_cpus(['recorder'])      # before rclpy.init: the DDS threads inherit it
-    from tensegrity_mpc import dds_profile
+    from tensegrity_mpc.ros import dds_profile
     dds_profile.apply()         # the shipped Fast DDS profile unless the user set one
-    from tensegrity_mpc.ros_io import (
+    from tensegrity_mpc.ros.io import (
         set_process_args,
         stop_on_signals,
         teardown_guard,

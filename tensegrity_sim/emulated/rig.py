@@ -29,8 +29,8 @@ import numpy as np
 from tensegrity_hw.units import DriveUnits, EncoderUnits
 from tensegrity_mpc.config import config_file
 from tensegrity_mpc.model import MechanismParams
-from tensegrity_sim.emulated_drive import EmulatedDrive, ENERGISED
-from tensegrity_sim.emulated_sensors import EmulatedSensorBoard
+from tensegrity_sim.emulated.drive import EmulatedDrive, ENERGISED
+from tensegrity_sim.emulated.sensors import EmulatedSensorBoard
 from tensegrity_sim.plant import Plant, PlantConfig
 
 
