@@ -93,7 +93,7 @@ def _domain_ids(n: int) -> list[int]:
 def reference_msg(duration: float):
     """Return a JointTrajectory swinging theta 90 -> 45 -> 90 deg in 5 s quintics."""
     from tensegrity_mpc.experiments.definitions import DEG, quintic, REFERENCE_PERIOD
-    from tensegrity_mpc.ros import io as io
+    from tensegrity_mpc.ros import messages as msgs
     leg = 5.0
     n_legs = int(math.ceil((duration + 20.0) / leg))
     times, pos, vel = [], [], []
@@ -107,7 +107,7 @@ def reference_msg(duration: float):
     times = np.concatenate(times)
     pos = np.concatenate(pos)[:, None]
     vel = np.concatenate(vel)[:, None]
-    return io.trajectory_msg(times, ['theta'], pos, vel, start=0.0)
+    return msgs.trajectory_msg(times, ['theta'], pos, vel, start=0.0)
 
 
 class Probe:
@@ -123,9 +123,15 @@ class Probe:
         from std_msgs.msg import Float64MultiArray
         from trajectory_msgs.msg import JointTrajectory
 
-        from tensegrity_mpc.ros import io as io
+        from tensegrity_mpc.ros import qos
+        from tensegrity_mpc.ros.names import (
+            TOPIC_DIAGNOSTICS,
+            TOPIC_JOINT_STATES,
+            TOPIC_MOTOR_VELOCITY,
+            TOPIC_REFERENCE,
+            TOPIC_STEP_INFO,
+        )
 
-        self.io = io
         self.ctx = Context()
         rclpy.init(context=self.ctx, domain_id=domain_id)
         self.node = Node('bench_probe', namespace='/tensegrity', context=self.ctx)
@@ -138,16 +144,16 @@ class Probe:
         self.recording = False
         self.info_seen = False
         node = self.node
-        node.create_subscription(JointState, io.TOPIC_JOINT_STATES, self._on_js,
-                                 io.SENSOR_LOG_QOS)
-        node.create_subscription(Float64MultiArray, io.TOPIC_MOTOR_VELOCITY, self._on_cmd,
-                                 io.COMMAND_LOG_QOS)
-        node.create_subscription(Float64MultiArray, io.TOPIC_STEP_INFO, self._on_info,
-                                 io.INFO_QOS)
-        node.create_subscription(DiagnosticArray, io.TOPIC_DIAGNOSTICS, self._on_diag,
-                                 io.DIAGNOSTICS_QOS)
-        self.ref_pub = node.create_publisher(JointTrajectory, io.TOPIC_REFERENCE,
-                                             io.LATCHED_QOS)
+        node.create_subscription(JointState, TOPIC_JOINT_STATES, self._on_js,
+                                 qos.SENSOR_LOG_QOS)
+        node.create_subscription(Float64MultiArray, TOPIC_MOTOR_VELOCITY, self._on_cmd,
+                                 qos.COMMAND_LOG_QOS)
+        node.create_subscription(Float64MultiArray, TOPIC_STEP_INFO, self._on_info,
+                                 qos.INFO_QOS)
+        node.create_subscription(DiagnosticArray, TOPIC_DIAGNOSTICS, self._on_diag,
+                                 qos.DIAGNOSTICS_QOS)
+        self.ref_pub = node.create_publisher(JointTrajectory, TOPIC_REFERENCE,
+                                             qos.LATCHED_QOS)
         if executor == 'events':
             from rclpy.experimental import EventsExecutor
             self.executor = EventsExecutor(context=self.ctx)

@@ -45,8 +45,21 @@ from tensegrity_hw.errors import HwConfigError, HwError
 from tensegrity_hw.rig import Phase, Rig, RigConfig, RigSample
 from tensegrity_mpc.config import config_file, load_params
 from tensegrity_mpc.model import ConfigError
-from tensegrity_mpc.ros import io as io
+from tensegrity_mpc.ros import diagnostics as diag
+from tensegrity_mpc.ros import messages as msgs
+from tensegrity_mpc.ros import (
+    params,
+    qos,
+)
+from tensegrity_mpc.ros import process as proc
 from tensegrity_mpc.ros._threads import limit_blas_threads
+from tensegrity_mpc.ros.names import (
+    TOPIC_DIAGNOSTICS,
+    TOPIC_EXTERNAL_TORQUE,
+    TOPIC_GROUND_TRUTH,
+    TOPIC_JOINT_STATES,
+    TOPIC_MOTOR_VELOCITY,
+)
 from tensegrity_sim.disturbance import ExternalTorqueInput
 
 NODE_NAME = 'hw_interface'
@@ -118,7 +131,7 @@ class HwInterface(LifecycleNode):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
         _LOG_HANDLER.attach(self)
-        self._params = io.declare_from_defaults(self, default_params(), {})
+        self._params = params.declare_from_defaults(self, default_params(), {})
         try:
             self._cfg = RigConfig.from_params(self._params)
         except HwConfigError as exc:
@@ -130,11 +143,11 @@ class HwInterface(LifecycleNode):
         self._stamp_offset = 0.0
         self._drops = 0
         self._lock = threading.Lock()
-        self._pub_js = self.create_publisher(JointState, io.TOPIC_JOINT_STATES, io.SENSOR_QOS)
-        self._pub_diag = self.create_publisher(DiagnosticArray, io.TOPIC_DIAGNOSTICS,
-                                               io.DIAGNOSTICS_QOS)
-        self.create_subscription(Float64MultiArray, io.TOPIC_MOTOR_VELOCITY, self._on_command,
-                                 io.COMMAND_QOS)
+        self._pub_js = self.create_publisher(JointState, TOPIC_JOINT_STATES, qos.SENSOR_QOS)
+        self._pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS,
+                                               qos.DIAGNOSTICS_QOS)
+        self.create_subscription(Float64MultiArray, TOPIC_MOTOR_VELOCITY, self._on_command,
+                                 qos.COMMAND_QOS)
         for name, fn in (('init', self._srv_init), ('enable', self._srv_enable),
                          ('halt', self._srv_halt), ('recover', self._srv_recover),
                          ('tare', self._srv_tare)):
@@ -147,10 +160,10 @@ class HwInterface(LifecycleNode):
             except (HwError, ValueError) as exc:
                 raise ConfigError(f'emulation: {exc}') from None
             # the emulated rig's truth, as plant_sim publishes it, and its external torque
-            self._pub_gt = self.create_publisher(JointState, io.TOPIC_GROUND_TRUTH,
-                                                 io.SENSOR_QOS)
-            self.create_subscription(Float64, io.TOPIC_EXTERNAL_TORQUE, self._on_torque,
-                                     io.COMMAND_QOS)
+            self._pub_gt = self.create_publisher(JointState, TOPIC_GROUND_TRUTH,
+                                                 qos.SENSOR_QOS)
+            self.create_subscription(Float64, TOPIC_EXTERNAL_TORQUE, self._on_torque,
+                                     qos.COMMAND_QOS)
             # The emulated plant runs whatever the lifecycle state (physical time goes on),
             # so the torque's expiry has a timer of its own, on the steady clock.
             self.create_timer(0.01, self._expire_torque,
@@ -192,7 +205,7 @@ class HwInterface(LifecycleNode):
         self._autostart_timer.cancel()
         if self.trigger_configure() != TransitionCallbackReturn.SUCCESS:
             return
-        if io.stop_requested():
+        if proc.stop_requested():
             # Ctrl-C while configure waited for the devices (up to boot_timeout): do not go
             # on to enable the drives just to quick-stop them in destroy_node.
             self.get_logger().info('stop requested during configure: not activating')
@@ -301,12 +314,12 @@ class HwInterface(LifecycleNode):
         if rig is None or rig.phase is not Phase.ACTIVE or not self.context.ok():
             return
         try:
-            msg = io.joint_state_msg(s.t + self._stamp_offset, s.theta, s.rho, s.theta_dot,
+            msg = msgs.joint_state_msg(s.t + self._stamp_offset, s.theta, s.rho, s.theta_dot,
                                      s.rho_dot, s.tau)
             self._pub_js.publish(msg)
             truth = self._emu.truth_at(s.t) if self._pub_gt is not None else None
             if truth is not None:
-                gt = io.state_to_joint_state(0.0, truth[0], truth[1], truth[2])
+                gt = msgs.state_to_joint_state(0.0, truth[0], truth[1], truth[2])
                 gt.header.stamp = msg.header.stamp
                 self._pub_gt.publish(gt)
         except RCLError:
@@ -397,7 +410,7 @@ class HwInterface(LifecycleNode):
         rig = self._rig
         statuses = []
         if rig is None:
-            statuses.append(io.diagnostic_status(f'{NODE_NAME}: rig', NODE_NAME, 1,
+            statuses.append(diag.diagnostic_status(f'{NODE_NAME}: rig', NODE_NAME, 1,
                                                  'not configured', {}))
         else:
             for d in rig.diagnostics():
@@ -406,15 +419,15 @@ class HwInterface(LifecycleNode):
                     values['dropped_commands'] = str(self._drops)
                     if self._torque_in is not None:
                         values.update({k: str(v) for k, v in self._torque_in.counters().items()})
-                statuses.append(io.diagnostic_status(f'{NODE_NAME}: {d["name"]}', NODE_NAME,
+                statuses.append(diag.diagnostic_status(f'{NODE_NAME}: {d["name"]}', NODE_NAME,
                                                      d['level'], d['message'], values))
-        self._pub_diag.publish(io.diagnostic_array(self, statuses))
+        self._pub_diag.publish(diag.diagnostic_array(self, statuses))
 
 
 def main(args: list[str] | None = None) -> int:
     """Run the hw_interface node (``ros2 run tensegrity_mpc hw_interface``)."""
     limit_blas_threads()
-    return io.run_node(HwInterface, args, NODE_NAME)
+    return proc.run_node(HwInterface, args, NODE_NAME)
 
 
 if __name__ == '__main__':

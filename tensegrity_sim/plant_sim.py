@@ -50,8 +50,22 @@ from std_msgs.msg import Float64, Float64MultiArray
 
 from tensegrity_mpc import model as M
 from tensegrity_mpc.config import load_params
-from tensegrity_mpc.ros import io as io
+from tensegrity_mpc.ros import diagnostics as diag
+from tensegrity_mpc.ros import messages as msgs
+from tensegrity_mpc.ros import params as ros_params
+from tensegrity_mpc.ros import process as proc
+from tensegrity_mpc.ros import (
+    qos,
+)
 from tensegrity_mpc.ros._threads import limit_blas_threads
+from tensegrity_mpc.ros.names import (
+    TOPIC_DIAGNOSTICS,
+    TOPIC_EXTERNAL_TORQUE,
+    TOPIC_GROUND_TRUTH,
+    TOPIC_JOINT_STATES,
+    TOPIC_MOTOR_VELOCITY,
+)
+from tensegrity_mpc.ros.params import ParamSpec
 from tensegrity_sim.disturbance import ExternalTorqueInput
 
 NODE_NAME = 'plant_sim'
@@ -78,48 +92,48 @@ _SWING_KEYS = ('swing', 'swing_tau_min', 'swing_tau_max', 'swing_angle_margin',
                'swing_deceleration')
 
 SCHEMA = {
-    'sample_time': io.ParamSpec('simulation and publishing period (s)', read_only=True,
+    'sample_time': ParamSpec('simulation and publishing period (s)', read_only=True,
                                 lo=1e-4, hi=1.0),
-    'seed': io.ParamSpec('seed of the plant noise and mismatch', read_only=True,
+    'seed': ParamSpec('seed of the plant noise and mismatch', read_only=True,
                          lo=0, hi=2 ** 31 - 1),
-    'profile': io.ParamSpec('plant profile', read_only=True, choices=('realistic', 'ideal')),
-    'initial_theta': io.ParamSpec('initial angle, rig at rest in equilibrium (rad)',
+    'profile': ParamSpec('plant profile', read_only=True, choices=('realistic', 'ideal')),
+    'initial_theta': ParamSpec('initial angle, rig at rest in equilibrium (rad)',
                                   read_only=True, lo=0.1, hi=3.0),
-    'initial_tau': io.ParamSpec('initial tensions (N); [0, 0] = nominal pretension',
+    'initial_tau': ParamSpec('initial tensions (N); [0, 0] = nominal pretension',
                                 read_only=True, length=2),
-    'watchdog_cycles': io.ParamSpec('periods a command is held before the motors are stopped',
+    'watchdog_cycles': ParamSpec('periods a command is held before the motors are stopped',
                                     lo=1, hi=1000),
-    'max_motor_velocity': io.ParamSpec('motor velocity clamp (pulley rad/s)', lo=0.0, hi=1000.0),
-    'publish_ground_truth': io.ParamSpec('publish plant_sim/ground_truth', read_only=True),
-    'catch_up_max': io.ParamSpec('at most this many missed periods are simulated after a '
+    'max_motor_velocity': ParamSpec('motor velocity clamp (pulley rad/s)', lo=0.0, hi=1000.0),
+    'publish_ground_truth': ParamSpec('publish plant_sim/ground_truth', read_only=True),
+    'catch_up_max': ParamSpec('at most this many missed periods are simulated after a '
                                  'late tick (the rest are dropped and counted)',
                                  lo=0, hi=100),
-    'external_torque_timeout': io.ParamSpec(
+    'external_torque_timeout': ParamSpec(
         'an external torque not re-sent for this long is released (s); its publisher sends '
         'it at least this often (the experiment node: every sample; by hand: ros2 topic pub '
         '-r 10 or faster); 0 = kept until the next message', lo=0.0, hi=60.0),
-    'external_torque_max': io.ParamSpec('external torques are clamped to +- this (N m)',
+    'external_torque_max': ParamSpec('external torques are clamped to +- this (N m)',
                                         lo=1e-6, hi=10.0),
-    'tension_guard.tau_min': io.ParamSpec('tension guard: no paying out below (N)', lo=0.0,
+    'tension_guard.tau_min': ParamSpec('tension guard: no paying out below (N)', lo=0.0,
                                           hi=1000.0),
-    'tension_guard.tau_max': io.ParamSpec('tension guard: no winding in above (N)', lo=0.0,
+    'tension_guard.tau_max': ParamSpec('tension guard: no winding in above (N)', lo=0.0,
                                           hi=1000.0),
-    'tension_guard.gain': io.ParamSpec('tension guard: allowed velocity per N of margin '
+    'tension_guard.gain': ParamSpec('tension guard: allowed velocity per N of margin '
                                        '(rad/s per N)', lo=1e-3, hi=1e4),
-    'tension_guard.theta_min': io.ParamSpec('tension guard: no turning below (rad)', lo=0.0,
+    'tension_guard.theta_min': ParamSpec('tension guard: no turning below (rad)', lo=0.0,
                                             hi=math.pi),
-    'tension_guard.theta_max': io.ParamSpec('tension guard: no turning above (rad)', lo=0.0,
+    'tension_guard.theta_max': ParamSpec('tension guard: no turning above (rad)', lo=0.0,
                                             hi=math.pi),
-    'tension_guard.swing': io.ParamSpec('swing guard on: scale back commands after which the '
+    'tension_guard.swing': ParamSpec('swing guard on: scale back commands after which the '
                                         'held end effector would swing out of the band'),
-    'tension_guard.swing_tau_min': io.ParamSpec('swing guard: lowest tension of the predicted '
+    'tension_guard.swing_tau_min': ParamSpec('swing guard: lowest tension of the predicted '
                                                 'swing (N)', lo=0.0, hi=1000.0),
-    'tension_guard.swing_tau_max': io.ParamSpec('swing guard: highest tension of the '
+    'tension_guard.swing_tau_max': ParamSpec('swing guard: highest tension of the '
                                                 'predicted swing (N)', lo=0.0, hi=1000.0),
-    'tension_guard.swing_angle_margin': io.ParamSpec(
+    'tension_guard.swing_angle_margin': ParamSpec(
         'swing guard: the swing may leave the angle range where the tension limits hold the '
         'end effector (model.feasible_angle_range) by this much (rad)', lo=0.0, hi=1.0),
-    'tension_guard.swing_deceleration': io.ParamSpec('swing guard: pulley acceleration the '
+    'tension_guard.swing_deceleration': ParamSpec('swing guard: pulley acceleration the '
                                                      'drives surely reach (rad/s^2)', lo=1.0,
                                                      hi=1e6),
 }
@@ -127,13 +141,13 @@ SCHEMA = {
 LATENCY_WINDOW = 20000
 
 
-class PlantSim(io.CountsRefusedSets, Node):
+class PlantSim(ros_params.CountsRefusedSets, Node):
     """Simulated rig: steps the Plant every period and publishes its sensors."""
 
     def __init__(self, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        defaults = io.merge_defaults(NODE_DEFAULTS, load_params(NODE_NAME))
-        params = io.declare_from_defaults(self, defaults, SCHEMA)
+        defaults = ros_params.merge_defaults(NODE_DEFAULTS, load_params(NODE_NAME))
+        params = ros_params.declare_from_defaults(self, defaults, SCHEMA)
         self._ts = float(params['sample_time'])
         self._watchdog_cycles = int(params['watchdog_cycles'])
         self._vmax = float(params['max_motor_velocity'])
@@ -160,17 +174,17 @@ class PlantSim(io.CountsRefusedSets, Node):
 
         self._plant = self._make_plant(params)
 
-        self._pub_js = self.create_publisher(JointState, io.TOPIC_JOINT_STATES, io.SENSOR_QOS)
-        self._pub_gt = (self.create_publisher(JointState, io.TOPIC_GROUND_TRUTH, io.SENSOR_QOS)
+        self._pub_js = self.create_publisher(JointState, TOPIC_JOINT_STATES, qos.SENSOR_QOS)
+        self._pub_gt = (self.create_publisher(JointState, TOPIC_GROUND_TRUTH, qos.SENSOR_QOS)
                         if params['publish_ground_truth'] else None)
-        self._pub_diag = self.create_publisher(DiagnosticArray, io.TOPIC_DIAGNOSTICS,
-                                               io.DIAGNOSTICS_QOS)
-        self.create_subscription(Float64MultiArray, io.TOPIC_MOTOR_VELOCITY, self._on_command,
-                                 io.COMMAND_QOS)
-        self.create_subscription(Float64, io.TOPIC_EXTERNAL_TORQUE, self._on_torque,
-                                 io.COMMAND_QOS)
+        self._pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS,
+                                               qos.DIAGNOSTICS_QOS)
+        self.create_subscription(Float64MultiArray, TOPIC_MOTOR_VELOCITY, self._on_command,
+                                 qos.COMMAND_QOS)
+        self.create_subscription(Float64, TOPIC_EXTERNAL_TORQUE, self._on_torque,
+                                 qos.COMMAND_QOS)
 
-        self._drops = io.DropCounter(self)
+        self._drops = diag.DropCounter(self)
         self._cmd = np.zeros(2)
         self._cmd_fresh = False
         self._have_cmd = False
@@ -188,15 +202,15 @@ class PlantSim(io.CountsRefusedSets, Node):
         self._dropped_periods = 0
         self._held_periods = 0          # periods stepped without a fresh command
         self._late_commands = 0         # commands that came after their sample's period
-        self._tick_stats = io.TimingStats(self._ts)
+        self._tick_stats = diag.TimingStats(self._ts)
         # Longest time between two timer callbacks in the current diagnostics window (a
         # stalled process shows here even when the catch-up hides it from the stamps).
         self._last_tick: float | None = None
         self._tick_gap_max = 0.0
-        self._latency = io.LatencyWindow(LATENCY_WINDOW)
+        self._latency = diag.LatencyWindow(LATENCY_WINDOW)
         # sample stamp -> first command at the actuator side (steady clock, due time of the
         # sample): issue 7's latency without an observer's own receive delay
-        self._stamp_latency = io.LatencyWindow(LATENCY_WINDOW)
+        self._stamp_latency = diag.LatencyWindow(LATENCY_WINDOW)
         self._last_due = 0.0
         self._last_pub_steady: float | None = None
         self._latency_pending = False
@@ -247,10 +261,10 @@ class PlantSim(io.CountsRefusedSets, Node):
                 torque[prm.name] = prm.value
                 torque_set = True
             if prm.name == 'watchdog_cycles' and int(prm.value) < 1:
-                return io.rejected(f'watchdog_cycles must be >= 1, got {prm.value!r}')
+                return ros_params.rejected(f'watchdog_cycles must be >= 1, got {prm.value!r}')
             if prm.name == 'max_motor_velocity' and not (math.isfinite(prm.value)
                                                          and prm.value >= 0.0):
-                return io.rejected(f'max_motor_velocity must be finite and >= 0, got '
+                return ros_params.rejected(f'max_motor_velocity must be finite and >= 0, got '
                                    f'{prm.value!r}')
             if prm.name.startswith('tension_guard.'):
                 guard[prm.name.split('.', 1)[1]] = prm.value
@@ -258,15 +272,15 @@ class PlantSim(io.CountsRefusedSets, Node):
             try:
                 self._guard_with(guard)
             except ValueError as exc:
-                return io.rejected(str(exc))
+                return ros_params.rejected(str(exc))
         if torque_set:
             try:
                 # the range check lets NaN through
                 ExternalTorqueInput(torque['external_torque_max'],
                                     torque['external_torque_timeout'])
             except ValueError as exc:
-                return io.rejected(str(exc))
-        return io.accepted()
+                return ros_params.rejected(str(exc))
+        return ros_params.accepted()
 
     def _make_guards(self, cfg: dict):
         """Return (TensionGuard, SwingGuard or None) for a ``tension_guard`` section."""
@@ -309,8 +323,8 @@ class PlantSim(io.CountsRefusedSets, Node):
 
     def _on_command(self, msg: Float64MultiArray) -> None:
         try:
-            cmd = io.array_from_msg(msg, 2, 'motor_velocity_command')
-        except io.MessageError as exc:
+            cmd = msgs.array_from_msg(msg, 2, 'motor_velocity_command')
+        except msgs.MessageError as exc:
             self._drops.drop('motor_velocity_command', str(exc))
             return
         if self._latency_pending and self._last_pub_steady is not None:
@@ -434,14 +448,14 @@ class PlantSim(io.CountsRefusedSets, Node):
         self._theta_dot_meas = float(m.theta_dot)
         self._motor_velocity_meas = (float(m.rho_dot[0]) / self._mech.R,
                                      float(m.rho_dot[1]) / self._mech.R)
-        msg = io.joint_state_msg(t, m.theta, m.rho, m.theta_dot, m.rho_dot, m.tau, 0.0)
-        msg.header.stamp = io.ns_to_stamp(stamp_ns)
+        msg = msgs.joint_state_msg(t, m.theta, m.rho, m.theta_dot, m.rho_dot, m.tau, 0.0)
+        msg.header.stamp = msgs.ns_to_stamp(stamp_ns)
         self._pub_js.publish(msg)
         self._last_pub_steady = time.monotonic()
         self._last_due = self._s0 + self._k * self._ts
         self._latency_pending = True
         if self._pub_gt is not None:
-            gt = io.state_to_joint_state(t, self._plant.true_state, self._plant.true_tensions,
+            gt = msgs.state_to_joint_state(t, self._plant.true_state, self._plant.true_tensions,
                                          self._plant.external_torque)
             gt.header.stamp = msg.header.stamp
             self._pub_gt.publish(gt)
@@ -450,27 +464,27 @@ class PlantSim(io.CountsRefusedSets, Node):
 
     def latency_summary(self) -> dict:
         """Return sample -> command latency statistics (ms) seen by the plant."""
-        return io.latency_summary(self._latency)
+        return diag.latency_summary(self._latency)
 
     def _publish_diagnostics(self) -> None:
         if self._watchdog_tripped:
-            level, text = io.ERROR, (f'command watchdog: no motor command for '
+            level, text = diag.ERROR, (f'command watchdog: no motor command for '
                                      f'{self._cycles_without_cmd} periods, motors stopped')
         elif not self._have_cmd:
-            level, text = io.WARN, 'waiting for motor commands (motors stopped)'
+            level, text = diag.WARN, 'waiting for motor commands (motors stopped)'
         elif (self._guard_limited, self._swing_limited) != self._diag_counts[2:]:
             g = self._guard
             swing = ('' if self._swing is None else
                      f', swing [{self._swing.tau_min:g}, {self._swing.tau_max:g}] N')
-            level, text = io.WARN, ('tension guard limited motor commands in the last second '
+            level, text = diag.WARN, ('tension guard limited motor commands in the last second '
                                     f'(band [{g.tau_min:g}, {g.tau_max:g}] N{swing})')
         elif (self._torque_in.clamped, self._torque_in.released) != self._torque_counts:
-            level, text = io.WARN, ('external torque clamped or released (not re-sent) in the '
+            level, text = diag.WARN, ('external torque clamped or released (not re-sent) in the '
                                     'last second')
         elif (self._late_ticks, self._drops.count) != self._diag_counts[:2]:
-            level, text = io.WARN, 'running; late ticks or dropped inputs in the last second'
+            level, text = diag.WARN, 'running; late ticks or dropped inputs in the last second'
         else:
-            level, text = io.OK, 'running'
+            level, text = diag.OK, 'running'
         values = {
             'samples': self._k, 'sample_time_ms': self._ts * 1e3,
             'watchdog_tripped': self._watchdog_tripped, 'watchdog_trips': self._watchdog_trips,
@@ -495,17 +509,17 @@ class PlantSim(io.CountsRefusedSets, Node):
         values.update(self.latency_summary())
         values.update(self._stamp_latency.summary('stamp_latency'))
         self._tick_gap_max = 0.0
-        values.update(io.scheduling_status())
+        values.update(proc.scheduling_status())
         self._diag_counts = (self._late_ticks, self._drops.count, self._guard_limited,
                              self._swing_limited)
         self._torque_counts = (self._torque_in.clamped, self._torque_in.released)
-        st = io.diagnostic_status(f'{self.get_name()}: simulated rig', 'plant_sim', level, text,
+        st = diag.diagnostic_status(f'{self.get_name()}: simulated rig', 'plant_sim', level, text,
                                   values)
-        self._pub_diag.publish(io.diagnostic_array(self, [st]))
+        self._pub_diag.publish(diag.diagnostic_array(self, [st]))
 
     def destroy_node(self) -> None:
         """Log the latency summary, then destroy the node."""
-        io.log_latency_at_exit(self, 'sample -> motor command', self.latency_summary(),
+        diag.log_latency_at_exit(self, 'sample -> motor command', self.latency_summary(),
                                f'late ticks {self._late_ticks}, watchdog trips '
                                f'{self._watchdog_trips}')
         super().destroy_node()
@@ -514,7 +528,7 @@ class PlantSim(io.CountsRefusedSets, Node):
 def main(args: list[str] | None = None) -> int:
     """Run the plant_sim node (``ros2 run tensegrity_mpc plant_sim``)."""
     limit_blas_threads()
-    return io.run_node(PlantSim, args, NODE_NAME)
+    return proc.run_node(PlantSim, args, NODE_NAME)
 
 
 if __name__ == '__main__':

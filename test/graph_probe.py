@@ -29,7 +29,18 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, String
 
-from tensegrity_mpc.ros import io as io
+from tensegrity_mpc.ros import diagnostics as diag
+from tensegrity_mpc.ros import qos as ros_qos
+from tensegrity_mpc.ros.names import (
+    TOPIC_DIAGNOSTICS,
+    TOPIC_GROUND_TRUTH,
+    TOPIC_JOINT_STATES,
+    TOPIC_MODE,
+    TOPIC_MOTOR_VELOCITY,
+    TOPIC_STEP_INFO,
+    TOPIC_STIFFNESS,
+    TOPIC_TENSION_SETPOINT,
+)
 
 
 def domain_range() -> tuple[int, int]:
@@ -93,14 +104,14 @@ class Probe:
     """Subscribe to the graph's topics in namespace /tensegrity; records (t_rx, msg)."""
 
     TOPICS = {
-        io.TOPIC_JOINT_STATES: (JointState, io.SENSOR_LOG_QOS),
-        io.TOPIC_GROUND_TRUTH: (JointState, io.SENSOR_LOG_QOS),
-        io.TOPIC_TENSION_SETPOINT: (Float64MultiArray, io.COMMAND_LOG_QOS),
-        io.TOPIC_MOTOR_VELOCITY: (Float64MultiArray, io.COMMAND_LOG_QOS),
-        io.TOPIC_STEP_INFO: (Float64MultiArray, _DEEP_INFO_QOS),
-        io.TOPIC_STIFFNESS: (Float64, io.COMMAND_LOG_QOS),
-        io.TOPIC_MODE: (String, io.LATCHED_QOS),
-        io.TOPIC_DIAGNOSTICS: (DiagnosticArray, io.DIAGNOSTICS_QOS),
+        TOPIC_JOINT_STATES: (JointState, ros_qos.SENSOR_LOG_QOS),
+        TOPIC_GROUND_TRUTH: (JointState, ros_qos.SENSOR_LOG_QOS),
+        TOPIC_TENSION_SETPOINT: (Float64MultiArray, ros_qos.COMMAND_LOG_QOS),
+        TOPIC_MOTOR_VELOCITY: (Float64MultiArray, ros_qos.COMMAND_LOG_QOS),
+        TOPIC_STEP_INFO: (Float64MultiArray, _DEEP_INFO_QOS),
+        TOPIC_STIFFNESS: (Float64, ros_qos.COMMAND_LOG_QOS),
+        TOPIC_MODE: (String, ros_qos.LATCHED_QOS),
+        TOPIC_DIAGNOSTICS: (DiagnosticArray, ros_qos.DIAGNOSTICS_QOS),
     }
 
     def __init__(self, domain_id: int, namespace: str = '/tensegrity') -> None:
@@ -140,7 +151,7 @@ class Probe:
         with self.lock:
             if topic is None:
                 for name in list(self.msgs):
-                    if name != io.TOPIC_MODE:
+                    if name != TOPIC_MODE:
                         self.msgs[name].clear()
             else:
                 self.msgs[topic].clear()
@@ -163,10 +174,10 @@ class Probe:
     def diagnostics(self, name_prefix: str) -> list[tuple[float, int, str, dict]]:
         """Return (t_rx, level, message, values) of statuses whose name starts with a prefix."""
         out = []
-        for t, arr in self.get(io.TOPIC_DIAGNOSTICS):
+        for t, arr in self.get(TOPIC_DIAGNOSTICS):
             for st in arr.status:
                 if st.name.startswith(name_prefix):
-                    out.append((t, io.status_level(st), st.message,
+                    out.append((t, diag.status_level(st), st.message,
                                 {kv.key: kv.value for kv in st.values}))
         return out
 
@@ -235,22 +246,22 @@ class InProcessLoop:
             return publish
 
         self.plant._pub_js.publish = hop(
-            io.TOPIC_JOINT_STATES,
+            TOPIC_JOINT_STATES,
             (lambda: self.mpc_enabled and not self.drop_measurements, self.mpc._on_measurement),
             (lambda: self.loop_enabled and not self.drop_measurements,
              self.loop._on_measurement))
         if self.plant._pub_gt is not None:
-            self.plant._pub_gt.publish = hop(io.TOPIC_GROUND_TRUTH)
-        self.mpc._pub_cmd.publish = hop(io.TOPIC_TENSION_SETPOINT,
+            self.plant._pub_gt.publish = hop(TOPIC_GROUND_TRUTH)
+        self.mpc._pub_cmd.publish = hop(TOPIC_TENSION_SETPOINT,
                                         (lambda: self.loop_enabled, self.loop._on_setpoint))
-        self.loop._pub.publish = hop(io.TOPIC_MOTOR_VELOCITY,
+        self.loop._pub.publish = hop(TOPIC_MOTOR_VELOCITY,
                                      (lambda: True, self.plant._on_command))
-        for node, topic in ((self.mpc, io.TOPIC_STEP_INFO),):
+        for node, topic in ((self.mpc, TOPIC_STEP_INFO),):
             node._pub_info.publish = hop(topic)
-        self.mpc._pub_k.publish = hop(io.TOPIC_STIFFNESS)
-        self.mpc._pub_mode.publish = hop(io.TOPIC_MODE)
+        self.mpc._pub_k.publish = hop(TOPIC_STIFFNESS)
+        self.mpc._pub_mode.publish = hop(TOPIC_MODE)
         for node in (self.plant, self.mpc, self.loop):
-            node._pub_diag.publish = hop(f'{io.TOPIC_DIAGNOSTICS}/{node.get_name()}')
+            node._pub_diag.publish = hop(f'{TOPIC_DIAGNOSTICS}/{node.get_name()}')
         plant = self.plant._plant
         step = plant.step
 
@@ -280,8 +291,8 @@ class InProcessLoop:
     def diagnostics(self, node) -> tuple[int, str, dict]:
         """Publish the node's diagnostics now; return (level, message, values)."""
         node._publish_diagnostics()
-        st = self.sent[f'{io.TOPIC_DIAGNOSTICS}/{node.get_name()}'][-1].status[0]
-        return io.status_level(st), st.message, {kv.key: kv.value for kv in st.values}
+        st = self.sent[f'{TOPIC_DIAGNOSTICS}/{node.get_name()}'][-1].status[0]
+        return diag.status_level(st), st.message, {kv.key: kv.value for kv in st.values}
 
     def true_tensions(self) -> np.ndarray:
         """Return the plant's true tensions (N) (2,)."""

@@ -128,7 +128,7 @@ _WATCHER = textwrap.dedent("""
 
 
 def _watcher(tmp_path: Path, name: str, rig_profile: bool) -> Path:
-    apply = ('from tensegrity_mpc import dds_profile; dds_profile.apply()' if rig_profile
+    apply = ('from tensegrity_mpc.ros import dds_profile; dds_profile.apply()' if rig_profile
              else '')
     path = tmp_path / f'{name}.py'
     path.write_text(_WATCHER.format(apply=apply))

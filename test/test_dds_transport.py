@@ -37,7 +37,7 @@ from tensegrity_mpc.experiments.graph_runner import (
 )
 from tensegrity_mpc.model import ConfigError
 from tensegrity_mpc.ros import dds_profile
-from tensegrity_mpc.ros import io as io
+from tensegrity_mpc.ros.names import TOPIC_JOINT_STATES, TOPIC_MOTOR_VELOCITY, TOPIC_STEP_INFO
 
 NS = '{http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles}'
 MAX_TICK_GAP_MS = 50.0
@@ -169,8 +169,8 @@ def test_every_node_of_bringup_holds_loopback_sockets_only(tmp_path, flags, expe
     proc, domain = start_bringup(tmp_path / 'logs', *args)
     probe = Probe(domain)       # rmw's own LOCALHOST transports, as a ros2 tool has them
     try:
-        probe.wait_count(io.TOPIC_MOTOR_VELOCITY, 50, timeout=90.0)
-        probe.wait_count(io.TOPIC_JOINT_STATES, 20, timeout=30.0)
+        probe.wait_count(TOPIC_MOTOR_VELOCITY, 50, timeout=90.0)
+        probe.wait_count(TOPIC_JOINT_STATES, 20, timeout=30.0)
         pids = _node_pids(proc.pid, expected)
         assert len(pids) == expected, pids
         _assert_loopback_only(pids)
@@ -194,7 +194,7 @@ def test_a_node_started_on_its_own_sets_the_profile_for_itself(tmp_path):
                             stdout=log, stderr=subprocess.STDOUT)
     probe = Probe(domain)
     try:
-        probe.wait_count(io.TOPIC_JOINT_STATES, 20, timeout=60.0)
+        probe.wait_count(TOPIC_JOINT_STATES, 20, timeout=60.0)
         _assert_loopback_only({proc.pid: 'plant_sim'})
     finally:
         probe.close()
@@ -225,7 +225,7 @@ def test_kill_9_of_each_peer_of_the_plant_stalls_it_for_less_than_50_ms(tmp_path
         start_sim_graph(g, tmp_path, mode='tracking')
         g.start('recorder', params={'output': str(tmp_path / 'bag0'), 'flush_period': 0.2})
         probe = Probe(domain)
-        probe.wait_count(io.TOPIC_STEP_INFO, 50, timeout=60.0)
+        probe.wait_count(TOPIC_STEP_INFO, 50, timeout=60.0)
         for victim in ('recorder', 'tension_loop', 'mpc_controller'):
             _watching(probe)
             time.sleep(1.5)             # the recorder and the probe receiving everything
@@ -249,7 +249,7 @@ def test_kill_9_of_each_peer_of_the_plant_stalls_it_for_less_than_50_ms(tmp_path
             else:
                 continue
             t_re = time.monotonic()
-            probe.wait_for(lambda t_re=t_re: len([t for t, _ in probe.get(io.TOPIC_MOTOR_VELOCITY)
+            probe.wait_for(lambda t_re=t_re: len([t for t, _ in probe.get(TOPIC_MOTOR_VELOCITY)
                                                   if t > t_re]) > 50,
                            40.0, f'commands after the restart of {victim}')
     finally:

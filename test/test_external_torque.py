@@ -19,7 +19,10 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from std_msgs.msg import Float64, String
 
-from tensegrity_mpc.ros import io as io
+from tensegrity_mpc.ros import diagnostics as ros_diag
+from tensegrity_mpc.ros import messages as msgs
+from tensegrity_mpc.ros import qos
+from tensegrity_mpc.ros.names import TOPIC_EXTERNAL_TORQUE
 from tensegrity_sim.disturbance import ExternalTorqueInput
 
 PROBE_ARGS = '{"levels": 2, "settle": 1.0, "step_time": 1.5}'
@@ -123,12 +126,12 @@ def _tick(node, due=1):
 def test_plant_sim_releases_a_torque_its_publisher_stopped_sending_and_says_so(ctx):
     node, gt, diag = _plant(ctx, timeout=0.05)
     try:
-        node._on_command(io.array_msg([0.0, 0.0]))
+        node._on_command(msgs.array_msg([0.0, 0.0]))
         node._on_torque(Float64(data=0.02))
         _tick(node)
         assert node._plant.external_torque == 0.02 and gt[-1].effort[0] == 0.02
         node._torque_in._t_last -= 0.08      # 80 ms without a message (no sleep: no catch-up)
-        node._on_command(io.array_msg([0.0, 0.0]))
+        node._on_command(msgs.array_msg([0.0, 0.0]))
         _tick(node)
         # ground truth of the sample after the release: nothing applied over that period
         assert node._plant.external_torque == 0.0 and gt[-1].effort[0] == 0.0
@@ -136,7 +139,7 @@ def test_plant_sim_releases_a_torque_its_publisher_stopped_sending_and_says_so(c
         node._publish_diagnostics()
         st = diag[-1].status[0]
         vals = {kv.key: kv.value for kv in st.values}
-        assert io.status_level(st) == io.WARN and 'released' in st.message
+        assert ros_diag.status_level(st) == ros_diag.WARN and 'released' in st.message
         assert vals['external_torque_released'] == '1' and float(vals['external_torque']) == 0.0
         node._publish_diagnostics()        # the next second: no new release
         assert 'released' not in diag[-1].status[0].message
@@ -245,8 +248,8 @@ def _start(node, t0):
 
 
 def _js(t):
-    msg = io.joint_state_msg(t, math.radians(70.0), [0.0, 0.0], 0.0, [0.0, 0.0], [8.0, 9.0])
-    msg.header.stamp = io.ns_to_stamp(int(round(t * 1e9)))
+    msg = msgs.joint_state_msg(t, math.radians(70.0), [0.0, 0.0], 0.0, [0.0, 0.0], [8.0, 9.0])
+    msg.header.stamp = msgs.ns_to_stamp(int(round(t * 1e9)))
     return msg
 
 
@@ -308,8 +311,8 @@ def test_the_experiment_releases_its_torque_to_a_listener_when_destroyed(tmp_pat
     rclpy.init(context=listen)
     got = []
     lnode = rclpy.create_node('listener', namespace=ns, context=listen)
-    lnode.create_subscription(Float64, io.TOPIC_EXTERNAL_TORQUE, lambda m: got.append(m.data),
-                              io.COMMAND_QOS)
+    lnode.create_subscription(Float64, TOPIC_EXTERNAL_TORQUE, lambda m: got.append(m.data),
+                              qos.COMMAND_QOS)
     ex = SingleThreadedExecutor(context=listen)
     ex.add_node(lnode)
     thread = threading.Thread(target=ex.spin, daemon=True)
@@ -346,11 +349,11 @@ def test_a_malformed_step_info_is_dropped_and_counted_never_a_crash(ctx, tmp_pat
     node = _experiment(ctx, tmp_path, 'track_5s', '')
     try:
         _start(node, time.time() - 60.0)
-        node._on_info(io.array_msg(data))
+        node._on_info(msgs.array_msg(data))
         assert node._drops_by == {'step_info': 1} and node._infos == 0
         assert np.all(np.isnan(node._log.data['solve_ms']))
         t1 = node._t_start + node._ts
-        node._on_info(io.array_msg([t1, 1.5, 1.0, 7.0, 0.0]))     # a good one is taken
+        node._on_info(msgs.array_msg([t1, 1.5, 1.0, 7.0, 0.0]))     # a good one is taken
         assert node._log.data['solve_ms'][1] == 1.5 and node._infos == 1
     finally:
         node.destroy_node()
@@ -367,7 +370,7 @@ def test_malformed_set_points_and_commands_are_dropped_and_counted(ctx, tmp_path
         _start(node, t0)
         node._on_js(_js(node._t_start))
         cb = node._on_sp if topic == 'tension_setpoint' else node._on_cmd
-        cb(io.array_msg(data))
+        cb(msgs.array_msg(data))
         col = 'tau_cmd' if topic == 'tension_setpoint' else 'motor_vel_cmd'
         assert node._drops_by == {topic: 1} and np.all(np.isnan(node._log.data[col][0]))
     finally:

@@ -25,7 +25,19 @@ from trajectory_msgs.msg import JointTrajectory
 from tensegrity_mpc.analysis import bag_io
 from tensegrity_mpc.config import load_params
 from tensegrity_mpc.experiments.graph_runner import Graph, start_sim_graph, write_params_file
-from tensegrity_mpc.ros import io as io
+from tensegrity_mpc.ros import diagnostics as diag
+from tensegrity_mpc.ros import messages as msgs
+from tensegrity_mpc.ros import qos
+from tensegrity_mpc.ros.names import (
+    TOPIC_DIAGNOSTICS,
+    TOPIC_GROUND_TRUTH,
+    TOPIC_JOINT_STATES,
+    TOPIC_MODE,
+    TOPIC_MOTOR_VELOCITY,
+    TOPIC_REFERENCE,
+    TOPIC_STEP_INFO,
+    TOPIC_TENSION_SETPOINT,
+)
 
 pytestmark = pytest.mark.graph
 
@@ -42,8 +54,8 @@ def graph(tmp_path_factory):
         start_sim_graph(g, work, mode='tracking')
         g.start('recorder', params={'output': str(work / 'bag1'), 'flush_period': 0.2})
         probe = Probe(domain)
-        probe.wait_count(io.TOPIC_STEP_INFO, 50, timeout=60.0)
-        for topic in (io.TOPIC_GROUND_TRUTH, io.TOPIC_MOTOR_VELOCITY):
+        probe.wait_count(TOPIC_STEP_INFO, 50, timeout=60.0)
+        for topic in (TOPIC_GROUND_TRUTH, TOPIC_MOTOR_VELOCITY):
             probe.wait_count(topic, 20, timeout=30.0)
         probe.wait_for(probe.params.services_are_ready, 30.0, 'parameter services')
         yield g, probe, work
@@ -66,7 +78,7 @@ def _watching(probe, timeout=15.0):
     plant would report the time of the first sample it got, not when the cables stopped.
     """
     probe.clear()
-    probe.wait_count(io.TOPIC_GROUND_TRUTH, 40, timeout)
+    probe.wait_count(TOPIC_GROUND_TRUTH, 40, timeout)
     # and the plant's counters before the fault (its 1 Hz diagnostics), to set against after
     probe.wait_for(lambda: _diag(probe, 'plant_sim'), 3.0, 'plant_sim diagnostics')
 
@@ -83,7 +95,7 @@ def _standstill_time(probe, t0, limit=3.0):
     deadline = t0 + limit
     while time.monotonic() < deadline:
         time.sleep(0.05)
-    gt = [(io.stamp_to_sec(m.header.stamp), m) for _, m in probe.get(io.TOPIC_GROUND_TRUTH)]
+    gt = [(msgs.stamp_to_sec(m.header.stamp), m) for _, m in probe.get(TOPIC_GROUND_TRUTH)]
     gt = [(t, m) for t, m in sorted(gt, key=lambda e: e[0]) if t > t0_stamp]
     speed = [(t - t0_stamp, max(abs(v) for v in m.velocity[1:])) for t, m in gt]
     for i, (t, _v) in enumerate(speed):
@@ -167,8 +179,8 @@ def test_hundreds_of_sets_through_the_service_while_running_are_never_half_appli
     got = probe.get_params(['mode', 'q_diag', 'r_diag'])
     assert got['mode'] == 'tracking'
     assert (list(got['q_diag']), list(got['r_diag'])) == presets['tracking']
-    probe.wait_for(lambda: probe.get(io.TOPIC_MODE)[-1][1].data == 'tracking', 2.0, 'mode')
-    info = np.array([m.data for _, m in probe.get(io.TOPIC_STEP_INFO)])
+    probe.wait_for(lambda: probe.get(TOPIC_MODE)[-1][1].data == 'tracking', 2.0, 'mode')
+    info = np.array([m.data for _, m in probe.get(TOPIC_STEP_INFO)])
     # The loop kept stepping at its period while the sets went on, never falling back.
     assert np.all(info[:, 4] == 0)
     assert len(info) >= 0.6 * elapsed / TS
@@ -187,11 +199,11 @@ def _diag_after(probe, after, timeout=3.0):
     """
     def latest():
         out = {}
-        for t, arr in probe.get(io.TOPIC_DIAGNOSTICS):
+        for t, arr in probe.get(TOPIC_DIAGNOSTICS):
             for st in arr.status:
                 name = next((n for n in NODES if st.name.startswith(n)), None)
                 if t > after and name is not None:
-                    out[name] = (io.stamp_to_sec(arr.header.stamp),
+                    out[name] = (msgs.stamp_to_sec(arr.header.stamp),
                                  {kv.key: kv.value for kv in st.values})
         return len(out) == len(NODES) and out
     return probe.wait_for(latest, timeout, f'diagnostics of {NODES} after the mark')
@@ -210,24 +222,24 @@ def test_a_cpu_hog_and_a_message_flood_degrade_visibly_never_silently(graph):
     a rate that fell by more than the tolerance shows in late ticks or dropped periods.
     """
     g, probe, _ = graph
-    pub_js = probe.node.create_publisher(JointState, io.TOPIC_JOINT_STATES, io.SENSOR_QOS)
-    pub_cmd = probe.node.create_publisher(Float64MultiArray, io.TOPIC_MOTOR_VELOCITY,
-                                          io.COMMAND_QOS)
-    pub_sp = probe.node.create_publisher(Float64MultiArray, io.TOPIC_TENSION_SETPOINT,
-                                         io.COMMAND_QOS)
-    pub_ref = probe.node.create_publisher(JointTrajectory, io.TOPIC_REFERENCE,
-                                          io.LATCHED_QOS)
+    pub_js = probe.node.create_publisher(JointState, TOPIC_JOINT_STATES, qos.SENSOR_QOS)
+    pub_cmd = probe.node.create_publisher(Float64MultiArray, TOPIC_MOTOR_VELOCITY,
+                                          qos.COMMAND_QOS)
+    pub_sp = probe.node.create_publisher(Float64MultiArray, TOPIC_TENSION_SETPOINT,
+                                         qos.COMMAND_QOS)
+    pub_ref = probe.node.create_publisher(JointTrajectory, TOPIC_REFERENCE,
+                                          qos.LATCHED_QOS)
     # Discovery of the new publishers, then every node's counters before the load.
     before = _diag_after(probe, time.monotonic() + 0.5)
     hog = subprocess.Popen([sys.executable, '-c',
                             'import time\nt = time.monotonic() + 3.5\n'
                             'while time.monotonic() < t: pass'])
-    probe.clear(io.TOPIC_JOINT_STATES)
+    probe.clear(TOPIC_JOINT_STATES)
     t0 = time.monotonic()
-    bad = io.joint_state_msg(0.0, math.pi / 2, [0, 0], 0, [0, 0], [6, 6])
+    bad = msgs.joint_state_msg(0.0, math.pi / 2, [0, 0], 0, [0, 0], [6, 6])
     bad.position = [math.nan, 0.0, 0.0]
     # Not monotonic in time: refused, the reference in use stays.
-    bad_ref = io.trajectory_msg([0.0, 0.5, 0.5], ['theta'], np.radians([[90.0], [95.0],
+    bad_ref = msgs.trajectory_msg([0.0, 0.5, 0.5], ['theta'], np.radians([[90.0], [95.0],
                                                                          [100.0]]))
     sent = {'joint_states': 0, 'motor_velocity_command': 0, 'tension_setpoint': 0,
             'reference': 0}
@@ -239,10 +251,10 @@ def test_a_cpu_hog_and_a_message_flood_degrade_visibly_never_silently(graph):
             if js_phase:
                 pub_js.publish(bad)
                 sent['joint_states'] += 1
-            pub_cmd.publish(io.array_msg([math.nan, math.inf]))
+            pub_cmd.publish(msgs.array_msg([math.nan, math.inf]))
             sent['motor_velocity_command'] += 1
             if not js_phase:
-                pub_sp.publish(io.array_msg([math.nan, 1.0] if i % 2 else [5.0]))
+                pub_sp.publish(msgs.array_msg([math.nan, 1.0] if i % 2 else [5.0]))
                 sent['tension_setpoint'] += 1
                 if i % 4 == 0:
                     pub_ref.publish(bad_ref)
@@ -251,7 +263,7 @@ def test_a_cpu_hog_and_a_message_flood_degrade_visibly_never_silently(graph):
     elapsed = time.monotonic() - t0
     hog.wait(10.0)
     after = _diag_after(probe, time.monotonic() + 0.3)
-    js = [m for t, m in probe.get(io.TOPIC_JOINT_STATES) if t < t0 + elapsed
+    js = [m for t, m in probe.get(TOPIC_JOINT_STATES) if t < t0 + elapsed
           and math.isfinite(m.position[0])]
     rate = len(js) / elapsed
     g.check_alive()
@@ -318,15 +330,15 @@ def test_kill_9_of_the_tension_loop_stops_the_motors_and_a_restart_resumes(graph
     t_kill = _kill(g, 'tension_loop')
     t_zero, v_kill = _assert_standstill_within(probe, t_kill)
     st = probe.wait_for(lambda: _diag(probe, 'plant_sim', t_kill + 0.05)
-                        and _diag(probe, 'plant_sim', t_kill + 0.05)[1] == io.ERROR, 3.0,
+                        and _diag(probe, 'plant_sim', t_kill + 0.05)[1] == diag.ERROR, 3.0,
                         'plant watchdog ERROR')
     assert st
     _restart(g, work, 'tension_loop')
     t_re = time.monotonic()
-    probe.wait_for(lambda: len([t for t, _ in probe.get(io.TOPIC_MOTOR_VELOCITY)
+    probe.wait_for(lambda: len([t for t, _ in probe.get(TOPIC_MOTOR_VELOCITY)
                                 if t > t_re]) > 50, 30.0, 'commands after restart')
     probe.wait_for(lambda: _diag(probe, 'plant_sim', time.monotonic() - 0.1)
-                   and _diag(probe, 'plant_sim', time.monotonic() - 1.5)[1] != io.ERROR,
+                   and _diag(probe, 'plant_sim', time.monotonic() - 1.5)[1] != diag.ERROR,
                    5.0, 'plant watchdog cleared')
     print(f'tension_loop kill -9 -> cables at rest after {_ms(t_zero)} '
           f'({v_kill * 1e3:.1f} mm/s at the kill)')
@@ -364,22 +376,22 @@ def test_kill_9_of_the_plant_makes_the_controller_hold_and_a_restart_resumes(gra
     g, probe, work = graph
     t_kill = _kill(g, 'plant_sim')
     probe.wait_for(lambda: _diag(probe, 'mpc_controller', t_kill)
-                   and _diag(probe, 'mpc_controller', t_kill)[1] == io.ERROR, 4.0,
+                   and _diag(probe, 'mpc_controller', t_kill)[1] == diag.ERROR, 4.0,
                    'mpc_controller stale ERROR')
     time.sleep(0.3)
     # Counted, not timed by arrival: a reliable writer keeps its last sample (depth 1) and
     # may repair it to the probe at its next heartbeat, long after it was published; more
     # than that one sample means the node went on publishing.
-    for topic in (io.TOPIC_TENSION_SETPOINT, io.TOPIC_MOTOR_VELOCITY):
+    for topic in (TOPIC_TENSION_SETPOINT, TOPIC_MOTOR_VELOCITY):
         late = [round(t - t_kill, 3) for t, _ in probe.get(topic) if t > t_kill + 0.2]
         assert len(late) <= 1, f'{topic}: received {late} s after the plant was killed'
     _restart(g, work, 'plant_sim')
     t_re = time.monotonic()
-    probe.wait_for(lambda: len([t for t, _ in probe.get(io.TOPIC_STEP_INFO)
+    probe.wait_for(lambda: len([t for t, _ in probe.get(TOPIC_STEP_INFO)
                                 if t > t_re]) > 50, 30.0, 'steps after restart')
-    info = [m.data for t, m in probe.get(io.TOPIC_STEP_INFO) if t > t_re]
+    info = [m.data for t, m in probe.get(TOPIC_STEP_INFO) if t > t_re]
     assert all(d[4] == 0 for d in info[5:])
-    probe.wait_for(lambda: [t for t, _ in probe.get(io.TOPIC_GROUND_TRUTH) if t > t_re], 15.0,
+    probe.wait_for(lambda: [t for t, _ in probe.get(TOPIC_GROUND_TRUTH) if t > t_re], 15.0,
                    'ground truth from the restarted plant')
 
 
@@ -392,14 +404,14 @@ def test_kill_9_of_the_controller_stops_the_motors_and_a_restart_resumes(graph):
     # plant's watchdog (both long reported by now: the standstill wait is 3 s).
     for node, what in (('tension_loop', 'set-point timeout'), ('plant_sim', 'watchdog')):
         probe.wait_for(lambda node=node: (d := _diag(probe, node, t_kill + 0.05))
-                       and d[1] == io.ERROR, 3.0, f'{node} {what} ERROR')
+                       and d[1] == diag.ERROR, 3.0, f'{node} {what} ERROR')
     f = write_params_file(work / 'mpc_restart.yaml', 'mpc_controller', None,
                           {'mode': 'tracking'})
     g.start('mpc_controller', [f], label='mpc_controller')
     t_re = time.monotonic()
-    probe.wait_for(lambda: len([t for t, _ in probe.get(io.TOPIC_MOTOR_VELOCITY)
+    probe.wait_for(lambda: len([t for t, _ in probe.get(TOPIC_MOTOR_VELOCITY)
                                 if t > t_re]) > 50, 40.0, 'commands after restart')
-    sp = np.array([m.data for t, m in probe.get(io.TOPIC_TENSION_SETPOINT) if t > t_re])
+    sp = np.array([m.data for t, m in probe.get(TOPIC_TENSION_SETPOINT) if t > t_re])
     assert np.all((sp >= 4.0) & (sp <= 10.0))
     print(f'mpc_controller kill -9 -> cables at rest after {_ms(t_zero)} '
           f'({v_kill * 1e3:.1f} mm/s at the kill)')

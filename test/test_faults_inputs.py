@@ -18,7 +18,9 @@ from rclpy.parameter import Parameter
 
 from tensegrity_mpc import model as M
 from tensegrity_mpc.model import ConfigError
-from tensegrity_mpc.ros import io as io
+from tensegrity_mpc.ros import diagnostics as ros_diag
+from tensegrity_mpc.ros import messages as ros_msgs
+from tensegrity_mpc.ros.names import JOINT_NAMES
 
 TS = 0.007
 
@@ -32,7 +34,7 @@ def ctx():
 
 
 def _js(t, theta=math.pi / 2, tau=(6.0, 6.0), rho=(0.0, 0.0)):
-    return io.joint_state_msg(t, theta, list(rho), 0.0, [0.0, 0.0], list(tau))
+    return ros_msgs.joint_state_msg(t, theta, list(rho), 0.0, [0.0, 0.0], list(tau))
 
 
 def _future(t):
@@ -83,13 +85,13 @@ def test_a_future_stamped_sample_is_dropped_and_the_tension_loop_keeps_stepping(
     node._pub.publish = lambda m: sent.append(list(m.data))
     try:
         node._on_measurement(_js(1.0))
-        node._on_setpoint(io.array_msg([6.0, 6.0]))
+        node._on_setpoint(ros_msgs.array_msg([6.0, 6.0]))
         node._on_measurement(_future(1.0 + TS))
-        node._on_setpoint(io.array_msg([6.0, 6.0]))
+        node._on_setpoint(ros_msgs.array_msg([6.0, 6.0]))
         assert node._drops.count == 1 and 'after the last one' in node._drops.last_reason
         for k in range(2, 30):
             node._on_measurement(_js(1.0 + k * TS))
-            node._on_setpoint(io.array_msg([6.0, 6.0]))
+            node._on_setpoint(ros_msgs.array_msg([6.0, 6.0]))
         assert node._drops.count == 1 and len(sent) == 29 and node._steps == 29
     finally:
         node.destroy_node()
@@ -164,10 +166,10 @@ def test_an_infeasible_cable_reference_is_refused_and_the_previous_one_kept(ctx,
     }
     names, pos = msgs[label]
     try:
-        node._on_reference(io.trajectory_msg([0.0], ['theta'], [[1.4]]))
+        node._on_reference(ros_msgs.trajectory_msg([0.0], ['theta'], [[1.4]]))
         node._on_measurement(_js(1.0))
         ref = node._ref
-        node._on_reference(io.trajectory_msg([0.0], names, pos))
+        node._on_reference(ros_msgs.trajectory_msg([0.0], names, pos))
         assert node._drops.count == 1 and node._drops.last_reason.startswith('reference: ')
         assert log.warnings and 'reference point 0' in log.warnings[-1]
         _, values = _diag_values(node, out)
@@ -188,7 +190,7 @@ def test_a_feasible_cable_reference_is_used_as_given(ctx):
     try:
         # an equilibrium at 70 deg: tau2 / tau1 = tan(35 deg)
         rho = _cables(node._p, 70.0, (9.0, 9.0 * math.tan(math.radians(35.0))))
-        node._on_reference(io.trajectory_msg([0.0], ['cable_1', 'cable_2'], [[*rho]]))
+        node._on_reference(ros_msgs.trajectory_msg([0.0], ['cable_1', 'cable_2'], [[*rho]]))
         for k in range(3):
             node._on_measurement(_js(1.0 + k * TS))
         assert node._drops.count == 0 and node._ref.joint_names == ('cable_1', 'cable_2')
@@ -211,7 +213,7 @@ def test_a_reference_stamped_in_the_past_is_used_but_counted_and_warned(ctx, sta
     node._late_log._node = log
     try:
         node._on_measurement(_js(1.0))
-        node._on_reference(io.trajectory_msg([0.0, 0.5], ['theta'], [[1.4], [1.6]],
+        node._on_reference(ros_msgs.trajectory_msg([0.0, 0.5], ['theta'], [[1.4], [1.6]],
                                              start=start))
         node._on_measurement(_js(1.0 + TS))
         if start > 1.0 + TS:
@@ -221,7 +223,7 @@ def test_a_reference_stamped_in_the_past_is_used_but_counted_and_warned(ctx, sta
             while t < start - 1.5 * TS:
                 t += TS
                 node._on_measurement(_js(t))
-                assert node._ref.joint_names == tuple(io.JOINT_NAMES)
+                assert node._ref.joint_names == tuple(JOINT_NAMES)
             node._on_measurement(_js(start))
         assert node._ref is not None and node._ref.joint_names == ('theta',)
         assert node._ref_start == pytest.approx(1.0 + TS if start == 0.0 else start)
@@ -332,7 +334,7 @@ def test_the_velocity_formulation_reports_softened_steps(ctx):
         assert [row[4] for row in out['info']] == [0.0] * 6      # solved, not a fallback
         st, values = _diag_values(node, out)
         assert int(values['softened_steps']) >= 1 and float(values['max_slack']) > 0.0
-        assert io.status_level(st) == io.WARN and 'softened' in st.message
+        assert ros_diag.status_level(st) == ros_diag.WARN and 'softened' in st.message
         assert len(log.warnings) == 1 and 'QP slack' in log.warnings[0]
     finally:
         node.destroy_node()
@@ -373,13 +375,13 @@ def test_garbage_joint_states_never_raise_and_never_lock_the_loop_out(ctx):
                 t += TS
                 node._on_measurement(_js(t))
                 loop._on_measurement(_js(t))
-                loop._on_setpoint(io.array_msg(out['cmd'][-1]))
+                loop._on_setpoint(ros_msgs.array_msg(out['cmd'][-1]))
             t += TS
-            bad.header.stamp = io.sec_to_stamp(t)
+            bad.header.stamp = ros_msgs.sec_to_stamp(t)
             node._on_measurement(bad)
             loop._on_measurement(bad)
             if out['cmd']:
-                loop._on_setpoint(io.array_msg(out['cmd'][-1]))
+                loop._on_setpoint(ros_msgs.array_msg(out['cmd'][-1]))
         assert np.all(np.isfinite(out['cmd'])) and np.all(np.isfinite(cmds))
         # After the last garbage sample, honest ones: solved steps, commands again.
         n_cmd = len(cmds)
@@ -387,7 +389,7 @@ def test_garbage_joint_states_never_raise_and_never_lock_the_loop_out(ctx):
             t += TS
             node._on_measurement(_js(t))
             loop._on_measurement(_js(t))
-            loop._on_setpoint(io.array_msg(out['cmd'][-1]))
+            loop._on_setpoint(ros_msgs.array_msg(out['cmd'][-1]))
         assert [row[4] for row in out['info'][-3:]] == [0.0] * 3
         assert len(cmds) == n_cmd + 5
     finally:
@@ -416,14 +418,14 @@ def test_malformed_references_and_setpoints_never_raise(ctx):
     loop = TensionLoop(context=ctx)
     loop._pub.publish = lambda m: None
     try:
-        good = io.trajectory_msg([0.0, 1.0], ['theta'], [[1.5], [1.6]])
+        good = ros_msgs.trajectory_msg([0.0, 1.0], ['theta'], [[1.5], [1.6]])
         bad = []
         for v in (math.nan, math.inf, 1e300, -1e308):
-            m = io.trajectory_msg([0.0, 1.0], ['theta', 'cable_1', 'cable_2'],
+            m = ros_msgs.trajectory_msg([0.0, 1.0], ['theta', 'cable_1', 'cable_2'],
                                   [[1.5, 0.0, 0.0], [1.6, 0.0, 0.0]])
             m.points[1].positions = [1.6, v, -v]
             bad.append(m)
-        empty = io.trajectory_msg([0.0], ['theta'], [[1.5]])
+        empty = ros_msgs.trajectory_msg([0.0], ['theta'], [[1.5]])
         empty.points[0].positions = []
         bad.append(empty)
         for m in bad:
@@ -433,7 +435,7 @@ def test_malformed_references_and_setpoints_never_raise(ctx):
         node._on_measurement(_js(1.0))
         assert node._ref.joint_names == ('theta',)
         for data in ([], [math.nan] * 2, [1e308, -1e308], [0.0] * 3):
-            loop._on_setpoint(io.array_msg(data))
+            loop._on_setpoint(ros_msgs.array_msg(data))
     finally:
         loop.destroy_node()
         node.destroy_node()

@@ -21,7 +21,8 @@ from rclpy.parameter import Parameter
 
 from tensegrity_hw.safety import SafetyLimits, SafetyMonitor, TensionGuard
 from tensegrity_mpc.control.qp import QPSolution, QPStatus
-from tensegrity_mpc.ros import io as io
+from tensegrity_mpc.ros import diagnostics as diag
+from tensegrity_mpc.ros import messages as msgs
 
 
 @pytest.fixture
@@ -37,7 +38,7 @@ def _combined_faults_run(ctx, seed=8, plant_overrides=(), formulation='torque'):
     lp = InProcessLoop(ctx, plant_overrides=plant_overrides, mpc_overrides=mpc_overrides)
     velocity = formulation == 'velocity'
     # What the controller published, copied: it fills and publishes one reused message
-    # (io.ArrayMsg), so the messages kept in lp.sent all show its last value.
+    # (msgs.ArrayMsg), so the messages kept in lp.sent all show its last value.
     outputs = []
     forward = lp.mpc._pub_cmd.publish
     if velocity:
@@ -63,17 +64,17 @@ def _combined_faults_run(ctx, seed=8, plant_overrides=(), formulation='torque'):
                               QPStatus.MAX_ITER, 200)
         return sol
     qp.solve = flaky_solve
-    lp.mpc._on_reference(io.trajectory_msg(
+    lp.mpc._on_reference(msgs.trajectory_msg(
         [0.0, 0.5, 1.0, 1.5, 2.0], ['theta'],
         np.radians([[90.0], [130.0], [170.0], [20.0], [90.0]])))   # partly infeasible
 
     def faults(k):
         lp.drop_measurements = 100 <= k < 110 or 300 <= k < 303
         if k % 17 == 0:
-            bad = io.joint_state_msg(0.0, math.nan, [0, 0], 0, [0, 0], [6, 6])
+            bad = msgs.joint_state_msg(0.0, math.nan, [0, 0], 0, [0, 0], [6, 6])
             lp.mpc._on_measurement(bad)
         if k % 23 == 0:
-            rogue = io.array_msg([rng.uniform(-50, 50), rng.uniform(-50, 50)])
+            rogue = msgs.array_msg([rng.uniform(-50, 50), rng.uniform(-50, 50)])
             if not velocity:
                 lp.loop._on_setpoint(rogue)
         if 200 <= k < 220:
@@ -171,7 +172,7 @@ def test_plant_sim_enforces_velocity_and_tension_limits_against_a_rogue_publishe
     rogue = ROGUES[name]
     try:
         def each(k):
-            lp.extra_commands = [io.array_msg(rogue(k))]
+            lp.extra_commands = [msgs.array_msg(rogue(k))]
         lp.run(430, each)          # 3 s
         tau = np.array(lp.tau_true)
         applied = np.array(lp.applied)
@@ -187,7 +188,7 @@ def test_plant_sim_enforces_velocity_and_tension_limits_against_a_rogue_publishe
         else:
             assert int(values['clamped_commands']) > 0
             assert int(values['tension_guard_limited']) + int(values['swing_guard_limited']) > 0
-            assert level == io.WARN and 'tension guard' in message
+            assert level == diag.WARN and 'tension guard' in message
         if name in SWINGING:
             assert int(values['swing_guard_limited']) > 0
         print(f'rogue {name}: true tensions [{tau.min():.2f}, {tau.max():.2f}] N')
@@ -233,7 +234,7 @@ def test_hw_interface_drops_non_finite_commands(ctx):
         Parameter('emulate_devices', value=False), Parameter('autostart', value=False)])
     try:
         for data in ([math.inf, 0.0], [math.nan, 1.0], [1.0], []):
-            node._on_command(io.array_msg(data))
+            node._on_command(msgs.array_msg(data))
         assert node._drops == 4
     finally:
         node.destroy_node()

@@ -15,7 +15,8 @@ import rclpy
 from rclpy.context import Context
 from std_msgs.msg import Float64
 
-from tensegrity_mpc.ros import io as io
+from tensegrity_mpc.ros import diagnostics as diag
+from tensegrity_mpc.ros import messages as msgs
 
 TS = 0.007
 
@@ -29,7 +30,7 @@ def ctx():
 
 
 def _js(t, theta=math.pi / 2, tau=(6.0, 6.0)):
-    return io.joint_state_msg(t, theta, [0.0, 0.0], 0.0, [0.0, 0.0], tau)
+    return msgs.joint_state_msg(t, theta, [0.0, 0.0], 0.0, [0.0, 0.0], tau)
 
 
 def _bad_joint_states():
@@ -86,10 +87,10 @@ def test_mpc_controller_drops_bad_joint_states_and_keeps_its_last_valid_sample(
 
 
 def _bad_references():
-    good = io.trajectory_msg([0.0, 1.0], ['theta'], np.array([[1.5], [1.6]]))
+    good = msgs.trajectory_msg([0.0, 1.0], ['theta'], np.array([[1.5], [1.6]]))
 
     def pts(times, names, pos):
-        return io.trajectory_msg(times, names, np.asarray(pos, dtype=float))
+        return msgs.trajectory_msg(times, names, np.asarray(pos, dtype=float))
     nonmono = pts([0.0, 1.0, 2.0], ['theta'], [[1.5], [1.6], [1.7]])
     nonmono.points[2].time_from_start.sec = 0
     repeated = pts([0.0, 1.0], ['theta'], [[1.5], [1.6]])
@@ -101,9 +102,9 @@ def _bad_references():
     short = pts([0.0, 1.0], ['theta', 'cable_1'], [[1.5, 0.0], [1.6, 0.0]])
     short.points[1].positions = [1.6]
     nanpos = pts([0.0, 1.0], ['theta'], [[1.5], [math.nan]])
-    infvel = io.trajectory_msg([0.0, 1.0], ['theta'], np.array([[1.5], [1.6]]),
+    infvel = msgs.trajectory_msg([0.0, 1.0], ['theta'], np.array([[1.5], [1.6]]),
                                velocities=np.array([[0.0], [math.inf]]))
-    partial_vel = io.trajectory_msg([0.0, 1.0], ['theta'], np.array([[1.5], [1.6]]),
+    partial_vel = msgs.trajectory_msg([0.0, 1.0], ['theta'], np.array([[1.5], [1.6]]),
                                     velocities=np.array([[0.0], [0.1]]))
     partial_vel.points[1].velocities = []
     negative_t = pts([0.0, 1.0], ['theta'], [[1.5], [1.6]])
@@ -166,7 +167,7 @@ def test_reference_outside_the_feasible_angle_range_is_clamped_and_reported(ctx)
     node._pub_diag.publish = diags.append
     try:
         lo, hi = node._builder.theta_range
-        node._on_reference(io.trajectory_msg([0.0, 0.5], ['theta'],
+        node._on_reference(msgs.trajectory_msg([0.0, 0.5], ['theta'],
                                              np.array([[math.radians(170.0)],
                                                        [math.radians(175.0)]])))
         for k in range(5):
@@ -206,7 +207,7 @@ def test_a_flood_of_bad_messages_is_counted_with_a_throttled_warning(ctx):
         st = diags[-1].status[0]
         values = {kv.key: kv.value for kv in st.values}
         assert values['dropped_inputs'] == '500' and 'not finite' in values['last_drop']
-        assert io.status_level(st) != io.OK
+        assert diag.status_level(st) != diag.OK
     finally:
         node.destroy_node()
 
@@ -225,9 +226,9 @@ def test_tension_loop_drops_malformed_and_clamps_out_of_range_setpoints(ctx, dat
     node._drops._node = log
     try:
         node._on_measurement(_js(1.0))
-        node._on_setpoint(io.array_msg([6.0, 6.0]))
+        node._on_setpoint(msgs.array_msg([6.0, 6.0]))
         node._on_measurement(_js(1.007))
-        node._on_setpoint(io.array_msg(data))
+        node._on_setpoint(msgs.array_msg(data))
         if what == 'dropped':
             assert node._drops.count == 1 and list(node._setpoint) == [6.0, 6.0]
             assert len(sent) == 1
@@ -261,8 +262,8 @@ def test_plant_sim_drops_bad_commands_and_holds_the_last_valid_one(ctx, data):
     from tensegrity_sim.plant_sim import PlantSim
     node = PlantSim(context=ctx)
     try:
-        node._on_command(io.array_msg([0.5, -0.5]))
-        node._on_command(io.array_msg(data))
+        node._on_command(msgs.array_msg([0.5, -0.5]))
+        node._on_command(msgs.array_msg(data))
         assert node._drops.count == 1
         assert list(node._cmd) == [0.5, -0.5]
         node._on_torque(Float64(data=math.nan))

@@ -24,7 +24,8 @@ from rclpy.parameter import Parameter
 from tensegrity_mpc.config import load_params
 from tensegrity_mpc.experiments.graph_runner import node_command, ros_env
 from tensegrity_mpc.model import ConfigError
-from tensegrity_mpc.ros import io as io
+from tensegrity_mpc.ros import messages as msgs
+from tensegrity_mpc.ros import params as ros_params
 
 
 @pytest.fixture
@@ -167,7 +168,7 @@ def test_every_parameter_refuses_bad_values_with_a_reason_and_keeps_running_valu
                              np.ndarray)) else before_param), (node_name, name, label)
                 assert _running(node) == before, (node_name, name, label)
         print(f'{node_name}: {refused}/{tried} bad parameter values refused')
-        if isinstance(node, io.CountsRefusedSets):   # the live nodes count every refusal
+        if isinstance(node, ros_params.CountsRefusedSets):   # the live nodes count every refusal
             assert node.rejected_parameter_sets == refused
     finally:
         node.destroy_node()
@@ -336,7 +337,7 @@ def test_hundreds_of_sets_between_steps_are_never_half_applied(ctx):
             refused += not res.successful
             if rng.random() < 0.7:
                 t += 0.007
-                node._step(io.joint_state_to_sample(io.joint_state_msg(
+                node._step(msgs.joint_state_to_sample(msgs.joint_state_msg(
                     t, math.pi / 2, [0.0, 0.0], 0.0, [0.0, 0.0], [6.0, 6.0])))
                 q = tuple(node.get_parameter('q_diag').value)
                 r = tuple(node.get_parameter('r_diag').value)
@@ -391,10 +392,10 @@ def test_a_misspelt_parameter_is_reported_not_silently_ignored(ctx):
                                        Parameter('mechanism.L', value=0.05),
                                        Parameter('kp', value=2.0)])
     try:
-        assert io.unknown_overrides(node) == ['kp_gain', 'setpoint_timeout_cycle']
+        assert ros_params.unknown_overrides(node) == ['kp_gain', 'setpoint_timeout_cycle']
         logged = []
         node.get_logger().warning = logged.append
-        io.warn_unknown_overrides(node)
+        ros_params.warn_unknown_overrides(node)
         assert len(logged) == 1
         assert 'setpoint_timeout_cycle (did you mean setpoint_timeout_cycles?)' in logged[0]
         assert 'kp_gain' in logged[0]

@@ -19,7 +19,8 @@ from tensegrity_mpc import model as M
 from tensegrity_mpc.control.mpc import MPCStatus
 from tensegrity_mpc.control.qp import QPSolution, QPStatus
 from tensegrity_mpc.experiments.lockstep import build_stack
-from tensegrity_mpc.ros import io as io
+from tensegrity_mpc.ros import diagnostics as diag
+from tensegrity_mpc.ros import messages as msgs
 
 FORMULATIONS = ('torque', 'velocity')
 
@@ -351,7 +352,7 @@ def _captured_controller(ctx):
 
 
 def _js_at(k):
-    return io.joint_state_msg(1.0 + 0.007 * k, math.pi / 2, [0.0, 0.0], 0.0, [0.0, 0.0],
+    return msgs.joint_state_msg(1.0 + 0.007 * k, math.pi / 2, [0.0, 0.0], 0.0, [0.0, 0.0],
                               [6.0, 6.0])
 
 
@@ -372,7 +373,7 @@ def test_the_node_counts_fallbacks_in_diagnostics_and_publishes_no_nan(ctx):
         st = diags[-1].status[0]
         values = {kv.key: kv.value for kv in st.values}
         assert values['fallbacks'] == '57' and values['status'] == str(int(MPCStatus.INFEASIBLE))
-        assert io.status_level(st) == io.WARN and 'fallback' in st.message
+        assert diag.status_level(st) == diag.WARN and 'fallback' in st.message
     finally:
         node.destroy_node()
 
@@ -383,13 +384,13 @@ def test_an_exception_in_the_mpc_step_is_a_counted_fallback_not_a_crash(ctx):
     sent = []
     node._pub_cmd.publish = lambda m: sent.append(list(m.data))
     try:
-        js = io.joint_state_msg(1.0, math.pi / 2, [0.0, 0.0], 0.0, [0.0, 0.0], [6.0, 6.0])
+        js = msgs.joint_state_msg(1.0, math.pi / 2, [0.0, 0.0], 0.0, [0.0, 0.0], [6.0, 6.0])
         node._on_measurement(js)
 
         def boom(*a, **kw):
             raise np.linalg.LinAlgError('singular matrix')
         node._mpc._pred.build = boom
-        js2 = io.joint_state_msg(1.007, math.pi / 2, [0.0, 0.0], 0.0, [0.0, 0.0], [6.0, 6.0])
+        js2 = msgs.joint_state_msg(1.007, math.pi / 2, [0.0, 0.0], 0.0, [0.0, 0.0], [6.0, 6.0])
         node._on_measurement(js2)
         assert node._fallbacks == 1
         assert len(sent) == 2 and all(4.0 <= v <= 10.0 for v in sent[-1])
@@ -404,7 +405,7 @@ def test_an_accepted_weight_set_that_no_qp_finishes_is_a_counted_fallback_in_the
 
     node, sent, info, diags = _captured_controller(ctx)
     try:
-        node._on_reference(io.trajectory_msg([0.0, 0.5], ['theta'],
+        node._on_reference(msgs.trajectory_msg([0.0, 0.5], ['theta'],
                                              np.radians([[90.0], [120.0]])))
         for k in range(5):
             node._on_measurement(_js_at(k))
@@ -420,7 +421,7 @@ def test_an_accepted_weight_set_that_no_qp_finishes_is_a_counted_fallback_in_the
         node._publish_diagnostics()
         st = diags[-1].status[0]
         values = {kv.key: kv.value for kv in st.values}
-        assert values['fallbacks'] == '55' and io.status_level(st) == io.WARN
+        assert values['fallbacks'] == '55' and diag.status_level(st) == diag.WARN
         assert 'fallback' in st.message
     finally:
         node.destroy_node()

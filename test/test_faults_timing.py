@@ -16,7 +16,9 @@ import pytest
 import rclpy
 from rclpy.context import Context
 
-from tensegrity_mpc.ros import io as io
+from tensegrity_mpc.ros import diagnostics as diag
+from tensegrity_mpc.ros import messages as msgs
+from tensegrity_mpc.ros.names import TOPIC_MOTOR_VELOCITY, TOPIC_TENSION_SETPOINT
 
 TS = 0.007
 
@@ -46,33 +48,33 @@ def _first_zero(applied, start):
 
 def test_the_loop_runs_in_process_and_commands_the_plant(loop):
     loop.run(100)
-    assert len(loop.sent[io.TOPIC_TENSION_SETPOINT]) == 100
-    assert len(loop.sent[io.TOPIC_MOTOR_VELOCITY]) >= 99   # the first sample predates wiring
+    assert len(loop.sent[TOPIC_TENSION_SETPOINT]) == 100
+    assert len(loop.sent[TOPIC_MOTOR_VELOCITY]) >= 99   # the first sample predates wiring
     level, _, values = loop.diagnostics(loop.mpc)
-    assert level == io.OK and values['fallbacks'] == '0'
+    assert level == diag.OK and values['fallbacks'] == '0'
 
 
 def test_stale_measurements_hold_the_motors_then_resume_with_consistent_data(loop):
     loop.run(60)
     # joint_states stop reaching the controller side (sensor path lost, plant alive).
     loop.drop_measurements = True
-    n_cmd = len(loop.sent[io.TOPIC_MOTOR_VELOCITY])
+    n_cmd = len(loop.sent[TOPIC_MOTOR_VELOCITY])
     start = len(loop.applied)
     loop.run(20)
     # Nothing commands the motors any more: the plant's watchdog zeroes them.
-    assert len(loop.sent[io.TOPIC_MOTOR_VELOCITY]) == n_cmd
+    assert len(loop.sent[TOPIC_MOTOR_VELOCITY]) == n_cmd
     zero_after = _first_zero(loop.applied, start)
     assert zero_after is not None and zero_after <= loop.plant._watchdog_cycles
     assert all(not np.any(c) for c in loop.applied[start + zero_after:])
     level, message, _ = loop.diagnostics(loop.plant)
-    assert level == io.ERROR and 'watchdog' in message
+    assert level == diag.ERROR and 'watchdog' in message
     # (No executor here, so the controller's steady-clock stale check never runs: it is
     # measured in real time by the next test.)
     # Samples return: set-points and commands resume, watchdog clears.
     loop.drop_measurements = False
     loop.run(30)
     assert not loop.mpc._stale
-    assert len(loop.sent[io.TOPIC_MOTOR_VELOCITY]) > n_cmd + 25
+    assert len(loop.sent[TOPIC_MOTOR_VELOCITY]) > n_cmd + 25
     assert not loop.plant._watchdog_tripped
     tau = np.array(loop.tau_true)
     assert np.all(tau > 1.0) and np.all(tau < 15.0)
@@ -126,7 +128,7 @@ def test_stale_samples_measured_on_the_steady_clock_hold_then_the_plant_stops(ct
                 t_stale = time.monotonic()
     try:
         # Moving when the samples stop: 90 -> 120 deg over 1 s, cut 0.5 s into it.
-        lp.mpc._on_reference(io.trajectory_msg([0.0, 1.0], ['theta'],
+        lp.mpc._on_reference(msgs.trajectory_msg([0.0, 1.0], ['theta'],
                                                np.radians([[90.0], [120.0]])))
         spin(0.8)
         assert len(setpoint_t) > 50 and not lp.mpc._stale
@@ -145,7 +147,7 @@ def test_stale_samples_measured_on_the_steady_clock_hold_then_the_plant_stops(ct
         margin = 0.020          # the executor's own latency on a loaded machine
         assert stale_cycles * ts < stale_after <= bound + margin, (stale_after, bound)
         level, message, values = lp.diagnostics(lp.mpc)
-        assert level == io.ERROR and 'stale' in message and values['stale_events'] == '1'
+        assert level == diag.ERROR and 'stale' in message and values['stale_events'] == '1'
         # The plant: the last command held for watchdog_cycles periods, then zero.
         last_cmd = max(command_t)
         assert last_cmd - last_rx < 0.020
@@ -161,7 +163,7 @@ def test_stale_samples_measured_on_the_steady_clock_hold_then_the_plant_stops(ct
         rest_after = (max(moving) - last_cmd + ts) if moving else 0.0
         assert rest_after <= zero_after + 0.05, (rest_after, zero_after)
         level, message, _ = lp.diagnostics(lp.plant)
-        assert level == io.ERROR and 'watchdog' in message
+        assert level == diag.ERROR and 'watchdog' in message
         # Samples return: two in rhythm restart the controller, the watchdog clears.
         lp.drop_measurements = False
         n = len(setpoint_t)
@@ -183,7 +185,7 @@ def test_after_a_stale_hold_a_lone_sample_does_not_restart_the_controller(ctx):
     node = MPCController(context=ctx)
     sent = []
     node._pub_cmd.publish = lambda m: sent.append(list(m.data))
-    js = io.joint_state_msg
+    js = msgs.joint_state_msg
     try:
         for k in range(5):
             node._on_measurement(js(1.0 + k * TS, math.pi / 2, [0, 0], 0, [0, 0], [6, 6]))
@@ -212,7 +214,7 @@ def test_a_silent_controller_stops_the_motors_within_the_watchdog_bound(loop):
     # The tension loop stops after setpoint_timeout_cycles, the plant after its watchdog.
     assert loop.loop._stopped
     level, message, _ = loop.diagnostics(loop.loop)
-    assert level == io.ERROR and 'set-point' in message
+    assert level == diag.ERROR and 'set-point' in message
     zero_after = _first_zero(loop.applied, start)
     bound = loop.loop._timeout + loop.plant._watchdog_cycles + 1
     assert zero_after is not None and zero_after <= bound
@@ -234,4 +236,4 @@ def test_a_silent_tension_loop_stops_the_motors_within_the_plant_watchdog(loop):
     zero_after = _first_zero(loop.applied, start)
     assert zero_after is not None and zero_after <= loop.plant._watchdog_cycles
     level, message, values = loop.diagnostics(loop.plant)
-    assert level == io.ERROR and values['watchdog_tripped'] == 'True'
+    assert level == diag.ERROR and values['watchdog_tripped'] == 'True'

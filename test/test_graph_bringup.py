@@ -11,7 +11,7 @@ import sys
 from graph_probe import Probe, start_bringup
 import pytest
 
-from tensegrity_mpc.ros import io as io
+from tensegrity_mpc.ros.names import TOPIC_JOINT_STATES, TOPIC_MOTOR_VELOCITY, TOPIC_STEP_INFO
 
 pytestmark = pytest.mark.graph
 
@@ -31,8 +31,8 @@ def test_bringup_starts_the_sim_graph_and_stops_it_cleanly(tmp_path, sig):
     proc, domain = start_bringup(tmp_path, '--sim')
     probe = Probe(domain)
     try:
-        probe.wait_count(io.TOPIC_MOTOR_VELOCITY, 20, timeout=60.0)
-        probe.wait_count(io.TOPIC_JOINT_STATES, 20, timeout=30.0)
+        probe.wait_count(TOPIC_MOTOR_VELOCITY, 20, timeout=60.0)
+        probe.wait_count(TOPIC_JOINT_STATES, 20, timeout=30.0)
     finally:
         probe.close()
         proc.send_signal(sig)
@@ -48,8 +48,8 @@ def test_bringup_composed_runs_the_three_nodes_in_one_process_and_stops_it(tmp_p
     proc, domain = start_bringup(tmp_path, '--sim', '--composed')
     probe = Probe(domain)
     try:
-        probe.wait_count(io.TOPIC_MOTOR_VELOCITY, 50, timeout=60.0)
-        probe.wait_count(io.TOPIC_STEP_INFO, 50, timeout=30.0)
+        probe.wait_count(TOPIC_MOTOR_VELOCITY, 50, timeout=60.0)
+        probe.wait_count(TOPIC_STEP_INFO, 50, timeout=30.0)
         names = set(probe.node.get_node_names_and_namespaces())
     finally:
         probe.close()
@@ -79,7 +79,7 @@ def test_bringup_record_closes_its_bag_on_sigint(tmp_path):
                                  '--bag', str(bag))
     probe = Probe(domain)
     try:
-        probe.wait_count(io.TOPIC_MOTOR_VELOCITY, 100, timeout=60.0)
+        probe.wait_count(TOPIC_MOTOR_VELOCITY, 100, timeout=60.0)
     finally:
         probe.close()
         proc.send_signal(signal.SIGINT)
@@ -100,7 +100,7 @@ def test_bringup_cpus_split_pins_the_mpc_to_a_core_of_its_own(tmp_path):
     proc, domain = start_bringup(tmp_path, '--sim', '--cpus', 'split')
     probe = Probe(domain)
     try:
-        probe.wait_count(io.TOPIC_MOTOR_VELOCITY, 20, timeout=60.0)
+        probe.wait_count(TOPIC_MOTOR_VELOCITY, 20, timeout=60.0)
         pids = {}
         # -ww: without a terminal ps cuts args at 80 columns, which a long checkout path
         # fills before the node's name

@@ -12,7 +12,8 @@ from graph_probe import fresh_domain_id, Probe
 import numpy as np
 import pytest
 
-from tensegrity_mpc.ros import io as io
+from tensegrity_mpc.ros import messages as msgs
+from tensegrity_mpc.ros.names import TOPIC_GROUND_TRUTH, TOPIC_STEP_INFO, TOPIC_TENSION_SETPOINT
 
 pytestmark = [pytest.mark.graph, pytest.mark.slow]
 
@@ -82,7 +83,7 @@ def test_stiffness_probe_applies_its_torque_schedule_and_gives_the_probe_metrics
 
 def _effort(probe, t0_stamp):
     """Return (stamp s after t0_stamp, ground-truth effort) of the samples after it, sorted."""
-    gt = [(io.stamp_to_sec(m.header.stamp), m) for _, m in probe.get(io.TOPIC_GROUND_TRUTH)]
+    gt = [(msgs.stamp_to_sec(m.header.stamp), m) for _, m in probe.get(TOPIC_GROUND_TRUTH)]
     gt.sort(key=lambda e: e[0])
     return [(t - t0_stamp, list(m.effort)) for t, m in gt if t > t0_stamp]
 
@@ -123,12 +124,12 @@ def test_kill_9_of_the_experiment_mid_push_releases_the_torque_and_a_restart_run
         start_sim_graph(g, tmp_path, mode=exp.mode_at(0.0), initial_theta=exp.theta0,
                         initial_tau=list(exp.tau0))
         probe = Probe(domain)
-        probe.wait_count(io.TOPIC_STEP_INFO, 50, timeout=60.0)
+        probe.wait_count(TOPIC_STEP_INFO, 50, timeout=60.0)
         first = start_experiment('experiment', args)
         # the first push (+0.02 N m) starts `settle` s into the run: wait until the plant
         # applies it, then a little more so that the push is established
         pushed = probe.wait_for(
-            lambda: [m for _, m in probe.get(io.TOPIC_GROUND_TRUTH) if m.effort[0] != 0.0],
+            lambda: [m for _, m in probe.get(TOPIC_GROUND_TRUTH) if m.effort[0] != 0.0],
             40.0, 'the plant applying the pushed torque')
         assert pushed[0].effort[0] == pytest.approx(0.02)
         time.sleep(0.2)
@@ -151,10 +152,10 @@ def test_kill_9_of_the_experiment_mid_push_releases_the_torque_and_a_restart_run
         print(f'experiment kill -9 -> external torque released {released * 1e3:.0f} ms after '
               f'the kill (external_torque_timeout {timeout:g} s)')
         # meanwhile the loop ran on as if nothing had happened
-        info = np.array([m.data for _, m in probe.get(io.TOPIC_STEP_INFO)])
+        info = np.array([m.data for _, m in probe.get(TOPIC_STEP_INFO)])
         window = eff[-1][0]
         assert len(info) >= 0.6 * window / ts and np.all(info[:, 4] == 0)
-        sp = np.array([m.data for _, m in probe.get(io.TOPIC_TENSION_SETPOINT)])
+        sp = np.array([m.data for _, m in probe.get(TOPIC_TENSION_SETPOINT)])
         assert len(sp) > 0
         assert np.all((sp >= limits.tau_min - 1e-9) & (sp <= limits.tau_max + 1e-9))
         assert min(min(e[1:]) for _, e in eff) > 1.0

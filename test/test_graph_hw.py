@@ -17,7 +17,8 @@ from graph_probe import fresh_domain_id, Probe, start_bringup
 import numpy as np
 import pytest
 
-from tensegrity_mpc.ros import io as io
+from tensegrity_mpc.ros import messages as msgs
+from tensegrity_mpc.ros.names import TOPIC_JOINT_STATES, TOPIC_MOTOR_VELOCITY
 
 pytestmark = [pytest.mark.graph, pytest.mark.slow]
 
@@ -42,19 +43,19 @@ def test_bringup_hw_emulated_runs_at_7ms_and_stops_cleanly(tmp_path, sig):
     proc, domain = start_bringup(tmp_path, '--hw-emulated')
     probe = Probe(domain)
     try:
-        probe.wait_count(io.TOPIC_MOTOR_VELOCITY, 20, timeout=60.0)
-        probe.wait_count(io.TOPIC_JOINT_STATES, 20, timeout=30.0)
+        probe.wait_count(TOPIC_MOTOR_VELOCITY, 20, timeout=60.0)
+        probe.wait_count(TOPIC_JOINT_STATES, 20, timeout=30.0)
         probe.clear()
         t0 = time.monotonic()
         time.sleep(3.0)
-        js = probe.get(io.TOPIC_JOINT_STATES)
-        cmds = probe.get(io.TOPIC_MOTOR_VELOCITY)
+        js = probe.get(TOPIC_JOINT_STATES)
+        cmds = probe.get(TOPIC_MOTOR_VELOCITY)
         wall = time.monotonic() - t0
     finally:
         probe.close()
         proc.send_signal(sig)
         _, err = proc.communicate(timeout=60)
-    stamps = np.array([io.stamp_to_ns(m.header.stamp) for _, m in js]) * 1e-9
+    stamps = np.array([msgs.stamp_to_ns(m.header.stamp) for _, m in js]) * 1e-9
     gaps = np.diff(stamps)
     # stamps: SYNC times, one per 7 ms cycle (best effort may drop one now and then)
     assert np.median(gaps) == pytest.approx(0.007, rel=0.03)

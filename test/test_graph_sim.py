@@ -16,7 +16,18 @@ from rclpy.parameter import Parameter
 from tensegrity_mpc.config import load_params
 from tensegrity_mpc.experiments.graph_runner import Graph, SIM_NODES, start_sim_graph
 from tensegrity_mpc.nodes import tension_loop
-from tensegrity_mpc.ros import io as io
+from tensegrity_mpc.ros import diagnostics as diag
+from tensegrity_mpc.ros import messages as msgs
+from tensegrity_mpc.ros.names import (
+    TOPIC_DIAGNOSTICS,
+    TOPIC_GROUND_TRUTH,
+    TOPIC_JOINT_STATES,
+    TOPIC_MODE,
+    TOPIC_MOTOR_VELOCITY,
+    TOPIC_STEP_INFO,
+    TOPIC_STIFFNESS,
+    TOPIC_TENSION_SETPOINT,
+)
 
 pytestmark = pytest.mark.graph
 
@@ -33,9 +44,9 @@ def graph(tmp_path_factory):
         start_sim_graph(g, work, mode='tracking')
         probe = Probe(domain)
         # Up = the controller steps and its parameter services answer.
-        probe.wait_count(io.TOPIC_STEP_INFO, 50, timeout=60.0)
+        probe.wait_count(TOPIC_STEP_INFO, 50, timeout=60.0)
         # DDS discovery of each publisher takes its own time (up to a few s here).
-        for topic in (io.TOPIC_JOINT_STATES, io.TOPIC_GROUND_TRUTH, io.TOPIC_MOTOR_VELOCITY):
+        for topic in (TOPIC_JOINT_STATES, TOPIC_GROUND_TRUTH, TOPIC_MOTOR_VELOCITY):
             probe.wait_count(topic, 20, timeout=30.0)
         probe.wait_for(lambda: all(probe.diagnostics(n) for n in SIM_NODES), 10.0,
                        'diagnostics of every node')
@@ -49,16 +60,16 @@ def graph(tmp_path_factory):
 
 
 def _step_stamps(probe):
-    return [m.data[0] for _, m in probe.get(io.TOPIC_STEP_INFO)]
+    return [m.data[0] for _, m in probe.get(TOPIC_STEP_INFO)]
 
 
 def test_graph_comes_up_and_samples_flow_every_7_ms(graph):
     g, probe = graph
     g.check_alive()
-    probe.clear(io.TOPIC_JOINT_STATES)
+    probe.clear(TOPIC_JOINT_STATES)
     time.sleep(3.0)
-    js = probe.get(io.TOPIC_JOINT_STATES)
-    stamps = np.array([io.stamp_to_sec(m.header.stamp) for _, m in js])
+    js = probe.get(TOPIC_JOINT_STATES)
+    stamps = np.array([msgs.stamp_to_sec(m.header.stamp) for _, m in js])
     rx = np.array([t for t, _ in js])
     assert len(js) > 350
     # The stamps are the sample times: whole periods apart (best effort: a sample lost on a
@@ -77,29 +88,29 @@ def test_controller_answers_each_sample_with_tensions_inside_the_limits(graph):
     _, probe = graph
     probe.clear()
     time.sleep(1.5)
-    sp = np.array([m.data for _, m in probe.get(io.TOPIC_TENSION_SETPOINT)])
-    info = np.array([m.data for _, m in probe.get(io.TOPIC_STEP_INFO)])
-    cmds = probe.get(io.TOPIC_MOTOR_VELOCITY)
-    n_js = len(probe.get(io.TOPIC_JOINT_STATES))
+    sp = np.array([m.data for _, m in probe.get(TOPIC_TENSION_SETPOINT)])
+    info = np.array([m.data for _, m in probe.get(TOPIC_STEP_INFO)])
+    cmds = probe.get(TOPIC_MOTOR_VELOCITY)
+    n_js = len(probe.get(TOPIC_JOINT_STATES))
     # Keep-last-1 inputs: a step that overruns skips a sample; allow some on a busy machine.
     assert len(info) >= 0.6 * n_js and len(cmds) >= 0.6 * n_js
     assert np.all((sp >= 4.0 - 1e-9) & (sp <= 10.0 + 1e-9))
     assert np.all(info[:, 4] == 0), 'MPC fell back'
     assert np.median(info[:, 1]) < TS * 1e3
-    k = [m.data for _, m in probe.get(io.TOPIC_STIFFNESS)]
+    k = [m.data for _, m in probe.get(TOPIC_STIFFNESS)]
     assert k and all(0.5 < v < 1.5 for v in k)
 
 
 def test_every_node_publishes_diagnostics_at_1_hz(graph):
     _, probe = graph
-    probe.clear(io.TOPIC_DIAGNOSTICS)
+    probe.clear(TOPIC_DIAGNOSTICS)
     time.sleep(2.6)
     for prefix in ('plant_sim', 'mpc_controller', 'tension_loop'):
         st = probe.diagnostics(prefix)
         assert 2 <= len(st) <= 4, prefix
         _, level, message, values = st[-1]
         # WARN is allowed: a late tick on a loaded machine is reported, not hidden.
-        assert level in (io.OK, io.WARN), (prefix, message, values)
+        assert level in (diag.OK, diag.WARN), (prefix, message, values)
         assert 'dropped_inputs' in values and 'deadline_misses' in values
     mpc = probe.diagnostics('mpc_controller')[-1][3]
     assert mpc['mode'] == 'tracking'
@@ -109,12 +120,12 @@ def test_every_node_publishes_diagnostics_at_1_hz(graph):
 
 def test_mode_switch_through_the_parameter_service_applies_within_one_step(graph):
     _, probe = graph
-    assert probe.get(io.TOPIC_MODE)[-1][1].data == 'tracking'
+    assert probe.get(TOPIC_MODE)[-1][1].data == 'tracking'
     last_before = _step_stamps(probe)[-1]
     res = probe.set_params([Parameter('mode', Parameter.Type.STRING, 'stiffness')])
     assert res[0].successful, res[0].reason
     reply_stamp = _step_stamps(probe)[-1]
-    probe.wait_for(lambda: probe.get(io.TOPIC_MODE)[-1][1].data == 'stiffness', 2.0,
+    probe.wait_for(lambda: probe.get(TOPIC_MODE)[-1][1].data == 'stiffness', 2.0,
                    'mode topic to say stiffness')
     # The mode is echoed after the step that applied it: the step after the request, or the
     # one in flight while the reply travelled. The probe's view of both stamps can lag by a
@@ -133,7 +144,7 @@ def test_mode_switch_through_the_parameter_service_applies_within_one_step(graph
     # The QP kept running through the switch: no fallback, no stall (a busy machine may
     # skip the odd sample whatever the mode does).
     time.sleep(0.1)
-    info = probe.get(io.TOPIC_STEP_INFO)
+    info = probe.get(TOPIC_STEP_INFO)
     around = [m.data for _, m in info if abs(m.data[0] - applied_stamp) < 0.1]
     assert all(d[4] == 0 for d in around)
     stamps = sorted(d[0] for d in around)
@@ -143,7 +154,7 @@ def test_mode_switch_through_the_parameter_service_applies_within_one_step(graph
         f'step gaps (s after the switch, gap s): {gaps}')
     res = probe.set_params([Parameter('mode', Parameter.Type.STRING, 'tracking')])
     assert res[0].successful
-    probe.wait_for(lambda: probe.get(io.TOPIC_MODE)[-1][1].data == 'tracking', 2.0,
+    probe.wait_for(lambda: probe.get(TOPIC_MODE)[-1][1].data == 'tracking', 2.0,
                    'mode topic to say tracking')
 
 
@@ -158,7 +169,7 @@ def test_mode_switch_through_the_parameter_service_applies_within_one_step(graph
 def test_bad_values_are_refused_with_a_reason_and_change_nothing(graph, name, value, words):
     _, probe = graph
     before = probe.get_params(['mode', 'q_diag', 'r_diag'])
-    n_steps = len(probe.get(io.TOPIC_STEP_INFO))
+    n_steps = len(probe.get(TOPIC_STEP_INFO))
     if isinstance(value, str):
         prm = Parameter(name, Parameter.Type.STRING, value)
     elif isinstance(value, list):
@@ -174,8 +185,8 @@ def test_bad_values_are_refused_with_a_reason_and_change_nothing(graph, name, va
     assert list(after['q_diag']) == list(before['q_diag'])
     assert list(after['r_diag']) == list(before['r_diag'])
     time.sleep(0.1)
-    assert len(probe.get(io.TOPIC_STEP_INFO)) > n_steps + 5, 'controller stopped stepping'
-    assert probe.get(io.TOPIC_MODE)[-1][1].data == before['mode']
+    assert len(probe.get(TOPIC_STEP_INFO)) > n_steps + 5, 'controller stopped stepping'
+    assert probe.get(TOPIC_MODE)[-1][1].data == before['mode']
 
 
 def test_direct_weights_override_the_preset_from_the_next_step(graph):
@@ -183,12 +194,12 @@ def test_direct_weights_override_the_preset_from_the_next_step(graph):
     q = [1.0e-3, 1.0e-3, 1.0e5, 1.0e-3, 1.0e-3, 20.0]
     res = probe.set_params([Parameter('q_diag', Parameter.Type.DOUBLE_ARRAY, q)])
     assert res[0].successful, res[0].reason
-    probe.wait_for(lambda: probe.get(io.TOPIC_MODE)[-1][1].data == 'custom', 2.0,
+    probe.wait_for(lambda: probe.get(TOPIC_MODE)[-1][1].data == 'custom', 2.0,
                    'mode topic to say custom')
     assert list(probe.get_params(['q_diag'])['q_diag']) == pytest.approx(q)
     res = probe.set_params([Parameter('mode', Parameter.Type.STRING, 'tracking')])
     assert res[0].successful
-    probe.wait_for(lambda: probe.get(io.TOPIC_MODE)[-1][1].data == 'tracking', 2.0,
+    probe.wait_for(lambda: probe.get(TOPIC_MODE)[-1][1].data == 'tracking', 2.0,
                    'mode topic to say tracking')
 
 
@@ -202,7 +213,7 @@ def test_killing_the_controller_stops_the_motors_and_diagnostics_say_so(graph):
     g.procs['mpc_controller'].wait(5.0)
     # The tension loop stops commanding a few periods later ...
     probe.wait_for(lambda: probe.diagnostics('tension_loop')
-                   and probe.diagnostics('tension_loop')[-1][1] == io.ERROR, 6.0,
+                   and probe.diagnostics('tension_loop')[-1][1] == diag.ERROR, 6.0,
                    'tension_loop diagnostics ERROR')   # 1 Hz diagnostics on a busy machine
     # Counted, not timed by arrival: the probe may get a reliable sample long after it was
     # published (repaired at the writer's next heartbeat), never more than were published.
@@ -211,17 +222,17 @@ def test_killing_the_controller_stops_the_motors_and_diagnostics_say_so(graph):
     # already in flight.
     timeout = int(load_params('tension_loop').get(
         'setpoint_timeout_cycles', tension_loop.NODE_DEFAULTS['setpoint_timeout_cycles']))
-    after = [round(t - t_kill, 3) for t, _ in probe.get(io.TOPIC_MOTOR_VELOCITY) if t > t_kill]
+    after = [round(t - t_kill, 3) for t, _ in probe.get(TOPIC_MOTOR_VELOCITY) if t > t_kill]
     assert len(after) <= timeout + 3, f'motor commands received {after} s after the kill'
     # ... and the plant's watchdog stops the motors and says so.
     st = probe.wait_for(
         lambda: [s for s in probe.diagnostics('plant_sim') if s[0] > t_kill
-                 and s[1] == io.ERROR], 6.0, 'plant_sim diagnostics ERROR')
+                 and s[1] == diag.ERROR], 6.0, 'plant_sim diagnostics ERROR')
     _, _, message, values = st[-1]
     assert 'watchdog' in message and values['watchdog_tripped'] == 'True'
     # Motors at rest: the cables stop moving (ground truth rho_dot).
     time.sleep(0.3)
-    gt = probe.get(io.TOPIC_GROUND_TRUTH)[-20:]
+    gt = probe.get(TOPIC_GROUND_TRUTH)[-20:]
     rho_dot = np.array([m.velocity[1:] for _, m in gt])
     assert np.max(np.abs(rho_dot)) < 1e-3
     assert g.procs['plant_sim'].poll() is None and g.procs['tension_loop'].poll() is None

@@ -18,7 +18,10 @@ from std_srvs.srv import Trigger
 from tensegrity_hw.cia402 import State
 from tensegrity_hw.hw_interface import HwInterface
 from tensegrity_hw.rig import Phase
-from tensegrity_mpc.ros import io as io
+from tensegrity_mpc.ros import messages as ros_msgs
+from tensegrity_mpc.ros import process as proc
+from tensegrity_mpc.ros import qos
+from tensegrity_mpc.ros.names import TOPIC_JOINT_STATES, TOPIC_MOTOR_VELOCITY
 
 
 @pytest.fixture
@@ -29,10 +32,10 @@ def graph():
     node = HwInterface(context=ctx, parameter_overrides=[Parameter('channel', value=channel)])
     probe = rclpy.create_node('probe', context=ctx)
     probe.msgs = []
-    probe.create_subscription(JointState, io.TOPIC_JOINT_STATES, probe.msgs.append,
-                              io.SENSOR_QOS)
-    probe.pub = probe.create_publisher(Float64MultiArray, io.TOPIC_MOTOR_VELOCITY,
-                                       io.COMMAND_QOS)
+    probe.create_subscription(JointState, TOPIC_JOINT_STATES, probe.msgs.append,
+                              qos.SENSOR_QOS)
+    probe.pub = probe.create_publisher(Float64MultiArray, TOPIC_MOTOR_VELOCITY,
+                                       qos.COMMAND_QOS)
     probe.clients_ = {n: probe.create_client(Trigger, f'/hw_interface/{n}')
                       for n in ('recover', 'halt', 'enable')}
     ex = SingleThreadedExecutor(context=ctx)
@@ -71,13 +74,13 @@ def test_lifecycle_configure_activate_publish_command_deactivate(graph):
     assert list(m.name) == ['theta', 'cable_1', 'cable_2']
     assert m.position[0] == pytest.approx(math.pi / 2, abs=math.radians(0.5))
     assert m.effort[0] == 0.0 and m.effort[1] > 3.0
-    stamps = [io.stamp_to_sec(x.header.stamp) for x in msgs[-10:]]
+    stamps = [ros_msgs.stamp_to_sec(x.header.stamp) for x in msgs[-10:]]
     gaps = sorted(b - a for a, b in zip(stamps[:-1], stamps[1:], strict=True))
     assert gaps[0] > 0.0 and 0.005 < gaps[len(gaps) // 2] < 0.009     # best effort may drop
     # commands reach the drives
     end = time.monotonic() + 0.3
     while time.monotonic() < end:
-        pub.publish(io.array_msg([1.0, -1.0]))
+        pub.publish(ros_msgs.array_msg([1.0, -1.0]))
         time.sleep(0.005)
     assert node._emu.demands() == pytest.approx((1.0, -1.0), abs=0.01)
     # a fault, then recover through the service
@@ -107,7 +110,7 @@ def test_autostart_does_not_enable_the_drives_after_a_stop_request_during_config
     # so the autostart itself must not go on to activate (enable) the drives.
     ctx = rclpy.context.Context()
     rclpy.init(context=ctx)
-    stop = io.stop_on_signals()
+    stop = proc.stop_on_signals()
     node = HwInterface(context=ctx, parameter_overrides=[
         Parameter('channel', value=f'node-{uuid.uuid4().hex[:8]}')])
     try:
@@ -127,4 +130,4 @@ def test_autostart_does_not_enable_the_drives_after_a_stop_request_during_config
         stop.restore()
         node.destroy_node()
         rclpy.try_shutdown(context=ctx)
-    assert not io.stop_requested()
+    assert not proc.stop_requested()

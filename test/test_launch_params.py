@@ -38,7 +38,7 @@ EXECUTABLES = {
 PRINTER = textwrap.dedent("""
     import importlib, json, sys
     from rclpy.task import Future
-    from tensegrity_mpc.ros import io as io
+    from tensegrity_mpc.ros import process as proc
 
     exe, module, cls, names = sys.argv[1:5]
     base = getattr(importlib.import_module(module), cls)
@@ -51,7 +51,7 @@ PRINTER = textwrap.dedent("""
             self.done = Future()
             self.done.set_result(None)
 
-    raise SystemExit(io.run_node(Printing, [sys.argv[0]] + sys.argv[5:]))
+    raise SystemExit(proc.run_node(Printing, [sys.argv[0]] + sys.argv[5:]))
 """)
 
 

@@ -26,7 +26,7 @@ pytestmark = [pytest.mark.graph]
 HUNG = textwrap.dedent("""
     import sys, time
     from rclpy.node import Node
-    from tensegrity_mpc.ros import io as io
+    from tensegrity_mpc.ros import process as ros_proc
 
     class Hung(Node):
         def __init__(self):
@@ -45,7 +45,7 @@ HUNG = textwrap.dedent("""
             print('teardown done', flush=True)
             super().destroy_node()
 
-    raise SystemExit(io.run_node(Hung, sys.argv))
+    raise SystemExit(ros_proc.run_node(Hung, sys.argv))
 """)
 
 

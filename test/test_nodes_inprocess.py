@@ -9,7 +9,7 @@ import rclpy
 from rclpy.context import Context
 from rclpy.parameter import Parameter
 
-from tensegrity_mpc.ros import io as io
+from tensegrity_mpc.ros import messages as msgs
 
 
 @pytest.fixture
@@ -21,20 +21,20 @@ def ctx():
 
 
 def _js(t, tau=(6.0, 6.0)):
-    return io.joint_state_msg(t, math.pi / 2, [0.0, 0.0], 0.0, [0.0, 0.0], tau)
+    return msgs.joint_state_msg(t, math.pi / 2, [0.0, 0.0], 0.0, [0.0, 0.0], tau)
 
 
 def test_plant_sim_holds_a_command_then_its_watchdog_stops_the_motors(ctx):
     from tensegrity_sim.plant_sim import PlantSim
     node = PlantSim(context=ctx)
     try:
-        node._on_command(io.array_msg([1.0, -1.0]))
+        node._on_command(msgs.array_msg([1.0, -1.0]))
         assert np.array_equal(node._applied_command(), [1.0, -1.0])
         held = [node._applied_command().tolist() for _ in range(node._watchdog_cycles - 1)]
         assert held == [[1.0, -1.0]] * (node._watchdog_cycles - 1)
         assert np.array_equal(node._applied_command(), [0.0, 0.0])
         assert node._watchdog_tripped and node._watchdog_trips == 1
-        node._on_command(io.array_msg([0.5, 0.5]))
+        node._on_command(msgs.array_msg([0.5, 0.5]))
         assert np.array_equal(node._applied_command(), [0.5, 0.5])
         assert not node._watchdog_tripped
     finally:
@@ -49,8 +49,8 @@ def test_plant_sim_measures_stamp_to_command_once_per_sample(ctx):
     try:
         node._timer.cancel()
         time.sleep(0.002)
-        node._on_command(io.array_msg([0.0, 0.0]))      # answers the sample of start-up
-        node._on_command(io.array_msg([0.0, 0.0]))      # a second one is not a new latency
+        node._on_command(msgs.array_msg([0.0, 0.0]))      # answers the sample of start-up
+        node._on_command(msgs.array_msg([0.0, 0.0]))      # a second one is not a new latency
         stamp, pub = node._stamp_latency.values(), node._latency.values()
         assert len(stamp) == len(pub) == 1
         # from the sample's due time, so at least publish -> command and the 2 ms slept
@@ -64,10 +64,10 @@ def test_plant_sim_clamps_and_drops_bad_commands(ctx):
     from tensegrity_sim.plant_sim import PlantSim
     node = PlantSim(context=ctx)
     try:
-        node._on_command(io.array_msg([1e3, -1e3]))
+        node._on_command(msgs.array_msg([1e3, -1e3]))
         assert np.array_equal(node._cmd, [node._vmax, -node._vmax]) and node._clamped == 1
-        node._on_command(io.array_msg([math.nan, 0.0]))
-        node._on_command(io.array_msg([1.0]))
+        node._on_command(msgs.array_msg([math.nan, 0.0]))
+        node._on_command(msgs.array_msg([1.0]))
         assert node._drops.count == 2
         assert np.array_equal(node._cmd, [node._vmax, -node._vmax])
         res = node.set_parameters([Parameter('max_motor_velocity', value=-1.0)])[0]
@@ -84,9 +84,9 @@ def test_tension_loop_steps_once_per_period_and_stops_without_setpoints(ctx):
     try:
         node._on_measurement(_js(1.000))
         assert sent == []                      # nothing to hold before the first set-point
-        node._on_setpoint(io.array_msg([6.5, 6.5]))
+        node._on_setpoint(msgs.array_msg([6.5, 6.5]))
         assert len(sent) == 1
-        node._on_setpoint(io.array_msg([6.5, 6.5]))
+        node._on_setpoint(msgs.array_msg([6.5, 6.5]))
         assert len(sent) == 1                  # a second set-point for the same sample
         node._on_measurement(_js(1.007))
         node._on_measurement(_js(1.014))       # the set-point for 1.007 never came
@@ -99,7 +99,7 @@ def test_tension_loop_steps_once_per_period_and_stops_without_setpoints(ctx):
         n = len(sent)
         node._on_measurement(_js(2.0))
         assert len(sent) == n
-        node._on_setpoint(io.array_msg([6.0, 6.0]))
+        node._on_setpoint(msgs.array_msg([6.0, 6.0]))
         assert not node._stopped and len(sent) == n + 1
     finally:
         node.destroy_node()
@@ -131,7 +131,7 @@ def test_mpc_controller_parameters_are_validated_and_applied_at_the_next_step(ct
             return
         assert node._mpc.pending is not None
         assert node._mpc.weights == w0          # not before the next step
-        node._step(io.joint_state_to_sample(_js(1.0)))
+        node._step(msgs.joint_state_to_sample(_js(1.0)))
         assert node._mpc.pending is None
         q = tuple(node.get_parameter('q_diag').value)
         assert node._mpc.weights.q == q         # the parameter shows the weights in use
@@ -148,7 +148,7 @@ def test_mpc_controller_drops_malformed_inputs_and_keeps_stepping(ctx):
         bad = _js(1.0)
         bad.position = [math.nan, 0.0, 0.0]
         node._on_measurement(bad)
-        node._on_reference(io.trajectory_msg([0.0, 1.0], ['elbow'], np.zeros((2, 1))))
+        node._on_reference(msgs.trajectory_msg([0.0, 1.0], ['elbow'], np.zeros((2, 1))))
         assert node._drops.count == 2 and sent == []
         node._on_measurement(_js(1.0))
         node._on_measurement(_js(1.007))

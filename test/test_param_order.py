@@ -21,7 +21,7 @@ import textwrap
 from graph_probe import fresh_domain_id
 import pytest
 
-from tensegrity_mpc.ros import io as io
+from tensegrity_mpc.ros import params as ros_params
 
 ROOT = Path(__file__).resolve().parent.parent
 CFG = ROOT / 'config'
@@ -30,7 +30,7 @@ CFG = ROOT / 'config'
 PRINT = textwrap.dedent("""
     import importlib, json, sys
     from rclpy.task import Future
-    from tensegrity_mpc.ros import io as io
+    from tensegrity_mpc.ros import params as ros_params, process as proc
 
     module, cls, names = sys.argv[1], sys.argv[2], sys.argv[3].split(',')
     base = getattr(importlib.import_module(module), cls)
@@ -43,7 +43,7 @@ PRINT = textwrap.dedent("""
             self.done = Future()
             self.done.set_result(None)
 
-    raise SystemExit(io.run_node(Printing, sys.argv))
+    raise SystemExit(proc.run_node(Printing, sys.argv))
 """)
 
 
@@ -107,11 +107,11 @@ def test_ordered_overrides_follows_the_documented_rules(tmp_path):
                  '/ns/*:\n  ros__parameters:\n    w: 7.2e5\n')
     args = ['prog', '--ros-args', '-p', 'n:q:=3', '-p', '/ns/n:r:=[1, 2]', '--params-file',
             str(a), '--params-file', str(b), '-p', 'v:=true', '--', '-p', 'ignored:=1']
-    assert io.ordered_overrides('/ns/n', args) == {
+    assert ros_params.ordered_overrides('/ns/n', args) == {
         'x': 2, 'y.z': 1.5, 'w': 7.2e5, 'r': [1, 2], 'v': True}
-    assert io.ordered_overrides('/n', args)['q'] == 3
+    assert ros_params.ordered_overrides('/n', args)['q'] == 3
 
 
 @pytest.mark.parametrize('bad', ['-p', '--params-file'])
 def test_a_trailing_option_without_value_is_ignored(bad):
-    assert io.ordered_overrides('/n', ['prog', '--ros-args', bad]) == {}
+    assert ros_params.ordered_overrides('/n', ['prog', '--ros-args', bad]) == {}

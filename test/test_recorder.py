@@ -24,7 +24,7 @@ from rosbags.typesys import get_typestore, Stores  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import Float64MultiArray, String  # noqa: E402
 
-from tensegrity_mpc import bag_io  # noqa: E402
+from tensegrity_mpc.analysis import bag_io  # noqa: E402
 from tensegrity_mpc.nodes.recorder import Recorder  # noqa: E402
 
 NS = '/tensegrity'

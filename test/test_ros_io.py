@@ -17,19 +17,27 @@ from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from tensegrity_mpc.ros import io as io
+from tensegrity_mpc.ros import diagnostics as diag
+from tensegrity_mpc.ros import messages as msgs
+from tensegrity_mpc.ros import (
+    params,
+    qos,
+)
+from tensegrity_mpc.ros import process as proc
+from tensegrity_mpc.ros.names import JOINT_NAMES
+from tensegrity_mpc.ros.params import ParamSpec
 
 
 def test_joint_state_round_trip_keeps_every_field():
-    msg = io.joint_state_msg(12.345, 1.2, [0.001, -0.002], 0.3, [0.01, 0.02], [6.0, 7.0], 0.05)
-    s = io.joint_state_to_sample(msg)
-    assert list(msg.name) == list(io.JOINT_NAMES)
+    msg = msgs.joint_state_msg(12.345, 1.2, [0.001, -0.002], 0.3, [0.01, 0.02], [6.0, 7.0], 0.05)
+    s = msgs.joint_state_to_sample(msg)
+    assert list(msg.name) == list(JOINT_NAMES)
     assert s.t == pytest.approx(12.345, abs=1e-9)
     assert s.theta == 1.2 and s.theta_dot == 0.3 and s.ext_torque == 0.05
     np.testing.assert_allclose(s.rho, [0.001, -0.002])
     np.testing.assert_allclose(s.rho_dot, [0.01, 0.02])
     np.testing.assert_allclose(s.tau, [6.0, 7.0])
-    np.testing.assert_allclose(io.sample_state(s), [0.001, -0.002, 1.2, 0.01, 0.02, 0.3])
+    np.testing.assert_allclose(msgs.sample_state(s), [0.001, -0.002, 1.2, 0.01, 0.02, 0.3])
 
 
 def test_joint_state_accepts_names_in_any_order():
@@ -38,7 +46,7 @@ def test_joint_state_accepts_names_in_any_order():
     msg.position = [0.2, 1.0, 0.1]
     msg.velocity = [2.0, 10.0, 1.0]
     msg.effort = [7.0, 0.0, 6.0]
-    s = io.joint_state_to_sample(msg)
+    s = msgs.joint_state_to_sample(msg)
     assert s.theta == 1.0 and s.theta_dot == 10.0
     np.testing.assert_allclose(s.rho, [0.1, 0.2])
     np.testing.assert_allclose(s.tau, [6.0, 7.0])
@@ -46,12 +54,12 @@ def test_joint_state_accepts_names_in_any_order():
 
 def test_state_to_joint_state_uses_the_state_layout():
     x = np.array([0.001, 0.002, 1.5, 0.01, 0.02, 0.7])
-    s = io.joint_state_to_sample(io.state_to_joint_state(1.0, x, [5.0, 6.0], 0.1))
-    np.testing.assert_allclose(io.sample_state(s), x)
+    s = msgs.joint_state_to_sample(msgs.state_to_joint_state(1.0, x, [5.0, 6.0], 0.1))
+    np.testing.assert_allclose(msgs.sample_state(s), x)
 
 
 def _bad(**changes):
-    msg = io.joint_state_msg(1.0, 1.2, [0.0, 0.0], 0.0, [0.0, 0.0], [6.0, 6.0])
+    msg = msgs.joint_state_msg(1.0, 1.2, [0.0, 0.0], 0.0, [0.0, 0.0], [6.0, 6.0])
     for k, v in changes.items():
         setattr(msg, k, v)
     return msg
@@ -65,31 +73,31 @@ def _bad(**changes):
     (_bad(name=['theta', 'cable_1']), 'joint names'),
 ])
 def test_malformed_joint_states_are_refused_with_a_reason(msg, match):
-    with pytest.raises(io.MessageError, match=match):
-        io.joint_state_to_sample(msg)
+    with pytest.raises(msgs.MessageError, match=match):
+        msgs.joint_state_to_sample(msg)
 
 
 def test_arrays_round_trip_and_refuse_wrong_length_and_nan():
-    np.testing.assert_allclose(io.array_from_msg(io.array_msg([1.0, 2.0]), 2), [1.0, 2.0])
-    with pytest.raises(io.MessageError, match='must have 2 values, got 3'):
-        io.array_from_msg(io.array_msg([1.0, 2.0, 3.0]), 2, 'set-point')
+    np.testing.assert_allclose(msgs.array_from_msg(msgs.array_msg([1.0, 2.0]), 2), [1.0, 2.0])
+    with pytest.raises(msgs.MessageError, match='must have 2 values, got 3'):
+        msgs.array_from_msg(msgs.array_msg([1.0, 2.0, 3.0]), 2, 'set-point')
     m = Float64MultiArray()
     m.data = [1.0, math.nan]
-    with pytest.raises(io.MessageError, match='not finite'):
-        io.array_from_msg(m, 2)
+    with pytest.raises(msgs.MessageError, match='not finite'):
+        msgs.array_from_msg(m, 2)
 
 
 def test_trajectory_round_trip():
     times = np.array([0.0, 0.5, 1.0])
     pos = np.array([[1.5, 0.0], [1.4, 0.001], [1.3, 0.002]])
     vel = np.array([[0.0, 0.0], [-0.2, 0.002], [0.0, 0.0]])
-    msg = io.trajectory_msg(times, ['theta', 'cable_1'], pos, vel, start=3.25)
-    tr = io.trajectory_from_msg(msg)
+    msg = msgs.trajectory_msg(times, ['theta', 'cable_1'], pos, vel, start=3.25)
+    tr = msgs.trajectory_from_msg(msg)
     assert tr.names == ('theta', 'cable_1') and tr.start == pytest.approx(3.25)
     np.testing.assert_allclose(tr.times, times)
     np.testing.assert_allclose(tr.positions, pos)
     np.testing.assert_allclose(tr.velocities, vel)
-    tr = io.trajectory_from_msg(io.trajectory_msg(times, ['theta'], pos[:, :1]))
+    tr = msgs.trajectory_from_msg(msgs.trajectory_msg(times, ['theta'], pos[:, :1]))
     assert tr.velocities is None and tr.start == 0.0
 
 
@@ -102,19 +110,19 @@ def test_trajectory_round_trip():
     ([], [0.0], np.zeros((1, 0)), 'no joint names'),
 ])
 def test_bad_trajectories_are_refused_with_a_reason(names, times, pos, match):
-    msg = io.trajectory_msg(times, names, np.asarray(pos, dtype=float))
-    with pytest.raises(io.MessageError, match=match):
-        io.trajectory_from_msg(msg)
+    msg = msgs.trajectory_msg(times, names, np.asarray(pos, dtype=float))
+    with pytest.raises(msgs.MessageError, match=match):
+        msgs.trajectory_from_msg(msg)
 
 
 def test_qos_profiles_are_the_documented_ones():
-    assert io.SENSOR_QOS.reliability == ReliabilityPolicy.BEST_EFFORT
-    assert io.SENSOR_QOS.depth == 1
-    assert io.COMMAND_QOS.reliability == ReliabilityPolicy.RELIABLE
-    assert io.COMMAND_QOS.depth == 1
-    assert io.LATCHED_QOS.durability == DurabilityPolicy.TRANSIENT_LOCAL
+    assert qos.SENSOR_QOS.reliability == ReliabilityPolicy.BEST_EFFORT
+    assert qos.SENSOR_QOS.depth == 1
+    assert qos.COMMAND_QOS.reliability == ReliabilityPolicy.RELIABLE
+    assert qos.COMMAND_QOS.depth == 1
+    assert qos.LATCHED_QOS.durability == DurabilityPolicy.TRANSIENT_LOCAL
     # Loggers must be able to connect to the best-effort sensor publishers.
-    assert io.SENSOR_LOG_QOS.reliability == ReliabilityPolicy.BEST_EFFORT
+    assert qos.SENSOR_LOG_QOS.reliability == ReliabilityPolicy.BEST_EFFORT
 
 
 @pytest.mark.parametrize('value, kw, ok', [
@@ -128,19 +136,19 @@ def test_qos_profiles_are_the_documented_ones():
 ])
 def test_check_vector(value, kw, ok):
     n = 2 if len(value) == 2 else 6
-    reason = io.check_vector('q', value, n, **kw)
+    reason = params.check_vector('q', value, n, **kw)
     assert (reason is None) == ok
     if not ok:
         assert 'q' in reason
 
 
 def test_stamps():
-    st = io.sec_to_stamp(1.5)
+    st = msgs.sec_to_stamp(1.5)
     assert (st.sec, st.nanosec) == (1, 500_000_000)
-    assert io.stamp_to_sec(st) == 1.5
-    assert io.stamp_to_ns(io.ns_to_stamp(123_456_789_012)) == 123_456_789_012
+    assert msgs.stamp_to_sec(st) == 1.5
+    assert msgs.stamp_to_ns(msgs.ns_to_stamp(123_456_789_012)) == 123_456_789_012
     with pytest.raises(ValueError, match='finite'):
-        io.sec_to_stamp(math.nan)
+        msgs.sec_to_stamp(math.nan)
 
 
 @pytest.fixture
@@ -155,11 +163,11 @@ def node():
 
 def test_declare_from_defaults_builds_descriptors_and_accepts_int_overrides(node):
     schema = {
-        'gain': io.ParamSpec('a gain (1/s)', lo=0.0, hi=10.0),
-        'mode': io.ParamSpec('mode', choices=('a', 'b')),
-        'vec': io.ParamSpec('vector', length=2),
+        'gain': ParamSpec('a gain (1/s)', lo=0.0, hi=10.0),
+        'mode': ParamSpec('mode', choices=('a', 'b')),
+        'vec': ParamSpec('vector', length=2),
     }
-    values = io.declare_from_defaults(
+    values = params.declare_from_defaults(
         node, {'gain': 1.0, 'mode': 'a', 'vec': [0.5, 0.5], 'nested': {'x': 2}}, schema)
     assert values == {'gain': 3.0, 'mode': 'a', 'vec': [1.0, 2.0], 'nested': {'x': 2}}
     assert node.get_parameter('gain').type_ == Parameter.Type.DOUBLE
@@ -173,18 +181,18 @@ def test_declare_from_defaults_builds_descriptors_and_accepts_int_overrides(node
 
 def test_schema_entry_without_default_is_a_programming_error(node):
     with pytest.raises(KeyError, match='missing'):
-        io.declare_from_defaults(node, {'a': 1.0}, {'missing': io.ParamSpec('x')})
+        params.declare_from_defaults(node, {'a': 1.0}, {'missing': ParamSpec('x')})
 
 
 def test_diagnostic_status_formats_values():
-    st = io.diagnostic_status('n: x', 'sim', io.WARN, 'msg', {'a': 1.23456789, 'b': [1.0, 2.0],
+    st = diag.diagnostic_status('n: x', 'sim', diag.WARN, 'msg', {'a': 1.23456789, 'b': [1.0, 2.0],
                                                             'c': 3})
-    assert io.status_level(st) == io.WARN
+    assert diag.status_level(st) == diag.WARN
     assert {kv.key: kv.value for kv in st.values} == {'a': '1.23457', 'b': '[1, 2]', 'c': '3'}
 
 
 def test_timing_stats_count_deadline_misses():
-    ts = io.TimingStats(0.007)
+    ts = diag.TimingStats(0.007)
     for dt in (0.001, 0.008, 0.002):
         ts.add(dt)
     assert ts.misses == 1 and ts.max == 0.008 and ts.last == 0.002
@@ -193,7 +201,7 @@ def test_timing_stats_count_deadline_misses():
 
 def test_latency_window_keeps_the_last_samples_and_their_order_statistics():
     rng = np.random.default_rng(1)
-    w = io.LatencyWindow(maxlen=500)
+    w = diag.LatencyWindow(maxlen=500)
     assert w.summary('x') == {'x_n': 0}
     lat = rng.gamma(2.0, 1e-3, 1700)
     lat[100] = 0.2                       # past the histogram's top, then evicted
@@ -207,12 +215,12 @@ def test_latency_window_keeps_the_last_samples_and_their_order_statistics():
     for key, q in (('latency_median_ms', 50), ('latency_p99_ms', 99)):
         exact = np.percentile(last, q, method='lower') * 1e3
         assert abs(s[key] - exact) <= 0.5e-3 + 1e-12, key      # half a 1 us bin
-    assert io.latency_summary(w) == s
+    assert diag.latency_summary(w) == s
     assert sorted(w.values()) == sorted(last)
 
 
 def test_latency_window_reports_the_maximum_for_quantiles_past_its_top():
-    w = io.LatencyWindow(maxlen=10, top=0.01)
+    w = diag.LatencyWindow(maxlen=10, top=0.01)
     for _ in range(10):
         w.append(0.5)
     s = w.summary()
@@ -221,7 +229,7 @@ def test_latency_window_reports_the_maximum_for_quantiles_past_its_top():
 
 def test_latency_summary_of_a_plain_sequence_is_numpy_percentiles():
     lat = [0.001, 0.002, 0.004, 0.003]
-    s = io.latency_summary(iter(lat))
+    s = diag.latency_summary(iter(lat))
     assert s['latency_n'] == 4 and s['latency_max_ms'] == pytest.approx(4.0)
     assert s['latency_median_ms'] == pytest.approx(2.5)
     assert s['latency_p99_ms'] == pytest.approx(np.percentile(lat, 99) * 1e3)
@@ -244,7 +252,7 @@ def test_latency_summary_of_a_plain_sequence_is_numpy_percentiles():
     ('mpc_controller=1', ['recorder'], {0, 1}, None),             # not named: unpinned
 ])
 def test_affinity_spec(spec, nodes, allowed, want):
-    assert io.affinity_for(spec, nodes, allowed) == want
+    assert proc.affinity_for(spec, nodes, allowed) == want
 
 
 @pytest.mark.parametrize('spec, match', [
@@ -254,7 +262,7 @@ def test_affinity_spec(spec, nodes, allowed, want):
 ])
 def test_bad_affinity_specs_are_refused(spec, match):
     with pytest.raises(ValueError, match=match):
-        io.affinity_for(spec, ['mpc_controller'], {0, 1})
+        proc.affinity_for(spec, ['mpc_controller'], {0, 1})
 
 
 def test_pin_cpus_applies_the_spec_and_leaves_a_bad_one_alone(capfd):
@@ -262,47 +270,48 @@ def test_pin_cpus_applies_the_spec_and_leaves_a_bad_one_alone(capfd):
     before = os.sched_getaffinity(0)
     try:
         one = min(before)
-        assert io.pin_cpus(['plant_sim'], {'TENSEGRITY_CPUS': str(one)}) == f'CPUs {one}'
+        assert proc.pin_cpus(['plant_sim'], {'TENSEGRITY_CPUS': str(one)}) == f'CPUs {one}'
         assert os.sched_getaffinity(0) == {one}
         os.sched_setaffinity(0, before)
-        assert io.pin_cpus(['plant_sim'], {'TENSEGRITY_CPUS': 'nonsense'}) == ''
+        assert proc.pin_cpus(['plant_sim'], {'TENSEGRITY_CPUS': 'nonsense'}) == ''
         assert 'CPU affinity unchanged' in capfd.readouterr().err
         assert os.sched_getaffinity(0) == before
-        assert io.pin_cpus(['plant_sim'], {}) == ''
+        assert proc.pin_cpus(['plant_sim'], {}) == ''
     finally:
         os.sched_setaffinity(0, before)
 
 
 def test_joint_state_fast_path_agrees_with_the_checked_one():
-    msg = io.joint_state_msg(3.5, 1.1, [0.01, -0.02], -0.4, [0.1, 0.2], [5.0, 9.0], 0.25)
-    fast = io.joint_state_to_sample(msg)
+    msg = msgs.joint_state_msg(3.5, 1.1, [0.01, -0.02], -0.4, [0.1, 0.2], [5.0, 9.0], 0.25)
+    fast = msgs.joint_state_to_sample(msg)
     msg.name = ['cable_1', 'theta', 'cable_2']          # other order: the checked path
     msg.position = [0.01, 1.1, -0.02]
     msg.velocity = [0.1, -0.4, 0.2]
     msg.effort = [5.0, 0.25, 9.0]
-    slow = io.joint_state_to_sample(msg)
+    slow = msgs.joint_state_to_sample(msg)
     for a, b in zip(fast, slow, strict=True):
         np.testing.assert_array_equal(a, b)
     # values whose sum overflows are still finite, and accepted
-    big = io.joint_state_msg(1.0, 1e308, [1e308, 0.0], 0.0, [0.0, 0.0], [6.0, 7.0])
-    assert io.joint_state_to_sample(big).theta == 1e308
-    with pytest.raises(io.MessageError, match='effort is not finite'):
-        io.joint_state_to_sample(io.joint_state_msg(1.0, 1.0, [0, 0], 0, [0, 0], [6.0, np.inf]))
+    big = msgs.joint_state_msg(1.0, 1e308, [1e308, 0.0], 0.0, [0.0, 0.0], [6.0, 7.0])
+    assert msgs.joint_state_to_sample(big).theta == 1e308
+    with pytest.raises(msgs.MessageError, match='effort is not finite'):
+        msgs.joint_state_to_sample(msgs.joint_state_msg(1.0, 1.0, [0, 0], 0, [0, 0],
+                                                        [6.0, np.inf]))
 
 
 def test_array_msg_reuse_and_two_value_fast_path():
-    a = io.ArrayMsg(2, 'tension')
+    a = msgs.ArrayMsg(2, 'tension')
     msg = a.fill(np.array([6.5, 7.5]))
     assert list(msg.data) == [6.5, 7.5] and msg.layout.dim[0].label == 'tension'
     assert a.fill([1.0, 2.0]) is msg and list(msg.data) == [1.0, 2.0]
     with pytest.raises(ValueError, match='2 values expected'):
         a.fill([1.0])
-    np.testing.assert_array_equal(io.array_from_msg(msg, 2), [1.0, 2.0])
+    np.testing.assert_array_equal(msgs.array_from_msg(msg, 2), [1.0, 2.0])
     msg.data = [1e308, 1e308]
-    np.testing.assert_array_equal(io.array_from_msg(msg, 2), [1e308, 1e308])
+    np.testing.assert_array_equal(msgs.array_from_msg(msg, 2), [1e308, 1e308])
     msg.data = [1.0, math.nan]
-    with pytest.raises(io.MessageError, match='not finite'):
-        io.array_from_msg(msg, 2)
+    with pytest.raises(msgs.MessageError, match='not finite'):
+        msgs.array_from_msg(msg, 2)
 
 
 class _RaisingExecutor:
@@ -331,25 +340,25 @@ def test_run_nodes_treats_an_executor_error_during_a_stop_as_a_clean_exit(monkey
                                                                           shut_down_after):
     # The context is shut down (by the signal handler) a moment after spin_once raised.
     ex = _RaisingExecutor(shut_down_after)
-    monkeypatch.setattr(io, 'make_executor', lambda kind: ex)
-    monkeypatch.setattr(io, 'freeze_startup_objects', lambda: None)
-    assert io.run_nodes([lambda: Node('stop_probe')], []) == 0
+    monkeypatch.setattr(proc, 'make_executor', lambda kind: ex)
+    monkeypatch.setattr(proc, 'freeze_startup_objects', lambda: None)
+    assert proc.run_nodes([lambda: Node('stop_probe')], []) == 0
     assert ex.calls == 1
 
 
 def test_run_nodes_raises_an_executor_error_while_running(monkeypatch):
     ex = _RaisingExecutor(None)
-    monkeypatch.setattr(io, 'make_executor', lambda kind: ex)
-    monkeypatch.setattr(io, 'freeze_startup_objects', lambda: None)
-    follows = io.shutdown_follows
-    monkeypatch.setattr(io, 'shutdown_follows', lambda: follows(wait=0.05))
+    monkeypatch.setattr(proc, 'make_executor', lambda kind: ex)
+    monkeypatch.setattr(proc, 'freeze_startup_objects', lambda: None)
+    follows = proc.shutdown_follows
+    monkeypatch.setattr(proc, 'shutdown_follows', lambda: follows(wait=0.05))
     with pytest.raises(RuntimeError, match='convert'):
-        io.run_nodes([lambda: Node('run_probe')], [])
+        proc.run_nodes([lambda: Node('run_probe')], [])
     assert not rclpy.ok()     # torn down all the same
 
 
 def test_the_stamp_gate_refuses_old_stamps_and_jumps_ahead_of_the_stream():
-    g = io.StampGate(tolerance=0.5, resync=5)
+    g = msgs.StampGate(tolerance=0.5, resync=5)
     assert g.check(1e9, steady=100.0) is None              # the first stamp anchors
     assert g.check(1e9 + 0.007, steady=100.001) is None
     why = g.check(1e9 + 0.007, steady=100.002)
@@ -366,14 +375,14 @@ def test_the_stamp_gate_refuses_old_stamps_and_jumps_ahead_of_the_stream():
 def test_the_stamp_gate_follows_a_stream_whose_time_base_moved():
     # The first stamp taken was the outlier (or the sender restarted on another time base,
     # or its clock stepped back): consistent refused samples re-anchor the gate.
-    g = io.StampGate(tolerance=0.5, resync=5)
+    g = msgs.StampGate(tolerance=0.5, resync=5)
     assert g.check(2**31 - 1.0, steady=0.0) is None        # anchored on a 2038 stamp
     taken = [g.check(1e9 + 0.007 * k, steady=0.007 * k) for k in range(1, 8)]
     assert all(why and 'not newer' in why for why in taken[:4])    # refused at first
     assert taken[4:] == [None, None, None] and g.resyncs == 1
     assert g.last_t == pytest.approx(1e9 + 0.049)
     # the same old stamp repeated is no stream of its own: never re-anchored on
-    g = io.StampGate(tolerance=0.5, resync=5)
+    g = msgs.StampGate(tolerance=0.5, resync=5)
     g.check(1e9, steady=0.0)
     assert all(g.check(1e9 - 1.0, steady=0.007 * k) for k in range(1, 20))
     assert g.resyncs == 0
@@ -402,7 +411,7 @@ def test_a_signal_ends_the_spin_and_the_nodes_are_destroyed_before_the_context(s
     before = signal.getsignal(sig)
     made = []
     try:
-        assert io.run_nodes([lambda: made.append(_SignalsItself(sig)) or made[-1]], []) == 0
+        assert proc.run_nodes([lambda: made.append(_SignalsItself(sig)) or made[-1]], []) == 0
         assert made[0].context_ok_at_destroy is True
         assert not rclpy.ok()
         if sig == signal.SIGTERM:
@@ -418,7 +427,7 @@ def test_sigint_is_idempotent():
     # A terminal's Ctrl-C under ros2 launch arrives twice (the group, then launch's own):
     # the second must neither raise KeyboardInterrupt nor restore a handler that would.
     before = signal.getsignal(signal.SIGINT)
-    stop = io.stop_on_signals()
+    stop = proc.stop_on_signals()
     try:
         assert signal.getsignal(signal.SIGINT) is not before and not stop.is_set()
         for _ in range(3):

@@ -9,7 +9,7 @@ import os
 
 import pytest
 
-from tensegrity_mpc.ros import io as io
+from tensegrity_mpc.ros import process as proc
 
 
 @pytest.fixture
@@ -17,17 +17,18 @@ def sched(monkeypatch):
     calls = []
     monkeypatch.setattr(os, 'sched_setscheduler',
                         lambda pid, policy, param: calls.append(('fifo', param.sched_priority)))
-    monkeypatch.setattr(io, '_mlockall', lambda: calls.append(('mlock',)))
-    monkeypatch.setattr(io, 'SCHEDULING', dict(io.SCHEDULING, policy='SCHED_OTHER',
+    monkeypatch.setattr(proc, '_mlockall', lambda: calls.append(('mlock',)))
+    monkeypatch.setattr(proc, 'SCHEDULING', dict(proc.SCHEDULING, policy='SCHED_OTHER',
                                                priority=0, memory_locked=False, refused=''))
     return calls
 
 
-@pytest.mark.parametrize('node', sorted(io.RT_NODES))
+@pytest.mark.parametrize('node', sorted(proc.RT_NODES))
 def test_control_path_nodes_ask_for_sched_fifo_and_lock_memory_by_default(sched, node, capfd):
-    assert io.raise_priority({}, [node]) == f'SCHED_FIFO {io.DEFAULT_RT_PRIORITY}, memory locked'
-    assert sched == [('fifo', io.DEFAULT_RT_PRIORITY), ('mlock',)]
-    assert io.scheduling_status()['scheduling'] == 'SCHED_FIFO'
+    expected = f'SCHED_FIFO {proc.DEFAULT_RT_PRIORITY}, memory locked'
+    assert proc.raise_priority({}, [node]) == expected
+    assert sched == [('fifo', proc.DEFAULT_RT_PRIORITY), ('mlock',)]
+    assert proc.scheduling_status()['scheduling'] == 'SCHED_FIFO'
     assert capfd.readouterr().err.count('\n') == 1
 
 
@@ -39,23 +40,23 @@ def test_control_path_nodes_ask_for_sched_fifo_and_lock_memory_by_default(sched,
     ({'TENSEGRITY_RT_PRIORITY': ''}, []),
 ])
 def test_the_priority_is_configurable_and_can_be_turned_off(sched, env, want):
-    io.raise_priority(env, ['mpc_controller'])
+    proc.raise_priority(env, ['mpc_controller'])
     assert sched == want
 
 
 def test_the_experiment_runs_real_time_below_the_loop(sched):
-    io.raise_priority({}, ['experiment'])
-    io.raise_priority({'TENSEGRITY_RT_PRIORITY': '30'}, ['experiment'])
-    io.raise_priority({'TENSEGRITY_RT_PRIORITY': 'off'}, ['experiment'])
-    below = io.DEFAULT_RT_PRIORITY - io.OBSERVER_BELOW
+    proc.raise_priority({}, ['experiment'])
+    proc.raise_priority({'TENSEGRITY_RT_PRIORITY': '30'}, ['experiment'])
+    proc.raise_priority({'TENSEGRITY_RT_PRIORITY': 'off'}, ['experiment'])
+    below = proc.DEFAULT_RT_PRIORITY - proc.OBSERVER_BELOW
     assert [c for c in sched if c[0] == 'fifo'] == [('fifo', below), ('fifo', 20)]
 
 
 def test_other_processes_keep_normal_scheduling_unless_asked(sched):
-    assert io.raise_priority({}, ['recorder']) == ''
-    assert io.raise_priority({}, []) == ''
+    assert proc.raise_priority({}, ['recorder']) == ''
+    assert proc.raise_priority({}, []) == ''
     assert sched == []
-    io.raise_priority({'TENSEGRITY_RT_PRIORITY': '10'}, ['recorder'])
+    proc.raise_priority({'TENSEGRITY_RT_PRIORITY': '10'}, ['recorder'])
     assert sched[0] == ('fifo', 10)
 
 
@@ -63,18 +64,18 @@ def test_a_refusal_is_one_clear_line_and_the_node_runs_on(monkeypatch, sched, ca
     def refuse(*_):
         raise PermissionError(1, 'Operation not permitted')
     monkeypatch.setattr(os, 'sched_setscheduler', refuse)
-    assert io.raise_priority({}, ['tension_loop']) == ''
+    assert proc.raise_priority({}, ['tension_loop']) == ''
     err = capfd.readouterr().err.strip().splitlines()
     assert len(err) == 1
     assert 'real-time scheduling refused' in err[0] and 'limits.conf' in err[0]
     assert 'Operation not permitted' in err[0]
-    st = io.scheduling_status()
+    st = proc.scheduling_status()
     assert st['scheduling'] == 'SCHED_OTHER' and 'SCHED_FIFO 50' in st['scheduling_refused']
     assert sched == []             # no memory lock without the real-time priority
 
 
 def test_a_bad_priority_is_refused_with_its_value(sched, capfd):
-    io.raise_priority({'TENSEGRITY_RT_PRIORITY': '200'}, ['plant_sim'])
+    proc.raise_priority({'TENSEGRITY_RT_PRIORITY': '200'}, ['plant_sim'])
     assert sched == []
     assert "'200'" in capfd.readouterr().err
 
@@ -84,4 +85,4 @@ def test_mlockall_is_not_attempted_under_a_finite_memlock_limit(monkeypatch):
     monkeypatch.setattr(os, 'geteuid', lambda: 1000)
     monkeypatch.setattr(resource, 'getrlimit', lambda _: (8 << 20, 8 << 20))
     with pytest.raises(OSError, match='RLIMIT_MEMLOCK is 8192 KiB'):
-        io._mlockall()
+        proc._mlockall()

@@ -25,7 +25,9 @@ from std_msgs.msg import Float64MultiArray
 from tensegrity_hw.hw_interface import default_params, HwInterface
 from tensegrity_mpc.config import config_file, load_params
 from tensegrity_mpc.model import MechanismParams
-from tensegrity_mpc.ros import io as io
+from tensegrity_mpc.ros import messages as msgs
+from tensegrity_mpc.ros import qos
+from tensegrity_mpc.ros.names import TOPIC_MOTOR_VELOCITY
 from tensegrity_sim.plant import Plant, PlantConfig
 
 COMMAND = (0.5, 0.3)          # pulley rad/s: winds both cables in, slowly (a few mm)
@@ -44,7 +46,7 @@ def test_a_command_gives_the_drive_target_and_cable_speed_of_the_pulley_shaft(rp
         Parameter('channel', value=f'units-{uuid.uuid4().hex[:8]}'),
         Parameter('units.velocity_unit_rpm', value=rpm_per_unit)])
     probe = rclpy.create_node('units_probe', context=ctx)
-    pub = probe.create_publisher(Float64MultiArray, io.TOPIC_MOTOR_VELOCITY, io.COMMAND_QOS)
+    pub = probe.create_publisher(Float64MultiArray, TOPIC_MOTOR_VELOCITY, qos.COMMAND_QOS)
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
     ex.add_node(probe)
@@ -56,7 +58,7 @@ def test_a_command_gives_the_drive_target_and_cable_speed_of_the_pulley_shaft(rp
         end = time.monotonic() + 0.25
         targets, rho_dot = [], []
         while time.monotonic() < end:
-            pub.publish(io.array_msg(list(COMMAND)))
+            pub.publish(msgs.array_msg(list(COMMAND)))
             time.sleep(0.005)
             targets.append([d.read(0x60FF) for d in node._emu.drives])
             rho_dot.append(node._emu.plant.true_state[3:5])

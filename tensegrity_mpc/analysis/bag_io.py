@@ -47,8 +47,8 @@ from tensegrity_mpc.analysis.runlog import (
     PHASES,
     RunLog,
 )
+from tensegrity_mpc.ros.names import JOINT_NAMES, NAMESPACE, QOS
 
-NAMESPACE = '/tensegrity'
 RUN_INFO_TOPIC = f'{NAMESPACE}/run_info'
 CUSTOM_DATA_RUN_INFO = 'tensegrity.run_info'
 CUSTOM_DATA_STATS = 'tensegrity.recorder_stats'
@@ -87,7 +87,6 @@ TOPICS: tuple[TopicSpec, ...] = (
     TopicSpec('/parameter_events', 'rcl_interfaces/msg/ParameterEvent', 'parameter_events'),
 )
 REQUIRED_SUFFIX = '/joint_states'
-JOINT_NAMES = ('theta', 'cable_1', 'cable_2')
 
 
 def _typestore() -> Any:
@@ -103,12 +102,10 @@ BAG_VERSION = 9               # rosbag2 metadata version of Jazzy (rosbag2_stora
 
 
 def _qos(kind: str) -> list[dict[str, Any]]:
-    """Offered QoS profiles of a topic's publisher, in rosbag2's version-9 layout."""
-    depth = {'sensor': 1, 'command': 1, 'latched': 1, 'info': 10, 'default': 10,
-             'parameter_events': 1000}.get(kind, 10)
-    return [{'history': 'keep_last', 'depth': depth,
-             'reliability': 'best_effort' if kind == 'sensor' else 'reliable',
-             'durability': 'transient_local' if kind == 'latched' else 'volatile',
+    """Offered QoS profiles of a topic's publisher (ros.names.QOS), rosbag2's v9 layout."""
+    spec = QOS.get(kind, QOS['default'])
+    return [{'history': 'keep_last', 'depth': spec.depth,
+             'reliability': spec.reliability, 'durability': spec.durability,
              'deadline': dict(_INF), 'lifespan': dict(_INF), 'liveliness': 'automatic',
              'liveliness_lease_duration': dict(_INF),
              'avoid_ros_namespace_conventions': False}]

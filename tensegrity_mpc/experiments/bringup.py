@@ -88,7 +88,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def node_env(args: argparse.Namespace) -> dict[str, str]:
     """Return the environment variables the scheduling flags set for the nodes."""
-    from tensegrity_mpc.ros.io import affinity_for
+    from tensegrity_mpc.ros.process import affinity_for
     env = {}
     if args.rt_priority is not None:
         if not 0 <= args.rt_priority <= 99:

@@ -47,7 +47,7 @@ def main(args: list[str] | None = None) -> int:
     limit_blas_threads()
     from rclpy.utilities import remove_ros_args
 
-    from tensegrity_mpc.ros import io as io
+    from tensegrity_mpc.ros import process as proc
     argv = list(sys.argv if args is None else args)
     names = remove_ros_args(argv)[1:]
     try:
@@ -55,7 +55,7 @@ def main(args: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f'composed: {exc}', file=sys.stderr)
         return 2
-    return io.run_nodes(classes, argv, names)
+    return proc.run_nodes(classes, argv, names)
 
 
 if __name__ == '__main__':

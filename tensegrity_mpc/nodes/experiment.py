@@ -79,32 +79,48 @@ from tensegrity_mpc.analysis.loop_quality import (
 from tensegrity_mpc.analysis.runlog import PHASES, RunLog
 from tensegrity_mpc.config import load_params, mechanism_from_params
 from tensegrity_mpc.experiments.node_params import CONTROLLER_KEYS, NODE_DEFAULTS
-from tensegrity_mpc.ros import io as io
+from tensegrity_mpc.ros import diagnostics as diag
+from tensegrity_mpc.ros import messages as msgs
+from tensegrity_mpc.ros import params as ros_params
+from tensegrity_mpc.ros import process as proc
+from tensegrity_mpc.ros import qos
 from tensegrity_mpc.ros._threads import limit_blas_threads
+from tensegrity_mpc.ros.names import (
+    TOPIC_DIAGNOSTICS,
+    TOPIC_EXTERNAL_TORQUE,
+    TOPIC_GROUND_TRUTH,
+    TOPIC_JOINT_STATES,
+    TOPIC_MODE,
+    TOPIC_MOTOR_VELOCITY,
+    TOPIC_REFERENCE,
+    TOPIC_STEP_INFO,
+    TOPIC_TENSION_SETPOINT,
+)
+from tensegrity_mpc.ros.params import ParamSpec
 
 NODE_NAME = 'experiment'
 
 SCHEMA = {
-    'experiment': io.ParamSpec('named experiment (tensegrity_mpc.experiments.definitions)',
+    'experiment': ParamSpec('named experiment (tensegrity_mpc.experiments.definitions)',
                                read_only=True),
-    'output': io.ParamSpec('RunLog output (.npz)', read_only=True),
-    'controller': io.ParamSpec('name of the MPC node', read_only=True),
-    'start_delay': io.ParamSpec('delay between graph up and experiment start (s)',
+    'output': ParamSpec('RunLog output (.npz)', read_only=True),
+    'controller': ParamSpec('name of the MPC node', read_only=True),
+    'start_delay': ParamSpec('delay between graph up and experiment start (s)',
                                 read_only=True, lo=0.0, hi=60.0),
-    'lead': io.ParamSpec('modes are requested this early (s)', read_only=True,
+    'lead': ParamSpec('modes are requested this early (s)', read_only=True,
                          lo=0.0, hi=1.0),
-    'reference_lead': io.ParamSpec('reference segments are published this early (s)',
+    'reference_lead': ParamSpec('reference segments are published this early (s)',
                                    read_only=True, lo=0.0, hi=5.0),
-    'ready_timeout': io.ParamSpec('time to wait for the graph (s)', read_only=True, lo=0.1,
+    'ready_timeout': ParamSpec('time to wait for the graph (s)', read_only=True, lo=0.1,
                                   hi=3600.0),
-    'tail': io.ParamSpec('wait after the end for late messages (s)', read_only=True, lo=0.0,
+    'tail': ParamSpec('wait after the end for late messages (s)', read_only=True, lo=0.0,
                          hi=10.0),
-    'source': io.ParamSpec('source of the run', read_only=True,
+    'source': ParamSpec('source of the run', read_only=True,
                            choices=('simulation', 'hardware')),
-    'wait_for_nodes': io.ParamSpec('nodes that must subscribe to joint_states and reference '
+    'wait_for_nodes': ParamSpec('nodes that must subscribe to joint_states and reference '
                                    'before the experiment starts (comma-separated)',
                                    read_only=True),
-    'experiment_args': io.ParamSpec('JSON keyword arguments of the experiment factory',
+    'experiment_args': ParamSpec('JSON keyword arguments of the experiment factory',
                                     read_only=True),
 }
 
@@ -136,9 +152,9 @@ class ExperimentNode(Node):
         from tensegrity_mpc.control.reference import StateReferenceBuilder
         from tensegrity_mpc.experiments.definitions import build_experiment
         ctrl = load_params('mpc_controller')
-        defaults = io.merge_defaults(NODE_DEFAULTS,
+        defaults = ros_params.merge_defaults(NODE_DEFAULTS,
                                      {k: v for k, v in ctrl.items() if k in CONTROLLER_KEYS})
-        params = io.declare_from_defaults(self, defaults, SCHEMA)
+        params = ros_params.declare_from_defaults(self, defaults, SCHEMA)
         self._p, self._limits, self._ts = mechanism_from_params(params)
         ref_kw = {k: float(v) for k, v in (params.get('reference') or {}).items()
                   if k in ('pretension', 'margin_fraction', 'max_margin')}
@@ -185,37 +201,37 @@ class ExperimentNode(Node):
         self._refs = [self._reference_of(seg) for seg in self._exp.segments]
         # Built now: a 3300-point segment took 16 ms to build (and 6 ms to publish) when it
         # was due, which made it arrive after its start.
-        self._ref_msgs = [io.trajectory_msg(seg.times, seg.joint_names, seg.positions,
+        self._ref_msgs = [msgs.trajectory_msg(seg.times, seg.joint_names, seg.positions,
                                             seg.velocities, start=0.0)
                           for seg in self._exp.segments]
         self._torque_schedule = bool(self._exp.extra.get('torque_schedule'))
         self._torque_sent: float | None = None
         self._torque_sent_at = 0.0            # steady time of the last send
-        self._drops = io.DropCounter(self)
+        self._drops = diag.DropCounter(self)
         self._drops_by: dict[str, int] = {}
         self._gt_torque = np.full(self._n, np.nan)
 
         self.done = Future()
         self.exit_code = 0
-        self._pub_ref = self.create_publisher(JointTrajectory, io.TOPIC_REFERENCE,
-                                              io.LATCHED_QOS)
-        self._pub_torque = (self.create_publisher(Float64, io.TOPIC_EXTERNAL_TORQUE,
-                                                  io.COMMAND_QOS)
+        self._pub_ref = self.create_publisher(JointTrajectory, TOPIC_REFERENCE,
+                                              qos.LATCHED_QOS)
+        self._pub_torque = (self.create_publisher(Float64, TOPIC_EXTERNAL_TORQUE,
+                                                  qos.COMMAND_QOS)
                             if self._torque_schedule else None)
-        self.create_subscription(JointState, io.TOPIC_JOINT_STATES, self._on_js,
-                                 io.SENSOR_LOG_QOS)
-        self.create_subscription(JointState, io.TOPIC_GROUND_TRUTH, self._on_gt,
-                                 io.SENSOR_LOG_QOS)
+        self.create_subscription(JointState, TOPIC_JOINT_STATES, self._on_js,
+                                 qos.SENSOR_LOG_QOS)
+        self.create_subscription(JointState, TOPIC_GROUND_TRUTH, self._on_gt,
+                                 qos.SENSOR_LOG_QOS)
         # the logger's depth (reliable, 50): a few starved executor turns lose no step
-        self.create_subscription(Float64MultiArray, io.TOPIC_STEP_INFO, self._on_info,
-                                 io.COMMAND_LOG_QOS)
-        self.create_subscription(Float64MultiArray, io.TOPIC_TENSION_SETPOINT, self._on_sp,
-                                 io.COMMAND_LOG_QOS)
-        self.create_subscription(Float64MultiArray, io.TOPIC_MOTOR_VELOCITY, self._on_cmd,
-                                 io.COMMAND_LOG_QOS)
-        self.create_subscription(String, io.TOPIC_MODE, self._on_mode, io.LATCHED_QOS)
-        self.create_subscription(DiagnosticArray, io.TOPIC_DIAGNOSTICS, self._on_diag,
-                                 io.DIAGNOSTICS_QOS)
+        self.create_subscription(Float64MultiArray, TOPIC_STEP_INFO, self._on_info,
+                                 qos.COMMAND_LOG_QOS)
+        self.create_subscription(Float64MultiArray, TOPIC_TENSION_SETPOINT, self._on_sp,
+                                 qos.COMMAND_LOG_QOS)
+        self.create_subscription(Float64MultiArray, TOPIC_MOTOR_VELOCITY, self._on_cmd,
+                                 qos.COMMAND_LOG_QOS)
+        self.create_subscription(String, TOPIC_MODE, self._on_mode, qos.LATCHED_QOS)
+        self.create_subscription(DiagnosticArray, TOPIC_DIAGNOSTICS, self._on_diag,
+                                 qos.DIAGNOSTICS_QOS)
         self._params = AsyncParameterClient(self, params['controller'])
 
         self._t_start: float | None = None   # rig time (s) of sample 0
@@ -223,7 +239,7 @@ class ExperimentNode(Node):
         self._last_js_ns: int | None = None
         self._t_wait0 = time.monotonic()
         self._last_js_t: float | None = None
-        self._stamps = io.StampGate()
+        self._stamps = msgs.StampGate()
         self._k_last = -1                    # index of the latest sample
         self._infos = 0
         self._mode_now: str | None = None
@@ -242,8 +258,8 @@ class ExperimentNode(Node):
         self._loop_rx: dict[str, float] = {}
         self._ready_at: float | None = None
         self._settle_base: tuple[dict, float] | None = None
-        self._pub_diag = self.create_publisher(DiagnosticArray, io.TOPIC_DIAGNOSTICS,
-                                               io.DIAGNOSTICS_QOS)
+        self._pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS,
+                                               qos.DIAGNOSTICS_QOS)
         self.create_timer(1.0, self._publish_loop_status,
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._received = np.zeros(self._n, dtype=bool)
@@ -347,7 +363,7 @@ class ExperimentNode(Node):
         if not self._wait_for:
             return []
         subs = None
-        for topic in (io.TOPIC_JOINT_STATES, io.TOPIC_REFERENCE):
+        for topic in (TOPIC_JOINT_STATES, TOPIC_REFERENCE):
             names = {i.node_name for i in self.get_subscriptions_info_by_topic(
                 self.resolve_topic_name(topic))}
             subs = names if subs is None else subs & names
@@ -366,7 +382,7 @@ class ExperimentNode(Node):
         msg = self._ref_msgs[i]
         # exact in ns: a float of ~1e9 s is only good to ~0.2 us, and the bag analysis starts
         # the run at the first sample stamped at or after the reference's stamp
-        msg.header.stamp = io.ns_to_stamp(self._t_start_ns + int(round(seg.start * 1e9)))
+        msg.header.stamp = msgs.ns_to_stamp(self._t_start_ns + int(round(seg.start * 1e9)))
         self._pub_ref.publish(msg)
 
     def _request_mode(self, mode: str, phase: str) -> None:
@@ -398,8 +414,8 @@ class ExperimentNode(Node):
 
     def _on_js(self, msg: JointState) -> None:
         try:
-            s = io.joint_state_to_sample(msg)
-        except io.MessageError as exc:
+            s = msgs.joint_state_to_sample(msg)
+        except msgs.MessageError as exc:
             self._drop('joint_states', str(exc))
             return
         why = self._stamps.check(s.t, time.monotonic())
@@ -409,7 +425,7 @@ class ExperimentNode(Node):
             self._drop('joint_states', why)
             return
         self._last_js_t = s.t
-        self._last_js_ns = io.stamp_to_ns(msg.header.stamp)
+        self._last_js_ns = msgs.stamp_to_ns(msg.header.stamp)
         if self._t_start is None:
             return
         k = self._index(s.t)
@@ -446,8 +462,8 @@ class ExperimentNode(Node):
         if self._t_start is None:
             return
         try:
-            s = io.joint_state_to_sample(msg)
-        except io.MessageError as exc:
+            s = msgs.joint_state_to_sample(msg)
+        except msgs.MessageError as exc:
             self._drop('ground_truth', str(exc))
             return
         k = self._index(s.t)
@@ -521,7 +537,7 @@ class ExperimentNode(Node):
         for st in msg.status:
             vals = {kv.key: kv.value for kv in st.values}
             try:
-                vals['level'] = str(io.status_level(st))
+                vals['level'] = str(diag.status_level(st))
             except (IndexError, TypeError, ValueError) as exc:
                 self._drop('diagnostics', f'{st.name}: level {st.level!r} ({exc})')
                 continue
@@ -559,15 +575,15 @@ class ExperimentNode(Node):
     def _publish_loop_status(self) -> None:
         if self._t_start is None or self.done.done():
             return
-        self._pub_diag.publish(io.diagnostic_array(self, [self._loop_status(self.loop())]))
+        self._pub_diag.publish(diag.diagnostic_array(self, [self._loop_status(self.loop())]))
 
     def _loop_status(self, loop: dict):
         why = degraded_reasons(loop)
-        level, text = ((io.WARN, 'degraded: ' + '; '.join(why)) if why else
-                       (io.OK, 'loop ran as designed'))
+        level, text = ((diag.WARN, 'degraded: ' + '; '.join(why)) if why else
+                       (diag.OK, 'loop ran as designed'))
         values = {k: v for k, v in loop.items() if not isinstance(v, (dict, list))}
         values['experiment'] = self._exp.name
-        return io.diagnostic_status(f'{self.get_name()}: loop quality', 'experiment', level,
+        return diag.diagnostic_status(f'{self.get_name()}: loop quality', 'experiment', level,
                                     text, values)
 
     # --- the end ----------------------------------------------------------------------------
@@ -587,7 +603,7 @@ class ExperimentNode(Node):
             loop = self.loop()
             degraded = degraded_reasons(loop)
             with contextlib.suppress(RCLError):
-                self._pub_diag.publish(io.diagnostic_array(self, [self._loop_status(loop)]))
+                self._pub_diag.publish(diag.diagnostic_array(self, [self._loop_status(loop)]))
             log.meta.update({
                 'lost_samples': lost,
                 # which ones: a sample plant_sim never published (late tick, caught up) is
@@ -666,7 +682,7 @@ def _fill_gaps(log: RunLog, keep_nan: tuple[str, ...] = ()) -> dict[str, int]:
 def main(args: list[str] | None = None) -> int:
     """Run the experiment node (``ros2 run tensegrity_mpc experiment``); exit code 0 = ok."""
     limit_blas_threads()
-    return io.run_node(ExperimentNode, args, NODE_NAME)
+    return proc.run_node(ExperimentNode, args, NODE_NAME)
 
 
 if __name__ == '__main__':

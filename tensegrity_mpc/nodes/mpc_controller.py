@@ -60,8 +60,24 @@ from trajectory_msgs.msg import JointTrajectory
 from tensegrity_mpc import model as M
 from tensegrity_mpc.config import load_params, mechanism_from_params
 from tensegrity_mpc.model import ConfigError
-from tensegrity_mpc.ros import io as io
+from tensegrity_mpc.ros import diagnostics as diag
+from tensegrity_mpc.ros import messages as msgs
+from tensegrity_mpc.ros import params as ros_params
+from tensegrity_mpc.ros import process as proc
+from tensegrity_mpc.ros import qos
 from tensegrity_mpc.ros._threads import limit_blas_threads
+from tensegrity_mpc.ros.names import (
+    JOINT_NAMES,
+    TOPIC_DIAGNOSTICS,
+    TOPIC_JOINT_STATES,
+    TOPIC_MODE,
+    TOPIC_MOTOR_VELOCITY,
+    TOPIC_REFERENCE,
+    TOPIC_STEP_INFO,
+    TOPIC_STIFFNESS,
+    TOPIC_TENSION_SETPOINT,
+)
+from tensegrity_mpc.ros.params import ParamSpec
 
 NODE_NAME = 'mpc_controller'
 
@@ -70,19 +86,19 @@ NODE_DEFAULTS = {
 }
 
 SCHEMA = {
-    'sample_time': io.ParamSpec('control period (s)', read_only=True, lo=1e-4, hi=1.0),
-    'formulation': io.ParamSpec('MPC input: motor torques (paper) or motor velocities',
+    'sample_time': ParamSpec('control period (s)', read_only=True, lo=1e-4, hi=1.0),
+    'formulation': ParamSpec('MPC input: motor torques (paper) or motor velocities',
                                 read_only=True, choices=('torque', 'velocity')),
-    'horizon_p': io.ParamSpec('prediction horizon Hp (steps)', read_only=True, lo=1, hi=500),
-    'horizon_u': io.ParamSpec('control horizon Hu <= Hp (steps)', read_only=True, lo=1,
+    'horizon_p': ParamSpec('prediction horizon Hp (steps)', read_only=True, lo=1, hi=500),
+    'horizon_u': ParamSpec('control horizon Hu <= Hp (steps)', read_only=True, lo=1,
                               hi=500),
     # The choices are the configured presets, filled in when the node has read them.
-    'mode': io.ParamSpec('weight preset in use; setting it also sets q_diag and r_diag'),
-    'limits.tau_min': io.ParamSpec('lowest cable tension (N)', read_only=True, lo=0.0,
+    'mode': ParamSpec('weight preset in use; setting it also sets q_diag and r_diag'),
+    'limits.tau_min': ParamSpec('lowest cable tension (N)', read_only=True, lo=0.0,
                                    hi=1000.0),
-    'limits.tau_max': io.ParamSpec('highest cable tension (N)', read_only=True, lo=0.0,
+    'limits.tau_max': ParamSpec('highest cable tension (N)', read_only=True, lo=0.0,
                                    hi=1000.0),
-    'stale_cycles': io.ParamSpec('periods without a measurement before the controller holds',
+    'stale_cycles': ParamSpec('periods without a measurement before the controller holds',
                                  lo=1, hi=1000),
 }
 
@@ -91,15 +107,15 @@ SCHEMA = {
 _REFERENCE_ARGS = ('pretension', 'margin_fraction', 'max_margin')
 
 
-def _weights_schema(nx: int) -> dict[str, io.ParamSpec]:
+def _weights_schema(nx: int) -> dict[str, ParamSpec]:
     return {
-        'q_diag': io.ParamSpec(f'diagonal of Q in use ({nx} values >= 0, SI units)',
+        'q_diag': ParamSpec(f'diagonal of Q in use ({nx} values >= 0, SI units)',
                                length=nx),
-        'r_diag': io.ParamSpec('diagonal of R in use (2 values > 0)', length=M.NU),
+        'r_diag': ParamSpec('diagonal of R in use (2 values > 0)', length=M.NU),
     }
 
 
-class MPCController(io.CountsRefusedSets, Node):
+class MPCController(ros_params.CountsRefusedSets, Node):
     """MPC node: measurements in, tension set-points out."""
 
     def __init__(self, **kwargs) -> None:
@@ -109,8 +125,8 @@ class MPCController(io.CountsRefusedSets, Node):
         from tensegrity_mpc.control.preview_cache import PreviewCache
         from tensegrity_mpc.control.reference import StateReferenceBuilder
 
-        defaults = io.merge_defaults(NODE_DEFAULTS, load_params(NODE_NAME))
-        params = io.declare_from_defaults(self, defaults, SCHEMA)
+        defaults = ros_params.merge_defaults(NODE_DEFAULTS, load_params(NODE_NAME))
+        params = ros_params.declare_from_defaults(self, defaults, SCHEMA)
         self._p, self._limits, self._ts = mechanism_from_params(params)
         self._cfg = MPCConfig.from_params(params)
         self._mpc = MPC(self._p, self._limits, self._cfg)
@@ -119,13 +135,13 @@ class MPCController(io.CountsRefusedSets, Node):
         # Described with the presets of this formulation's configuration, so that
         # `ros2 param describe` lists every mode a set accepts (hold_cables too).
         d = self.describe_parameter('mode')
-        d.additional_constraints = io.descriptor(
-            'mode', self._cfg.mode, io.ParamSpec('', choices=tuple(self._cfg.presets))
+        d.additional_constraints = ros_params.descriptor(
+            'mode', self._cfg.mode, ParamSpec('', choices=tuple(self._cfg.presets))
         ).additional_constraints
         self.set_descriptor('mode', d)
         # The weights in use are parameters too; their defaults are the start mode's preset,
         # an override (params file, -p) replaces them from the first step.
-        weights = io.declare_from_defaults(
+        weights = ros_params.declare_from_defaults(
             self, {'q_diag': list(preset.q), 'r_diag': list(preset.r)},
             _weights_schema(self._nx))
         self._check_start_weights(weights)
@@ -151,47 +167,47 @@ class MPCController(io.CountsRefusedSets, Node):
         self.add_post_set_parameters_callback(self._post_set)
 
         if self._velocity_out:
-            self._pub_cmd = self.create_publisher(Float64MultiArray, io.TOPIC_MOTOR_VELOCITY,
-                                                  io.COMMAND_QOS)
+            self._pub_cmd = self.create_publisher(Float64MultiArray, TOPIC_MOTOR_VELOCITY,
+                                                  qos.COMMAND_QOS)
         else:
-            self._pub_cmd = self.create_publisher(Float64MultiArray, io.TOPIC_TENSION_SETPOINT,
-                                                  io.COMMAND_QOS)
-        self._cmd_msg = io.ArrayMsg(self._nu, self._cmd_label)
-        self._pub_info = self.create_publisher(Float64MultiArray, io.TOPIC_STEP_INFO,
-                                               io.INFO_QOS)
-        self._pub_k = self.create_publisher(Float64, io.TOPIC_STIFFNESS, io.COMMAND_QOS)
-        self._pub_mode = self.create_publisher(String, io.TOPIC_MODE, io.LATCHED_QOS)
-        self._pub_diag = self.create_publisher(DiagnosticArray, io.TOPIC_DIAGNOSTICS,
-                                               io.DIAGNOSTICS_QOS)
-        self.create_subscription(JointState, io.TOPIC_JOINT_STATES, self._on_measurement,
-                                 io.SENSOR_QOS)
-        self.create_subscription(JointTrajectory, io.TOPIC_REFERENCE, self._on_reference,
-                                 io.LATCHED_QOS)
+            self._pub_cmd = self.create_publisher(Float64MultiArray, TOPIC_TENSION_SETPOINT,
+                                                  qos.COMMAND_QOS)
+        self._cmd_msg = msgs.ArrayMsg(self._nu, self._cmd_label)
+        self._pub_info = self.create_publisher(Float64MultiArray, TOPIC_STEP_INFO,
+                                               qos.INFO_QOS)
+        self._pub_k = self.create_publisher(Float64, TOPIC_STIFFNESS, qos.COMMAND_QOS)
+        self._pub_mode = self.create_publisher(String, TOPIC_MODE, qos.LATCHED_QOS)
+        self._pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS,
+                                               qos.DIAGNOSTICS_QOS)
+        self.create_subscription(JointState, TOPIC_JOINT_STATES, self._on_measurement,
+                                 qos.SENSOR_QOS)
+        self.create_subscription(JointTrajectory, TOPIC_REFERENCE, self._on_reference,
+                                 qos.LATCHED_QOS)
 
-        self._drops = io.DropCounter(self)
+        self._drops = diag.DropCounter(self)
         # Throttled warnings of their own, so that a flood of drops does not hide them.
-        self._late_log = io.DropCounter(self)
-        self._slack_log = io.DropCounter(self)
-        self._clamp_log = io.DropCounter(self)
-        self._est_log = io.DropCounter(self)
+        self._late_log = diag.DropCounter(self)
+        self._slack_log = diag.DropCounter(self)
+        self._clamp_log = diag.DropCounter(self)
+        self._est_log = diag.DropCounter(self)
         self._est_resets = 0
         self._clamped_seen = 0
         self._diag_softened = 0
         self._ref = None                  # ReferenceTrajectory in use
         self._ref_start: float | None = None
         self._new_ref = None              # (ReferenceTrajectory, start or None) to switch to
-        self._stamps = io.StampGate()
+        self._stamps = msgs.StampGate()
         self._last_rx = None              # steady time of the last accepted sample
         self._stale = False
         self._resume_t: float | None = None   # stamp of the first sample after a stale hold
         self._stale_events = 0
         self._initialised = False
-        self._step_stats = io.TimingStats(self._ts)
-        self._qp_stats = io.TimingStats(self._ts)
+        self._step_stats = diag.TimingStats(self._ts)
+        self._qp_stats = diag.TimingStats(self._ts)
         # stamp -> callback and stamp -> set-point published (ROS time): what the timer and
         # the DDS hop cost before the step, and the whole of it.
-        self._rx_latency = io.LatencyWindow()
-        self._tx_latency = io.LatencyWindow()
+        self._rx_latency = diag.LatencyWindow()
+        self._tx_latency = diag.LatencyWindow()
         self._iterations = 0
         self._status = 0
         self._fallbacks = 0
@@ -241,7 +257,7 @@ class MPCController(io.CountsRefusedSets, Node):
             # stale_cycles needs no check here: its descriptor's range (>= 1) refuses first.
             if prm.name == 'mode':
                 if prm.value not in self._cfg.presets:
-                    return io.rejected(f'mode {prm.value!r} is not a preset; known: '
+                    return ros_params.rejected(f'mode {prm.value!r} is not a preset; known: '
                                        f'{sorted(self._cfg.presets)}')
             elif prm.name == 'q_diag':
                 q = list(prm.value)
@@ -253,8 +269,8 @@ class MPCController(io.CountsRefusedSets, Node):
                 validate_weights(NODE_NAME, cur.q if q is None else q,
                                  cur.r if r is None else r, self._nx, self._nu)
             except ConfigError as exc:
-                return io.rejected(str(exc))
-        return io.accepted()
+                return ros_params.rejected(str(exc))
+        return ros_params.accepted()
 
     def _pending_weights(self):
         from tensegrity_mpc.control.mpc import Weights
@@ -284,14 +300,14 @@ class MPCController(io.CountsRefusedSets, Node):
     def _on_reference(self, msg: JointTrajectory) -> None:
         from tensegrity_mpc.control.reference import ReferenceTrajectory
         try:
-            tr = io.trajectory_from_msg(msg)
+            tr = msgs.trajectory_from_msg(msg)
             ref = ReferenceTrajectory(tr.times, tr.names, tr.positions, tr.velocities)
             if 'theta' not in tr.names and not {'cable_1', 'cable_2'} <= set(tr.names):
-                raise io.MessageError(f'joints {list(tr.names)} do not define the state: give '
+                raise msgs.MessageError(f'joints {list(tr.names)} do not define the state: give '
                                       'theta, or both cable_1 and cable_2')
             # Cable positions outside the feasible set: refused (reference.py says why).
             self._builder.check_reference(ref)
-        except (io.MessageError, ValueError) as exc:
+        except (msgs.MessageError, ValueError) as exc:
             self._refs_refused += 1
             self._drops.drop('reference', str(exc))
             return
@@ -301,8 +317,8 @@ class MPCController(io.CountsRefusedSets, Node):
     def _on_measurement(self, msg: JointState) -> None:
         rx_ns = self._clock.now().nanoseconds
         try:
-            s = io.joint_state_to_sample(msg)
-        except io.MessageError as exc:
+            s = msgs.joint_state_to_sample(msg)
+        except msgs.MessageError as exc:
             self._drops.drop('joint_states', str(exc))
             return
         # A stamp far ahead of the stream is refused, not taken as the newest: taken, it
@@ -332,12 +348,12 @@ class MPCController(io.CountsRefusedSets, Node):
 
     # --- the step ---------------------------------------------------------------------------
 
-    def _resume_ok(self, s: io.JointSample) -> bool:
+    def _resume_ok(self, s: msgs.JointSample) -> bool:
         """After a stale hold, resume only on two consecutive samples one period apart."""
         prev, self._resume_t = self._resume_t, s.t
         return prev is not None and 0.0 < s.t - prev <= 1.5 * self._ts
 
-    def _step(self, s: io.JointSample) -> None:
+    def _step(self, s: msgs.JointSample) -> None:
         from tensegrity_mpc.control.reference import ReferenceTrajectory
         t0 = time.perf_counter()
         if self._stale and not self._resume_ok(s):
@@ -358,7 +374,7 @@ class MPCController(io.CountsRefusedSets, Node):
             self._check_late(s.t)
         if self._ref is None:
             # No reference yet: hold the angle and cables where the rig is.
-            self._ref = ReferenceTrajectory([0.0], list(io.JOINT_NAMES),
+            self._ref = ReferenceTrajectory([0.0], list(JOINT_NAMES),
                                             [[s.theta, s.rho[0], s.rho[1]]])
             self._ref_start = s.t
             self._previews.set_reference(self._ref, self._ref_start)
@@ -395,7 +411,7 @@ class MPCController(io.CountsRefusedSets, Node):
             self._clamp_log.warn_throttled(
                 f'reference outside the feasible angle range: clamped to its edge; '
                 f'{self._clamped_seen} preview sample(s) clamped so far')
-        self._pub_info.publish(io.array_msg(
+        self._pub_info.publish(msgs.array_msg(
             [s.t, step_s * 1e3, qp_s * 1e3, float(res.iterations), float(res.status)],
             'step_info'))
         self._pub_k.publish(Float64(data=float(M.angular_stiffness(self._p, s.theta, s.tau))))
@@ -438,17 +454,17 @@ class MPCController(io.CountsRefusedSets, Node):
 
     def _publish_diagnostics(self) -> None:
         if self._stale:
-            level, text = io.ERROR, 'stale measurements: holding'
+            level, text = diag.ERROR, 'stale measurements: holding'
         elif not self._initialised:
-            level, text = io.WARN, 'waiting for joint_states'
+            level, text = diag.WARN, 'waiting for joint_states'
         elif self._status != 0:
-            level, text = io.WARN, f'fallback (status {self._status})'
+            level, text = diag.WARN, f'fallback (status {self._status})'
         elif self._drops.count != self._diag_drops:
-            level, text = io.WARN, 'running; dropped inputs in the last second'
+            level, text = diag.WARN, 'running; dropped inputs in the last second'
         elif self._softened != self._diag_softened:
-            level, text = io.WARN, 'running; softened tension limits in the last second'
+            level, text = diag.WARN, 'running; softened tension limits in the last second'
         else:
-            level, text = io.OK, 'running'
+            level, text = diag.OK, 'running'
         w = self._mpc.weights
         values = {
             'mode': self._mpc.mode, 'pending': self._mpc.pending or '',
@@ -470,18 +486,18 @@ class MPCController(io.CountsRefusedSets, Node):
             'preview_chunks': self._previews.chunks_built,
             **self._rx_latency.summary('input_latency'),
             **self._tx_latency.summary('setpoint_latency'),
-            **io.scheduling_status(),
+            **proc.scheduling_status(),
         }
         self._diag_drops = self._drops.count
         self._diag_softened = self._softened
-        st = io.diagnostic_status(f'{self.get_name()}: MPC', 'controller', level, text, values)
-        self._pub_diag.publish(io.diagnostic_array(self, [st]))
+        st = diag.diagnostic_status(f'{self.get_name()}: MPC', 'controller', level, text, values)
+        self._pub_diag.publish(diag.diagnostic_array(self, [st]))
 
 
 def main(args: list[str] | None = None) -> int:
     """Run the mpc_controller node (``ros2 run tensegrity_mpc mpc_controller``)."""
     limit_blas_threads()
-    return io.run_node(MPCController, args, NODE_NAME)
+    return proc.run_node(MPCController, args, NODE_NAME)
 
 
 if __name__ == '__main__':

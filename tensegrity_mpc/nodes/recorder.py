@@ -40,13 +40,6 @@ from rclpy.exceptions import InvalidNodeNameException, ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import parameter_value_to_python
-from rclpy.qos import (
-    DurabilityPolicy,
-    HistoryPolicy,
-    qos_profile_parameter_events,
-    QoSProfile,
-    ReliabilityPolicy,
-)
 from rclpy.serialization import serialize_message
 from rclpy.signals import SignalHandlerOptions
 from rclpy.validate_node_name import validate_node_name
@@ -62,20 +55,17 @@ from tensegrity_mpc.analysis.bag_io import (
     TopicSpec,
 )
 from tensegrity_mpc.model import ConfigError
+from tensegrity_mpc.ros import qos
 from tensegrity_mpc.ros._threads import limit_blas_threads
+from tensegrity_mpc.ros.names import QOS
 
 STOP = object()
 
 
 def _qos(kind: str) -> Any:
-    if kind == 'parameter_events':
-        return qos_profile_parameter_events
-    # Subscriber side: compatible with the publishers' QoS (doc/ARCHITECTURE.md) and deep
-    # enough that a slow executor turn does not overwrite samples in the DDS queue.
-    rel = ReliabilityPolicy.BEST_EFFORT if kind == 'sensor' else ReliabilityPolicy.RELIABLE
-    dur = DurabilityPolicy.TRANSIENT_LOCAL if kind == 'latched' else DurabilityPolicy.VOLATILE
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=rel,
-                      durability=dur)
+    # Subscriber side: the publishers' QoS (ros.names.QOS) and deep enough that a slow
+    # executor turn does not overwrite samples in the DDS queue.
+    return qos.profile(kind, depth=max(100, QOS[kind].depth))
 
 
 def _ranged(description: str, lo: float, hi: float) -> ParameterDescriptor:
@@ -103,7 +93,7 @@ class Recorder(Node):
     def __init__(self, node_name: str = 'recorder', namespace: str = '/tensegrity',
                  **node_kw: Any) -> None:
         super().__init__(node_name, namespace=namespace, **node_kw)
-        from tensegrity_mpc.ros.io import apply_override_order
+        from tensegrity_mpc.ros.params import apply_override_order
         apply_override_order(self)          # -p and later files win (doc/ros.md)
         desc = ParameterDescriptor
         out = self.declare_parameter(
@@ -302,16 +292,12 @@ class Recorder(Node):
 def main(args: list[str] | None = None) -> None:
     """Run the recorder until Ctrl-C / SIGTERM, then close the bag."""
     limit_blas_threads()
-    from tensegrity_mpc.ros.io import pin_cpus
+    from tensegrity_mpc.ros.process import pin_cpus
     pin_cpus(['recorder'])      # before rclpy.init: the DDS threads inherit it
     from tensegrity_mpc.ros import dds_profile
     dds_profile.apply()         # the shipped Fast DDS profile unless the user set one
-    from tensegrity_mpc.ros.io import (
-        set_process_args,
-        stop_on_signals,
-        teardown_guard,
-        warn_unknown_overrides,
-    )
+    from tensegrity_mpc.ros.params import set_process_args, warn_unknown_overrides
+    from tensegrity_mpc.ros.process import stop_on_signals, teardown_guard
     stop = stop_on_signals()        # the bag is closed with the context still up
     set_process_args(args if args is not None else sys.argv)
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)

@@ -43,8 +43,21 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from tensegrity_mpc.config import load_params
-from tensegrity_mpc.ros import io as io
+from tensegrity_mpc.ros import diagnostics as diag
+from tensegrity_mpc.ros import messages as msgs
+from tensegrity_mpc.ros import params as ros_params
+from tensegrity_mpc.ros import process as proc
+from tensegrity_mpc.ros import (
+    qos,
+)
 from tensegrity_mpc.ros._threads import limit_blas_threads
+from tensegrity_mpc.ros.names import (
+    TOPIC_DIAGNOSTICS,
+    TOPIC_JOINT_STATES,
+    TOPIC_MOTOR_VELOCITY,
+    TOPIC_TENSION_SETPOINT,
+)
+from tensegrity_mpc.ros.params import ParamSpec
 
 NODE_NAME = 'tension_loop'
 
@@ -53,8 +66,8 @@ NODE_DEFAULTS = {
 }
 
 SCHEMA = {
-    'sample_time': io.ParamSpec('period of the loop (s)', read_only=True, lo=1e-4, hi=1.0),
-    'setpoint_timeout_cycles': io.ParamSpec(
+    'sample_time': ParamSpec('period of the loop (s)', read_only=True, lo=1e-4, hi=1.0),
+    'setpoint_timeout_cycles': ParamSpec(
         'measurements without a set-point before the loop stops commanding', lo=1, hi=1000),
 }
 
@@ -62,14 +75,14 @@ LATENCY_WINDOW = 20000
 MAX_DELAY_PERIODS = 10   # the gains are divided by at most this (a stale sample: a gap)
 
 
-class TensionLoop(io.CountsRefusedSets, Node):
+class TensionLoop(ros_params.CountsRefusedSets, Node):
     """Inner tension loop node."""
 
     def __init__(self, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
         from tensegrity_mpc.control.tension_control import TensionControlConfig, TensionController
-        defaults = io.merge_defaults(NODE_DEFAULTS, load_params(NODE_NAME))
-        params = io.declare_from_defaults(self, defaults, SCHEMA)
+        defaults = ros_params.merge_defaults(NODE_DEFAULTS, load_params(NODE_NAME))
+        params = ros_params.declare_from_defaults(self, defaults, SCHEMA)
         self._ts = float(params['sample_time'])
         self._timeout = int(params['setpoint_timeout_cycles'])
         self.add_post_set_parameters_callback(self._post_set)
@@ -80,19 +93,19 @@ class TensionLoop(io.CountsRefusedSets, Node):
         self._tau_bound = 3.0 * limits.tau_max     # the MPC's plausibility bound, mpc.py
         self._clamped = 0
 
-        self._pub = self.create_publisher(Float64MultiArray, io.TOPIC_MOTOR_VELOCITY,
-                                          io.COMMAND_QOS)
-        self._cmd_msg = io.ArrayMsg(2, 'motor_velocity')
-        self._pub_diag = self.create_publisher(DiagnosticArray, io.TOPIC_DIAGNOSTICS,
-                                               io.DIAGNOSTICS_QOS)
-        self.create_subscription(JointState, io.TOPIC_JOINT_STATES, self._on_measurement,
-                                 io.SENSOR_QOS)
-        self.create_subscription(Float64MultiArray, io.TOPIC_TENSION_SETPOINT, self._on_setpoint,
-                                 io.COMMAND_QOS)
-        self._drops = io.DropCounter(self)
+        self._pub = self.create_publisher(Float64MultiArray, TOPIC_MOTOR_VELOCITY,
+                                          qos.COMMAND_QOS)
+        self._cmd_msg = msgs.ArrayMsg(2, 'motor_velocity')
+        self._pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS,
+                                               qos.DIAGNOSTICS_QOS)
+        self.create_subscription(JointState, TOPIC_JOINT_STATES, self._on_measurement,
+                                 qos.SENSOR_QOS)
+        self.create_subscription(Float64MultiArray, TOPIC_TENSION_SETPOINT, self._on_setpoint,
+                                 qos.COMMAND_QOS)
+        self._drops = diag.DropCounter(self)
         self._setpoint: np.ndarray | None = None
-        self._pending: io.JointSample | None = None   # measurement waiting for its set-point
-        self._stamps = io.StampGate()
+        self._pending: msgs.JointSample | None = None   # measurement waiting for its set-point
+        self._stamps = msgs.StampGate()
         self._since_setpoint = 0         # measurements since the last set-point
         self._stopped = False
         self._stops = 0
@@ -104,8 +117,8 @@ class TensionLoop(io.CountsRefusedSets, Node):
         self._steps = 0
         self._late = 0
         self._cmd = np.zeros(2)
-        self._step_stats = io.TimingStats(self._ts)
-        self._latency = io.LatencyWindow(LATENCY_WINDOW)
+        self._step_stats = diag.TimingStats(self._ts)
+        self._latency = diag.LatencyWindow(LATENCY_WINDOW)
         self._clock = self.get_clock()
         self._diag_drops = 0
         self._diag_clamped = 0
@@ -119,8 +132,8 @@ class TensionLoop(io.CountsRefusedSets, Node):
 
     def _on_measurement(self, msg: JointState) -> None:
         try:
-            s = io.joint_state_to_sample(msg)
-        except io.MessageError as exc:
+            s = msgs.joint_state_to_sample(msg)
+        except msgs.MessageError as exc:
             self._drops.drop('joint_states', str(exc))
             return
         # A far-future stamp taken as the newest made every honest sample after it 'not
@@ -153,8 +166,8 @@ class TensionLoop(io.CountsRefusedSets, Node):
 
     def _on_setpoint(self, msg: Float64MultiArray) -> None:
         try:
-            sp = io.array_from_msg(msg, 2, 'tension_setpoint')
-        except io.MessageError as exc:
+            sp = msgs.array_from_msg(msg, 2, 'tension_setpoint')
+        except msgs.MessageError as exc:
             self._drops.drop('tension_setpoint', str(exc))
             return
         # scalar: this runs between the set-point's arrival and the motor command
@@ -178,7 +191,7 @@ class TensionLoop(io.CountsRefusedSets, Node):
             self._step(self._pending, sp)
             self._pending = None
 
-    def _step(self, s: io.JointSample, sp: np.ndarray) -> None:
+    def _step(self, s: msgs.JointSample, sp: np.ndarray) -> None:
         t0 = time.perf_counter()
         # The command acts at the plant's first tick after it arrives: a measurement older
         # than a period when it is answered means a command one or more periods late.
@@ -218,19 +231,19 @@ class TensionLoop(io.CountsRefusedSets, Node):
 
     def latency_summary(self) -> dict:
         """Return measurement-stamp -> command latency statistics (ms)."""
-        return io.latency_summary(self._latency)
+        return diag.latency_summary(self._latency)
 
     def _publish_diagnostics(self) -> None:
         if self._stopped:
-            level, text = io.ERROR, (f'no tension set-point for {self._since_setpoint} '
+            level, text = diag.ERROR, (f'no tension set-point for {self._since_setpoint} '
                                      'measurements: not commanding')
         elif self._setpoint is None:
-            level, text = io.WARN, 'waiting for tension set-points'
+            level, text = diag.WARN, 'waiting for tension set-points'
         elif self._drops.count != self._diag_drops or self._clamped != self._diag_clamped:
-            level, text = io.WARN, ('running; dropped inputs or clamped set-points in the last '
+            level, text = diag.WARN, ('running; dropped inputs or clamped set-points in the last '
                                     'second')
         else:
-            level, text = io.OK, 'running'
+            level, text = diag.OK, 'running'
         values = {'steps': self._steps, 'late_setpoints': self._late,
                   'recoveries': self._tc.recoveries, 'stops': self._stops,
                   'slowed_steps': self._slowed,
@@ -245,16 +258,16 @@ class TensionLoop(io.CountsRefusedSets, Node):
                   'stamp_resyncs': self._stamps.resyncs,
                   'tension_limits': [self._tau_lo, self._tau_hi]}
         values.update(self.latency_summary())
-        values.update(io.scheduling_status())
+        values.update(proc.scheduling_status())
         self._diag_drops = self._drops.count
         self._diag_clamped = self._clamped
-        st = io.diagnostic_status(f'{self.get_name()}: tension loop', 'controller', level, text,
+        st = diag.diagnostic_status(f'{self.get_name()}: tension loop', 'controller', level, text,
                                   values)
-        self._pub_diag.publish(io.diagnostic_array(self, [st]))
+        self._pub_diag.publish(diag.diagnostic_array(self, [st]))
 
     def destroy_node(self) -> None:
         """Log the latency summary, then destroy the node."""
-        io.log_latency_at_exit(self, 'measurement stamp -> motor command',
+        diag.log_latency_at_exit(self, 'measurement stamp -> motor command',
                                self.latency_summary(), f'late set-points {self._late}')
         super().destroy_node()
 
@@ -262,7 +275,7 @@ class TensionLoop(io.CountsRefusedSets, Node):
 def main(args: list[str] | None = None) -> int:
     """Run the tension_loop node (``ros2 run tensegrity_mpc tension_loop``)."""
     limit_blas_threads()
-    return io.run_node(TensionLoop, args, NODE_NAME)
+    return proc.run_node(TensionLoop, args, NODE_NAME)
 
 
 if __name__ == '__main__':
