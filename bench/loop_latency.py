@@ -7,7 +7,7 @@ experiment runner
 uses) runs for ``--duration`` s (default 60) per configuration, tracking a reference that
 swings theta 90 -> 45 -> 90 deg in 5 s quintics (``tracking_fast``, the QPs of track_5s).
 Configurations: executor ``single`` (SingleThreadedExecutor) and ``events`` (EventsExecutor),
-chosen through the nodes' ``TENSEGRITY_EXECUTOR`` variable (``tensegrity_mpc.ros.io``), each
+chosen through the nodes' ``TENSEGRITY_EXECUTOR`` variable (``tensegrity_mpc.ros.process``), each
 without and with a CPU hog (a bounded busy loop pinned to the last core). ``--layouts``
 ``processes`` (default: one process per node, as deployed) and/or ``composed`` (the three
 nodes in one process on one executor, ``tensegrity_mpc.nodes.composed``; labels ``*_composed``).

@@ -19,7 +19,7 @@ import yaml
 from tensegrity_mpc.model import ConfigError
 
 PACKAGE = 'tensegrity_mpc'
-NAMESPACE = '/tensegrity'     # the graph's namespace (ros_io.NAMESPACE)
+NAMESPACE = '/tensegrity'     # the graph's namespace (ros.names.NAMESPACE)
 
 
 class _Yaml12Loader(yaml.SafeLoader):

@@ -4,7 +4,7 @@
 A Ctrl-C in the terminal running ``ros2 launch`` sends SIGINT to every process of the group,
 and launch then forwards its own SIGINT to each node, a moment later. Launch escalates to
 SIGTERM ``sigterm_timeout`` (5 s) after its SIGINT and to SIGKILL after as much again. The
-contract (tensegrity_mpc.ros.io._SignalStop): SIGINT is idempotent; the first SIGINT or
+contract (tensegrity_mpc.ros.process._SignalStop): SIGINT is idempotent; the first SIGINT or
 SIGTERM stops the node cleanly with exit 0; a SIGTERM during the teardown ends a hung process
 at once; the teardown is bounded in any case.
 """

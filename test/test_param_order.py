@@ -7,7 +7,7 @@ sections (``/**``, ``/**/name``, ``/ns/name``) apply in the order they are writt
 before issue 13 a ``/**`` value (a later file's, or any ``-p``) lost to a ``/**/name`` section
 of an earlier file: ``-p autostart:=true`` after hw.yaml left autostart false.
 
-Each case runs the node's real entry path (``ros_io.run_nodes`` with the process's argv) in a
+Each case runs the node's real entry path (``ros.process.run_nodes`` with the process's argv) in a
 subprocess that prints the parameters in effect and stops.
 """
 

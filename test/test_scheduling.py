@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: Apache-2.0
-"""Real-time scheduling of the control-path nodes (ros_io.raise_priority, issue 18).
+"""Real-time scheduling of the control-path nodes (ros.process.raise_priority, issue 18).
 
 Nothing here changes the test process's scheduling: os.sched_setscheduler and mlockall are
 replaced by recorders.

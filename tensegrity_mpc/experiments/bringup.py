@@ -26,7 +26,7 @@ node dies, the others are stopped too and the exit code is 1.
 
 ``--rt-priority N`` (SCHED_FIFO N for every node and its DDS threads; needs root or
 CAP_SYS_NICE, else the nodes say so and run as before) and ``--cpus SPEC`` (CPU affinity:
-``split`` puts the MPC on a core of its own, see ``ros_io.affinity_for``) set
+``split`` puts the MPC on a core of its own, see ``ros.process.affinity_for``) set
 ``TENSEGRITY_RT_PRIORITY`` / ``TENSEGRITY_CPUS`` for the nodes; doc/ros.md has what they buy.
 """
 

@@ -40,7 +40,7 @@ experiment --ros-args -p experiment:=track_5s``):
    ``refused_references`` rose: ``meta['reference_refused']``).
 
 Malformed input (NaN/inf, wrong length, a joint_states stamp not newer than the last one or
-ahead of the stream, :class:`tensegrity_mpc.ros.io.StampGate`) is dropped and
+ahead of the stream, :class:`tensegrity_mpc.ros.messages.StampGate`) is dropped and
 counted (``meta['dropped_inputs']``, throttled warning), never fatal: one sample stamped in
 2038 would otherwise end the run at once.
 """

@@ -30,9 +30,9 @@ when samples return, the estimator restarts from the first one.
 Inputs the node does not take, each counted in ``dropped_inputs`` with the reason in
 ``last_drop`` and a warning at most every 2 s: malformed ``joint_states`` (NaN/inf, lengths,
 names, a stamp's nanoseconds >= 1e9), a stamp not newer than the last sample's or more than
-``ros_io.FUTURE_STAMP_TOLERANCE`` ahead of the stream (``ros_io.StampGate``: taken, it would
+``ros.messages.FUTURE_STAMP_TOLERANCE`` ahead of the stream (``ros.messages.StampGate``: taken, it would
 make every honest sample after it look old; a stream that moved is followed again after a
-few consistent samples, ``stamp_resyncs``), and references ``ros_io.trajectory_from_msg`` or
+few consistent samples, ``stamp_resyncs``), and references ``ros.messages.trajectory_from_msg`` or
 ``StateReferenceBuilder.check_reference`` refuse (a reference carrying cable positions
 outside the feasible set is refused, an angle-only one is clamped: ``reference_clamped``).
 A reference stamped in the future waits until its stamp (the one in use runs on until then;

@@ -22,7 +22,7 @@ them (counted as ``clamped_setpoints``, diagnostics WARN), so whatever the MPC p
 tension this loop commands stays within the limits.
 
 A ``joint_states`` sample that is malformed, not newer than the last one or stamped more than
-``ros_io.FUTURE_STAMP_TOLERANCE`` ahead of the stream (``ros_io.StampGate``) is dropped and counted
+``ros.messages.FUTURE_STAMP_TOLERANCE`` ahead of the stream (``ros.messages.StampGate``) is dropped and counted
 (``dropped_inputs``, ``last_drop``, throttled warning); the loop steps on the next honest one.
 Every refused parameter set counts in ``rejected_parameter_sets``.
 

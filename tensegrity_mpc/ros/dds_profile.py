@@ -1,7 +1,7 @@
 # SPDX-License-Identifier: Apache-2.0
 """Which Fast DDS transport profile the package's processes use (see doc/ros.md, "Transport").
 
-Every entry point (the nodes' ``main`` through ``ros_io.run_nodes``, the recorder,
+Every entry point (the nodes' ``main`` through ``ros.process.run_nodes``, the recorder,
 ``tensegrity-bringup``, the runner, both launch files) calls :func:`apply` or
 :func:`profile_env` before rclpy initialises. Unless the user has set a Fast DDS profile file
 of their own (``FASTRTPS_DEFAULT_PROFILES_FILE`` / ``FASTDDS_DEFAULT_PROFILES_FILE``: theirs
