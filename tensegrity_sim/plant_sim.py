@@ -1,39 +1,10 @@
 # SPDX-License-Identifier: Apache-2.0
 """``plant_sim`` node: the simulated rig, and the clock of the loop.
 
-Every ``sample_time`` (7 ms, steady clock, so a system-clock jump cannot stall it) the node
-steps :class:`tensegrity_sim.plant.Plant` over the past period with the latest motor velocity
-command (zero-order hold), then samples it and publishes ``joint_states`` (and the simulator's
-``plant_sim/ground_truth``), stamped with the sample time ``t0 + k Ts``. This is the same order
-as the lockstep loop: the command computed from sample k acts over [t_k, t_k+1].
-
-Actuator-side safety, independent of the controller:
-
-* command watchdog: a command is held for at most ``watchdog_cycles`` periods; after that the
-  motors get zero velocity and diagnostics say ERROR until commands return;
-* velocity clamp: commands beyond ``max_motor_velocity`` are clamped (and counted);
-* malformed commands (wrong length, NaN/inf) are dropped and counted;
-* tension guard (:class:`tensegrity_hw.safety.TensionGuard`): a command that would wind a cable
-  beyond ``tension_guard.tau_max`` or pay it out below ``tension_guard.tau_min`` (measured
-  tensions) is cut to an envelope that only approaches the band edge, so a misbehaving
-  controller can neither overload nor slacken a cable (counted, diagnostics WARN);
-* swing guard (:class:`tensegrity_hw.safety.SwingGuard`): a command after which the end
-  effector, the motors then held, would swing so far that a tension leaves
-  [``swing_tau_min``, ``swing_tau_max``] or the angle leaves the feasible range of the
-  tension limits widened by ``swing_angle_margin`` is scaled back (predicted from the
-  measured tensions, angle, rate and motor velocities; counted, diagnostics WARN). The
-  per-cable band alone cannot stop a rogue that winds one cable in and pays the other out:
-  the barely damped angle mode slackens a cable before the measured values leave the band.
-
-The simulated external torque (``external_torque``, N m; see
-:class:`tensegrity_sim.disturbance.ExternalTorqueInput`) is clamped to ``external_torque_max``
-and released (counted, WARN) when no message refreshed it for ``external_torque_timeout``: a
-publisher that dies mid-push must not leave the push on for ever.
-
-It also measures the loop latency it sees: time from publishing sample k to receiving the
-first motor command after it (steady clock, one process), reported in diagnostics and logged
-at shutdown, and from the sample's own time (its stamp, on the steady clock) to that command
-(``stamp_latency_*``).
+Steps :class:`tensegrity_sim.plant.Plant` every ``sample_time`` with the latest motor command
+(zero-order hold) and publishes ``joint_states``; its actuator-side safety (watchdog, clamps,
+tension and swing guards, the external torque's timeout) is independent of the controller:
+doc/ros.md, "plant_sim".
 """
 
 from __future__ import annotations

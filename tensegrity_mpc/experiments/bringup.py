@@ -1,33 +1,9 @@
 # SPDX-License-Identifier: Apache-2.0
 """``tensegrity-bringup``: start the rig (simulated or real) and the controller as processes.
 
-The console-script twin of ``launch/tensegrity_sim_launch.py`` for machines without
-``ros2 launch``::
-
-    tensegrity-bringup --sim                      # plant_sim, mpc_controller, tension_loop
-    tensegrity-bringup --sim --params-file my.yaml --seed 3 --plant-profile ideal
-    tensegrity-bringup --hw-emulated              # hw_interface + emulated CANopen devices
-    tensegrity-bringup --hw                       # hw_interface on the real rig (socketcan can0)
-    tensegrity-bringup --sim --record             # + recorder: bags/<timestamp>/ (or --bag DIR)
-    tensegrity-bringup --sim --composed           # the three nodes in one process
-    tensegrity-bringup --sim --rt-priority 10 --cpus split    # SCHED_FIFO, MPC on its own core
-
-``--hw-emulated`` runs ``hw_interface`` (autostart) against emulated drives and sensor board
-on a python-can ``virtual`` channel of its own (``--channel``, default a fresh ``hw_<hex>``),
-driven by the plant model with ``--seed``/``--plant-profile``; ``--hw`` talks to the rig over
-``--can-interface`` (socketcan) ``--channel`` (can0).
-
-Each node runs in its own process (own session) in the ``/tensegrity`` namespace with
-loopback-only discovery; ``--composed`` puts plant_sim, mpc_controller and tension_loop into
-one process on one executor instead (``tensegrity_mpc.nodes.composed``; same nodes, names, topics
-and parameters, see doc/ros.md for what it buys). Ctrl-C or SIGTERM stops all of them
-cleanly (SIGINT to each, in reverse start order, then SIGTERM/SIGKILL for stragglers); if one
-node dies, the others are stopped too and the exit code is 1.
-
-``--rt-priority N`` (SCHED_FIFO N for every node and its DDS threads; needs root or
-CAP_SYS_NICE, else the nodes say so and run as before) and ``--cpus SPEC`` (CPU affinity:
-``split`` puts the MPC on a core of its own, see ``ros.process.affinity_for``) set
-``TENSEGRITY_RT_PRIORITY`` / ``TENSEGRITY_CPUS`` for the nodes; doc/ros.md has what they buy.
+The console-script twin of ``launch/tensegrity_sim_launch.py`` for machines without ``ros2
+launch``: each node its own process (or ``--composed``: three in one), stopped together on
+Ctrl-C. Options and what they do: doc/ros.md, "tensegrity-bringup".
 """
 
 from __future__ import annotations

@@ -1,48 +1,10 @@
 # SPDX-License-Identifier: Apache-2.0
 """``experiment`` node: play a named experiment on the running graph, record it, exit.
 
-This is how a user scripts the paper's protocol on the rig (``ros2 run tensegrity_mpc
-experiment --ros-args -p experiment:=track_5s``):
-
-1. wait until the graph runs (``joint_states`` and ``mpc_controller/step_info`` flowing, the
-   controller's parameter services up) and its loop has settled (between two reports of
-   plant_sim, mpc_controller and tension_loop in ``/diagnostics`` the loop ran as designed,
-   see 5.; at most 10 s), then fix the experiment's start at the stamp of the
-   latest sample plus ``start_delay`` (rounded to whole sample periods, so that sample k of
-   the run is stamped exactly start + k Ts, as the bag analysis aligns it); with
-   ``wait_for_nodes`` (comma-separated, e.g. ``recorder``) also wait until those nodes
-   subscribe to ``joint_states`` and ``reference``; set the first phase's mode if the
-   controller is in another one;
-2. publish each reference segment (``reference``, transient local) ``reference_lead``
-   seconds before it starts, stamped with its start time in the rig's time base
-   (``joint_states`` stamps): the controller keeps the segment in use until then;
-3. at each phase change, set the controller's ``mode`` through its SetParameters service
-   (:class:`rclpy.parameter_client.AsyncParameterClient`, the service ``ros2 param set``
-   uses), ``lead`` seconds ahead so that the change is applied at the phase's first step;
-4. follow the experiment's external-torque schedule (``stiffness_probe``): on each sample
-   k publish ``external_torque`` (std_msgs/Float64, N m) with the torque scheduled at t_k,
-   so that it acts over [t_k, t_k+1] as in the lockstep loop; every sample, not only when
-   the value changes, because the rig side releases a torque that is not re-sent within its
-   ``external_torque_timeout`` (a dead experiment must not leave its push on); 0 at the end
-   and when the node is destroyed (Ctrl-C); log it as ``ext_torque`` (and check it against
-   the torque plant_sim reports in its ground truth: ``meta['ext_torque_mismatch']``);
-5. note how the loop ran (issue 18): the counters of plant_sim, mpc_controller and
-   tension_loop in ``/diagnostics`` from just before the start (the experiment starts once
-   each has reported since the graph came up) to just after the end (it waits for their
-   next report), in ``meta['loop']`` (:mod:`..analysis.loop_quality`); a run whose loop
-   did not run as designed (watchdog trips, controller holds, commands after their period,
-   ...) is *degraded*: ``meta['degraded']`` lists why, the log says so in an ERROR line and
-   the node's own status in ``/diagnostics`` (``experiment: loop quality``) turns WARN;
-6. meanwhile collect a :class:`~tensegrity_mpc.analysis.runlog.RunLog` (measurements, ground truth,
-   set-points, commands, step_info, mode) indexed by sample time, exactly like the lockstep
-   loop fills it; save it (``output``, .npz) and exit 0. Exit 1 if the graph never came up, a
-   mode switch was refused, or the controller refused a reference segment (its diagnostics'
-   ``refused_references`` rose: ``meta['reference_refused']``).
-
-Malformed input (NaN/inf, wrong length, a joint_states stamp not newer than the last one or
-ahead of the stream, :class:`tensegrity_mpc.ros.messages.StampGate`) is dropped and
-counted (``meta['dropped_inputs']``, throttled warning), never fatal: one sample stamped in
-2038 would otherwise end the run at once.
+How a user scripts the paper's protocol on the rig (``ros2 run tensegrity_mpc experiment
+--ros-args -p experiment:=track_5s``): references, mode switches, the external-torque schedule
+and a RunLog of the run. The steps, exit codes and what makes a run degraded: doc/ros.md,
+"experiment".
 """
 
 from __future__ import annotations

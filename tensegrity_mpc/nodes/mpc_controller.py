@@ -1,46 +1,9 @@
 # SPDX-License-Identifier: Apache-2.0
 """``mpc_controller`` node: one MPC step per measurement, tension set-point out.
 
-Thin wrapper of :class:`~tensegrity_mpc.control.mpc.MPC`:
-on each new ``joint_states`` sample it runs
-estimator -> reference preview -> MPC step and publishes ``tension_setpoint`` (torque
-formulation; the velocity formulation publishes ``motor_velocity_command`` directly),
-``mpc_controller/step_info`` and ``stiffness`` (eq. 5 from the measured tensions).
-
-Parameters (``ros2 param describe`` shows every descriptor):
-
-* ``mode`` (one of the presets of the config: tracking, tracking_fast, stiffness,
-  hold_cables as shipped) and the live weights ``q_diag`` / ``r_diag``. Setting ``mode``
-  also sets ``q_diag``/``r_diag`` to the preset's values in the same atomic set (pre-set
-  callback), so ``ros2 param get`` always shows the weights in use; setting the weights
-  directly overrides the preset.
-* Everything else (horizons, sample time, limits, formulation, presets, solver) is read-only.
-
-A change is validated in the on-set callback (refused with a reason naming the value, the
-controller keeps its weights) and handed to the core with ``request_mode``/``request_weights``
-in the post-set callback; the core commits it at the start of the next step, never half-way.
-Every refused set counts in ``rejected_parameter_sets``, also those rclpy's descriptor checks
-(type, range, read-only) refuse before the on-set callback runs.
-The mode in use is echoed on the latched ``mpc_controller/mode`` after the step that applied it.
-
-Stale measurements (none for ``stale_cycles`` periods) stop the controller from publishing
-(the inner loop and the actuator side then go safe on their own) and turn diagnostics ERROR;
-when samples return, the estimator restarts from the first one.
-
-Inputs the node does not take, each counted in ``dropped_inputs`` with the reason in
-``last_drop`` and a warning at most every 2 s: malformed ``joint_states`` (NaN/inf, lengths,
-names, a stamp's nanoseconds >= 1e9), a stamp not newer than the last sample's or more than
-``ros.messages.FUTURE_STAMP_TOLERANCE`` ahead of the stream (``ros.messages.StampGate``: taken, it would
-make every honest sample after it look old; a stream that moved is followed again after a
-few consistent samples, ``stamp_resyncs``), and references ``ros.messages.trajectory_from_msg`` or
-``StateReferenceBuilder.check_reference`` refuse (a reference carrying cable positions
-outside the feasible set is refused, an angle-only one is clamped: ``reference_clamped``).
-A reference stamped in the future waits until its stamp (the one in use runs on until then;
-a newer message replaces a waiting one), so a sender can publish ahead of time. One stamped
-more than a period before the step that takes it is used (from where it is by then) but
-counted (``reference_late``) and warned about. The velocity formulation's
-softened steps (tension rows relaxed by the QP's slack) are counted (``softened_steps``,
-``max_slack``, ``last_slack``) and warned about.
+Thin wiring of :class:`tensegrity_mpc.control.mpc.MPC` (with the estimator and the reference
+preview) to ``joint_states``, ``reference``, its parameters and its outputs. What it does with
+parameters, stale and malformed inputs: doc/ros.md, "mpc_controller".
 """
 
 from __future__ import annotations

@@ -1,24 +1,10 @@
 # SPDX-License-Identifier: Apache-2.0
 """``recorder`` node: record the package's topics into a rosbag2 MCAP bag (no ros2 CLI needed).
 
-Subscriptions are ``raw``: the callback gets the CDR bytes as they came off the wire, stamps
-them with the receive time and puts them into a bounded queue; a writer thread drains the queue
-into :class:`tensegrity_mpc.analysis.bag_io.BagWriter` (the layout of Jazzy's
-``ros2 bag record``: MCAP
-channels with QoS and type hash, CRCs, metadata.yaml version 9). A full queue drops the
-message and counts it (``recorder_stats`` in metadata.yaml, /diagnostics), it never blocks the
-executor.
-
-Crash safety: the writer closes the open MCAP chunk and flushes it every ``flush_period`` s;
-after SIGKILL the bag holds everything up to the last flush (no metadata.yaml; read it as is
-with ``tensegrity-analyse`` or repair it with
-``python -m tensegrity_mpc.analysis.bag_io recover BAG``).
-SIGINT/SIGTERM shut rclpy down, ``destroy_node`` drains the queue and closes the bag.
-
-Run information: the ``run_info`` parameter (a JSON object, e.g. experiment, plant profile,
-seed, formulation) goes into metadata.yaml ``custom_data`` and, as the first message, onto
-``/tensegrity/run_info``; the parameters of the nodes named in ``snapshot_nodes`` are fetched
-once they appear and written there too, as ``{"node": ..., "parameters": {...}}``.
+Raw subscriptions into a bounded queue, a writer thread into
+:class:`tensegrity_mpc.analysis.bag_io.BagWriter`, periodic flushes so that a SIGKILL loses at
+most ``flush_period``; run information and parameter snapshots in the bag. All of it:
+doc/recording.md.
 """
 
 from __future__ import annotations

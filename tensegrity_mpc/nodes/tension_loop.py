@@ -1,33 +1,9 @@
 # SPDX-License-Identifier: Apache-2.0
 """``tension_loop`` node: the inner tension loop, tension set-point -> motor velocity command.
 
-Thin wrapper of :class:`tensegrity_mpc.control.tension_control.TensionController`.
-The controller is
-stepped exactly once per measurement period, as in the lockstep loop: a measurement opens the
-period, the set-point the MPC computed from it closes it (step, publish). If a new measurement
-arrives before that set-point (MPC late), the open period is closed with the held set-point
-and counted as a late set-point. After ``setpoint_timeout_cycles`` measurements without any
-set-point, the node stops commanding (diagnostics ERROR) so that the actuator side's watchdog
-stops the motors; it resumes, with a reset integrator, when set-points return. After such a
-stop, and after a gap in the measurements (more than ``recovery_gap_cycles`` periods: this
-process or the plant was starved), the loop restarts from the measured tension and blends into
-the set-point over ``recovery_time`` (``TensionController``, counted as ``recoveries``): the
-tension error a gap leaves behind costs tracking, not a command spike. A measurement answered
-more than a period after its stamp (this process or the plant was late) means a command that
-acts late: the step runs with its gains divided by the periods of delay (``slowed_steps``),
-so that a late loop stays as damped as an on-time one.
-
-A set-point outside the tension limits ``[limits.tau_min, limits.tau_max]`` is clamped into
-them (counted as ``clamped_setpoints``, diagnostics WARN), so whatever the MPC publishes, the
-tension this loop commands stays within the limits.
-
-A ``joint_states`` sample that is malformed, not newer than the last one or stamped more than
-``ros.messages.FUTURE_STAMP_TOLERANCE`` ahead of the stream (``ros.messages.StampGate``) is dropped and counted
-(``dropped_inputs``, ``last_drop``, throttled warning); the loop steps on the next honest one.
-Every refused parameter set counts in ``rejected_parameter_sets``.
-
-It measures sensor-stamp -> motor-command latency (ROS time at publish minus the measurement's
-stamp) and reports median/p99 in diagnostics.
+Thin wiring of :class:`tensegrity_mpc.control.tension_control.TensionController`, stepped once
+per measurement period as in the lockstep loop. Late set-points, timeouts, recovery, clamping
+and dropped inputs: doc/ros.md, "tension_loop".
 """
 
 from __future__ import annotations

@@ -1,35 +1,9 @@
 # SPDX-License-Identifier: Apache-2.0
-"""Which Fast DDS transport profile the package's processes use (see doc/ros.md, "Transport").
+"""Which Fast DDS transport profile the package's processes use, chosen before rclpy starts.
 
-Every entry point (the nodes' ``main`` through ``ros.process.run_nodes``, the recorder,
-``tensegrity-bringup``, the runner, both launch files) calls :func:`apply` or
-:func:`profile_env` before rclpy initialises. Unless the user has set a Fast DDS profile file
-of their own (``FASTRTPS_DEFAULT_PROFILES_FILE`` / ``FASTDDS_DEFAULT_PROFILES_FILE``: theirs
-wins, and nothing else is changed), they point both variables at a shipped profile:
-
-``TENSEGRITY_DDS_PROFILE=loopback`` (default)
-    ``config/fastdds_loopback.xml``: UDPv4 on 127.0.0.1 only (every socket bound to it),
-    unicast discovery towards 127.0.0.1, no multicast, no shared memory (so no
-    ``/dev/shm/fastrtps_*`` files and no shared-memory health check stalling a publisher
-    after a peer's kill -9).
-``TENSEGRITY_DDS_PROFILE=loopback_shm``
-    ``config/fastdds_loopback_shm.xml``: the same plus shared memory with a 50 ms port
-    health check (measured against the default in doc/ros.md; not the default).
-``TENSEGRITY_DDS_PROFILE=rig``
-    ``config/fastdds_rig.xml`` filled in for the two-computer set-up: UDPv4 bound to the
-    address of ``TENSEGRITY_DDS_INTERFACE`` (an interface name), discovery by unicast towards
-    ``TENSEGRITY_DDS_PEERS`` (the other PC's addresses, comma separated), no multicast. The
-    filled-in file is written to a per-user runtime directory.
-``TENSEGRITY_DDS_PROFILE=rmw``
-    no profile: rmw_fastrtps's own transports (what ran before; with
-    ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` shared memory plus UDPv4 on every interface).
-
-With a shipped profile the discovery range becomes ``SYSTEM_DEFAULT`` (``OFF`` is kept):
-with ``LOCALHOST`` Jazzy's rmw_fastrtps appends a shared-memory transport (1000 ms health
-check) and a UDPv4 transport on every interface to whatever the profile says, which undoes
-both of its points. The profile itself confines discovery to its addresses. Only for Fast
-DDS (``RMW_IMPLEMENTATION`` unset or ``rmw_fastrtps_*``); with another middleware nothing is
-changed.
+Every entry point calls :func:`apply` or :func:`profile_env`; a profile file the user set wins.
+The profiles (``TENSEGRITY_DDS_PROFILE``: loopback, loopback_shm, rig, rmw) and why the
+discovery range becomes ``SYSTEM_DEFAULT``: doc/ros.md, "Transport".
 """
 
 from __future__ import annotations
