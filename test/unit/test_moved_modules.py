@@ -2,7 +2,8 @@
 """The module paths of the flat layout keep working until 0.2.0, with a DeprecationWarning.
 
 And the docs name only the new paths: every dotted ``tensegrity_*`` name in README.md and
-doc/*.md resolves to a module or an attribute of one without a warning.
+doc/*.md (but the list of moved modules) resolves to a module or an attribute of one without a
+warning.
 """
 
 from __future__ import annotations
@@ -67,7 +68,9 @@ def test_python_m_runs_the_old_and_the_new_path(argv):
 def _doc_names() -> list[str]:
     names = set()
     for md in [ROOT / 'README.md', *sorted((ROOT / 'doc').glob('*.md'))]:
-        names.update(re.findall(r'\btensegrity_(?:mpc|sim|hw)(?:\.\w+)+', md.read_text()))
+        # the list of old paths is the one place that names them
+        text = re.sub(r'### Moved modules.*?\n(?=#)', '', md.read_text(), flags=re.S)
+        names.update(re.findall(r'\btensegrity_(?:mpc|sim|hw)(?:\.\w+)+', text))
     return sorted(names)
 
 
