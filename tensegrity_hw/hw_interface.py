@@ -4,21 +4,8 @@
 Same topics, units and period as ``plant_sim``: publishes ``joint_states`` every SYNC cycle
 (7 ms) while active, applies ``motor_velocity_command``. The CAN work lives in
 :class:`tensegrity_hw.rig.Rig`; this node owns the bus, parameters, services, diagnostics.
-
-Transitions (SUCCESS / FAILURE):
-
-* configure: open the bus, reset communication, wait for the boot-up of nodes 1, 2, 3,
-  configure the drives by SDO, map PDOs. FAILURE (back to unconfigured, bus closed) names
-  the missing node or the refused object.
-* activate: NMT start, PC heartbeat, 7 ms SYNC cycle, enable operation with zero target.
-  FAILURE if a drive does not reach OPERATION ENABLED (the drives are quick-stopped).
-* deactivate: zero velocity, quick stop, disable operation. cleanup / shutdown: disable, NMT
-  stop, close the bus. on_error: best-effort quick stop, then close.
-
-Services (std_srvs/Trigger, names as ros2_canopen): ``~/init`` and ``~/enable`` (enable
-operation at zero velocity), ``~/halt`` (quick stop, stays energised), ``~/recover`` (fault
-reset with the bit-7 edge, clear the safety trip if the cause is gone, re-enable at zero),
-``~/tare`` (load cells read 0 N now).
+What each transition and service does, and when it fails: doc/hardware.md, "Lifecycle and
+CiA 402".
 """
 
 from __future__ import annotations
