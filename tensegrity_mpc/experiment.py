@@ -11,7 +11,10 @@ experiment --ros-args -p experiment:=track_5s``):
    latest sample plus ``start_delay`` (rounded to whole sample periods, so that sample k of
    the run is stamped exactly start + k Ts, as the bag analysis aligns it); with
    ``wait_for_nodes`` (comma-separated, e.g. ``recorder``) also wait until those nodes
-   subscribe to ``joint_states`` and ``reference``; set the first phase's mode if the
+   subscribe to ``joint_states`` and ``reference`` and their ``/diagnostics`` say they have
+   received every topic this node has (``received <topic>`` counts, as the recorder
+   reports them: a subscription seen in the graph may not be matched to the publisher yet);
+   set the first phase's mode if the
    controller is in another one;
 2. publish each reference segment (``reference``, transient local) ``reference_lead``
    seconds before it starts, stamped with its start time in the rig's time base
@@ -113,7 +116,8 @@ SCHEMA = {
                          hi=10.0),
     'source': io.ParamSpec('source of the run', read_only=True,
                            choices=('simulation', 'hardware')),
-    'wait_for_nodes': io.ParamSpec('nodes that must subscribe to joint_states and reference '
+    'wait_for_nodes': io.ParamSpec('nodes that must subscribe to joint_states and reference, '
+                                   'and report in /diagnostics that they receive them, '
                                    'before the experiment starts (comma-separated)',
                                    read_only=True),
     'experiment_args': io.ParamSpec('JSON keyword arguments of the experiment factory',
@@ -193,6 +197,7 @@ class ExperimentNode(Node):
                                 f"{params['source']!r}")
         self._wait_for = [n.strip() for n in str(params['wait_for_nodes']).split(',')
                           if n.strip()]
+        self._seen_topics: set[str] = set()   # topics this node has received (resolved)
         self._n = int(round(self._exp.duration / self._ts))
         self._log = RunLog.allocate(self._exp.name, self._ts, self._n,
                                     formulation=self._formulation, modes=self._modes,
@@ -360,7 +365,14 @@ class ExperimentNode(Node):
         return all(self._loop_rx.get(role, -math.inf) > t0 for role in ROLE_SUFFIXES)
 
     def _missing_nodes(self) -> list[str]:
-        """Return the ``wait_for_nodes`` not yet subscribed to joint_states and reference."""
+        """Return the ``wait_for_nodes`` not yet receiving what this node receives.
+
+        A subscription this node sees in the graph may not be matched to the publisher's
+        participant yet (discovery is per pair of participants): a recorder started that way
+        once missed the first 1.2 s of a run. So a waited-for node must also report, in its
+        ``/diagnostics`` status (``received <topic>``), a message on every topic this node
+        has received.
+        """
         if not self._wait_for:
             return []
         subs = None
@@ -368,7 +380,18 @@ class ExperimentNode(Node):
             names = {i.node_name for i in self.get_subscriptions_info_by_topic(
                 self.resolve_topic_name(topic))}
             subs = names if subs is None else subs & names
-        return [n for n in self._wait_for if n not in subs]
+        ns = self.get_namespace().rstrip('/')
+        missing = []
+        for n in self._wait_for:
+            counts = {}
+            for name, vals in self._diag.items():
+                if name.startswith(f'{ns}/{n}:'):
+                    counts.update({k[len('received '):]: v for k, v in vals.items()
+                                   if k.startswith('received ')})
+            if (n not in subs or not counts
+                    or not all(_positive(counts.get(t)) for t in self._seen_topics)):
+                missing.append(n)
+        return missing
 
     def _start(self) -> None:
         periods = max(1, int(round(self._start_delay / self._ts)))
@@ -414,6 +437,7 @@ class ExperimentNode(Node):
         self._drops.drop(what, reason)
 
     def _on_js(self, msg: JointState) -> None:
+        self._seen(io.TOPIC_JOINT_STATES)
         try:
             s = io.joint_state_to_sample(msg)
         except io.MessageError as exc:
@@ -487,6 +511,7 @@ class ExperimentNode(Node):
 
     def _on_info(self, msg: Float64MultiArray) -> None:
         # (stamp s, step ms, QP ms, iterations, status); a later controller may add fields
+        self._seen(io.TOPIC_STEP_INFO)
         data = self._values(msg, 'step_info', 5, exact=False)
         if data is None:
             return
@@ -500,14 +525,20 @@ class ExperimentNode(Node):
             self._step_ms.append(data[1])
 
     def _on_sp(self, msg: Float64MultiArray) -> None:
+        self._seen(io.TOPIC_TENSION_SETPOINT)
         data = self._values(msg, 'tension_setpoint', 2)
         if data is not None and self._t_start is not None and 0 <= self._k_last < self._n:
             self._log.data['tau_cmd'][self._k_last] = data
 
     def _on_cmd(self, msg: Float64MultiArray) -> None:
+        self._seen(io.TOPIC_MOTOR_VELOCITY)
         data = self._values(msg, 'motor_velocity_command', 2)
         if data is not None and self._t_start is not None and 0 <= self._k_last < self._n:
             self._log.data['motor_vel_cmd'][self._k_last] = data
+
+    def _seen(self, topic: str) -> None:
+        if self._t_start is None:
+            self._seen_topics.add(self.resolve_topic_name(topic))
 
     def _on_mode(self, msg: String) -> None:
         if msg.data not in self._modes:
@@ -654,6 +685,14 @@ class ExperimentNode(Node):
         """Release the external torque (Ctrl-C mid-push), then destroy the node."""
         self._release_torque()
         super().destroy_node()
+
+
+def _positive(count: str | None) -> bool:
+    """Return True for a diagnostics count (a string) above zero."""
+    try:
+        return count is not None and int(count) > 0
+    except ValueError:
+        return False
 
 
 def _fill_gaps(log: RunLog, keep_nan: tuple[str, ...] = ()) -> dict[str, int]:

@@ -270,6 +270,9 @@ class Recorder(Node):
         st.values = [KeyValue(key='received', value=str(sum(self.received.values()))),
                      KeyValue(key='dropped', value=str(dropped)),
                      KeyValue(key='queue_depth', value=str(self._queue.qsize()))]
+        # per topic: the experiment node waits for these before it starts a recorded run
+        st.values += [KeyValue(key=f'received {t}', value=str(n))
+                      for t, n in self.received.items()]
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()
         arr.status = [st]

@@ -80,6 +80,13 @@ def test_bringup_record_closes_its_bag_on_sigint(tmp_path):
     probe = Probe(domain)
     try:
         probe.wait_count(io.TOPIC_MOTOR_VELOCITY, 100, timeout=60.0)
+        # the recorder is its own process, started last: wait until it says it receives
+        # (its /diagnostics counts), not merely until the loop runs
+        def recorder_receives():
+            st = probe.diagnostics('/tensegrity/recorder')
+            return st and all(int(st[-1][3].get(f'received {t}', 0)) > 50 for t in
+                              ('/tensegrity/joint_states', '/tensegrity/motor_velocity_command'))
+        probe.wait_for(recorder_receives, timeout=60.0, what='the recorder receiving')
     finally:
         probe.close()
         proc.send_signal(signal.SIGINT)

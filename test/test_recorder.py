@@ -260,3 +260,61 @@ def test_sigkill_leaves_a_bag_readable_up_to_the_last_flush(context, tmp_path):
         assert killed[spec.name]['topic_type_hash'] == expected
     _, chunks = mcap_records(out / 'out.mcap')
     assert chunks and all(c.uncompressed_crc for c, _ in chunks)
+
+
+def test_a_recorded_experiment_waits_until_the_recorder_receives_what_it_receives(context,
+                                                                                 tmp_path):
+    """A recorded run starts only once the recorder has had what the experiment node has had.
+
+    The recorder's diagnostics say so: a subscription visible in the graph is not yet matched
+    to every publisher (a recorder once lost a run's first 1.2 s that way).
+    """
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    from tensegrity_mpc.experiment import ExperimentNode
+    rec = Recorder(context=context, parameter_overrides=[
+        Parameter('output', value=str(tmp_path / 'bag')),
+        Parameter('snapshot_nodes', value=[''])])
+    exp = ExperimentNode(context=context, namespace=NS, parameter_overrides=[
+        Parameter('experiment', value='track_1s'),
+        Parameter('output', value=str(tmp_path / 'run.npz')),
+        Parameter('wait_for_nodes', value='recorder')])
+    reports = []
+    rec._diag_pub.publish = reports.append         # the recorder's reports, handed over below
+    pub = Publisher(context)
+    ex = SingleThreadedExecutor(context=context)
+    for n in (rec, exp, pub.node):
+        ex.add_node(n)
+    spinner = threading.Thread(target=ex.spin, daemon=True)
+    spinner.start()
+    try:
+        assert wait_for(lambda: exp.get_subscriptions_info_by_topic(f'{NS}/joint_states')
+                        and pub.matched())
+        # the recorder's subscriptions are in the graph, but it has received nothing yet
+        rec._publish_diagnostics()
+        before = reports[-1]
+        assert exp._missing_nodes() == ['recorder']        # no report from it yet
+        for k in range(5):
+            pub.publish(k)
+        assert wait_for(lambda: {f'{NS}/joint_states', f'{NS}/mpc_controller/step_info'}
+                        <= exp._seen_topics
+                        and rec.received[f'{NS}/joint_states'] == 5
+                        and rec.received[f'{NS}/mpc_controller/step_info'] == 5)
+        exp._on_diag(before)
+        assert exp._missing_nodes() == ['recorder']        # it said: nothing received
+        rec._publish_diagnostics()
+        exp._on_diag(reports[-1])
+        assert exp._missing_nodes() == []
+        # a node that reports no receive counts is never taken as ready
+        other = DiagnosticArray(status=[reports[-1].status[0]])
+        other.status[0].name = f'{NS}/recorder: bag'
+        other.status[0].values = [v for v in other.status[0].values
+                                  if not v.key.startswith('received ')]
+        exp._diag.clear()
+        exp._on_diag(other)
+        assert exp._missing_nodes() == ['recorder']
+    finally:
+        ex.shutdown()
+        spinner.join(timeout=5)
+        for n in (rec, exp, pub.node):
+            n.destroy_node()
