@@ -79,7 +79,8 @@ SCHEMA = {
                          hi=10.0),
     'source': ParamSpec('source of the run', read_only=True,
                            choices=('simulation', 'hardware')),
-    'wait_for_nodes': ParamSpec('nodes that must subscribe to joint_states and reference '
+    'wait_for_nodes': ParamSpec('nodes that must subscribe to joint_states and reference, '
+                                   'and report in /diagnostics that they receive them, '
                                    'before the experiment starts (comma-separated)',
                                    read_only=True),
     'experiment_args': ParamSpec('JSON keyword arguments of the experiment factory',
@@ -154,6 +155,7 @@ class ExperimentNode(Node):
                                 f"{params['source']!r}")
         self._wait_for = [n.strip() for n in str(params['wait_for_nodes']).split(',')
                           if n.strip()]
+        self._seen_topics: set[str] = set()   # topics this node has received (resolved)
         self._n = int(round(self._exp.duration / self._ts))
         self._log = RunLog.allocate(self._exp.name, self._ts, self._n,
                                     formulation=self._formulation, modes=self._modes,
@@ -321,7 +323,14 @@ class ExperimentNode(Node):
         return all(self._loop_rx.get(role, -math.inf) > t0 for role in ROLE_SUFFIXES)
 
     def _missing_nodes(self) -> list[str]:
-        """Return the ``wait_for_nodes`` not yet subscribed to joint_states and reference."""
+        """Return the ``wait_for_nodes`` not yet receiving what this node receives.
+
+        A subscription this node sees in the graph may not be matched to the publisher's
+        participant yet (discovery is per pair of participants): a recorder started that way
+        once missed the first 1.2 s of a run. So a waited-for node must also report, in its
+        ``/diagnostics`` status (``received <topic>``), a message on every topic this node
+        has received.
+        """
         if not self._wait_for:
             return []
         subs = None
@@ -329,7 +338,18 @@ class ExperimentNode(Node):
             names = {i.node_name for i in self.get_subscriptions_info_by_topic(
                 self.resolve_topic_name(topic))}
             subs = names if subs is None else subs & names
-        return [n for n in self._wait_for if n not in subs]
+        ns = self.get_namespace().rstrip('/')
+        missing = []
+        for n in self._wait_for:
+            counts = {}
+            for name, vals in self._diag.items():
+                if name.startswith(f'{ns}/{n}:'):
+                    counts.update({k[len('received '):]: v for k, v in vals.items()
+                                   if k.startswith('received ')})
+            if (n not in subs or not counts
+                    or not all(_positive(counts.get(t)) for t in self._seen_topics)):
+                missing.append(n)
+        return missing
 
     def _start(self) -> None:
         periods = max(1, int(round(self._start_delay / self._ts)))
@@ -375,6 +395,7 @@ class ExperimentNode(Node):
         self._drops.drop(what, reason)
 
     def _on_js(self, msg: JointState) -> None:
+        self._seen(TOPIC_JOINT_STATES)
         try:
             s = msgs.joint_state_to_sample(msg)
         except msgs.MessageError as exc:
@@ -448,6 +469,7 @@ class ExperimentNode(Node):
 
     def _on_info(self, msg: Float64MultiArray) -> None:
         # (stamp s, step ms, QP ms, iterations, status); a later controller may add fields
+        self._seen(TOPIC_STEP_INFO)
         data = self._values(msg, 'step_info', 5, exact=False)
         if data is None:
             return
@@ -461,14 +483,20 @@ class ExperimentNode(Node):
             self._step_ms.append(data[1])
 
     def _on_sp(self, msg: Float64MultiArray) -> None:
+        self._seen(TOPIC_TENSION_SETPOINT)
         data = self._values(msg, 'tension_setpoint', 2)
         if data is not None and self._t_start is not None and 0 <= self._k_last < self._n:
             self._log.data['tau_cmd'][self._k_last] = data
 
     def _on_cmd(self, msg: Float64MultiArray) -> None:
+        self._seen(TOPIC_MOTOR_VELOCITY)
         data = self._values(msg, 'motor_velocity_command', 2)
         if data is not None and self._t_start is not None and 0 <= self._k_last < self._n:
             self._log.data['motor_vel_cmd'][self._k_last] = data
+
+    def _seen(self, topic: str) -> None:
+        if self._t_start is None:
+            self._seen_topics.add(self.resolve_topic_name(topic))
 
     def _on_mode(self, msg: String) -> None:
         if msg.data not in self._modes:
@@ -615,6 +643,14 @@ class ExperimentNode(Node):
         """Release the external torque (Ctrl-C mid-push), then destroy the node."""
         self._release_torque()
         super().destroy_node()
+
+
+def _positive(count: str | None) -> bool:
+    """Return True for a diagnostics count (a string) above zero."""
+    try:
+        return count is not None and int(count) > 0
+    except ValueError:
+        return False
 
 
 def _fill_gaps(log: RunLog, keep_nan: tuple[str, ...] = ()) -> dict[str, int]:
