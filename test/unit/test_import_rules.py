@@ -102,7 +102,12 @@ def _imported_names(path: Path, module: str) -> Iterator[str]:
 
 
 def _graph(mods: dict[str, Path]) -> tuple[dict[str, set[str]], dict[str, set[str]]]:
-    """Return (internal edges, external top-level packages) per module."""
+    """Return (internal edges, external top-level packages) per module.
+
+    An old module path (tensegrity_mpc/_moved.py) counts as the module it names now, and is
+    also an edge to the pseudo-module ``<moved>`` that :func:`test_the_package_imports_no_old_path`
+    refuses.
+    """
     internal: dict[str, set[str]] = {m: set() for m in mods}
     external: dict[str, set[str]] = {m: set() for m in mods}
     for m, path in mods.items():
@@ -111,6 +116,11 @@ def _graph(mods: dict[str, Path]) -> tuple[dict[str, set[str]], dict[str, set[st
             if top not in PACKAGES:
                 external[m].add(top)
                 continue
+            old = next((o for o in MOVED if name == o or name.startswith(o + '.')), None)
+            if old is not None:
+                internal[m].add(f'<moved> {old}')
+                new = MOVED[old]
+                name = new if isinstance(new, str) else new[-1]
             target = name
             while target not in mods:
                 target = target.rpartition('.')[0]
@@ -119,7 +129,25 @@ def _graph(mods: dict[str, Path]) -> tuple[dict[str, set[str]], dict[str, set[st
     return internal, external
 
 
+def _moved_table() -> dict[str, str | tuple[str, ...]]:
+    """Read the old paths from tensegrity_mpc/_moved.py without importing the package."""
+    tree = ast.parse((ROOT / 'tensegrity_mpc' / '_moved.py').read_text())
+    env: dict[str, object] = {}
+    for node in tree.body:   # the table is built from literals and comprehensions only
+        if isinstance(node, (ast.Assign, ast.AnnAssign)):
+            target = node.targets[0] if isinstance(node, ast.Assign) else node.target
+            if isinstance(target, ast.Name) and target.id in ('_ROS', 'MOVED'):
+                env[target.id] = eval(compile(ast.Expression(node.value), '_moved', 'eval'),
+                                      dict(env))
+    return env['MOVED']
+
+
+MOVED = _moved_table()
+
+
 def _layer_of(module: str) -> list[str]:
+    if module.startswith('<moved>'):
+        return []
     return [layer for layer, pats in LAYERS.items()
             if any(fnmatchcase(module, p) for p in pats)]
 
@@ -141,7 +169,7 @@ def _cycles(edges: dict[str, set[str]]) -> list[list[str]]:
         index[v] = low[v] = len(index)
         stack.append(v)
         on.add(v)
-        for w in sorted(edges[v]):
+        for w in sorted(w for w in edges[v] if w in edges):
             if w not in index:
                 visit(w)
                 low[v] = min(low[v], low[w])
@@ -177,7 +205,7 @@ def _ros_chain(module: str, edges: dict[str, set[str]],
             while prev[chain[-1]] is not None:
                 chain.append(prev[chain[-1]])
             return chain[::-1]
-        for w in sorted(edges[v] | {p for p in _parents(v) if p in edges}):
+        for w in sorted(w for w in edges[v] | set(_parents(v)) if w in edges):
             if w not in prev:
                 prev[w] = v
                 queue.append(w)
@@ -219,10 +247,16 @@ def test_each_layer_imports_only_what_it_may(module):
     if layer == '?':
         pytest.skip('in no layer (test_every_module_is_in_exactly_one_layer fails)')
     bad = sorted(f'{t} ({_layer_of(t)[0] if _layer_of(t) else "no layer"})'
-                 for t in EDGES[module]
-                 if not set(_layer_of(t)) & MAY_IMPORT[layer])
+                 for t in EDGES[module] if not t.startswith('<moved>')
+                 and not set(_layer_of(t)) & MAY_IMPORT[layer])
     assert not bad, (f'{module} ({layer}) may import {sorted(MAY_IMPORT[layer])}, '
                      f'but imports {", ".join(bad)}')
+
+
+def test_the_package_imports_no_old_path():
+    old = sorted(f'{m} imports {t.split()[1]}' for m in MODS for t in EDGES[m]
+                 if t.startswith('<moved>'))
+    assert not old, 'old module paths (use the new ones, doc/ARCHITECTURE.md): ' + '; '.join(old)
 
 
 def test_the_rules_catch_a_violation(tmp_path):
@@ -237,6 +271,8 @@ def test_the_rules_catch_a_violation(tmp_path):
     plant = tmp_path / 'tensegrity_sim/plant.py'
     plant.write_text(plant.read_text() + '\nimport rclpy\n')
     (tmp_path / 'tensegrity_mpc/stray.py').write_text('import tensegrity_mpc.model\n')
+    qp = tmp_path / 'tensegrity_mpc/control/qp.py'
+    qp.write_text(qp.read_text() + '\nfrom tensegrity_mpc import ros_io\n')   # an old path
     mods = _modules(tmp_path)
     edges, external = _graph(mods)
     assert 'tensegrity_mpc.nodes.mpc_controller' in edges['tensegrity_mpc.control.mpc']
@@ -245,3 +281,5 @@ def test_the_rules_catch_a_violation(tmp_path):
                                                                      'rclpy']
     assert _ros_chain('tensegrity_mpc.experiments.lockstep', edges, external)
     assert _layer_of('tensegrity_mpc.stray') == []
+    assert '<moved> tensegrity_mpc.ros_io' in edges['tensegrity_mpc.control.qp']
+    assert _ros_chain('tensegrity_mpc.control.qp', edges, external)
