@@ -9,6 +9,7 @@ warning.
 from __future__ import annotations
 
 import importlib
+import os
 from pathlib import Path
 import re
 import subprocess
@@ -59,8 +60,10 @@ def test_the_old_experiments_module_names_come_from_the_definitions():
                                   ['-W', 'error::DeprecationWarning', '-m',
                                    'tensegrity_mpc.ros.dds_profile']])
 def test_python_m_runs_the_old_and_the_new_path(argv):
+    env = {k: v for k, v in os.environ.items()   # a profile of the caller's own wins
+           if k not in ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE')}
     res = subprocess.run([sys.executable, *argv], capture_output=True, text=True, timeout=60,
-                         cwd=ROOT)
+                         cwd=ROOT, env=env)
     assert res.returncode == 0, res.stderr
     assert 'FASTRTPS_DEFAULT_PROFILES_FILE=' in res.stdout
 
