@@ -1,14 +1,22 @@
 # SPDX-License-Identifier: Apache-2.0
-"""Process-wide test settings: one BLAS thread, loopback-only DDS in a domain of our own."""
+"""Process-wide test settings and the layer markers (test/README.md).
+
+One BLAS thread, loopback-only DDS in a domain of our own. Every test gets the marker of the
+layer folder it sits in (unit, nodes, graph, hw, install), so ``-m unit`` or
+``-m "not graph"`` select by layer; a test file outside those folders is a collection error.
+"""
 
 import os
+from pathlib import Path
 import random
+
+import pytest
 
 os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 # One domain per test run so parallel runs on this machine do not cross-talk; graph tests
 # that start several graphs pick further domains with graph_probe.fresh_domain_id().
-from graph_probe import domain_range  # noqa: E402
+from domain_ids import domain_range  # noqa: E402
 
 os.environ.setdefault('ROS_DOMAIN_ID', str(random.SystemRandom().randint(*domain_range())))
 os.environ.setdefault('MPLBACKEND', 'Agg')
@@ -16,3 +24,21 @@ os.environ.setdefault('MPLBACKEND', 'Agg')
 from tensegrity_mpc._threads import limit_blas_threads  # noqa: E402
 
 limit_blas_threads(1)
+
+HERE = Path(__file__).resolve().parent
+LAYERS = ('unit', 'nodes', 'graph', 'hw', 'install')
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config, items):
+    """Mark each test with its layer folder, before ``-m`` selects (hence tryfirst)."""
+    for item in items:
+        path = Path(str(item.path)).resolve()
+        if HERE not in path.parents:
+            continue                    # a file given on the command line from elsewhere
+        layer = path.relative_to(HERE).parts[0]
+        if layer not in LAYERS:
+            raise pytest.UsageError(
+                f'{path.relative_to(HERE.parent)}: a test belongs in one of the layer folders '
+                f'test/{{{",".join(LAYERS)}}}/ (test/README.md)')
+        item.add_marker(layer)

@@ -2,7 +2,6 @@
 """Fixtures of the install-mode layer (marker ``install``): see ros_user.py."""
 
 import os
-from pathlib import Path
 import shutil
 import subprocess
 
@@ -17,13 +16,6 @@ from ros_user import (
     ROOT,
     RosInstall,
 )
-
-
-def pytest_collection_modifyitems(config, items):
-    here = Path(__file__).parent
-    for item in items:
-        if here in Path(str(item.fspath)).parents:
-            item.add_marker(pytest.mark.install)
 
 
 @pytest.fixture(scope='session')

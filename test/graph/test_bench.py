@@ -12,7 +12,7 @@ import sys
 
 import pytest
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[2]
 MACHINE_KEYS = {'cpu_model', 'cores', 'python', 'numpy', 'blas', 'load_average', 'date'}
 STAT_KEYS = {'p50', 'p99', 'max'}
 STAGES = ('linearise_ms', 'condense_ms', 'qp_ms', 'total_ms')

@@ -11,13 +11,13 @@ from __future__ import annotations
 from collections import defaultdict
 import os
 from pathlib import Path
-import random
 import subprocess
 import sys
 import threading
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray
+from domain_ids import domain_range, fresh_domain_id  # noqa: F401  re-exported
 import numpy as np
 import rclpy
 from rclpy.context import Context
@@ -30,29 +30,6 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, String
 
 from tensegrity_mpc import ros_io as io
-
-
-def domain_range() -> tuple[int, int]:
-    """Return the domain ids this test run may use: ``TENSEGRITY_TEST_DOMAINS=LO-HI``, else 20-200.
-
-    Several suites running at once on one machine (developers' worktrees) give each its own
-    range, so that two graphs never share a domain by chance.
-    """
-    text = os.environ.get('TENSEGRITY_TEST_DOMAINS', '')
-    if text:
-        lo, _, hi = text.partition('-')
-        return int(lo), int(hi or lo)
-    return 20, 200
-
-
-def fresh_domain_id() -> int:
-    """Return a domain id for one graph test, different from the test run's default."""
-    base = int(os.environ.get('ROS_DOMAIN_ID', '0'))
-    lo, hi = domain_range()
-    while True:
-        d = random.SystemRandom().randint(lo, hi)
-        if d != base or lo == hi:
-            return d
 
 
 def start_bringup(log_dir: Path, *flags: str) -> tuple[subprocess.Popen, int]:

@@ -23,7 +23,7 @@ import pytest
 
 from tensegrity_mpc import ros_io as io
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 CFG = ROOT / 'config'
 
 # Build the node as its main() does, print the parameters asked for, end the spin.

@@ -21,7 +21,7 @@ from tensegrity_mpc.closed_loop import run_lockstep
 from tensegrity_mpc.experiments import GROUPS
 from tensegrity_mpc.runlog import RunLog
 
-REFERENCE = Path(__file__).parent / 'data' / 'paper_lockstep_metrics.json'
+REFERENCE = Path(__file__).parents[1] / 'data' / 'paper_lockstep_metrics.json'
 PAPER_RMSE = {'track_30s': 0.47, 'track_5s': 1.28, 'track_1s': 4.36}
 pytestmark = pytest.mark.slow
 

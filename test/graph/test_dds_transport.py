@@ -130,7 +130,7 @@ def test_the_rig_profile_is_filled_in_from_the_interface_and_the_peers(tmp_path)
 
 
 def test_the_profiles_are_installed_with_the_package():
-    setup = (Path(__file__).resolve().parent.parent / 'setup.py').read_text()
+    setup = (Path(__file__).resolve().parents[2] / 'setup.py').read_text()
     assert "glob('config/*')" in setup
     for name in ('fastdds_loopback.xml', 'fastdds_loopback_shm.xml', 'fastdds_rig.xml'):
         assert config_file(name).is_file()

@@ -20,7 +20,7 @@ import textwrap
 from graph_probe import fresh_domain_id
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 CLIENT = Path(os.environ.get('ROS2_CLIENT_HOME', Path.home() / '.cache' / 'ros2-client'))
 
 pytestmark = [pytest.mark.graph, pytest.mark.skipif(

@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 SOURCES = [p for d in ('tensegrity_mpc', 'tensegrity_hw', 'tensegrity_sim', 'test', 'bench',
                        'launch') for p in sorted((ROOT / d).rglob('*.py'))] + [ROOT / 'setup.py']
 

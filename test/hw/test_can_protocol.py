@@ -11,7 +11,7 @@ from tensegrity_hw.cia402 import Command, State
 from tensegrity_hw.sensor_board import SensorBoard
 from tensegrity_hw.units import EncoderUnits, LoadCellCalibration
 
-CONFIG = Path(__file__).resolve().parent.parent / 'config'
+CONFIG = Path(__file__).resolve().parents[2] / 'config'
 EDS = CONFIG / 'tensegrity_drive.eds'
 DBC = CONFIG / 'tensegrity_sensors.dbc'
 

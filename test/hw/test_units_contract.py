@@ -98,7 +98,7 @@ def test_every_description_of_the_command_names_the_pulley_shaft():
     # Before: "rad/s (motor shaft)" in doc/ARCHITECTURE.md and config/mpc.yaml, the pulley
     # in doc/plant.md and the code, a 19:1 gear between them: read literally, 19x apart.
     from pathlib import Path
-    root = Path(__file__).resolve().parent.parent
+    root = Path(__file__).resolve().parents[2]
     texts = {p: p.read_text() for pat in ('doc/*.md', 'config/*.yaml', 'README.md')
              for p in root.glob(pat)}
     for p, text in texts.items():
