@@ -12,7 +12,7 @@ Placeholders (the convention for what the markdown writes in capitals or bracket
 in the markdown         what runs
 ======================  =============================================================
 ``[--record]`` etc.     the option is given (``[X]`` -> ``X``)
-``BAG [BAG...]``        two finished bags (synthetic, test/bagtools.py)
+``BAG [BAG...]``        two finished bags (synthetic, test/helpers/bagtools.py)
 ``[--label LABEL ...]`` ``--label first --label second`` (one label per bag)
 ``BAG``                 a bag whose recorder was killed -9 (unfinished, no metadata.yaml)
 ``OUT``, ``DIR``        a new directory in the test's scratch directory
@@ -56,8 +56,8 @@ NOT_RUN = {
     "make test TEST_ARGS='-m install'": 'this layer itself',
     'make demo': "README's `tensegrity-experiment paper --record` (run below) in a fresh venv",
     'make bench': 'the benchmarks (about 7 minutes, under a lock of their own); the quick form '
-                  'is test/test_bench.py',
-    'make bench BENCH_ARGS=--quick': 'test/test_bench.py runs exactly this',
+                  'is test/graph/test_bench.py',
+    'make bench BENCH_ARGS=--quick': 'test/graph/test_bench.py runs exactly this',
     '.venv/bin/python -m bench.mpc_step --record': 'rewrites bench/results (a benchmark)',
     '.venv/bin/python -m bench.loop_latency --duration 60 --executors single events --hog both':
         'a 60 s x 4 benchmark with a CPU hog',
@@ -70,18 +70,19 @@ NOT_RUN = {
                                                                       'can0',
     'ros2 run tensegrity_mpc hw_interface --ros-args -r __ns:=/tensegrity -p autostart:=true '
     '-p emulate_devices:=false -p interface:=socketcan -p channel:=can0 &':
-        'the rig PC of the two-computer setup (can0, enp3s0); test/test_dds_netns.py runs '
+        'the rig PC of the two-computer setup (can0, enp3s0); test/graph/test_dds_netns.py runs '
         'this split in network namespaces with plant_sim in place of hw_interface',
     'ros2 run tensegrity_mpc tension_loop --ros-args -r __ns:=/tensegrity':
-        'the rig PC of the two-computer setup (test/test_dds_netns.py)',
+        'the rig PC of the two-computer setup (test/graph/test_dds_netns.py)',
     'ros2 run tensegrity_mpc mpc_controller --ros-args -r __ns:=/tensegrity &':
-        'the operator PC of the two-computer setup (test/test_dds_netns.py)',
+        'the operator PC of the two-computer setup (test/graph/test_dds_netns.py)',
     '.venv/bin/tensegrity-experiment sweep paper --seeds 0-19 --out /tmp/sweep20':
         "issue 15's 20-seed acceptance (160 runs, 2 min on 2 cores); the README's next sweep "
         'command runs the same tool on 50 runs',
     '.venv/bin/tensegrity-experiment identify --record --out runs/id':
         'issue 16 open: the graph identification is not yet reliable on this machine (its fit '
-        'refuses runs that lost samples); test/test_identify.py covers the experiment and fit',
+        'refuses runs that lost samples); test/unit/test_identify.py covers the experiment '
+        'and fit',
     '.venv/bin/tensegrity-identify runs/id/bags/identify --sim-drive-gains 0 --out runs/id/fit':
         'needs the bag of the identify run above (issue 16 open)',
     '.venv/bin/tensegrity-experiment paper --lockstep --params-file config/mechanism.yaml '
