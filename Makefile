@@ -30,6 +30,7 @@ $(STAMP): requirements.txt setup.py package.xml
 demo: $(STAMP)
 	ROS_DOMAIN_ID=$${ROS_DOMAIN_ID:-$$(( RANDOM % 200 + 10 ))} $(VENV)/bin/tensegrity-experiment paper $(if $(findstring --lockstep,$(DEMO_ARGS)),,--record) $(DEMO_ARGS)
 
+# Every layer of test/; one of them: make test TEST_ARGS='-m unit' (test/README.md).
 test: $(STAMP)
 	$(PY) -m pytest $(TEST_ARGS)
 
