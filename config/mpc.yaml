@@ -46,11 +46,13 @@
       tracking:
         q_diag: [1.0e-3, 1.0e-3, 8.0e+4, 1.0e-3, 1.0e-3, 50.0]
         r_diag: [9.0e+8, 9.0e+8]
-      # Q_theta 2.1e5. 1e6 gave track_1s 0.63-0.81 deg over 20 seeds in lockstep (issue 15),
-      # but through hw_interface (one sample more transport delay, as on the rig) track_5s
-      # oscillated to 1.1 deg RMSE (0.38 with 2.1e5): not robust to the delay a rig has.
+      # Q_theta 5e5 (issue 15): track_1s torque 0.75-0.93 deg over 20 seeds in lockstep
+      # (2.1e5: 0.90-1.18). With one sample of transport delay (--vary delay=1, what
+      # hw_interface adds) track_5s is 0.25-0.27 deg on seeds 0 and 10 (2.1e5: 0.30-0.33);
+      # 7e5 gives 0.54 and 1e6 oscillates (1.1 deg, also through hw_interface), so 5e5 is
+      # the highest of the three that keeps that margin.
       tracking_fast:
-        q_diag: [1.0e-3, 1.0e-3, 2.1e+5, 1.0e-3, 1.0e-3, 8.0]
+        q_diag: [1.0e-3, 1.0e-3, 5.0e+5, 1.0e-3, 1.0e-3, 8.0]
         r_diag: [9.0e+8, 9.0e+8]
       stiffness:
         q_diag: [7.2e+5, 7.2e+5, 8.0e+4, 1.0, 1.0, 1.0e-3]
