@@ -56,16 +56,22 @@ def test_proportional_drive_starts_without_integrator_torque():
 
 
 # Known gap: a gap of 140 ms at 0.6 s (just past the trajectory's peak speed, 1.7 rad/s)
-# leaves the end effector 7 deg behind a reference still moving fast; catching up dips
-# cable 2 to 3.41 N (band 3.5 N) on both kinds of drive. 70 ms there: 3.53-3.57 N.
-_DIP = pytest.mark.xfail(strict=True, reason='cable 2 dips to 3.41 N (band 3.5 N), see README')
-# Issue 15 is open: these held with tracking_fast Q_theta 1e6, which is not shipped because it
-# oscillates with the transport delay of the hardware path (README, "Results against the
-# paper"); with 2.1e5 they miss the issue's bar by a little. Strict: a fix shows here.
-_OPEN15 = pytest.mark.xfail(strict=True, reason='issue 15 open: holds only with tracking_fast '
-                            'Q_theta 1e6, not shipped (not robust to the rig path delay)')
+# leaves the end effector 7 deg behind a reference still moving fast; catching up after it
+# dips cable 2 to 3.39-3.40 N (band 3.5 N) on both kinds of drive. tension_loop.yield_band
+# 0.2 N removes that dip (3.48 / 3.53 N) but lets cables go slack under the combined faults
+# of test_faults_limits.py, so it stays off (doc/mpc.md).
+_DIP = pytest.mark.xfail(strict=True, reason='cable 2 dips to 3.39 N (band 3.5 N) catching up '
+                         'after the gap, see doc/mpc.md')
+# 70 ms (and 140 ms) at 0.6 s on a proportional-only drive: cable 2 reads 3.48 N at the first
+# sample after the gap, 0.672 s. The dip happens inside the gap, after the watchdog zeroed
+# the command (0.644 s): the end effector keeps moving at ~60 deg/s and a drive without
+# integral action does not hold its cable at zero velocity. No sample reaches the controller
+# in that time, so no controller change after the gap can lift it; only more distance from
+# the 4 N limit before the gap (cable 2 runs at 4.1-4.2 N there) could.
+_IN_GAP = pytest.mark.xfail(strict=True, reason='cable 2 dips to 3.48 N inside the gap, where '
+                            'no sample reaches the controller (proportional-only drive)')
 GAP_CASES = [pytest.param(at, ms, ic, marks=_DIP if (at, ms) == (0.6, 140.0) else
-                          _OPEN15 if (at, ms) == (0.6, 70.0) else ())
+                          _IN_GAP if (at, ms, ic) == (0.6, 70.0, 0.0) else ())
              for at in (0.6, 1.65) for ms in (35.0, 70.0, 140.0) for ic in (0.0, 100.0)]
 
 
@@ -108,7 +114,7 @@ def test_velocity_formulation_recovers_from_a_measurement_gap(gap_ms):
     assert BAND[0] <= m['tension_min_n'] and m['tension_max_n'] <= BAND[1]
 
 
-@pytest.mark.parametrize('seed', [pytest.param(1, marks=_OPEN15), pytest.param(10, marks=_OPEN15)])
+@pytest.mark.parametrize('seed', [1, 10])
 def test_torque_formulation_reaches_45_deg_on_seeds_whose_load_cells_empty_the_band(seed):
     """Seeds 1 and 10 read cable 1 high or cable 2 low by about the band's width at 45 deg."""
     m = metrics.compute(run_lockstep('track_1s', seed=seed, formulation='torque'))
@@ -157,3 +163,16 @@ def test_a_start_outside_the_feasible_range_is_brought_back(formulation, integra
     assert abs(math.degrees(log.data['theta_true'][-1]) - 45.0) <= STATIC
     assert m['static_err_deg'] <= STATIC
     assert BAND[0] <= m['tension_min_n'] and m['tension_max_n'] <= BAND[1]
+
+
+def test_tracking_fast_holds_with_one_sample_of_transport_delay():
+    """hw_interface adds one sample of delay; the weights must not oscillate with it.
+
+    Q_theta 1e6 met the 20-seed track_1s bar in lockstep but gave 1.09 deg here (1.13 deg
+    through hw_interface and the emulated CAN rig, test_graph_hw.py), 7e5 0.54 deg; 5e5
+    0.25 deg, 2.1e5 0.30 deg.
+    """
+    m = metrics.compute(run_lockstep('track_5s', seed=0, formulation='torque',
+                                     variation={'delay': 1}))
+    assert m['rmse_deg'] <= 0.4
+    assert m['static_err_deg'] <= STATIC
