@@ -73,6 +73,9 @@ class TensionControlConfig:
     recovery_gap_cycles: float = 4.0
     sensor_tolerance: float = 0.0         # N the set-points may pass the limits (mpc.py)
     yield_band: float = 1e9               # N beyond a limit set-point the loop still yields
+    # N below a lower-limit set-point the loop still yields; a reading further below is a
+    # cable sagging towards slack, wound back in (issue 15: catching up after a gap)
+    yield_band_low: float = 1e9
 
     def __post_init__(self) -> None:
         for name, lo, strict in (('kp', 0.0, True), ('ki', 0.0, False),
@@ -84,7 +87,8 @@ class TensionControlConfig:
                                  ('tau_min', 0.0, True), ('tau_max', 0.0, True),
                                  ('recovery_time', 0.0, False),
                                  ('recovery_gap_cycles', 1.0, False),
-                                 ('sensor_tolerance', 0.0, False), ('yield_band', 0.0, False)):
+                                 ('sensor_tolerance', 0.0, False), ('yield_band', 0.0, False),
+                                 ('yield_band_low', 0.0, False)):
             object.__setattr__(self, name, _num(name, getattr(self, name), lo, strict))
         if self.tau_min >= self.tau_max:
             raise ConfigError(f'tension_loop: tau_min ({self.tau_min}) must be < tau_max '
@@ -100,7 +104,7 @@ class TensionControlConfig:
         """Build from ``load_params('tension_loop')``; k and R come from ``mechanism``."""
         known = ('kp', 'ki', 'feedforward', 'max_motor_velocity', 'max_motor_acceleration',
                  'antiwindup_gain', 'yield_at_limits', 'recovery_time', 'recovery_gap_cycles',
-                 'sensor_tolerance', 'yield_band')
+                 'sensor_tolerance', 'yield_band', 'yield_band_low')
         kw = {k: params[k] for k in known if k in params}
         mech = MechanismParams.from_dict(params.get('mechanism') or {})
         lim = params.get('limits') or {}
@@ -204,14 +208,19 @@ class TensionController:
             eps = 1e-6 * cfg.tau_max
             tol = cfg.sensor_tolerance
             hi, lo = cfg.tau_max + tol - eps, cfg.tau_min - tol + eps
+            # Only so far below the lower limit, though: a cable sagging further is on its
+            # way to slack (after a gap, catching up), and winding it in restores the
+            # spring. Above the upper limit the yield stays whole (yield_band): servoing
+            # that cable back let the combined faults of test_faults_limits slacken cables.
             yb = cfg.yield_band
+            ybl = min(yb, cfg.yield_band_low)
             if s0 >= hi and s0 < m0 < s0 + yb:            # would unwind
                 r0, e0 = max(r0, 0.0), 0.0
-            elif s0 <= lo and s0 - yb < m0 < s0:          # would wind in
+            elif s0 <= lo and s0 - ybl < m0 < s0:         # would wind in
                 r0, e0 = min(r0, 0.0), 0.0
             if s1 >= hi and s1 < m1 < s1 + yb:
                 r1, e1 = max(r1, 0.0), 0.0
-            elif s1 <= lo and s1 - yb < m1 < s1:
+            elif s1 <= lo and s1 - ybl < m1 < s1:
                 r1, e1 = min(r1, 0.0), 0.0
         out = self._limit(np.array([r0, r1]))
         # Back-calculation: while a limit cuts the output, bleed the integrator towards

@@ -55,23 +55,23 @@ def test_proportional_drive_starts_without_integrator_torque():
     assert np.all(_plant(100.0).drive_integrators > 0.0)
 
 
-# Known gap: a gap of 140 ms at 0.6 s (just past the trajectory's peak speed, 1.7 rad/s)
-# leaves the end effector 7 deg behind a reference still moving fast; catching up after it
-# dips cable 2 to 3.39-3.40 N (band 3.5 N) on both kinds of drive. tension_loop.yield_band
-# 0.2 N removes that dip (3.48 / 3.53 N) but lets cables go slack under the combined faults
-# of test_faults_limits.py, so it stays off (doc/mpc.md).
-_DIP = pytest.mark.xfail(strict=True, reason='cable 2 dips to 3.39 N (band 3.5 N) catching up '
-                         'after the gap, see doc/mpc.md')
-# 70 ms (and 140 ms) at 0.6 s on a proportional-only drive: cable 2 reads 3.48 N at the first
-# sample after the gap, 0.672 s. The dip happens inside the gap, after the watchdog zeroed
-# the command (0.644 s): the end effector keeps moving at ~60 deg/s and a drive without
-# integral action does not hold its cable at zero velocity. No sample reaches the controller
-# in that time, so no controller change after the gap can lift it; only more distance from
-# the 4 N limit before the gap (cable 2 runs at 4.1-4.2 N there) could.
+# A gap of 140 ms at 0.6 s (just past the trajectory's peak speed, 1.7 rad/s) leaves the end
+# effector 7 deg behind a reference still moving fast; catching up after it dipped cable 2
+# to 3.39-3.40 N (band 3.5 N) while the tension loop yielded at the 4 N set-point.
+# tension_loop.yield_band_low (0.2 N) winds such a cable in: 3.53 N on an integral drive.
+#
+# Left open, 70 and 140 ms at 0.6 s on a proportional-only drive: cable 2 reads 3.48 N at
+# 0.672 s (70 ms: the first sample after the gap; 140 ms: still inside it, logged only). The
+# dip happens inside the gap,
+# after the watchdog zeroed the command (0.644 s): the end effector keeps moving at
+# ~60 deg/s and a drive without integral action does not hold its cable at zero velocity.
+# No sample reaches the controller in that time, so no controller change after the gap can
+# lift it; only more distance from the 4 N limit before the gap (cable 2 runs at 4.1-4.2 N
+# there) could.
 _IN_GAP = pytest.mark.xfail(strict=True, reason='cable 2 dips to 3.48 N inside the gap, where '
                             'no sample reaches the controller (proportional-only drive)')
-GAP_CASES = [pytest.param(at, ms, ic, marks=_DIP if (at, ms) == (0.6, 140.0) else
-                          _IN_GAP if (at, ms, ic) == (0.6, 70.0, 0.0) else ())
+GAP_CASES = [pytest.param(at, ms, ic, marks=_IN_GAP if (at, ic) == (0.6, 0.0) and ms >= 70.0
+                          else ())
              for at in (0.6, 1.65) for ms in (35.0, 70.0, 140.0) for ic in (0.0, 100.0)]
 
 

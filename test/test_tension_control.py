@@ -198,3 +198,26 @@ def test_a_late_command_is_computed_with_the_gains_divided_by_its_delay():
         assert np.array_equal(plain.step(sp, meas), on_time.step(sp, meas, delay_periods=1))
         assert np.allclose(late.step(sp, meas, delay_periods=3), third.step(sp, meas),
                            rtol=1e-12)
+
+
+def test_a_cable_sagging_far_below_a_lower_limit_set_point_is_wound_in():
+    """yield_band_low: at tau_min the loop yields only within the band, then winds in.
+
+    A reading further below is a cable heading for slack. The upper limit still yields
+    however far the reading passes it (servoing it back slackened cables under combined
+    faults, test_faults_limits.py).
+    """
+    cfg = TensionControlConfig(yield_band_low=0.2)
+    near, far, high = (TensionController(cfg, TS) for _ in range(3))
+    for _ in range(10):
+        v_near = near.step([4.0, 6.0], [3.9, 6.0])      # 0.1 N below: yields
+        v_far = far.step([4.0, 6.0], [3.6, 6.0])        # 0.4 N below: winds in
+        v_high = high.step([10.0, 6.0], [10.8, 6.0])    # 0.8 N above the upper limit
+    assert v_near[0] == 0.0 and near.integral[0] == 0.0
+    assert v_far[0] > 0.5                                # pulls the tension back up
+    assert v_high[0] == 0.0                              # the upper limit yields whole
+    # default (off): the lower limit yields however far the reading sags, as before
+    off = TensionController(TensionControlConfig(), TS)
+    assert off.step([4.0, 6.0], [3.0, 6.0])[0] == 0.0
+    with pytest.raises(ConfigError):
+        TensionControlConfig(yield_band_low=-0.1)
