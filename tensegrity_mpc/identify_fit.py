@@ -392,7 +392,9 @@ def _motor_regressors(rec: Record, i: int, I_m: float, C_v: float, kp: float, ki
         cmd = np.concatenate([np.zeros(delay), cmd[:-delay]])
     up_cmd = np.repeat(cmd, _UP)
     tt = np.arange(n * _UP) / _UP
-    up_tau = R * np.interp(tt, np.arange(n), rec.tau[:, i])
+    # The filters below hold each substep's input over the substep (ZOH): hold the value at
+    # the substep's middle, not at its start, or the load acts half a substep late.
+    up_tau = R * np.interp(tt + 0.5 / _UP, np.arange(n), rec.tau[:, i])
     den = [I_m, kp + C_v, ki]
     b_c, a_c = _discrete([kp, ki], np.polymul(den, [1.0, 0.0]), h)
     b_l, a_l = _discrete([1.0], den, h)
@@ -403,10 +405,15 @@ def _motor_regressors(rec: Record, i: int, I_m: float, C_v: float, kp: float, ki
     w_cmd = scipy.signal.lfilter(b_w, a_w, up_cmd)
     w_load = scipy.signal.lfilter(b_v, a_v, inv_g * up_tau)
     w = w_cmd - w_load
+
+    def friction(w):
+        # friction over a substep at the velocity in its middle: evaluated at the substep's
+        # start it would act half a substep late, and near a reversal (slope C_c / v_s,
+        # ~0.1 N m s/rad, 100 x C_v) that lag reads as inertia: I_m + C_c / v_s * h / 2
+        return np.tanh(0.5 * (w + np.append(w[1:], w[-1])) / vs)
     for _ in range(passes if cc else 1):
-        f = np.tanh(w / vs)
-        w = w_cmd - w_load - cc * scipy.signal.lfilter(b_v, a_v, f)
-    y_f = scipy.signal.lfilter(b_l, a_l, np.tanh(w / vs))
+        w = w_cmd - w_load - cc * scipy.signal.lfilter(b_v, a_v, friction(w))
+    y_f = scipy.signal.lfilter(b_l, a_l, friction(w))
     idx = np.arange(n) * _UP          # sample k is at substep k * _UP
     return y_cmd[idx], y_tau[idx], y_f[idx]
 

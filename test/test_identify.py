@@ -380,3 +380,63 @@ def test_lockstep_applies_the_hw_interface_load_cell_calibration_of_a_parameter_
     assert build_stack(0, params_files=shipped).load_cells is None
     off, gain = build_stack(0, params_files=shipped + [str(f)]).load_cells
     assert off.tolist() == [0.1, -0.2] and gain.tolist() == [0.99, 1.01]
+
+
+def _motor_only(seconds=30.0, seed=3, vs=0.05):
+    """Pulley angles of two PI-driven motors with Coulomb friction, exact (no quantisation).
+
+    The command reverses often (a slow sine through zero plus random steps), so the motors
+    spend much of the time where friction is steep (C_c / v_s ~ 0.1 N m s/rad, 100 x C_v).
+    RK4 at 0.25 ms on eq. (9) with the PI loop; the tension is a slow measured input.
+    """
+    rng = np.random.default_rng(seed)
+    Im, Cv, kp, ki, R = TRUE['I_m'], TRUE['C_v'], TRUE['kp'], TRUE['ki'], P.R
+    n = int(seconds / TS)
+    t = np.arange(n) * TS
+    cmd = 0.4 * np.column_stack([np.sin(2 * math.pi * 0.3 * t), np.cos(2 * math.pi * 0.23 * t)])
+    cmd += np.repeat(rng.normal(0.0, 0.1, (n // 20 + 1, 2)), 20, axis=0)[:n]
+    tau = np.column_stack([6.0 + 0.5 * np.sin(2 * math.pi * 0.1 * t),
+                           7.0 + 0.5 * np.cos(2 * math.pi * 0.13 * t)])
+    sub = 28
+    h = TS / sub
+    rho = np.zeros((n, 2))
+    for i in range(2):
+        cc = TRUE['cc'][i]
+
+        def f(w, z, c, load, cc=cc):
+            e = c - w
+            return (kp * e + z - Cv * w - R * load - cc * math.tanh(w / vs)) / Im, ki * e
+        a, w, z = 0.0, 0.0, R * tau[0, i]
+        for k in range(n):
+            rho[k, i] = R * a
+            c = cmd[k, i]
+            t0, t1 = tau[k, i], tau[min(k + 1, n - 1), i]
+            for j in range(sub):
+                la, lm, lb = (t0 + (t1 - t0) * (j + s) / sub for s in (0.0, 0.5, 1.0))
+                k1 = f(w, z, c, la)
+                k2 = f(w + 0.5 * h * k1[0], z + 0.5 * h * k1[1], c, lm)
+                k3 = f(w + 0.5 * h * k2[0], z + 0.5 * h * k2[1], c, lm)
+                k4 = f(w + h * k3[0], z + h * k3[1], c, lb)
+                a += h / 6 * (w + 2 * (w + 0.5 * h * k1[0]) + 2 * (w + 0.5 * h * k2[0])
+                              + w + h * k3[0])
+                w += h / 6 * (k1[0] + 2 * (k2[0] + k3[0]) + k4[0])
+                z += h / 6 * (k1[1] + 2 * (k2[1] + k3[1]) + k4[1])
+    return F.Record('motors', TS, t, np.full(n, math.pi / 2), rho, tau, cmd)
+
+
+def test_motor_block_is_unbiased_where_friction_is_steep():
+    """Exact data, true drive gains: the motor block must return the true I_m and C_v.
+
+    Friction evaluated at the start of each of the fit's 1 ms substeps acts half a substep
+    late; near a reversal (slope C_c / v_s) that lag reads as an inertia of C_c / v_s * h / 2
+    and I_m came out ~1-4 % high on the simulated plant (issue 16).
+    """
+    rec = _motor_only()
+    res = F.fit_motor([rec], _known(), P)
+    I_m = P.I_m * res['x'][0]
+    C_v = P.C_v * res['x'][1]
+    assert I_m == pytest.approx(TRUE['I_m'], rel=0.003)
+    assert C_v == pytest.approx(TRUE['C_v'], rel=0.05)
+    for i in (0, 1):
+        assert res['x'][2 + 2 * i] == pytest.approx(1.0, rel=1e-3)          # 1 / g
+        assert res['x'][3 + 2 * i] == pytest.approx(TRUE['cc'][i], rel=0.02)
