@@ -32,7 +32,8 @@ from tensegrity_mpc import identify_fit as F
 from tensegrity_mpc import model as M
 
 EXIT_REFUSED = 3
-MAX_LOST_SAMPLES = 0.02   # share of a bag's samples that may be missing
+MAX_LOST_SAMPLES = 0.10   # share of a bag's samples that may be missing
+MIN_USABLE_SHARE = 0.5    # share of a bag's rows left once the windows after gaps are skipped
 GAP_SETTLE_S = 0.5        # s after a lost sample left out of the residuals
 PARAMS_FILE = 'identified.yaml'
 # Plausibility: identified / nominal must lie in these bands (a rig built to the drawing is
@@ -119,18 +120,26 @@ def record_from_bag(path: Path) -> F.Record:
     cmd[ok] = vals[j[ok]]
     lost = 1.0 - float(np.mean(valid))
     gaps = int(np.count_nonzero(np.diff(slot) > 1))
-    if lost > MAX_LOST_SAMPLES:
+    # The bar model is driven through a gap by interpolated cables: leave out what follows
+    # (half a second; two after a gap of more than 3 samples, where a cable step may have
+    # been lost), the windows around the gaps, not the run.
+    after = np.zeros(n, dtype=bool)
+    starts = slot[1:][np.diff(slot) > 1]
+    lens = np.diff(slot)[np.diff(slot) > 1] - 1
+    for k, m in zip(starts, lens, strict=True):
+        settle = GAP_SETTLE_S if m <= 3 else 4 * GAP_SETTLE_S
+        after[k:k + int(round(settle / ts))] = True
+    valid &= ~after
+    usable = float(np.mean(valid))
+    if lost > MAX_LOST_SAMPLES or usable < MIN_USABLE_SHARE:
         raise F.IdentificationError(
             f'{path}: {100 * lost:.1f} % of the samples are missing ({gaps} gaps; the graph '
             'did not keep real time: plant_sim steps through a stall without publishing, '
             "see its late_ticks in /diagnostics). Between lost samples the cables' motion "
-            f'is unknown and the bar model cannot follow; at most {100 * MAX_LOST_SAMPLES:g} '
-            '% may be missing. Record again on a less loaded machine (or use --lockstep)')
-    # the bar model is driven through a gap by interpolated cables: leave out what follows
-    after = np.zeros(n, dtype=bool)
-    for k in slot[1:][np.diff(slot) > 1]:
-        after[k:k + int(round(GAP_SETTLE_S / ts))] = True
-    valid &= ~after
+            'is unknown and the bar model cannot follow, so the settling time after each '
+            f'gap is left out: {100 * usable:.0f} % of the run remains, at least '
+            f'{100 * MIN_USABLE_SHARE:g} % is needed (and at most {100 * MAX_LOST_SAMPLES:g} '
+            '% missing). Record again on a less loaded machine (or use --lockstep)')
     return F.Record(f'{Path(path).name}', ts, grid * ts, theta, rho, tau_g, cmd, valid)
 
 

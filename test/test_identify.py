@@ -367,8 +367,36 @@ def test_a_bag_is_read_onto_the_sample_grid_with_lost_samples_marked(tmp_path):
 def test_a_bag_that_lost_many_samples_is_refused_with_the_reason(tmp_path):
     rec = _synthetic(TRUE, seconds=4.0)
     _write_bag(tmp_path / 'b', rec, set(range(10, len(rec), 20)))
-    with pytest.raises(F.IdentificationError, match=r'4.9 % of the samples are missing \(28 gaps'):
+    with pytest.raises(F.IdentificationError,
+                       match=r'4.9 % of the samples are missing \(28 gaps.* 2 % of the run '
+                             r'remains, at least 50 %'):
         ID.record_from_bag(tmp_path / 'b')
+
+
+def test_a_bag_with_a_few_gaps_is_fitted_without_the_windows_after_them(tmp_path, synthetic):
+    """A few gaps (a loaded graph) no longer refuse the bag.
+
+    3 % lost in 12 gaps of 2-45 samples: the fit skips the settling after each and still
+    meets the tolerances; before, any bag above 2 % was refused.
+    """
+    n = len(synthetic)
+    rng = np.random.default_rng(5)
+    drop = set()
+    for k, m in zip(np.linspace(600, n - 800, 12).astype(int),
+                    [2, 4, 45, 2, 5, 45, 2, 4, 45, 2, 45, 45], strict=True):
+        drop.update(range(int(k + rng.integers(0, 100)), int(k) + 100 + m)[:m])
+    assert len(drop) / n > 0.02
+    _write_bag(tmp_path / 'b', synthetic, drop)
+    got = ID.record_from_bag(tmp_path / 'b')
+    assert 0.5 < np.mean(got.valid) < 0.97
+    res = F.identify([got], _known(), P)
+    e = {k: x.value for k, x in res.estimates.items()}
+    assert e['k'] == pytest.approx(TRUE['k'], rel=0.005)
+    assert e['m'] == pytest.approx(TRUE['m'], rel=0.01)
+    assert e['I_m'] == pytest.approx(TRUE['I_m'], rel=0.03)
+    for i in (1, 2):
+        assert e[f'load_cell_gain_{i}'] == pytest.approx(TRUE['g'][i - 1], rel=0.003)
+        assert e[f'load_cell_offset_{i}'] == pytest.approx(TRUE['o'][i - 1], abs=0.02)
 
 
 def test_lockstep_applies_the_hw_interface_load_cell_calibration_of_a_parameter_file(tmp_path):
