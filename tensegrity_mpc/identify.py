@@ -145,6 +145,7 @@ def record_from_bag(path: Path) -> F.Record:
 
 def known_from_params(params_files: list[str] | None, anchor: str,
                       drive_gains: tuple[float, float] | None, mass: float | None,
+                      velocity_unit_rpm: float | None = None,
                       ) -> tuple[F.Known, M.MechanismParams, M.TensionLimits]:
     """Geometry, sensor resolutions and the drive from the parameter files."""
     from tensegrity_mpc.config import load_params, mechanism_from_params
@@ -162,7 +163,10 @@ def known_from_params(params_files: list[str] | None, anchor: str,
         drive_kp=drive_gains[0] if drive_gains else None,
         drive_ki=drive_gains[1] if drive_gains else None,
         bandwidth=float(drive.get('bandwidth', 400.0)),
-        integral_corner=float(drive.get('integral_corner', 100.0)), mass=mass)
+        integral_corner=float(drive.get('integral_corner', 100.0)), mass=mass,
+        # a drive on CAN gets the command in integer velocity units (motor rpm), rounded
+        command_step=(velocity_unit_rpm * 2 * math.pi / 60.0
+                      / float(sens.get('gear_ratio', 19.0))) if velocity_unit_rpm else 0.0)
     return known, nominal, limits
 
 
@@ -367,7 +371,8 @@ def write_figures(res: F.FitResult, train: list[F.Record], held: list[F.Record],
     for i in range(2):
         y_cmd, y_tau, y_f = F._motor_regressors(rec_m, i, I_m, C_v, kp, ki, known.R,
                                                 known.friction_velocity, m['delay'],
-                                                mx[2 + 2 * i], v[f'coulomb_{i + 1}'])
+                                                mx[2 + 2 * i], v[f'coulomb_{i + 1}'],
+                                                cmd_step=known.command_step)
         alpha = r.rho[:, i] / known.R
         # the pulley's lag behind the integrated command: what the drive's integrator holds
         lag_meas = y_cmd - alpha
@@ -447,9 +452,11 @@ def report_text(res: F.FitResult, nominal: M.MechanismParams, known: F.Known,
 def run(paths: list[Path], out: Path, *, anchor: str = 'drive',
         drive_gains: tuple[float, float] | None = None, mass: float | None = None,
         params_files: list[str] | None = None, holdout: float = 0.25,
-        experiment: str | None = 'identify', quiet: bool = False) -> int:
+        experiment: str | None = 'identify', quiet: bool = False,
+        velocity_unit_rpm: float | None = None) -> int:
     """Fit, validate, write; return the exit status (0 written, 3 refused)."""
-    known, nominal, limits = known_from_params(params_files, anchor, drive_gains, mass)
+    known, nominal, limits = known_from_params(params_files, anchor, drive_gains, mass,
+                                               velocity_unit_rpm)
     records = load_records(paths, experiment)
     train, held = [], []
     for r in records:
@@ -524,6 +531,11 @@ def _parser() -> argparse.ArgumentParser:
                     help='share of each run kept out of the fit for validation (default 0.25)')
     ap.add_argument('--experiment', default='identify',
                     help='run name to take from files holding several (default identify)')
+    ap.add_argument('--drive-velocity-unit', type=float, default=None, metavar='RPM',
+                    help="a bag from drives on CAN: the drive's velocity unit in motor rpm "
+                         '(config/hw.yaml units.velocity_unit_rpm, 1.0 shipped); the drive '
+                         'rounds each command to it and the fit does the same (default: '
+                         'commands applied as sent, plant_sim)')
     ap.add_argument('--quiet', action='store_true')
     return ap
 
@@ -547,7 +559,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return run(args.paths, args.out, anchor=args.anchor, drive_gains=gains, mass=args.mass,
                    params_files=args.params_file, holdout=args.holdout,
-                   experiment=args.experiment, quiet=args.quiet)
+                   experiment=args.experiment, quiet=args.quiet,
+                   velocity_unit_rpm=args.drive_velocity_unit)
     except (F.IdentificationError, ValueError, OSError) as exc:
         print(f'tensegrity-identify: {exc}', file=sys.stderr)
         return 2

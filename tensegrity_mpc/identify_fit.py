@@ -119,6 +119,7 @@ class Known:
     drive_kp: float | None = None    # N m s/rad at the pulley (anchor drive)
     drive_ki: float | None = None    # N m/rad at the pulley (anchor drive)
     bandwidth: float = 400.0         # drive loop shape kp / I_m (anchors other than drive)
+    command_step: float = 0.0        # pulley rad/s per drive velocity unit (0: as sent)
     integral_corner: float = 100.0   # ki / kp
     mass: float | None = None        # kg, one bar (anchor mass)
 
@@ -376,7 +377,8 @@ def _discrete(num, den, h):
 
 def _motor_regressors(rec: Record, i: int, I_m: float, C_v: float, kp: float, ki: float,
                       R: float, vs: float, delay: int, inv_g: float = 1.0, cc: float = 0.0,
-                      passes: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                      passes: int = 3, cmd_step: float = 0.0,
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Responses of the pulley angle to the command, the load-cell reading and friction.
 
     Returns ``(y_cmd, y_tau, y_f)`` at the samples, so that the model is
@@ -388,9 +390,14 @@ def _motor_regressors(rec: Record, i: int, I_m: float, C_v: float, kp: float, ki
     h = rec.ts / _UP
     n = len(rec)
     cmd = rec.cmd[:, i]
-    if delay:
-        cmd = np.concatenate([np.zeros(delay), cmd[:-delay]])
+    if cmd_step > 0.0:
+        # the drive gets the command in its velocity unit (an integer): 1 motor rpm is
+        # 5.5e-3 rad/s at the pulley, whose rounding error the drive's integrator adds up
+        cmd = cmd_step * np.round(cmd / cmd_step)
     up_cmd = np.repeat(cmd, _UP)
+    shift = int(round(delay * _UP))     # delay in samples, resolved to substeps
+    if shift:
+        up_cmd = np.concatenate([np.zeros(shift), up_cmd[:-shift]])
     tt = np.arange(n * _UP) / _UP
     # The filters below hold each substep's input over the substep (ZOH): hold the value at
     # the substep's middle, not at its start, or the load acts half a substep late.
@@ -436,7 +443,8 @@ def _motor_design(recs, i, I_m, C_v, kp, ki, known, delay, skip, window_s, inv_g
     ys, As, base = [], [], 0
     for r in recs:
         y_cmd, y_tau, y_f = _motor_regressors(r, i, I_m, C_v, kp, ki, known.R,
-                                              known.friction_velocity, delay, inv_g, cc)
+                                              known.friction_velocity, delay, inv_g, cc,
+                                              cmd_step=known.command_step)
         alpha = r.rho[:, i] / known.R
         # one constant per window: a command the drive never got (a late sample on the
         # graph) shifts its integrator for good; windows keep that from biasing the record
@@ -495,6 +503,20 @@ def fit_motor(recs: list[Record], known: Known, nominal: M.MechanismParams,
         cost = float(sum(r @ r for r in res))
         if best is None or cost < best[0]:
             best = (cost, delay)
+    # On a rig the drive applies a command a fraction of a sample after it was sent (bus
+    # transfer, the drive's own cycle); at the loop's -200 rad/s poles 1 ms is 0.2 rad of
+    # phase, which the fit would read as inertia. Refine the delay to substeps (1 ms).
+    base = best[1]
+    for frac in (-3, -2, -1, 1, 2, 3):
+        cand = base + frac / _UP
+        if cand < 0.0:
+            continue
+        state['coef'] = [np.array([1.0, 0.0]), np.array([1.0, 0.0])]
+        for _ in range(2):
+            res, _, _ = solve(np.array([1.0, 1.0]), cand)
+        cost = float(sum(r @ r for r in res))
+        if cost < best[0]:
+            best = (cost, cand)
     delay = best[1]
     state['coef'] = [np.array([1.0, 0.0]), np.array([1.0, 0.0])]
     solve(np.array([1.0, 1.0]), delay)
@@ -540,7 +562,8 @@ def fit_motor(recs: list[Record], known: Known, nominal: M.MechanismParams,
     cov[1, 1] += spread[1] ** 2
     vec = np.array([x[0], x[1], coefs[0][0], coefs[0][1], coefs[1][0], coefs[1][1]])
     return {'names': ['I_rel', 'Cv_rel', 'h1', 'Cc1', 'h2', 'Cc2'], 'x': vec, 'cov': cov,
-            'delay': delay, 'absolute': absolute, 'per_motor': [v.tolist() for v in split],
+            'delay': round(float(delay), 4), 'absolute': absolute,
+            'per_motor': [v.tolist() for v in split],
             'rms_rad': [float(np.sqrt(np.mean((r * sig) ** 2))) for r in res]}
 
 

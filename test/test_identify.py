@@ -410,12 +410,14 @@ def test_lockstep_applies_the_hw_interface_load_cell_calibration_of_a_parameter_
     assert off.tolist() == [0.1, -0.2] and gain.tolist() == [0.99, 1.01]
 
 
-def _motor_only(seconds=30.0, seed=3, vs=0.05):
+def _motor_only(seconds=30.0, seed=3, vs=0.05, cmd_step=0.0):
     """Pulley angles of two PI-driven motors with Coulomb friction, exact (no quantisation).
 
     The command reverses often (a slow sine through zero plus random steps), so the motors
     spend much of the time where friction is steep (C_c / v_s ~ 0.1 N m s/rad, 100 x C_v).
     RK4 at 0.25 ms on eq. (9) with the PI loop; the tension is a slow measured input.
+    ``cmd_step``: the drives get the command rounded to it (a CAN drive's velocity unit);
+    the record keeps the command as sent.
     """
     rng = np.random.default_rng(seed)
     Im, Cv, kp, ki, R = TRUE['I_m'], TRUE['C_v'], TRUE['kp'], TRUE['ki'], P.R
@@ -437,7 +439,7 @@ def _motor_only(seconds=30.0, seed=3, vs=0.05):
         a, w, z = 0.0, 0.0, R * tau[0, i]
         for k in range(n):
             rho[k, i] = R * a
-            c = cmd[k, i]
+            c = cmd_step * round(cmd[k, i] / cmd_step) if cmd_step else cmd[k, i]
             t0, t1 = tau[k, i], tau[min(k + 1, n - 1), i]
             for j in range(sub):
                 la, lm, lb = (t0 + (t1 - t0) * (j + s) / sub for s in (0.0, 0.5, 1.0))
@@ -468,3 +470,18 @@ def test_motor_block_is_unbiased_where_friction_is_steep():
     for i in (0, 1):
         assert res['x'][2 + 2 * i] == pytest.approx(1.0, rel=1e-3)          # 1 / g
         assert res['x'][3 + 2 * i] == pytest.approx(TRUE['cc'][i], rel=0.02)
+
+
+def test_motor_block_rounds_the_commands_as_a_can_drive_does():
+    """A drive on CAN gets integer rpm: 1 motor rpm = 5.5e-3 rad/s at the pulley.
+
+    Its integrator adds up the rounding errors; told the unit (``--drive-velocity-unit``),
+    the fit rounds the recorded commands the same way and stays unbiased.
+    """
+    step = 2 * math.pi / 60.0 / 19.0
+    rec = _motor_only(cmd_step=step)
+    res = F.fit_motor([rec], _known(command_step=step), P)
+    assert P.I_m * res['x'][0] == pytest.approx(TRUE['I_m'], rel=0.003)
+    assert P.C_v * res['x'][1] == pytest.approx(TRUE['C_v'], rel=0.05)
+    blind = F.fit_motor([rec], _known(), P)
+    assert res['rms_rad'][0] < 0.5 * blind['rms_rad'][0]
