@@ -522,7 +522,15 @@ def fit_motor(recs: list[Record], known: Known, nominal: M.MechanismParams,
     solve(np.array([1.0, 1.0]), delay)
 
     def resid(x):
-        return np.concatenate(solve(x, delay, refresh=False)[0])
+        if not (x[0] > 0.05 and np.all(np.isfinite(x))):
+            return np.full(n_res, 1e6)     # no inertia: the model has no meaning there
+        with np.errstate(all='ignore'):
+            try:
+                r = np.concatenate(solve(x, delay, refresh=False)[0])
+            except np.linalg.LinAlgError:
+                return np.full(n_res, 1e6)
+        return r if np.all(np.isfinite(r)) else np.full(n_res, 1e6)
+    n_res = sum(g.size for g in solve(np.array([1.0, 1.0]), delay, refresh=False)[0])
 
     x = np.array([1.0, 1.0])
     for _ in range(3):   # the friction velocity depends on the coefficients: alternate
