@@ -118,6 +118,24 @@ def record_from_bag(path: Path) -> F.Record:
     j = np.searchsorted(ev, nxt, side='left') - 1
     ok = j >= 0
     cmd[ok] = vals[j[ok]]
+    # A stall: rows without a fresh command (the controller missed them; the drive held the
+    # last one or its watchdog stopped the motor, which the bag does not say). Leave them and
+    # the settling after out, and let the motor block restart its window constant there.
+    fresh = np.concatenate([[True], np.diff(j) > 0])
+    breaks = np.zeros(n, dtype=bool)
+    stalled = np.zeros(n, dtype=bool)
+    k = 1
+    while k < n:
+        if fresh[k]:
+            k += 1
+            continue
+        end = k
+        while end < n and not fresh[end]:
+            end += 1
+        stalled[k - 1:end + int(round(GAP_SETTLE_S / ts))] = True
+        if end < n:
+            breaks[end] = True
+        k = end
     lost = 1.0 - float(np.mean(valid))
     gaps = int(np.count_nonzero(np.diff(slot) > 1))
     # The bar model is driven through a gap by interpolated cables: leave out what follows
@@ -129,7 +147,7 @@ def record_from_bag(path: Path) -> F.Record:
     for k, m in zip(starts, lens, strict=True):
         settle = GAP_SETTLE_S if m <= 3 else 4 * GAP_SETTLE_S
         after[k:k + int(round(settle / ts))] = True
-    valid &= ~after
+    valid &= ~after & ~stalled
     usable = float(np.mean(valid))
     if lost > MAX_LOST_SAMPLES or usable < MIN_USABLE_SHARE:
         raise F.IdentificationError(
@@ -140,7 +158,7 @@ def record_from_bag(path: Path) -> F.Record:
             f'gap is left out: {100 * usable:.0f} % of the run remains, at least '
             f'{100 * MIN_USABLE_SHARE:g} % is needed (and at most {100 * MAX_LOST_SAMPLES:g} '
             '% missing). Record again on a less loaded machine (or use --lockstep)')
-    return F.Record(f'{Path(path).name}', ts, grid * ts, theta, rho, tau_g, cmd, valid)
+    return F.Record(f'{Path(path).name}', ts, grid * ts, theta, rho, tau_g, cmd, valid, breaks)
 
 
 def known_from_params(params_files: list[str] | None, anchor: str,

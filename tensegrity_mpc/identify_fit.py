@@ -64,11 +64,15 @@ class Record:
     cmd: np.ndarray        # (n, 2) pulley rad/s, command computed from sample k (held after)
     valid: np.ndarray | None = None   # (n,) rows measured (False: a sample the recorder lost,
     #                                   its inputs interpolated, left out of every residual)
+    breaks: np.ndarray | None = None  # (n,) True: a stall ended here (no command reached the
+    #                                   drive for a while): the motor block starts a new window
 
     def __post_init__(self) -> None:
         n = self.t.shape[0]
         if self.valid is None:
             object.__setattr__(self, 'valid', np.ones(n, dtype=bool))
+        if self.breaks is None:
+            object.__setattr__(self, 'breaks', np.zeros(n, dtype=bool))
         for name, a, shape in (('theta', self.theta, (n,)), ('rho', self.rho, (n, 2)),
                                ('tau', self.tau, (n, 2)), ('cmd', self.cmd, (n, 2))):
             if a.shape != shape:
@@ -81,7 +85,8 @@ class Record:
     def part(self, lo: int, hi: int, name: str | None = None) -> Record:
         """Rows lo..hi-1 as a record of their own (time kept)."""
         return Record(name or self.name, self.ts, self.t[lo:hi], self.theta[lo:hi],
-                      self.rho[lo:hi], self.tau[lo:hi], self.cmd[lo:hi], self.valid[lo:hi])
+                      self.rho[lo:hi], self.tau[lo:hi], self.cmd[lo:hi], self.valid[lo:hi],
+                      self.breaks[lo:hi])
 
     @classmethod
     def from_runlog(cls, log: Any, name: str | None = None) -> Record:
@@ -449,8 +454,10 @@ def _motor_design(recs, i, I_m, C_v, kp, ki, known, delay, skip, window_s, inv_g
         # one constant per window: a command the drive never got (a late sample on the
         # graph) shifts its integrator for good; windows keep that from biasing the record
         v = r.valid[skip:]
-        ids = _window_ids(len(r), r.ts, window_s)[skip:][v]
-        ids = ids - ids.min()
+        # and a new window after each stall: what the drive did then (held the last command,
+        # or its watchdog stopped it) is not recorded, and its integrator keeps the difference
+        ids = _window_ids(len(r), r.ts, window_s) * (len(r) + 1) + np.cumsum(r.breaks)
+        ids = np.unique(ids[skip:][v], return_inverse=True)[1]
         ys.append(_demean((alpha[skip:] - y_cmd[skip:])[v], ids))
         As.append(_demean(np.column_stack([-y_tau[skip:], -y_f[skip:]])[v], ids))
         base += int(ids.max()) + 1

@@ -326,7 +326,7 @@ def test_identification_on_the_simulated_plant(tmp_path, seed):
     assert 'Validation on held-out data' in (tmp_path / 'report.md').read_text()
 
 
-def _write_bag(path, rec, drop=()):
+def _write_bag(path, rec, drop=(), no_cmd=()):
     """Write rec as a recorder would: joint_states (stamped) and commands after them."""
     import bagtools as B
 
@@ -343,8 +343,9 @@ def _write_bag(path, rec, drop=()):
             w.write(f'{NAMESPACE}/joint_states', log_ns, B.ser(js))
         # the command answering sample k arrives 2 ms after it (also when the recorder
         # lost the sample: commands are reliable)
-        w.write(f'{NAMESPACE}/motor_velocity_command', log_ns + 2_000_000,
-                B.ser(B.array(rec.cmd[k])))
+        if k not in no_cmd:
+            w.write(f'{NAMESPACE}/motor_velocity_command', log_ns + 2_000_000,
+                    B.ser(B.array(rec.cmd[k])))
     w.close()
 
 
@@ -362,6 +363,25 @@ def test_a_bag_is_read_onto_the_sample_grid_with_lost_samples_marked(tmp_path):
     # lost rows and the half second after each gap are left out of the fit
     assert not got.valid[100] and not got.valid[101 + 50] and got.valid[101 + 80]
     assert not got.valid[300] and got.valid[299]
+
+
+def test_a_stall_without_commands_is_left_out_and_restarts_the_motor_window(tmp_path):
+    """A stall is left out and restarts the motor block's window constant.
+
+    Rows that got no fresh command (the controller stalled; the drive held or its watchdog
+    stopped, the bag does not say which) are left out with the settling after them.
+    """
+    rec = _synthetic(TRUE, seconds=4.0)
+    _write_bag(tmp_path / 'b', rec, no_cmd=set(range(200, 210)))
+    got = ID.record_from_bag(tmp_path / 'b')
+    assert got.valid[198] and not got.valid[199] and not got.valid[209]
+    assert not got.valid[210 + 60] and got.valid[210 + 80]
+    assert np.flatnonzero(got.breaks).tolist() == [210]
+    assert np.array_equal(got.cmd[200:210], np.repeat(rec.cmd[199:200], 10, axis=0))
+    # the motor block gives the stretch after the stall a constant of its own
+    y, A, nwin = F._motor_design([got], 0, TRUE['I_m'], TRUE['C_v'], TRUE['kp'], TRUE['ki'],
+                                 _known(), 0, 0, 6.0, 1.0, 0.0)
+    assert nwin == 2
 
 
 def test_a_bag_that_lost_many_samples_is_refused_with_the_reason(tmp_path):
