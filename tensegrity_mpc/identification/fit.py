@@ -64,11 +64,15 @@ class Record:
     cmd: np.ndarray        # (n, 2) pulley rad/s, command computed from sample k (held after)
     valid: np.ndarray | None = None   # (n,) rows measured (False: a sample the recorder lost,
     #                                   its inputs interpolated, left out of every residual)
+    breaks: np.ndarray | None = None  # (n,) True: a stall ended here (no command reached the
+    #                                   drive for a while): the motor block starts a new window
 
     def __post_init__(self) -> None:
         n = self.t.shape[0]
         if self.valid is None:
             object.__setattr__(self, 'valid', np.ones(n, dtype=bool))
+        if self.breaks is None:
+            object.__setattr__(self, 'breaks', np.zeros(n, dtype=bool))
         for name, a, shape in (('theta', self.theta, (n,)), ('rho', self.rho, (n, 2)),
                                ('tau', self.tau, (n, 2)), ('cmd', self.cmd, (n, 2))):
             if a.shape != shape:
@@ -81,7 +85,8 @@ class Record:
     def part(self, lo: int, hi: int, name: str | None = None) -> Record:
         """Rows lo..hi-1 as a record of their own (time kept)."""
         return Record(name or self.name, self.ts, self.t[lo:hi], self.theta[lo:hi],
-                      self.rho[lo:hi], self.tau[lo:hi], self.cmd[lo:hi], self.valid[lo:hi])
+                      self.rho[lo:hi], self.tau[lo:hi], self.cmd[lo:hi], self.valid[lo:hi],
+                      self.breaks[lo:hi])
 
     @classmethod
     def from_runlog(cls, log: Any, name: str | None = None) -> Record:
@@ -119,6 +124,7 @@ class Known:
     drive_kp: float | None = None    # N m s/rad at the pulley (anchor drive)
     drive_ki: float | None = None    # N m/rad at the pulley (anchor drive)
     bandwidth: float = 400.0         # drive loop shape kp / I_m (anchors other than drive)
+    command_step: float = 0.0        # pulley rad/s per drive velocity unit (0: as sent)
     integral_corner: float = 100.0   # ki / kp
     mass: float | None = None        # kg, one bar (anchor mass)
 
@@ -376,7 +382,8 @@ def _discrete(num, den, h):
 
 def _motor_regressors(rec: Record, i: int, I_m: float, C_v: float, kp: float, ki: float,
                       R: float, vs: float, delay: int, inv_g: float = 1.0, cc: float = 0.0,
-                      passes: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                      passes: int = 3, cmd_step: float = 0.0,
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Responses of the pulley angle to the command, the load-cell reading and friction.
 
     Returns ``(y_cmd, y_tau, y_f)`` at the samples, so that the model is
@@ -388,11 +395,18 @@ def _motor_regressors(rec: Record, i: int, I_m: float, C_v: float, kp: float, ki
     h = rec.ts / _UP
     n = len(rec)
     cmd = rec.cmd[:, i]
-    if delay:
-        cmd = np.concatenate([np.zeros(delay), cmd[:-delay]])
+    if cmd_step > 0.0:
+        # the drive gets the command in its velocity unit (an integer): 1 motor rpm is
+        # 5.5e-3 rad/s at the pulley, whose rounding error the drive's integrator adds up
+        cmd = cmd_step * np.round(cmd / cmd_step)
     up_cmd = np.repeat(cmd, _UP)
+    shift = int(round(delay * _UP))     # delay in samples, resolved to substeps
+    if shift:
+        up_cmd = np.concatenate([np.zeros(shift), up_cmd[:-shift]])
     tt = np.arange(n * _UP) / _UP
-    up_tau = R * np.interp(tt, np.arange(n), rec.tau[:, i])
+    # The filters below hold each substep's input over the substep (ZOH): hold the value at
+    # the substep's middle, not at its start, or the load acts half a substep late.
+    up_tau = R * np.interp(tt + 0.5 / _UP, np.arange(n), rec.tau[:, i])
     den = [I_m, kp + C_v, ki]
     b_c, a_c = _discrete([kp, ki], np.polymul(den, [1.0, 0.0]), h)
     b_l, a_l = _discrete([1.0], den, h)
@@ -403,10 +417,15 @@ def _motor_regressors(rec: Record, i: int, I_m: float, C_v: float, kp: float, ki
     w_cmd = scipy.signal.lfilter(b_w, a_w, up_cmd)
     w_load = scipy.signal.lfilter(b_v, a_v, inv_g * up_tau)
     w = w_cmd - w_load
+
+    def friction(w):
+        # friction over a substep at the velocity in its middle: evaluated at the substep's
+        # start it would act half a substep late, and near a reversal (slope C_c / v_s,
+        # ~0.1 N m s/rad, 100 x C_v) that lag reads as inertia: I_m + C_c / v_s * h / 2
+        return np.tanh(0.5 * (w + np.append(w[1:], w[-1])) / vs)
     for _ in range(passes if cc else 1):
-        f = np.tanh(w / vs)
-        w = w_cmd - w_load - cc * scipy.signal.lfilter(b_v, a_v, f)
-    y_f = scipy.signal.lfilter(b_l, a_l, np.tanh(w / vs))
+        w = w_cmd - w_load - cc * scipy.signal.lfilter(b_v, a_v, friction(w))
+    y_f = scipy.signal.lfilter(b_l, a_l, friction(w))
     idx = np.arange(n) * _UP          # sample k is at substep k * _UP
     return y_cmd[idx], y_tau[idx], y_f[idx]
 
@@ -429,13 +448,16 @@ def _motor_design(recs, i, I_m, C_v, kp, ki, known, delay, skip, window_s, inv_g
     ys, As, base = [], [], 0
     for r in recs:
         y_cmd, y_tau, y_f = _motor_regressors(r, i, I_m, C_v, kp, ki, known.R,
-                                              known.friction_velocity, delay, inv_g, cc)
+                                              known.friction_velocity, delay, inv_g, cc,
+                                              cmd_step=known.command_step)
         alpha = r.rho[:, i] / known.R
         # one constant per window: a command the drive never got (a late sample on the
         # graph) shifts its integrator for good; windows keep that from biasing the record
         v = r.valid[skip:]
-        ids = _window_ids(len(r), r.ts, window_s)[skip:][v]
-        ids = ids - ids.min()
+        # and a new window after each stall: what the drive did then (held the last command,
+        # or its watchdog stopped it) is not recorded, and its integrator keeps the difference
+        ids = _window_ids(len(r), r.ts, window_s) * (len(r) + 1) + np.cumsum(r.breaks)
+        ids = np.unique(ids[skip:][v], return_inverse=True)[1]
         ys.append(_demean((alpha[skip:] - y_cmd[skip:])[v], ids))
         As.append(_demean(np.column_stack([-y_tau[skip:], -y_f[skip:]])[v], ids))
         base += int(ids.max()) + 1
@@ -488,12 +510,34 @@ def fit_motor(recs: list[Record], known: Known, nominal: M.MechanismParams,
         cost = float(sum(r @ r for r in res))
         if best is None or cost < best[0]:
             best = (cost, delay)
+    # On a rig the drive applies a command a fraction of a sample after it was sent (bus
+    # transfer, the drive's own cycle); at the loop's -200 rad/s poles 1 ms is 0.2 rad of
+    # phase, which the fit would read as inertia. Refine the delay to substeps (1 ms).
+    base = best[1]
+    for frac in (-3, -2, -1, 1, 2, 3):
+        cand = base + frac / _UP
+        if cand < 0.0:
+            continue
+        state['coef'] = [np.array([1.0, 0.0]), np.array([1.0, 0.0])]
+        for _ in range(2):
+            res, _, _ = solve(np.array([1.0, 1.0]), cand)
+        cost = float(sum(r @ r for r in res))
+        if cost < best[0]:
+            best = (cost, cand)
     delay = best[1]
     state['coef'] = [np.array([1.0, 0.0]), np.array([1.0, 0.0])]
     solve(np.array([1.0, 1.0]), delay)
 
     def resid(x):
-        return np.concatenate(solve(x, delay, refresh=False)[0])
+        if not (x[0] > 0.05 and np.all(np.isfinite(x))):
+            return np.full(n_res, 1e6)     # no inertia: the model has no meaning there
+        with np.errstate(all='ignore'):
+            try:
+                r = np.concatenate(solve(x, delay, refresh=False)[0])
+            except np.linalg.LinAlgError:
+                return np.full(n_res, 1e6)
+        return r if np.all(np.isfinite(r)) else np.full(n_res, 1e6)
+    n_res = sum(g.size for g in solve(np.array([1.0, 1.0]), delay, refresh=False)[0])
 
     x = np.array([1.0, 1.0])
     for _ in range(3):   # the friction velocity depends on the coefficients: alternate
@@ -533,7 +577,8 @@ def fit_motor(recs: list[Record], known: Known, nominal: M.MechanismParams,
     cov[1, 1] += spread[1] ** 2
     vec = np.array([x[0], x[1], coefs[0][0], coefs[0][1], coefs[1][0], coefs[1][1]])
     return {'names': ['I_rel', 'Cv_rel', 'h1', 'Cc1', 'h2', 'Cc2'], 'x': vec, 'cov': cov,
-            'delay': delay, 'absolute': absolute, 'per_motor': [v.tolist() for v in split],
+            'delay': round(float(delay), 4), 'absolute': absolute,
+            'per_motor': [v.tolist() for v in split],
             'rms_rad': [float(np.sqrt(np.mean((r * sig) ** 2))) for r in res]}
 
 

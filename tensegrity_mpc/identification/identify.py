@@ -32,7 +32,8 @@ from tensegrity_mpc import model as M
 from tensegrity_mpc.identification import fit as F
 
 EXIT_REFUSED = 3
-MAX_LOST_SAMPLES = 0.02   # share of a bag's samples that may be missing
+MAX_LOST_SAMPLES = 0.10   # share of a bag's samples that may be missing
+MIN_USABLE_SHARE = 0.5    # share of a bag's rows left once the windows after gaps are skipped
 GAP_SETTLE_S = 0.5        # s after a lost sample left out of the residuals
 PARAMS_FILE = 'identified.yaml'
 # Plausibility: identified / nominal must lie in these bands (a rig built to the drawing is
@@ -117,25 +118,52 @@ def record_from_bag(path: Path) -> F.Record:
     j = np.searchsorted(ev, nxt, side='left') - 1
     ok = j >= 0
     cmd[ok] = vals[j[ok]]
+    # A stall: rows without a fresh command (the controller missed them; the drive held the
+    # last one or its watchdog stopped the motor, which the bag does not say). Leave them and
+    # the settling after out, and let the motor block restart its window constant there.
+    fresh = np.concatenate([[True], np.diff(j) > 0])
+    breaks = np.zeros(n, dtype=bool)
+    stalled = np.zeros(n, dtype=bool)
+    k = 1
+    while k < n:
+        if fresh[k]:
+            k += 1
+            continue
+        end = k
+        while end < n and not fresh[end]:
+            end += 1
+        stalled[k - 1:end + int(round(GAP_SETTLE_S / ts))] = True
+        if end < n:
+            breaks[end] = True
+        k = end
     lost = 1.0 - float(np.mean(valid))
     gaps = int(np.count_nonzero(np.diff(slot) > 1))
-    if lost > MAX_LOST_SAMPLES:
+    # The bar model is driven through a gap by interpolated cables: leave out what follows
+    # (half a second; two after a gap of more than 3 samples, where a cable step may have
+    # been lost), the windows around the gaps, not the run.
+    after = np.zeros(n, dtype=bool)
+    starts = slot[1:][np.diff(slot) > 1]
+    lens = np.diff(slot)[np.diff(slot) > 1] - 1
+    for k, m in zip(starts, lens, strict=True):
+        settle = GAP_SETTLE_S if m <= 3 else 4 * GAP_SETTLE_S
+        after[k:k + int(round(settle / ts))] = True
+    valid &= ~after & ~stalled
+    usable = float(np.mean(valid))
+    if lost > MAX_LOST_SAMPLES or usable < MIN_USABLE_SHARE:
         raise F.IdentificationError(
             f'{path}: {100 * lost:.1f} % of the samples are missing ({gaps} gaps; the graph '
             'did not keep real time: plant_sim steps through a stall without publishing, '
             "see its late_ticks in /diagnostics). Between lost samples the cables' motion "
-            f'is unknown and the bar model cannot follow; at most {100 * MAX_LOST_SAMPLES:g} '
-            '% may be missing. Record again on a less loaded machine (or use --lockstep)')
-    # the bar model is driven through a gap by interpolated cables: leave out what follows
-    after = np.zeros(n, dtype=bool)
-    for k in slot[1:][np.diff(slot) > 1]:
-        after[k:k + int(round(GAP_SETTLE_S / ts))] = True
-    valid &= ~after
-    return F.Record(f'{Path(path).name}', ts, grid * ts, theta, rho, tau_g, cmd, valid)
+            'is unknown and the bar model cannot follow, so the settling time after each '
+            f'gap is left out: {100 * usable:.0f} % of the run remains, at least '
+            f'{100 * MIN_USABLE_SHARE:g} % is needed (and at most {100 * MAX_LOST_SAMPLES:g} '
+            '% missing). Record again on a less loaded machine (or use --lockstep)')
+    return F.Record(f'{Path(path).name}', ts, grid * ts, theta, rho, tau_g, cmd, valid, breaks)
 
 
 def known_from_params(params_files: list[str] | None, anchor: str,
                       drive_gains: tuple[float, float] | None, mass: float | None,
+                      velocity_unit_rpm: float | None = None,
                       ) -> tuple[F.Known, M.MechanismParams, M.TensionLimits]:
     """Geometry, sensor resolutions and the drive from the parameter files."""
     from tensegrity_mpc.config import load_params, mechanism_from_params
@@ -153,7 +181,10 @@ def known_from_params(params_files: list[str] | None, anchor: str,
         drive_kp=drive_gains[0] if drive_gains else None,
         drive_ki=drive_gains[1] if drive_gains else None,
         bandwidth=float(drive.get('bandwidth', 400.0)),
-        integral_corner=float(drive.get('integral_corner', 100.0)), mass=mass)
+        integral_corner=float(drive.get('integral_corner', 100.0)), mass=mass,
+        # a drive on CAN gets the command in integer velocity units (motor rpm), rounded
+        command_step=(velocity_unit_rpm * 2 * math.pi / 60.0
+                      / float(sens.get('gear_ratio', 19.0))) if velocity_unit_rpm else 0.0)
     return known, nominal, limits
 
 
@@ -358,7 +389,8 @@ def write_figures(res: F.FitResult, train: list[F.Record], held: list[F.Record],
     for i in range(2):
         y_cmd, y_tau, y_f = F._motor_regressors(rec_m, i, I_m, C_v, kp, ki, known.R,
                                                 known.friction_velocity, m['delay'],
-                                                mx[2 + 2 * i], v[f'coulomb_{i + 1}'])
+                                                mx[2 + 2 * i], v[f'coulomb_{i + 1}'],
+                                                cmd_step=known.command_step)
         alpha = r.rho[:, i] / known.R
         # the pulley's lag behind the integrated command: what the drive's integrator holds
         lag_meas = y_cmd - alpha
@@ -438,9 +470,11 @@ def report_text(res: F.FitResult, nominal: M.MechanismParams, known: F.Known,
 def run(paths: list[Path], out: Path, *, anchor: str = 'drive',
         drive_gains: tuple[float, float] | None = None, mass: float | None = None,
         params_files: list[str] | None = None, holdout: float = 0.25,
-        experiment: str | None = 'identify', quiet: bool = False) -> int:
+        experiment: str | None = 'identify', quiet: bool = False,
+        velocity_unit_rpm: float | None = None) -> int:
     """Fit, validate, write; return the exit status (0 written, 3 refused)."""
-    known, nominal, limits = known_from_params(params_files, anchor, drive_gains, mass)
+    known, nominal, limits = known_from_params(params_files, anchor, drive_gains, mass,
+                                               velocity_unit_rpm)
     records = load_records(paths, experiment)
     train, held = [], []
     for r in records:
@@ -515,6 +549,11 @@ def _parser() -> argparse.ArgumentParser:
                     help='share of each run kept out of the fit for validation (default 0.25)')
     ap.add_argument('--experiment', default='identify',
                     help='run name to take from files holding several (default identify)')
+    ap.add_argument('--drive-velocity-unit', type=float, default=None, metavar='RPM',
+                    help="a bag from drives on CAN: the drive's velocity unit in motor rpm "
+                         '(config/hw.yaml units.velocity_unit_rpm, 1.0 shipped); the drive '
+                         'rounds each command to it and the fit does the same (default: '
+                         'commands applied as sent, plant_sim)')
     ap.add_argument('--quiet', action='store_true')
     return ap
 
@@ -538,7 +577,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return run(args.paths, args.out, anchor=args.anchor, drive_gains=gains, mass=args.mass,
                    params_files=args.params_file, holdout=args.holdout,
-                   experiment=args.experiment, quiet=args.quiet)
+                   experiment=args.experiment, quiet=args.quiet,
+                   velocity_unit_rpm=args.drive_velocity_unit)
     except (F.IdentificationError, ValueError, OSError) as exc:
         print(f'tensegrity-identify: {exc}', file=sys.stderr)
         return 2

@@ -326,7 +326,7 @@ def test_identification_on_the_simulated_plant(tmp_path, seed):
     assert 'Validation on held-out data' in (tmp_path / 'report.md').read_text()
 
 
-def _write_bag(path, rec, drop=()):
+def _write_bag(path, rec, drop=(), no_cmd=()):
     """Write rec as a recorder would: joint_states (stamped) and commands after them."""
     import bagtools as B
 
@@ -343,8 +343,9 @@ def _write_bag(path, rec, drop=()):
             w.write(f'{NAMESPACE}/joint_states', log_ns, B.ser(js))
         # the command answering sample k arrives 2 ms after it (also when the recorder
         # lost the sample: commands are reliable)
-        w.write(f'{NAMESPACE}/motor_velocity_command', log_ns + 2_000_000,
-                B.ser(B.array(rec.cmd[k])))
+        if k not in no_cmd:
+            w.write(f'{NAMESPACE}/motor_velocity_command', log_ns + 2_000_000,
+                    B.ser(B.array(rec.cmd[k])))
     w.close()
 
 
@@ -364,11 +365,58 @@ def test_a_bag_is_read_onto_the_sample_grid_with_lost_samples_marked(tmp_path):
     assert not got.valid[300] and got.valid[299]
 
 
+def test_a_stall_without_commands_is_left_out_and_restarts_the_motor_window(tmp_path):
+    """A stall is left out and restarts the motor block's window constant.
+
+    Rows that got no fresh command (the controller stalled; the drive held or its watchdog
+    stopped, the bag does not say which) are left out with the settling after them.
+    """
+    rec = _synthetic(TRUE, seconds=4.0)
+    _write_bag(tmp_path / 'b', rec, no_cmd=set(range(200, 210)))
+    got = ID.record_from_bag(tmp_path / 'b')
+    assert got.valid[198] and not got.valid[199] and not got.valid[209]
+    assert not got.valid[210 + 60] and got.valid[210 + 80]
+    assert np.flatnonzero(got.breaks).tolist() == [210]
+    assert np.array_equal(got.cmd[200:210], np.repeat(rec.cmd[199:200], 10, axis=0))
+    # the motor block gives the stretch after the stall a constant of its own
+    y, A, nwin = F._motor_design([got], 0, TRUE['I_m'], TRUE['C_v'], TRUE['kp'], TRUE['ki'],
+                                 _known(), 0, 0, 6.0, 1.0, 0.0)
+    assert nwin == 2
+
+
 def test_a_bag_that_lost_many_samples_is_refused_with_the_reason(tmp_path):
     rec = _synthetic(TRUE, seconds=4.0)
     _write_bag(tmp_path / 'b', rec, set(range(10, len(rec), 20)))
-    with pytest.raises(F.IdentificationError, match=r'4.9 % of the samples are missing \(28 gaps'):
+    with pytest.raises(F.IdentificationError,
+                       match=r'4.9 % of the samples are missing \(28 gaps.* 2 % of the run '
+                             r'remains, at least 50 %'):
         ID.record_from_bag(tmp_path / 'b')
+
+
+def test_a_bag_with_a_few_gaps_is_fitted_without_the_windows_after_them(tmp_path, synthetic):
+    """A few gaps (a loaded graph) no longer refuse the bag.
+
+    3 % lost in 12 gaps of 2-45 samples: the fit skips the settling after each and still
+    meets the tolerances; before, any bag above 2 % was refused.
+    """
+    n = len(synthetic)
+    rng = np.random.default_rng(5)
+    drop = set()
+    for k, m in zip(np.linspace(600, n - 800, 12).astype(int),
+                    [2, 4, 45, 2, 5, 45, 2, 4, 45, 2, 45, 45], strict=True):
+        drop.update(range(int(k + rng.integers(0, 100)), int(k) + 100 + m)[:m])
+    assert len(drop) / n > 0.02
+    _write_bag(tmp_path / 'b', synthetic, drop)
+    got = ID.record_from_bag(tmp_path / 'b')
+    assert 0.5 < np.mean(got.valid) < 0.97
+    res = F.identify([got], _known(), P)
+    e = {k: x.value for k, x in res.estimates.items()}
+    assert e['k'] == pytest.approx(TRUE['k'], rel=0.005)
+    assert e['m'] == pytest.approx(TRUE['m'], rel=0.01)
+    assert e['I_m'] == pytest.approx(TRUE['I_m'], rel=0.03)
+    for i in (1, 2):
+        assert e[f'load_cell_gain_{i}'] == pytest.approx(TRUE['g'][i - 1], rel=0.003)
+        assert e[f'load_cell_offset_{i}'] == pytest.approx(TRUE['o'][i - 1], abs=0.02)
 
 
 def test_lockstep_applies_the_hw_interface_load_cell_calibration_of_a_parameter_file(tmp_path):
@@ -380,3 +428,80 @@ def test_lockstep_applies_the_hw_interface_load_cell_calibration_of_a_parameter_
     assert build_stack(0, params_files=shipped).load_cells is None
     off, gain = build_stack(0, params_files=shipped + [str(f)]).load_cells
     assert off.tolist() == [0.1, -0.2] and gain.tolist() == [0.99, 1.01]
+
+
+def _motor_only(seconds=30.0, seed=3, vs=0.05, cmd_step=0.0):
+    """Pulley angles of two PI-driven motors with Coulomb friction, exact (no quantisation).
+
+    The command reverses often (a slow sine through zero plus random steps), so the motors
+    spend much of the time where friction is steep (C_c / v_s ~ 0.1 N m s/rad, 100 x C_v).
+    RK4 at 0.25 ms on eq. (9) with the PI loop; the tension is a slow measured input.
+    ``cmd_step``: the drives get the command rounded to it (a CAN drive's velocity unit);
+    the record keeps the command as sent.
+    """
+    rng = np.random.default_rng(seed)
+    Im, Cv, kp, ki, R = TRUE['I_m'], TRUE['C_v'], TRUE['kp'], TRUE['ki'], P.R
+    n = int(seconds / TS)
+    t = np.arange(n) * TS
+    cmd = 0.4 * np.column_stack([np.sin(2 * math.pi * 0.3 * t), np.cos(2 * math.pi * 0.23 * t)])
+    cmd += np.repeat(rng.normal(0.0, 0.1, (n // 20 + 1, 2)), 20, axis=0)[:n]
+    tau = np.column_stack([6.0 + 0.5 * np.sin(2 * math.pi * 0.1 * t),
+                           7.0 + 0.5 * np.cos(2 * math.pi * 0.13 * t)])
+    sub = 28
+    h = TS / sub
+    rho = np.zeros((n, 2))
+    for i in range(2):
+        cc = TRUE['cc'][i]
+
+        def f(w, z, c, load, cc=cc):
+            e = c - w
+            return (kp * e + z - Cv * w - R * load - cc * math.tanh(w / vs)) / Im, ki * e
+        a, w, z = 0.0, 0.0, R * tau[0, i]
+        for k in range(n):
+            rho[k, i] = R * a
+            c = cmd_step * round(cmd[k, i] / cmd_step) if cmd_step else cmd[k, i]
+            t0, t1 = tau[k, i], tau[min(k + 1, n - 1), i]
+            for j in range(sub):
+                la, lm, lb = (t0 + (t1 - t0) * (j + s) / sub for s in (0.0, 0.5, 1.0))
+                k1 = f(w, z, c, la)
+                k2 = f(w + 0.5 * h * k1[0], z + 0.5 * h * k1[1], c, lm)
+                k3 = f(w + 0.5 * h * k2[0], z + 0.5 * h * k2[1], c, lm)
+                k4 = f(w + h * k3[0], z + h * k3[1], c, lb)
+                a += h / 6 * (w + 2 * (w + 0.5 * h * k1[0]) + 2 * (w + 0.5 * h * k2[0])
+                              + w + h * k3[0])
+                w += h / 6 * (k1[0] + 2 * (k2[0] + k3[0]) + k4[0])
+                z += h / 6 * (k1[1] + 2 * (k2[1] + k3[1]) + k4[1])
+    return F.Record('motors', TS, t, np.full(n, math.pi / 2), rho, tau, cmd)
+
+
+def test_motor_block_is_unbiased_where_friction_is_steep():
+    """Exact data, true drive gains: the motor block must return the true I_m and C_v.
+
+    Friction evaluated at the start of each of the fit's 1 ms substeps acts half a substep
+    late; near a reversal (slope C_c / v_s) that lag reads as an inertia of C_c / v_s * h / 2
+    and I_m came out ~1-4 % high on the simulated plant (issue 16).
+    """
+    rec = _motor_only()
+    res = F.fit_motor([rec], _known(), P)
+    I_m = P.I_m * res['x'][0]
+    C_v = P.C_v * res['x'][1]
+    assert I_m == pytest.approx(TRUE['I_m'], rel=0.003)
+    assert C_v == pytest.approx(TRUE['C_v'], rel=0.05)
+    for i in (0, 1):
+        assert res['x'][2 + 2 * i] == pytest.approx(1.0, rel=1e-3)          # 1 / g
+        assert res['x'][3 + 2 * i] == pytest.approx(TRUE['cc'][i], rel=0.02)
+
+
+def test_motor_block_rounds_the_commands_as_a_can_drive_does():
+    """A drive on CAN gets integer rpm: 1 motor rpm = 5.5e-3 rad/s at the pulley.
+
+    Its integrator adds up the rounding errors; told the unit (``--drive-velocity-unit``),
+    the fit rounds the recorded commands the same way and stays unbiased.
+    """
+    step = 2 * math.pi / 60.0 / 19.0
+    rec = _motor_only(cmd_step=step)
+    res = F.fit_motor([rec], _known(command_step=step), P)
+    assert P.I_m * res['x'][0] == pytest.approx(TRUE['I_m'], rel=0.003)
+    assert P.C_v * res['x'][1] == pytest.approx(TRUE['C_v'], rel=0.05)
+    blind = F.fit_motor([rec], _known(), P)
+    assert res['rms_rad'][0] < 0.5 * blind['rms_rad'][0]
