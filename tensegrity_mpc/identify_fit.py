@@ -691,7 +691,37 @@ def identify(records: list[Record], known: Known, nominal: M.MechanismParams) ->
                                       'the models hold for taut cables only')
     bar = fit_bar(records, known, nominal)
     motor = fit_motor(model_tension_records(records, bar), known, nominal)
-    return combine(bar, motor, known, nominal)
+    res = combine(bar, motor, known, nominal)
+    _motor_misfit(res, known)
+    return res
+
+
+MOTOR_MISFIT = 1.5   # pulley residual / encoder quantisation above which the model is wrong
+
+
+def _motor_misfit(res: FitResult, known: Known) -> None:
+    """Withdraw what rests on the motor block when its residual is well above quantisation.
+
+    The motor block's intervals assume the model is right and the residual is the encoder's
+    quantisation; a residual of twice that (e.g. a drive that applies commands at times the
+    bag does not show) means a structural error the intervals do not contain, and the scale
+    (k, J, m with the drive anchor), I_m, C_v and the gains would be wrong with narrow
+    intervals. They are marked not excited, with the reason, and stay out of the file.
+    """
+    q = known.motor_step / math.sqrt(12.0)
+    worst = max(res.motor.get('rms_rad', [0.0]))
+    if worst <= MOTOR_MISFIT * q:
+        return
+    names = ['I_m', 'C_v', 'load_cell_gain_1', 'load_cell_gain_2', 'coulomb_1', 'coulomb_2']
+    if known.anchor == 'drive':
+        names += ['k', 'J', 'm']
+    for name in names:
+        res.estimates[name].excited = False
+    res.warnings.append(
+        f'motor model misfit: pulley residual {math.degrees(worst):.4f} deg rms, '
+        f'{worst / q:.1f} x the encoder quantisation (the model leaves something out: the '
+        "drive's command timing, saturation, ...); " + ', '.join(names)
+        + ' rest on it and are left out of the parameter file')
 
 
 def model_tension_records(records: list[Record], bar: dict[str, Any]) -> list[Record]:

@@ -505,3 +505,18 @@ def test_motor_block_rounds_the_commands_as_a_can_drive_does():
     assert P.C_v * res['x'][1] == pytest.approx(TRUE['C_v'], rel=0.05)
     blind = F.fit_motor([rec], _known(), P)
     assert res['rms_rad'][0] < 0.5 * blind['rms_rad'][0]
+
+
+def test_a_motor_model_that_misses_the_data_withdraws_what_rests_on_it():
+    """Residual at 2 x the quantisation: I_m, C_v, gains and (drive anchor) k, J, m are out."""
+    q = Q_MOT / math.sqrt(12.0)
+    res = _result()
+    res.motor['rms_rad'] = [1.05 * q, 1.1 * q]
+    F._motor_misfit(res, _known())
+    assert all(e.excited for e in res.estimates.values()) and not res.warnings
+    res.motor['rms_rad'] = [1.05 * q, 2.0 * q]
+    F._motor_misfit(res, _known())
+    out = {n for n, e in res.estimates.items() if not e.excited}
+    assert out == {'I_m', 'C_v', 'load_cell_gain_1', 'load_cell_gain_2', 'coulomb_1',
+                   'coulomb_2', 'k', 'J', 'm'}
+    assert 'motor model misfit' in res.warnings[0] and '2.0 x the encoder' in res.warnings[0]

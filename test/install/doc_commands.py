@@ -79,14 +79,6 @@ NOT_RUN = {
     '.venv/bin/tensegrity-experiment sweep paper --seeds 0-19 --out /tmp/sweep20':
         "issue 15's 20-seed acceptance (160 runs, 2 min on 2 cores); the README's next sweep "
         'command runs the same tool on 50 runs',
-    '.venv/bin/tensegrity-experiment identify --record --out runs/id':
-        'issue 16 open: the graph identification is not yet reliable on this machine (its fit '
-        'refuses runs that lost samples); test/test_identify.py covers the experiment and fit',
-    '.venv/bin/tensegrity-identify runs/id/bags/identify --sim-drive-gains 0 --out runs/id/fit':
-        'needs the bag of the identify run above (issue 16 open)',
-    '.venv/bin/tensegrity-experiment paper --lockstep --params-file config/mechanism.yaml '
-    '--params-file config/mpc.yaml --params-file config/plant.yaml --params-file '
-    'runs/id/fit/identified.yaml --out runs/paper_id': 'needs the fit above (issue 16 open)',
 }
 
 
@@ -132,6 +124,8 @@ SUCCEEDED = [             # (command regex, what its output must show)
     (r'^ros2 run tensegrity_mpc experiment ', r'saved .* samples'),
     (r'^\.venv/bin/tensegrity-experiment (?!sweep )', r'wrote \S+metrics\.json'),
     (r'^\.venv/bin/tensegrity-experiment sweep ', r'wrote \S+sweep\.csv, report\.md'),
+    (r'^\.venv/bin/tensegrity-experiment identify --record .*tensegrity-identify ',
+     r'wrote \S+identified\.yaml'),
 ]
 
 
