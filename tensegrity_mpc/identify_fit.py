@@ -528,16 +528,23 @@ def fit_motor(recs: list[Record], known: Known, nominal: M.MechanismParams,
     state['coef'] = [np.array([1.0, 0.0]), np.array([1.0, 0.0])]
     solve(np.array([1.0, 1.0]), delay)
 
-    def resid(x):
+    sizes = [g.size for g in solve(np.array([1.0, 1.0]), delay, refresh=False)[0]]
+
+    def guarded(x, pick=None):
+        # pick: one motor's residual (None: both)
+        size = sum(sizes) if pick is None else sizes[pick]
         if not (x[0] > 0.05 and np.all(np.isfinite(x))):
-            return np.full(n_res, 1e6)     # no inertia: the model has no meaning there
+            return np.full(size, 1e6)     # no inertia: the model has no meaning there
         with np.errstate(all='ignore'):
             try:
-                r = np.concatenate(solve(x, delay, refresh=False)[0])
+                groups = solve(x, delay, refresh=False)[0]
             except np.linalg.LinAlgError:
-                return np.full(n_res, 1e6)
-        return r if np.all(np.isfinite(r)) else np.full(n_res, 1e6)
-    n_res = sum(g.size for g in solve(np.array([1.0, 1.0]), delay, refresh=False)[0])
+                return np.full(size, 1e6)
+        r = np.concatenate(groups) if pick is None else groups[pick]
+        return r if np.all(np.isfinite(r)) else np.full(size, 1e6)
+
+    def resid(x):
+        return guarded(x)
 
     x = np.array([1.0, 1.0])
     for _ in range(3):   # the friction velocity depends on the coefficients: alternate
@@ -569,7 +576,7 @@ def fit_motor(recs: list[Record], known: Known, nominal: M.MechanismParams,
     split = []
     for i in range(2):
         def resid_i(xi, i=i):
-            return solve(xi, delay, refresh=False)[0][i]
+            return guarded(xi, i)
         split.append(scipy.optimize.least_squares(resid_i, x, method='lm', x_scale=[0.05, 0.2],
                                                   diff_step=1e-4).x)
     spread = 0.5 * (split[0] - split[1])

@@ -115,8 +115,8 @@ def synthetic():
     return _synthetic(TRUE)
 
 
-def test_fit_recovers_the_parameters_of_synthetic_data_from_the_equations(synthetic):
-    res = F.identify([synthetic], _known(), P)
+def _assert_recovered(res):
+    """Assert the synthetic rig's k, m, I_m, C_v and load cells within the tests' tolerances."""
     e = {n: x.value for n, x in res.estimates.items()}
     assert e['k'] == pytest.approx(TRUE['k'], rel=0.005)
     assert e['m'] == pytest.approx(TRUE['m'], rel=0.01)
@@ -125,6 +125,13 @@ def test_fit_recovers_the_parameters_of_synthetic_data_from_the_equations(synthe
     for i in (1, 2):
         assert e[f'load_cell_gain_{i}'] == pytest.approx(TRUE['g'][i - 1], rel=0.003)
         assert e[f'load_cell_offset_{i}'] == pytest.approx(TRUE['o'][i - 1], abs=0.02)
+    return e
+
+
+def test_fit_recovers_the_parameters_of_synthetic_data_from_the_equations(synthetic):
+    res = F.identify([synthetic], _known(), P)
+    e = _assert_recovered(res)
+    for i in (1, 2):
         assert e[f'coulomb_{i}'] == pytest.approx(TRUE['cc'][i - 1], rel=0.1)
     assert e['joint_damping'] == pytest.approx(TRUE['cj'], rel=0.1)
     assert abs(e['encoder_offset']) < Q_ENC
@@ -409,14 +416,7 @@ def test_a_bag_with_a_few_gaps_is_fitted_without_the_windows_after_them(tmp_path
     _write_bag(tmp_path / 'b', synthetic, drop)
     got = ID.record_from_bag(tmp_path / 'b')
     assert 0.5 < np.mean(got.valid) < 0.97
-    res = F.identify([got], _known(), P)
-    e = {k: x.value for k, x in res.estimates.items()}
-    assert e['k'] == pytest.approx(TRUE['k'], rel=0.005)
-    assert e['m'] == pytest.approx(TRUE['m'], rel=0.01)
-    assert e['I_m'] == pytest.approx(TRUE['I_m'], rel=0.03)
-    for i in (1, 2):
-        assert e[f'load_cell_gain_{i}'] == pytest.approx(TRUE['g'][i - 1], rel=0.003)
-        assert e[f'load_cell_offset_{i}'] == pytest.approx(TRUE['o'][i - 1], abs=0.02)
+    _assert_recovered(F.identify([got], _known(), P))
 
 
 def test_lockstep_applies_the_hw_interface_load_cell_calibration_of_a_parameter_file(tmp_path):
