@@ -528,16 +528,23 @@ def fit_motor(recs: list[Record], known: Known, nominal: M.MechanismParams,
     state['coef'] = [np.array([1.0, 0.0]), np.array([1.0, 0.0])]
     solve(np.array([1.0, 1.0]), delay)
 
-    def resid(x):
+    sizes = [g.size for g in solve(np.array([1.0, 1.0]), delay, refresh=False)[0]]
+
+    def guarded(x, pick=None):
+        # pick: one motor's residual (None: both)
+        size = sum(sizes) if pick is None else sizes[pick]
         if not (x[0] > 0.05 and np.all(np.isfinite(x))):
-            return np.full(n_res, 1e6)     # no inertia: the model has no meaning there
+            return np.full(size, 1e6)     # no inertia: the model has no meaning there
         with np.errstate(all='ignore'):
             try:
-                r = np.concatenate(solve(x, delay, refresh=False)[0])
+                groups = solve(x, delay, refresh=False)[0]
             except np.linalg.LinAlgError:
-                return np.full(n_res, 1e6)
-        return r if np.all(np.isfinite(r)) else np.full(n_res, 1e6)
-    n_res = sum(g.size for g in solve(np.array([1.0, 1.0]), delay, refresh=False)[0])
+                return np.full(size, 1e6)
+        r = np.concatenate(groups) if pick is None else groups[pick]
+        return r if np.all(np.isfinite(r)) else np.full(size, 1e6)
+
+    def resid(x):
+        return guarded(x)
 
     x = np.array([1.0, 1.0])
     for _ in range(3):   # the friction velocity depends on the coefficients: alternate
@@ -569,7 +576,7 @@ def fit_motor(recs: list[Record], known: Known, nominal: M.MechanismParams,
     split = []
     for i in range(2):
         def resid_i(xi, i=i):
-            return solve(xi, delay, refresh=False)[0][i]
+            return guarded(xi, i)
         split.append(scipy.optimize.least_squares(resid_i, x, method='lm', x_scale=[0.05, 0.2],
                                                   diff_step=1e-4).x)
     spread = 0.5 * (split[0] - split[1])
@@ -691,7 +698,37 @@ def identify(records: list[Record], known: Known, nominal: M.MechanismParams) ->
                                       'the models hold for taut cables only')
     bar = fit_bar(records, known, nominal)
     motor = fit_motor(model_tension_records(records, bar), known, nominal)
-    return combine(bar, motor, known, nominal)
+    res = combine(bar, motor, known, nominal)
+    _motor_misfit(res, known)
+    return res
+
+
+MOTOR_MISFIT = 1.5   # pulley residual / encoder quantisation above which the model is wrong
+
+
+def _motor_misfit(res: FitResult, known: Known) -> None:
+    """Withdraw what rests on the motor block when its residual is well above quantisation.
+
+    The motor block's intervals assume the model is right and the residual is the encoder's
+    quantisation; a residual of twice that (e.g. a drive that applies commands at times the
+    bag does not show) means a structural error the intervals do not contain, and the scale
+    (k, J, m with the drive anchor), I_m, C_v and the gains would be wrong with narrow
+    intervals. They are marked not excited, with the reason, and stay out of the file.
+    """
+    q = known.motor_step / math.sqrt(12.0)
+    worst = max(res.motor.get('rms_rad', [0.0]))
+    if worst <= MOTOR_MISFIT * q:
+        return
+    names = ['I_m', 'C_v', 'load_cell_gain_1', 'load_cell_gain_2', 'coulomb_1', 'coulomb_2']
+    if known.anchor == 'drive':
+        names += ['k', 'J', 'm']
+    for name in names:
+        res.estimates[name].excited = False
+    res.warnings.append(
+        f'motor model misfit: pulley residual {math.degrees(worst):.4f} deg rms, '
+        f'{worst / q:.1f} x the encoder quantisation (the model leaves something out: the '
+        "drive's command timing, saturation, ...); " + ', '.join(names)
+        + ' rest on it and are left out of the parameter file')
 
 
 def model_tension_records(records: list[Record], bar: dict[str, Any]) -> list[Record]:
