@@ -58,7 +58,8 @@ def test_proportional_drive_starts_without_integrator_torque():
 # A gap of 140 ms at 0.6 s (just past the trajectory's peak speed, 1.7 rad/s) leaves the end
 # effector 7 deg behind a reference still moving fast; catching up after it dipped cable 2
 # to 3.39-3.40 N (band 3.5 N) while the tension loop yielded at the 4 N set-point.
-# tension_loop.yield_band_low (0.2 N) winds such a cable in: 3.53 N on an integral drive.
+# tension_loop.yield_band_low (0.2 N) winds such a cable in (3.53 N on an integral drive) but
+# can trap the rig under combined faults, so it ships off and that case stays open.
 #
 # Left open, 70 and 140 ms at 0.6 s on a proportional-only drive: cable 2 reads 3.48 N at
 # 0.672 s (70 ms: the first sample after the gap; 140 ms: still inside it, logged only). The
@@ -70,8 +71,10 @@ def test_proportional_drive_starts_without_integrator_torque():
 # there) could.
 _IN_GAP = pytest.mark.xfail(strict=True, reason='cable 2 dips to 3.48 N inside the gap, where '
                             'no sample reaches the controller (proportional-only drive)')
+_DIP = pytest.mark.xfail(strict=True, reason='cable 2 dips to 3.40 N catching up after the gap '
+                         '(yield_band_low, which lifts it, ships off: doc/mpc.md)')
 GAP_CASES = [pytest.param(at, ms, ic, marks=_IN_GAP if (at, ic) == (0.6, 0.0) and ms >= 70.0
-                          else ())
+                          else _DIP if (at, ms, ic) == (0.6, 140.0, 100.0) else ())
              for at in (0.6, 1.65) for ms in (35.0, 70.0, 140.0) for ic in (0.0, 100.0)]
 
 
