@@ -128,6 +128,7 @@ def _assert_recovered(res):
     return e
 
 
+@pytest.mark.slow
 def test_fit_recovers_the_parameters_of_synthetic_data_from_the_equations(synthetic):
     res = F.identify([synthetic], _known(), P)
     e = _assert_recovered(res)
@@ -162,6 +163,7 @@ def test_forces_are_known_only_up_to_one_factor_without_an_anchor():
     assert not np.allclose(TRUE['k'], scaled['k'], rtol=0.05)
 
 
+@pytest.mark.slow
 def test_load_cell_anchor_gives_the_products_and_ratios(synthetic):
     res = F.identify([synthetic], _known(anchor='load-cells', drive_kp=None, drive_ki=None,
                                          bandwidth=TRUE['kp'] / TRUE['I_m'],
@@ -400,6 +402,7 @@ def test_a_bag_that_lost_many_samples_is_refused_with_the_reason(tmp_path):
         ID.record_from_bag(tmp_path / 'b')
 
 
+@pytest.mark.slow
 def test_a_bag_with_a_few_gaps_is_fitted_without_the_windows_after_them(tmp_path, synthetic):
     """A few gaps (a loaded graph) no longer refuse the bag.
 
@@ -474,6 +477,7 @@ def _motor_only(seconds=30.0, seed=3, vs=0.05, cmd_step=0.0):
     return F.Record('motors', TS, t, np.full(n, math.pi / 2), rho, tau, cmd)
 
 
+@pytest.mark.slow
 def test_motor_block_is_unbiased_where_friction_is_steep():
     """Exact data, true drive gains: the motor block must return the true I_m and C_v.
 
@@ -492,6 +496,7 @@ def test_motor_block_is_unbiased_where_friction_is_steep():
         assert res['x'][3 + 2 * i] == pytest.approx(TRUE['cc'][i], rel=0.02)
 
 
+@pytest.mark.slow
 def test_motor_block_rounds_the_commands_as_a_can_drive_does():
     """A drive on CAN gets integer rpm: 1 motor rpm = 5.5e-3 rad/s at the pulley.
 

@@ -43,6 +43,7 @@ def test_every_console_script_points_at_a_main_that_exists():
         assert any(isinstance(n, ast.FunctionDef) and n.name == func for n in tree.body), name
 
 
+@pytest.mark.slow
 def test_colcon_build_installs_executables_under_lib_that_start(tmp_path):
     colcon = Path(sys.executable).with_name('colcon')
     if not colcon.exists():

@@ -48,6 +48,7 @@ def test_percentages_of_absolute_values_refer_to_the_configured_value():
     assert v == {'bandwidth': 300.0, 'k': -0.05, 'offset': 0.1}
 
 
+@pytest.mark.slow
 def test_pool_of_two_equals_serial_and_order_does_not_matter():
     tl = small_tasks()
     serial = sweep.run(tl, jobs=1)
@@ -75,6 +76,7 @@ def test_variation_sets_exactly_what_it_names_and_keeps_the_rest_of_the_seed():
     assert var['coulomb_torque'] == base['coulomb_torque']
 
 
+@pytest.mark.slow
 def test_cli_writes_table_report_plots_and_worst_case_commands_that_reproduce(tmp_path, capsys):
     out = tmp_path / 'sw'
     rc = runner.main(['sweep', 'track_1s', '--seeds', '0-1', '--vary', 'k=-5%',
@@ -106,6 +108,7 @@ def test_vary_on_the_single_command_needs_one_value_and_lockstep(capsys):
     assert 'needs --lockstep' in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_dask_cluster_gives_the_local_results():
     distributed = pytest.importorskip('distributed')
     tl = small_tasks()[:4]
