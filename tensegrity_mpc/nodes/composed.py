@@ -55,7 +55,7 @@ def main(args: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f'composed: {exc}', file=sys.stderr)
         return 2
-    return proc.run_nodes(classes, argv, names)
+    return proc.run_nodes(classes, argv, names, exiting=True)
 
 
 if __name__ == '__main__':

@@ -306,7 +306,7 @@ def main(args: list[str] | None = None) -> None:
         print(f'configuration error: {exc}', file=sys.stderr)
         sys.exit(2)
     finally:
-        with teardown_guard():
+        with teardown_guard(through_exit=True):
             if executor is not None:
                 executor.shutdown()
             if node is not None:

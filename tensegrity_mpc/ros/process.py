@@ -7,6 +7,7 @@ What each setting does and why: doc/ros.md ("Executors", "Scheduling", "Stopping
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Mapping, Sequence
+import faulthandler
 import gc
 import os
 import signal
@@ -262,7 +263,7 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None,
     while building the node, or a parameter value rclpy refuses (out of its range, wrong
     type), is reported on one line and returns 2.
     """
-    return run_nodes([factory], args, None if name is None else [name])
+    return run_nodes([factory], args, None if name is None else [name], exiting=True)
 
 
 _STOP: threading.Event | None = None      # the process's stop request (stop_on_signals)
@@ -349,15 +350,25 @@ class teardown_guard:  # noqa: N801 - used as a context manager, named like one
     Past ``TEARDOWN_TIMEOUT`` s (env ``TENSEGRITY_TEARDOWN_TIMEOUT``) a watchdog thread
     prints that the teardown hangs and ends the process with exit 1: a stuck driver or DDS
     call cannot keep a node alive for good when nobody escalates to SIGTERM / SIGKILL.
+
+    That watchdog is Python and needs the GIL, which a C call stuck while holding it (a DDS
+    destructor, a driver's ioctl) never gives back. ``HARD_MARGIN`` s later, faulthandler's
+    own watchdog (a C thread, no GIL) prints every thread's traceback and ends the process
+    with exit 1. ``through_exit`` leaves that one armed after the block, over the interpreter's
+    exit (joins of non-daemon threads, atexit handlers): for a process's main, never for a
+    caller that goes on living (a test calling run_nodes in-process).
     """
 
-    def __init__(self, timeout: float | None = None) -> None:
+    HARD_MARGIN = 1.0
+
+    def __init__(self, timeout: float | None = None, through_exit: bool = False) -> None:
         if timeout is None:
             try:
                 timeout = float(os.environ.get('TENSEGRITY_TEARDOWN_TIMEOUT', TEARDOWN_TIMEOUT))
             except ValueError:
                 timeout = TEARDOWN_TIMEOUT
         self.timeout = timeout
+        self.through_exit = through_exit
         self._timer: threading.Timer | None = None
 
     def __enter__(self) -> teardown_guard:
@@ -367,11 +378,14 @@ class teardown_guard:  # noqa: N801 - used as a context manager, named like one
                                          '(TENSEGRITY_TEARDOWN_TIMEOUT): exiting',))
             self._timer.daemon = True
             self._timer.start()
+            faulthandler.dump_traceback_later(self.timeout + self.HARD_MARGIN, exit=True)
         return self
 
     def __exit__(self, *exc: object) -> None:
         if self._timer is not None:
             self._timer.cancel()
+            if not self.through_exit:
+                faulthandler.cancel_dump_traceback_later()
 
 
 def stop_on_signals() -> _SignalStop:
@@ -398,12 +412,14 @@ def shutdown_follows(wait: float = 0.5, poll: float = 0.01) -> bool:
 
 
 def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = None,
-              names: Sequence[str] | None = None) -> int:
+              names: Sequence[str] | None = None, exiting: bool = False) -> int:
     """Run several nodes in one process on one executor (composition); see :func:`run_node`.
 
     The nodes are built in order and destroyed in reverse order. The spin ends when any
     node's ``done`` future completes; the exit code is the first non-zero ``exit_code``.
     ``names`` (the nodes' names) select the CPUs of ``TENSEGRITY_CPUS`` (:func:`pin_cpus`).
+    ``exiting``: the process ends after this (a main); the teardown's bound then also covers
+    the interpreter's exit (:class:`teardown_guard` ``through_exit``).
     """
     pin_cpus(list(names or ()))
     raise_priority(nodes=list(names or ()))
@@ -454,7 +470,7 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = 
         # exit 1; it is printed with its traceback for the log.
         steps = [getattr(executor, 'shutdown', None)]
         steps += [getattr(n, 'destroy_node', None) for n in reversed(nodes)]
-        with teardown_guard():
+        with teardown_guard(through_exit=exiting):
             for step in steps + [rclpy.try_shutdown]:
                 if step is None:
                     continue

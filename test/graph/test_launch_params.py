@@ -13,6 +13,7 @@ import json
 import os
 from pathlib import Path
 import shutil
+import signal
 import subprocess
 import sys
 import textwrap
@@ -77,6 +78,25 @@ def prefix(tmp_path_factory):
     return pre
 
 
+def _threads_of_session(sid: int) -> str:
+    """Each process of session ``sid``: command line, and per thread its state and wchan."""
+    lines = []
+    for pid in sorted(int(p) for p in os.listdir('/proc') if p.isdigit()):
+        try:
+            if os.getsid(pid) != sid:
+                continue
+            cmd = Path(f'/proc/{pid}/cmdline').read_bytes().replace(b'\0', b' ').decode()
+            lines.append(f'{pid} {cmd[:160]}')
+            for task in sorted(Path(f'/proc/{pid}/task').iterdir()):
+                stat = (task / 'stat').read_text()
+                state = stat[stat.rindex(')') + 2]
+                lines.append(f'    {task.name} {(task / "comm").read_text().strip()} {state} '
+                             f'{(task / "wchan").read_text().strip()}')
+        except OSError:
+            continue
+    return '\n'.join(lines)
+
+
 def _launch(prefix, tmp_path, launch_file, *args):
     env = dict(os.environ)
     env.update(ROS_DOMAIN_ID=str(fresh_domain_id()), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
@@ -87,8 +107,18 @@ def _launch(prefix, tmp_path, launch_file, *args):
     cmd = ['ros2', 'launch', 'tensegrity_mpc', launch_file, *args]
     if shutil.which('ros2') is None:       # the client's environment, as its README says
         cmd = ['bash', '-c', f'. {CLIENT / "env.sh"} && exec "$@"', 'ros2'] + cmd
-    out = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True,
-                         timeout=180)
+    # its own session, so that a hang can be looked at and cleaned up whole
+    proc = subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        stdout, stderr = proc.communicate(timeout=90)
+    except subprocess.TimeoutExpired:
+        where = _threads_of_session(proc.pid)
+        os.killpg(proc.pid, signal.SIGKILL)
+        stdout, stderr = proc.communicate()
+        raise AssertionError(f'ros2 launch still running after 90 s; its processes:\n{where}\n'
+                             f'{stdout}{stderr}') from None
+    out = subprocess.CompletedProcess(cmd, proc.returncode, stdout, stderr)
     got = {}
     for line in out.stdout.splitlines():
         if 'PARAMS ' in line:

@@ -182,3 +182,47 @@ def test_a_hung_teardown_is_bounded(tmp_path):
     assert 0.9 < time.monotonic() - t0 < 10.0
     assert proc.returncode == 1, out
     assert 'teardown did not finish within 1 s' in out, out
+
+
+# A teardown stuck in a C call that holds the GIL (a DDS destructor, a driver's ioctl):
+# libc sleep() through ctypes.PyDLL, which keeps the GIL. Or an interpreter exit that waits
+# for a non-daemon thread left behind.
+STUCK = textwrap.dedent("""
+    import ctypes, sys, threading, time
+    from rclpy.node import Node
+    from tensegrity_mpc.ros import process as ros_proc
+
+    class Stuck(Node):
+        def __init__(self):
+            super().__init__('stuck')
+            self.create_timer(0.05, lambda: print('spinning', flush=True))
+
+        def destroy_node(self):
+            if sys.argv[1] == 'gil':
+                print('teardown holds the GIL', flush=True)
+                ctypes.PyDLL(None).sleep(60)
+            else:
+                threading.Thread(target=time.sleep, args=(60,), name='left-behind').start()
+            super().destroy_node()
+
+    raise SystemExit(ros_proc.run_node(Stuck, sys.argv))
+""")
+
+
+@pytest.mark.parametrize('where', ['gil', 'exit'])
+def test_a_teardown_stuck_without_the_gil_or_at_exit_is_bounded_and_says_where(tmp_path,
+                                                                                where):
+    # Before: the Python watchdog could not run without the GIL (the process hung until
+    # SIGKILL), and nothing bounded the interpreter's exit (a stand-in node of a launch test
+    # hung there once in CI: ros2 launch waited 180 s for it).
+    proc = _start([sys.executable, '-c', STUCK, where],
+                  _env(TENSEGRITY_TEARDOWN_TIMEOUT='1.0'), tmp_path)
+    _wait_line(proc, 'spinning', 60.0)
+    t0 = time.monotonic()
+    os.killpg(proc.pid, signal.SIGINT)
+    out = _finish(proc, 15.0)
+    assert time.monotonic() - t0 < 10.0, out
+    assert proc.returncode == 1, out
+    # faulthandler's dump names the thread and the frame that hung
+    assert 'Timeout (0:00:02)!' in out, out
+    assert ('in destroy_node' in out) if where == 'gil' else ('threading.py' in out), out
