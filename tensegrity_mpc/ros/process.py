@@ -279,6 +279,7 @@ def stop_requested() -> bool:
 
 
 TEARDOWN_TIMEOUT = 10.0     # s a stopping process may take to tear down (env overrides)
+STARTUP_DUMP = 60.0         # s after which a process still starting dumps its tracebacks
 
 
 class _SignalStop(threading.Event):
@@ -344,6 +345,13 @@ def _die_now(why: str, signum: int | None = None) -> None:
     os._exit(1)
 
 
+def _env_seconds(name: str, default: float) -> float:
+    try:
+        return float(os.environ.get(name, default))
+    except ValueError:
+        return default
+
+
 class teardown_guard:  # noqa: N801 - used as a context manager, named like one
     """Bound the teardown of a stopping process: ``with teardown_guard(): destroy...``.
 
@@ -363,10 +371,7 @@ class teardown_guard:  # noqa: N801 - used as a context manager, named like one
 
     def __init__(self, timeout: float | None = None, through_exit: bool = False) -> None:
         if timeout is None:
-            try:
-                timeout = float(os.environ.get('TENSEGRITY_TEARDOWN_TIMEOUT', TEARDOWN_TIMEOUT))
-            except ValueError:
-                timeout = TEARDOWN_TIMEOUT
+            timeout = _env_seconds('TENSEGRITY_TEARDOWN_TIMEOUT', TEARDOWN_TIMEOUT)
         self.timeout = timeout
         self.through_exit = through_exit
         self._timer: threading.Timer | None = None
@@ -427,6 +432,11 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = 
     stop = stop_on_signals()
     args = args if args is not None else sys.argv
     set_process_args(args)
+    if exiting:
+        # A start that hangs (DDS, a driver) is killed by nobody: after STARTUP_DUMP s every
+        # thread's traceback goes to stderr (the process runs on), so the log says where.
+        faulthandler.dump_traceback_later(_env_seconds('TENSEGRITY_STARTUP_DUMP', STARTUP_DUMP),
+                                          exit=False)
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     nodes: list[Node] = []
     executor = None
@@ -445,6 +455,8 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = 
             executor.add_node(node)
         dones = [d for d in (getattr(n, 'done', None) for n in nodes) if d is not None]
         freeze_startup_objects()
+        if exiting:
+            faulthandler.cancel_dump_traceback_later()
         # spin_once in a loop rather than spin(): rclpy's EventsExecutor.spin() (Jazzy) does
         # not return on SIGINT/SIGTERM; spin_once does, for both executors.
         while not stop.is_set() and rclpy.ok() and not any(d.done() for d in dones):

@@ -226,3 +226,30 @@ def test_a_teardown_stuck_without_the_gil_or_at_exit_is_bounded_and_says_where(t
     # faulthandler's dump names the thread and the frame that hung
     assert 'Timeout (0:00:02)!' in out, out
     assert ('in destroy_node' in out) if where == 'gil' else ('threading.py' in out), out
+
+
+SLOW_START = textwrap.dedent("""
+    import sys, time
+    from rclpy.node import Node
+    from tensegrity_mpc.ros import process as ros_proc
+
+    class SlowStart(Node):
+        def __init__(self):
+            super().__init__('slow_start')
+            time.sleep(2.5)       # a start that hangs for a while (DDS, a driver)
+            self.create_timer(0.05, lambda: print('spinning', flush=True))
+
+    raise SystemExit(ros_proc.run_node(SlowStart, sys.argv))
+""")
+
+
+def test_a_start_that_hangs_says_where_and_runs_on(tmp_path):
+    proc = _start([sys.executable, '-c', SLOW_START],
+                  _env(TENSEGRITY_STARTUP_DUMP='1.0'), tmp_path)
+    lines = _wait_line(proc, 'spinning', 60.0)
+    os.killpg(proc.pid, signal.SIGINT)
+    out = ''.join(lines) + _finish(proc, 15.0)
+    assert proc.returncode == 0, out
+    assert 'Timeout (0:00:01)!' in out and 'in __init__' in out, out
+    # nothing dumps once it runs (the spin is not a hang)
+    assert out.count('Timeout (') == 1, out
