@@ -48,10 +48,38 @@ MOVED: dict[str, str | tuple[str, ...]] = {
 EXPERIMENTS_MOVED_TO = 'tensegrity_mpc.experiments.definitions'
 
 
-def warn_moved(old: str, new: str, stacklevel: int = 3) -> None:
-    """Emit the DeprecationWarning of an old module path."""
+def warn_moved(old: str, new: str, skip: tuple[str, ...] = ()) -> None:
+    """Emit the DeprecationWarning of an old module path, attributed to the importing code.
+
+    Python shows a DeprecationWarning by default only when it is attributed to ``__main__``,
+    so it must point at the line with the ``import``, not into the import machinery (whose
+    depth differs between ``import a.b``, ``from a import b`` and ``importlib.import_module``).
+    ``skip``: more files whose frames are not the importer (a module ``__getattr__``).
+    """
     warnings.warn(f'{old} moved to {new}; the old path goes in {REMOVED_IN}',
-                  DeprecationWarning, stacklevel=stacklevel)
+                  DeprecationWarning,
+                  stacklevel=_importer_level(skip))
+
+
+def _importer_level(skip: tuple[str, ...]) -> int:
+    """Return the ``stacklevel`` of the first frame outside this file and importlib.
+
+    Python 3.11's warnings.warn has no ``skip_file_prefixes``.
+    """
+    frame = sys._getframe(2)        # warn_moved's caller
+    level = 2
+    while frame is not None and (frame.f_code.co_filename in (__file__, *skip)
+                                 or 'importlib' in frame.f_code.co_filename):
+        frame = frame.f_back
+        # warnings.warn does not count importlib._bootstrap's frames in stacklevel
+        if frame is not None and not _bootstrap(frame):
+            level += 1
+    return level
+
+
+def _bootstrap(frame: types.FrameType) -> bool:
+    name = frame.f_code.co_filename
+    return 'importlib' in name and '_bootstrap' in name
 
 
 class _Union(types.ModuleType):
@@ -85,7 +113,7 @@ class _MovedFinder(importlib.abc.MetaPathFinder, importlib.abc.Loader):
 
     def create_module(self, spec):
         new = MOVED[spec.name]
-        warn_moved(spec.name, ', '.join(new) if isinstance(new, tuple) else new, stacklevel=8)
+        warn_moved(spec.name, ', '.join(new) if isinstance(new, tuple) else new)
         if isinstance(new, tuple):
             return _Union(spec.name, new)
         module = importlib.import_module(new)

@@ -12,5 +12,6 @@ def __getattr__(name: str) -> Any:
     definitions = importlib.import_module(_moved.EXPERIMENTS_MOVED_TO)
     if name.startswith('__') or not hasattr(definitions, name):
         raise AttributeError(f'module {__name__!r} has no attribute {name!r}')
-    _moved.warn_moved(f'{__name__}.{name}', f'{_moved.EXPERIMENTS_MOVED_TO}.{name}')
+    _moved.warn_moved(f'{__name__}.{name}', f'{_moved.EXPERIMENTS_MOVED_TO}.{name}',
+                      skip=(__file__,))
     return getattr(definitions, name)

@@ -91,3 +91,21 @@ def test_every_dotted_name_in_the_docs_resolves_without_a_warning(name):
                 obj = getattr(obj, attr)
             return
     pytest.fail(f'{name} does not resolve')
+
+
+@pytest.mark.parametrize('line', ['import tensegrity_mpc.mpc',
+                                  'from tensegrity_mpc import bag_io',
+                                  'import importlib; importlib.import_module("tensegrity_mpc.qp")',
+                                  'from tensegrity_mpc.experiments import get_experiment',
+                                  'import tensegrity_mpc.ros_io'])
+def test_the_warning_points_at_the_import_so_python_shows_it_by_default(tmp_path, line):
+    # Python's default filters show a DeprecationWarning only when it is attributed to
+    # __main__: pointing into importlib (as a fixed stacklevel did) hid it from scripts.
+    script = tmp_path / 'user_script.py'
+    script.write_text(f'{line}\n')
+    env = {k: v for k, v in os.environ.items() if k != 'PYTHONWARNINGS'}
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                         env=env, cwd=tmp_path, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert f'{script}:1: DeprecationWarning:' in out.stderr, out.stderr
+    assert 'moved to' in out.stderr
