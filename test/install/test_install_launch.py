@@ -47,8 +47,10 @@ def test_ctrl_c_to_the_process_group_of_ros2_launch_20_times(ros_install, domain
         # Known gap: the processes are gone (checked above), but the ros2 daemon still lists
         # a node that ended cleanly, for good (upstream ros2/ros2#1413). Seen in CI and once
         # by hand on a loaded machine (3 of 3 stops of one mpc_controller, daemon on rmw's
-        # transports, node on the loopback profile); 12 stops since, loaded or not, with
-        # either profile, were all gone within 2 s. Cause not found. Reported, not hidden.
+        # transports, node on the loopback profile); 12 single-node stops since, loaded or
+        # not, with either profile, were all gone within 2 s, but 20-30 launches of the graph
+        # leave one (tension_loop or mpc_controller) after 6-14 stops, with or without 0.2 s
+        # between destroying the nodes and deleting the participant. Cause not found.
         pytest.xfail(f'ros2 daemon still lists {sorted(left)} after {TRIES} clean Ctrl-C stops '
                      '(processes gone): its graph cache, ros2/ros2#1413, open')
 
