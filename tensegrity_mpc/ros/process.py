@@ -416,6 +416,31 @@ def shutdown_follows(wait: float = 0.5, poll: float = 0.01) -> bool:
     return True
 
 
+GRAPH_SETTLE = 0.2     # s the graph anchor outlives the process's nodes
+
+
+def graph_anchor() -> Node:
+    """Return the hidden node that keeps this process's DDS participant until the last.
+
+    rmw_fastrtps deletes the participant with the last node, right after announcing that
+    node's end on ``ros_discovery_info``; the participant's removal reaches a ros2 daemon by
+    another socket and thread. When the daemon (rmw_dds_common's GraphCache) handled the
+    removal before announcements still queued from the destroyed entities, one of those put
+    the participant back with its node, for good: ``ros2 node list`` went on listing a node
+    that had ended (upstream ros2/ros2#1413; here 1 in 6-14 stops of ``ros2 launch``).
+    Destroyed ``GRAPH_SETTLE`` s (env ``TENSEGRITY_GRAPH_SETTLE``) after the real nodes, the
+    anchor is the one whose end races the removal, and all it can leave is an empty
+    participant. Hidden (``ros2 node list -a`` shows it), no services, no rosout, and blind to
+    the command line, whose ``__node`` remap would rename it.
+    """
+    return Node(f'_graph_anchor_{os.getpid()}', use_global_arguments=False,
+                start_parameter_services=False, enable_rosout=False)
+
+
+def _let_the_graph_hear_it() -> None:
+    time.sleep(max(0.0, _env_seconds('TENSEGRITY_GRAPH_SETTLE', GRAPH_SETTLE)))
+
+
 def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = None,
               names: Sequence[str] | None = None, exiting: bool = False) -> int:
     """Run several nodes in one process on one executor (composition); see :func:`run_node`.
@@ -440,7 +465,9 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = 
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     nodes: list[Node] = []
     executor = None
+    anchor = None
     try:
+        anchor = graph_anchor()
         for factory in factories:
             try:
                 nodes.append(factory())
@@ -482,6 +509,8 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = 
         # exit 1; it is printed with its traceback for the log.
         steps = [getattr(executor, 'shutdown', None)]
         steps += [getattr(n, 'destroy_node', None) for n in reversed(nodes)]
+        if anchor is not None:
+            steps += [_let_the_graph_hear_it, anchor.destroy_node]
         with teardown_guard(through_exit=exiting):
             for step in steps + [rclpy.try_shutdown]:
                 if step is None:

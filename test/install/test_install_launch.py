@@ -3,13 +3,13 @@
 
 A terminal's Ctrl-C is SIGINT to every process of the foreground job's process group; launch
 then forwards its own SIGINT to each node, so every node gets two. 20 times in a row: exit 0,
-no node dies, nothing is left running, the daemon lists no node afterwards.
+no node dies, nothing is left running, the daemon lists no node afterwards (it did, for
+good, before the graph anchor of tensegrity_mpc.ros.process).
 """
 
 import random
 import time
 
-import pytest
 from ros_user import died
 
 SIM = 'ros2 launch tensegrity_mpc tensegrity_sim_launch.py'
@@ -43,16 +43,11 @@ def test_ctrl_c_to_the_process_group_of_ros2_launch_20_times(ros_install, domain
     deadline = time.monotonic() + 10.0
     while (left := set(ros_install.nodes(domain)) & NODES) and time.monotonic() < deadline:
         time.sleep(1.0)
-    if left:
-        # Known gap: the processes are gone (checked above), but the ros2 daemon still lists
-        # a node that ended cleanly, for good (upstream ros2/ros2#1413). Seen in CI and once
-        # by hand on a loaded machine (3 of 3 stops of one mpc_controller, daemon on rmw's
-        # transports, node on the loopback profile); 12 single-node stops since, loaded or
-        # not, with either profile, were all gone within 2 s, but 20-30 launches of the graph
-        # leave one (tension_loop or mpc_controller) after 6-14 stops, with or without 0.2 s
-        # between destroying the nodes and deleting the participant. Cause not found.
-        pytest.xfail(f'ros2 daemon still lists {sorted(left)} after {TRIES} clean Ctrl-C stops '
-                     '(processes gone): its graph cache, ros2/ros2#1413, open')
+    # Before the graph anchor (tensegrity_mpc.ros.process.graph_anchor): the daemon went on
+    # listing tension_loop or mpc_controller for good after 6-14 of these stops (upstream
+    # ros2/ros2#1413); with it, 30 of 30 stops left nothing listed.
+    assert not left, f'ros2 daemon still lists {sorted(left)} after {TRIES} clean stops'
+
 
 
 def test_a_user_params_file_with_a_wildcard_section_reaches_the_nodes(ros_install, domain,

@@ -357,6 +357,46 @@ def test_run_nodes_raises_an_executor_error_while_running(monkeypatch):
     assert not rclpy.ok()     # torn down all the same
 
 
+def test_run_nodes_keeps_a_hidden_graph_anchor_until_after_its_nodes(monkeypatch):
+    # The anchor keeps the DDS participant GRAPH_SETTLE s past the real nodes, so that a
+    # ros2 daemon hears their end before the participant's removal (doc/ros.md, Stopping).
+    from rclpy.task import Future
+    seen: dict = {}
+    order: list = []
+
+    class Probe(Node):
+        def __init__(self):
+            super().__init__('probe')
+            self.done = Future()
+            self.create_timer(0.01, self._tick)
+
+        def _tick(self):
+            seen['names'] = {n for n, _ in self.get_node_names_and_namespaces()}
+            self.done.set_result(None)
+
+        def destroy_node(self):
+            order.append(('probe', time.monotonic()))
+            super().destroy_node()
+
+    made = proc.graph_anchor
+
+    def spied():
+        anchor = made()
+        destroy = anchor.destroy_node
+        anchor.destroy_node = lambda: (order.append(('anchor', time.monotonic())), destroy())
+        return anchor
+
+    monkeypatch.setattr(proc, 'graph_anchor', spied)
+    monkeypatch.setattr(proc, 'freeze_startup_objects', lambda: None)
+    assert proc.run_nodes([Probe], ['prog', '--ros-args', '-r', '__node:=renamed']) == 0
+    assert 'renamed' in seen['names'] and 'probe' not in seen['names']
+    # the command line's __node remap did not rename the anchor; hidden by its name
+    assert [n for n in seen['names'] if n.startswith('_graph_anchor_')] == [
+        f'_graph_anchor_{os.getpid()}']
+    assert [who for who, _ in order] == ['probe', 'anchor']
+    assert order[1][1] - order[0][1] >= 0.9 * proc.GRAPH_SETTLE
+
+
 def test_the_stamp_gate_refuses_old_stamps_and_jumps_ahead_of_the_stream():
     g = msgs.StampGate(tolerance=0.5, resync=5)
     assert g.check(1e9, steady=100.0) is None              # the first stamp anchors
