@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from tensegrity_mpc.analysis import loop_quality
 from tensegrity_mpc.analysis.runlog import (
     PHASE_HOLD,
     PHASE_STIFFNESS,
@@ -266,7 +267,13 @@ def _loop_metrics(log: RunLog) -> dict[str, Any]:
     if not isinstance(loop, dict):
         return {}
     reasons = list(log.meta.get('degraded') or [])
-    return {'loop': loop, 'degraded': bool(reasons), 'degraded_reasons': reasons}
+    cmd = log.data.get('motor_vel_cmd')
+    v = loop_quality.classify(loop, reasons, tracking_error(log),
+                              np.zeros((len(log), 0)) if cmd is None else cmd, log.sample_time)
+    degraded = v['verdict'] == 'degraded'
+    # degraded_reasons: what flags the run; a "noted" run's events are in loop_notes
+    return {'loop': loop, 'degraded': degraded, 'degraded_reasons': reasons if degraded else [],
+            'loop_verdict': v['verdict'], 'loop_notes': v['notes']}
 
 
 def compute(log: RunLog) -> dict[str, Any]:

@@ -240,14 +240,16 @@ def _loop_lines(runs: list[Run], exps: list[str]) -> list[str]:
             lp = m.get('loop') or {}
             late = lp.get('late_command_fraction')
             rows.append([
-                e, r.label, '**DEGRADED**' if m['degraded'] else 'ok',
+                e, r.label, '**DEGRADED**' if m['degraded'] else
+                'noted' if m.get('loop_verdict') == 'noted' else 'ok',
                 _fmt(lp.get('real_time_factor'), 3),
                 '-' if late is None else f'{100 * late:.1f} %',
                 f"{_fmt(lp.get('command_latency_p99_ms'), 1)} / "
                 f"{_fmt(lp.get('sample_time_ms'), 0)}",
                 _fmt(lp.get('watchdog_trips')), _fmt(lp.get('controller_holds')),
                 _fmt(lp.get('tension_loop_recoveries')),
-                '; '.join(m.get('degraded_reasons') or []) or '-'])
+                '; '.join((m.get('degraded_reasons') or []) + (m.get('loop_notes') or []))
+                or '-'])
     if not rows:
         return []
     header = ['experiment', 'run', 'loop', 'plant x real time', 'commands late',
@@ -255,7 +257,9 @@ def _loop_lines(runs: list[Run], exps: list[str]) -> list[str]:
               'gap recoveries', 'why']
     return (['## Loop quality (graph runs)', '',
              'A degraded run did not keep its period (a busy machine): its figures measure the '
-             'machine as much as the controller. Thresholds: '
+             'machine as much as the controller. A noted run had one short stall that cost '
+             'no accuracy (its cause is in the notes: host steal time or local load). '
+             'Thresholds: '
              'tensegrity_mpc/analysis/loop_quality.py.',
              ''] + _table(header, rows) + [''])
 

@@ -137,8 +137,8 @@ def table(metrics: dict) -> str:
              f'{"experiment":<16} {"RMSE deg":>9} {"paper MPC":>9} {"static deg":>10} '
              f'{"tau min..max N":>15} {"solve p99 ms":>12}  loop']
     for name, m in metrics['experiments'].items():
-        loop = ('' if 'degraded' not in m else
-                '  DEGRADED' if m['degraded'] else '  ok')
+        loop = ('' if 'degraded' not in m else '  DEGRADED' if m['degraded'] else
+                '  noted' if m.get('loop_verdict') == 'noted' else '  ok')
         tau = f'{f(m.get("tension_min_n"))}..{f(m.get("tension_max_n"))}'
         p99 = f(m.get('solve_ms_p99'), 3)
         if m.get('kind') == 'probe':
@@ -156,10 +156,12 @@ def table(metrics: dict) -> str:
             lines.append(f'{name:<16} {f(m.get("rmse_deg")):>9} {f(paper):>9} '
                          f'{f(m.get("static_err_deg"), 3):>10} {tau:>15} {p99:>12}{loop}')
     for name, m in metrics['experiments'].items():
+        why = (m.get('degraded_reasons') or []) + (m.get('loop_notes') or [])
         if m.get('degraded'):
             lines.append(f'DEGRADED {name}: the loop did not run as designed, its figures '
-                         f'measure the machine as much as the controller: '
-                         f'{"; ".join(m.get("degraded_reasons") or [])}')
+                         f'measure the machine as much as the controller: {"; ".join(why)}')
+        elif m.get('loop_verdict') == 'noted':
+            lines.append(f'noted {name} (not degraded): {"; ".join(m.get("loop_notes") or [])}')
     return '\n'.join(lines)
 
 

@@ -33,10 +33,15 @@ from trajectory_msgs.msg import JointTrajectory
 
 from tensegrity_mpc import model as M
 from tensegrity_mpc.analysis.loop_quality import (
+    classify,
     degraded_reasons,
+    HostCpuSeries,
     loop_summary,
     role_of,
     ROLE_SUFFIXES,
+    stall_cause,
+    stall_mask,
+    stalls,
 )
 from tensegrity_mpc.analysis.runlog import PHASES, RunLog
 from tensegrity_mpc.config import load_params, mechanism_from_params
@@ -220,6 +225,11 @@ class ExperimentNode(Node):
         self._loop_last: dict[str, dict[str, str]] = {}
         self._loop_first: dict[str, dict[str, str]] = {}
         self._loop_rx: dict[str, float] = {}
+        # where stalls came from (issue 18): the host's steal time, the loop threads' run-
+        # queue wait per report (role -> [(monotonic, ms)]), each sample's arrival
+        self._host = HostCpuSeries()
+        self._waits: dict[str, list[tuple[float, float]]] = {}
+        self._rx_mono = np.full(self._n, np.nan)
         self._ready_at: float | None = None
         self._settle_base: tuple[dict, float] | None = None
         self._pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS,
@@ -247,6 +257,7 @@ class ExperimentNode(Node):
 
     def _poll(self) -> None:
         """Start when the graph is up; send segments and modes on time; finish at the end."""
+        self._host.sample(time.monotonic())
         if self._t_start is None:
             missing = self._missing_nodes()
             if (self._last_js_t is not None and self._infos >= 3
@@ -425,6 +436,7 @@ class ExperimentNode(Node):
             self._torque_sent_at = time.monotonic()
         d['ext_torque'][k] = torque
         self._received[k] = True
+        self._rx_mono[k] = time.monotonic()
         d['t'][k] = t
         d['theta_meas'][k] = s.theta
         d['rho_meas'][k] = s.rho
@@ -537,6 +549,9 @@ class ExperimentNode(Node):
             if role is not None:
                 self._loop_last[role] = vals
                 self._loop_rx[role] = time.monotonic()
+                with contextlib.suppress(KeyError, ValueError):
+                    self._waits.setdefault(role, []).append(
+                        (self._loop_rx[role], float(vals['runqueue_wait_ms'])))
             if st.name == self._ctrl_status:
                 self._watch_references(vals)
 
@@ -567,10 +582,14 @@ class ExperimentNode(Node):
             return
         self._pub_diag.publish(diag.diagnostic_array(self, [self._loop_status(self.loop())]))
 
-    def _loop_status(self, loop: dict):
+    def _loop_status(self, loop: dict, verdict: dict | None = None):
         why = degraded_reasons(loop)
         level, text = ((diag.WARN, 'degraded: ' + '; '.join(why)) if why else
                        (diag.OK, 'loop ran as designed'))
+        if verdict is not None and verdict['verdict'] == 'noted':
+            level, text = diag.OK, 'noted (not degraded): ' + '; '.join(verdict['notes'])
+        elif verdict is not None and verdict['verdict'] == 'degraded':
+            text = 'degraded: ' + '; '.join(why + verdict['notes'])
         values = {k: v for k, v in loop.items() if not isinstance(v, (dict, list))}
         values['experiment'] = self._exp.name
         return diag.diagnostic_status(f'{self.get_name()}: loop quality', 'experiment', level,
@@ -588,12 +607,20 @@ class ExperimentNode(Node):
             log = self._log
             keep = ('tau_cmd',) if self._formulation == 'velocity' else ()
             mismatch = self._torque_mismatch()
+            run_stalls = self._stalls()
             filled = _fill_gaps(log, keep)
             log.deadline_misses = int(sum(ms > self._ts * 1e3 for ms in self._step_ms))
             loop = self.loop()
+            loop['stalls'] = run_stalls
+            steal, worst = self._host.total(), self._host.worst(0.1)
+            loop['host_steal_ms'] = None if steal is None else round(1e3 * steal, 1)
+            loop['host_steal_max_100ms_ms'] = None if worst is None else round(1e3 * worst[0], 1)
             degraded = degraded_reasons(loop)
+            verdict = classify(loop, degraded, log.data['theta_ref'] - log.data['theta_meas'],
+                               log.data['motor_vel_cmd'], self._ts)
             with contextlib.suppress(RCLError):
-                self._pub_diag.publish(diag.diagnostic_array(self, [self._loop_status(loop)]))
+                self._pub_diag.publish(diag.diagnostic_array(
+                    self, [self._loop_status(loop, verdict)]))
             log.meta.update({
                 'lost_samples': lost,
                 # which ones: a sample plant_sim never published (late tick, caught up) is
@@ -618,11 +645,40 @@ class ExperimentNode(Node):
             log.save_npz(self._output)
             self.get_logger().info(f'saved {self._output} ({self._n} samples, {lost} lost, '
                                    f'{log.deadline_misses} deadline misses)')
-            if degraded:
+            if verdict['verdict'] == 'degraded':
                 self.get_logger().error(f'{self._exp.name}: DEGRADED run, the loop did not run '
-                                        f'as designed: {"; ".join(degraded)}')
+                                        f'as designed: {"; ".join(degraded + verdict["notes"])}')
+            elif verdict['verdict'] == 'noted':
+                self.get_logger().warning(f'{self._exp.name}: noted, not degraded: '
+                                          f'{"; ".join(verdict["notes"])}')
         self.exit_code = code
         self.done.set_result(code)
+
+    def _stalls(self) -> list[dict]:
+        """Return the run's stalls with their likely cause (before the gaps are filled)."""
+        d = self._log.data
+        mask = stall_mask(self._received, np.isfinite(d['solve_ms']),
+                          np.all(np.isfinite(d['motor_vel_cmd']), axis=1))
+        k = np.flatnonzero(np.isfinite(self._rx_mono))
+        # monotonic time of sample k on this machine: arrival of the received ones, less the
+        # typical delivery delay, plus k periods
+        t0 = float(np.median(self._rx_mono[k] - k * self._ts)) if k.size else None
+        out = []
+        for a, b in stalls(mask, self._ts):
+            dur = (b - a) * self._ts
+            steal = wait = None
+            if t0 is not None:
+                lo, hi = t0 + a * self._ts - 0.1, t0 + b * self._ts + 0.1
+                steal = self._host.steal_between(lo, hi)
+                waits = [_delta_between(series, lo, hi) for series in self._waits.values()]
+                waits = [w for w in waits if w is not None]
+                wait = max(waits) if waits else None
+            out.append({'first': int(a), 'end': int(b), 'start_s': round(a * self._ts, 3),
+                        'duration_ms': round(1e3 * dur, 1),
+                        'steal_ms': None if steal is None else round(1e3 * steal, 1),
+                        'runqueue_wait_ms': None if wait is None else round(wait, 1),
+                        'cause': stall_cause(dur, steal, wait)})
+        return out
 
     def _release_torque(self) -> None:
         """Publish 0 external torque if a nonzero one was sent (release the end effector)."""
@@ -643,6 +699,16 @@ class ExperimentNode(Node):
         """Release the external torque (Ctrl-C mid-push), then destroy the node."""
         self._release_torque()
         super().destroy_node()
+
+
+def _delta_between(series: list[tuple[float, float]], t0: float, t1: float) -> float | None:
+    """Return how much a cumulative series grew over [t0, t1] (None: no value on a side).
+
+    From its last value at or before t0 to its first at or after t1.
+    """
+    before = [v for t, v in series if t <= t0]
+    after = [v for t, v in series if t >= t1]
+    return after[0] - before[-1] if before and after else None
 
 
 def _positive(count: str | None) -> bool:

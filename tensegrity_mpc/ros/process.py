@@ -144,9 +144,33 @@ def raise_priority(env: Mapping[str, str] | None = None,
 
 def scheduling_status() -> dict[str, Any]:
     """Return the scheduling of this process for diagnostics (policy, priority, mlock)."""
-    return {'scheduling': SCHEDULING['policy'], 'rt_priority': SCHEDULING['priority'],
-            'memory_locked': SCHEDULING['memory_locked'],
-            'scheduling_refused': SCHEDULING['refused']}
+    out = {'scheduling': SCHEDULING['policy'], 'rt_priority': SCHEDULING['priority'],
+           'memory_locked': SCHEDULING['memory_locked'],
+           'scheduling_refused': SCHEDULING['refused']}
+    out.update(cpu_wait_status())
+    return out
+
+
+def cpu_wait_status(task: str = '/proc/thread-self') -> dict[str, float]:
+    """Return how long this thread waited for a CPU so far (diagnostics; {} if unknown).
+
+    ``runqueue_wait_ms``: runnable but not running, in the guest's run queue (other
+    processes of this machine had the CPU; ``/proc/<task>/schedstat``);
+    ``involuntary_switches``: times it was preempted. Host steal time is not in either: a
+    stolen vCPU looks like a running one from inside the guest (see
+    ``analysis.loop_quality.read_host_cpu``).
+    """
+    out: dict[str, float] = {}
+    try:
+        with open(f'{task}/schedstat') as f:
+            out['runqueue_wait_ms'] = round(int(f.read().split()[1]) / 1e6, 3)
+        with open(f'{task}/status') as f:
+            for line in f:
+                if line.startswith('nonvoluntary_ctxt_switches:'):
+                    out['involuntary_switches'] = int(line.split()[1])
+    except (OSError, ValueError, IndexError):
+        pass
+    return out
 
 
 CONTROLLER_NODES = frozenset({'mpc_controller'})
