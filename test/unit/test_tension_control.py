@@ -221,3 +221,26 @@ def test_a_cable_sagging_far_below_a_lower_limit_set_point_is_wound_in():
     assert off.step([4.0, 6.0], [3.0, 6.0])[0] == 0.0
     with pytest.raises(ConfigError):
         TensionControlConfig(yield_band_low=-0.1)
+
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    'known gap, issue 18 (doc/performance.md "No-RT command spikes"): the hold at a limit '
+    'switches to servoing the whole error from a reading beyond the limit, plus the '
+    'integrator frozen during the hold, when the set-point moves just inside; made '
+    'continuous, issue 15\'s feasibility-recovery tests fail (tensions 10.6-10.9 N)'))
+def test_a_set_point_toggling_on_and_off_a_limit_does_not_swing_the_command():
+    # Measured on the graph (issue 18): at 45 deg after starved periods the readings were
+    # 10.99 / 3.76 N, beyond the limits, while the MPC's set-points toggled between the
+    # limits (a clamped 10.30 / 3.70) and 9.84 / 4.92 from one period to the next. The loop
+    # then switched between holding and servoing the whole 1.15 N from the reading: the
+    # command swung 0 -> -12.4 -> 0 rad/s and 4.6 -> 16.7 -> 9.7 rad/s.
+    kp = TensionControlConfig().kp
+    tc = TensionController(TensionControlConfig(), TS)
+    meas = np.array([10.99, 3.76])
+    on, off = np.array([10.0, 4.0]), np.array([9.84, 4.92])
+    cmds = np.array([tc.step(on if k % 2 else off, meas) for k in range(12)])
+    swing = np.abs(np.diff(cmds, axis=0)).max()
+    # what the set-point moved, times the proportional gain, plus one period of integral
+    bound = kp * np.abs(on - off).max() + TensionControlConfig().ki * TS * 1.0
+    assert swing <= bound, (swing, bound, cmds)     # 12.5 rad/s against this 7.9
