@@ -156,7 +156,8 @@ def degraded_reasons(loop: Mapping[str, Any],
 #
 # * ``ok``: no event, no rate beyond its threshold;
 # * ``noted``: the events come from ONE short stall (:data:`ISOLATED`: at most
-#   ``max_stall_s`` of missing samples or controller steps, each event kind at most once, no
+#   ``max_stall_s`` of missing samples or controller steps, besides which only single
+#   missing samples (shorter than ``min_stall_samples``), each event kind at most once, no
 #   rate beyond its threshold) AND that stall cost nothing measurable: over the stall and the
 #   ``recovery_s`` after it, the tracking error and the motor command stay within what the
 #   rest of the run reached, and the run's RMSE is within ``rmse_factor`` of its RMSE
@@ -165,8 +166,8 @@ def degraded_reasons(loop: Mapping[str, Any],
 # * ``degraded``: everything else (more than one stall, a long one, a rate beyond its
 #   threshold, a stall that could not be located in the run, or one that cost accuracy).
 
-ISOLATED = {'max_stalls': 1, 'max_stall_s': 0.1, 'max_events_each': 1, 'merge_s': 0.3,
-            'recovery_s': 0.5, 'rmse_factor': 1.05, 'err_floor_rad': math.radians(0.05)}
+ISOLATED = {'max_stalls': 1, 'min_stall_samples': 2, 'max_stall_s': 0.1, 'max_events_each': 1,
+            'merge_s': 0.3, 'recovery_s': 0.5, 'rmse_factor': 1.05, 'err_floor_rad': math.radians(0.05)}
 CMD_GAP_MIN = 4      # consecutive samples without a motor command that count as a stall
 STEAL_SHARE = 0.5    # host steal of at least this share of a stall: the host took the CPU
 EVENT_KEYS = ('watchdog_trips', 'controller_holds', 'estimator_resets', 'tension_loop_stops',
@@ -362,8 +363,14 @@ def classify(loop: Mapping[str, Any], reasons: list[str], err, cmd,
         st = []
     elif not st:
         why_not.append('the events are not located in the run')
-    elif len(st) > ISOLATED['max_stalls']:
-        why_not.append(f'{len(st)} stalls')
+    else:
+        # a single missing sample elsewhere (one lost message, one skipped step) is the
+        # noise of an idle machine, not a second stall; the longest stall is the episode
+        long = [x for x in st if int(x['end']) - int(x['first']) >= ISOLATED['min_stall_samples']]
+        if len(long) > ISOLATED['max_stalls']:
+            why_not.append(f'{len(long)} stalls')
+        else:
+            st = [max(st, key=lambda x: int(x['end']) - int(x['first']))]
     for key in RATE_KEYS:
         th = THRESHOLDS['real_time_factor_min' if key == 'real_time_factor' else key]
         v = loop.get(key)

@@ -127,6 +127,16 @@ def test_more_than_one_short_stall_or_a_starved_rate_stays_degraded(change, word
     assert words in v['notes'][-1], v
 
 
+def test_single_missing_samples_elsewhere_do_not_make_a_second_stall():
+    err, cmd = _run()
+    loop = _loop(stalls=((1000, 1001), STALL, (3000, 3001)))
+    v = lq.classify(loop, lq.degraded_reasons(loop), err, cmd, TS)
+    assert v['verdict'] == 'noted' and 'one stall of 42 ms at 30.00 s' in v['notes'][0]
+    loop = _loop(stalls=((1000, 1002), STALL))
+    v = lq.classify(loop, lq.degraded_reasons(loop), err, cmd, TS)
+    assert v['verdict'] == 'degraded' and '2 stalls' in v['notes'][-1]
+
+
 def test_a_run_saved_before_stalls_were_recorded_keeps_the_old_flag():
     err, cmd = _run()
     loop = _loop()

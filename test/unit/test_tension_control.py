@@ -228,7 +228,7 @@ def test_a_cable_sagging_far_below_a_lower_limit_set_point_is_wound_in():
     'known gap, issue 18 (doc/performance.md "No-RT command spikes"): the hold at a limit '
     'switches to servoing the whole error from a reading beyond the limit, plus the '
     'integrator frozen during the hold, when the set-point moves just inside; made '
-    'continuous, issue 15\'s feasibility-recovery tests fail (tensions 10.6-10.9 N)'))
+    "continuous, issue 15's feasibility-recovery tests fail (tensions up to 10.86 N)"))
 def test_a_set_point_toggling_on_and_off_a_limit_does_not_swing_the_command():
     # Measured on the graph (issue 18): at 45 deg after starved periods the readings were
     # 10.99 / 3.76 N, beyond the limits, while the MPC's set-points toggled between the
