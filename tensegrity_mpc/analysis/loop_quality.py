@@ -167,7 +167,8 @@ def degraded_reasons(loop: Mapping[str, Any],
 #   threshold, a stall that could not be located in the run, or one that cost accuracy).
 
 ISOLATED = {'max_stalls': 1, 'min_stall_samples': 2, 'max_stall_s': 0.1, 'max_events_each': 1,
-            'merge_s': 0.3, 'recovery_s': 0.5, 'rmse_factor': 1.05, 'err_floor_rad': math.radians(0.05)}
+            'merge_s': 0.3, 'recovery_s': 0.5, 'rmse_factor': 1.05,
+            'err_floor_rad': math.radians(0.05)}
 CMD_GAP_MIN = 4      # consecutive samples without a motor command that count as a stall
 STEAL_SHARE = 0.5    # host steal of at least this share of a stall: the host took the CPU
 EVENT_KEYS = ('watchdog_trips', 'controller_holds', 'estimator_resets', 'tension_loop_stops',
