@@ -171,9 +171,11 @@ ISOLATED = {'max_stalls': 1, 'min_stall_samples': 2, 'max_stall_s': 0.1, 'max_ev
             'err_floor_rad': math.radians(0.05)}
 CMD_GAP_MIN = 4      # consecutive samples without a motor command that count as a stall
 STEAL_SHARE = 0.5    # host steal of at least this share of a stall: the host took the CPU
-# run-queue wait of at least this share of a stall, over the 1-2 s between two reports of the
-# nodes (an idle machine's loop threads wait 4-7 ms per second): other local processes
-WAIT_SHARE = 1.0
+# run-queue wait of at least this share of a stall and WAIT_MIN_MS, over the 1-2 s between
+# two reports of the nodes (an idle machine's loop threads wait 4-7 ms per second): other
+# local processes had the CPU
+WAIT_SHARE = 0.5
+WAIT_MIN_MS = 20.0
 EVENT_KEYS = ('watchdog_trips', 'controller_holds', 'estimator_resets', 'tension_loop_stops',
               'tension_loop_recoveries', 'dropped_periods')
 RATE_KEYS = ('late_command_fraction', 'held_period_fraction', 'real_time_factor')
@@ -293,7 +295,7 @@ def stall_cause(duration_s: float, steal_s: float | None, wait_ms: float | None)
     if steal_s is not None and steal_s >= STEAL_SHARE * duration_s:
         return (f'host steal {1e3 * steal_s:.0f} ms around it: the VM host took the CPU '
                 '(environmental, no priority inside the guest prevents it)')
-    if wait_ms is not None and wait_ms >= 1e3 * WAIT_SHARE * duration_s:
+    if wait_ms is not None and wait_ms >= max(WAIT_MIN_MS, 1e3 * WAIT_SHARE * duration_s):
         return (f'local load: the loop processes waited {wait_ms:.0f} ms in the run queue '
                 'around it (other processes on this machine)')
     parts = []

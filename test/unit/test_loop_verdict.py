@@ -160,8 +160,10 @@ def test_stalls_come_from_lost_samples_missing_steps_and_long_command_gaps():
 
 def test_the_cause_tells_host_steal_from_local_load():
     assert lq.stall_cause(0.042, 0.030, 2.0).startswith('host steal 30 ms')
-    assert lq.stall_cause(0.042, 0.0, 50.0).startswith('local load')
+    assert lq.stall_cause(0.042, 0.0, 30.0).startswith('local load')
     assert lq.stall_cause(0.042, 0.0, 14.0).startswith('cause not seen')   # idle background
+    assert lq.stall_cause(0.014, 0.0, 14.0).startswith('cause not seen')   # under 20 ms
+    assert lq.stall_cause(0.119, 0.0, 108.0).startswith('local load')
     assert lq.stall_cause(0.042, None, None) == 'cause not seen (no CPU figures around it)'
 
 
