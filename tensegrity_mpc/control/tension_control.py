@@ -76,6 +76,8 @@ class TensionControlConfig:
     # N below a lower-limit set-point the loop still yields; a reading further below is a
     # cable sagging towards slack, wound back in (issue 15: catching up after a gap)
     yield_band_low: float = 1e9
+    # with commands acting late, serve a reading beyond a limit from the limit (issue 18)
+    late_yield_from_limit: bool = True
 
     def __post_init__(self) -> None:
         for name, lo, strict in (('kp', 0.0, True), ('ki', 0.0, False),
@@ -93,6 +95,9 @@ class TensionControlConfig:
         if self.tau_min >= self.tau_max:
             raise ConfigError(f'tension_loop: tau_min ({self.tau_min}) must be < tau_max '
                               f'({self.tau_max})')
+        if not isinstance(self.late_yield_from_limit, bool):
+            raise ConfigError('tension_loop.late_yield_from_limit must be true or false, got '
+                              f'{self.late_yield_from_limit!r}')
         if not isinstance(self.yield_at_limits, bool):
             raise ConfigError('tension_loop.yield_at_limits must be true or false, got '
                               f'{self.yield_at_limits!r}')
@@ -104,7 +109,7 @@ class TensionControlConfig:
         """Build from ``load_params('tension_loop')``; k and R come from ``mechanism``."""
         known = ('kp', 'ki', 'feedforward', 'max_motor_velocity', 'max_motor_acceleration',
                  'antiwindup_gain', 'yield_at_limits', 'recovery_time', 'recovery_gap_cycles',
-                 'sensor_tolerance', 'yield_band', 'yield_band_low')
+                 'sensor_tolerance', 'yield_band', 'yield_band_low', 'late_yield_from_limit')
         kw = {k: params[k] for k in known if k in params}
         mech = MechanismParams.from_dict(params.get('mechanism') or {})
         lim = params.get('limits') or {}
@@ -114,6 +119,23 @@ class TensionControlConfig:
     def bandwidth(self) -> float:
         """Continuous-time crossover of the proportional loop, k R kp (rad/s)."""
         return self.cable_stiffness * self.pulley_radius * self.kp
+
+
+def _from_limit(r: float, e: float, s: float, m: float, kp: float, c: float, hi: float,
+                lo: float, yb: float, ybl: float) -> tuple[float, float]:
+    """Return (output, error) of a cable whose reading beyond a limit is served from it.
+
+    The error is the set-point's distance inside the limit (0 on it: hold), and the output
+    goes no further than its proportional part: continuous in the set-point, at most kp per
+    N of set-point change. Inside the limits: ``(r, e)`` unchanged.
+    """
+    if hi < m < max(s, hi) + yb:                  # above tau_max: unwind no further
+        e = min(s - hi, 0.0)
+        return max(kp * e + c, kp * e), e
+    if min(s, lo) - ybl < m < lo:                 # below tau_min: wind in no further
+        e = max(s - lo, 0.0)
+        return min(kp * e + c, kp * e), e
+    return r, e
 
 
 class TensionController:
@@ -214,7 +236,16 @@ class TensionController:
             # that cable back let the combined faults of test_faults_limits slacken cables.
             yb = cfg.yield_band
             ybl = min(yb, cfg.yield_band_low)
-            if s0 >= hi and s0 < m0 < s0 + yb:            # would unwind
+            if slow < 1.0 and cfg.late_yield_from_limit:
+                # Commands acting late (a starved loop): a reading beyond a limit is served
+                # from the limit, not from the reading, so that the command is continuous in
+                # the set-point. A starved MPC's set-points toggle on and off the limit; the
+                # switch between holding and servoing the whole excursion (with the
+                # integrator released) swung the command 0 <-> 25 rad/s (issue 18). On time
+                # the loop keeps servoing the reading, which issue 15's recovery needs.
+                r0, e0 = _from_limit(r0, e0, s0, m0, kp, i0 + f0, hi, lo, yb, ybl)
+                r1, e1 = _from_limit(r1, e1, s1, m1, kp, i1 + f1, hi, lo, yb, ybl)
+            elif s0 >= hi and s0 < m0 < s0 + yb:          # would unwind
                 r0, e0 = max(r0, 0.0), 0.0
             elif s0 <= lo and s0 - ybl < m0 < s0:         # would wind in
                 r0, e0 = min(r0, 0.0), 0.0

@@ -224,23 +224,53 @@ def test_a_cable_sagging_far_below_a_lower_limit_set_point_is_wound_in():
 
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    'known gap, issue 18 (doc/performance.md "No-RT command spikes"): the hold at a limit '
-    'switches to servoing the whole error from a reading beyond the limit, plus the '
-    'integrator frozen during the hold, when the set-point moves just inside; made '
-    "continuous, issue 15's feasibility-recovery tests fail (tensions up to 10.86 N)"))
-def test_a_set_point_toggling_on_and_off_a_limit_does_not_swing_the_command():
-    # Measured on the graph (issue 18): at 45 deg after starved periods the readings were
-    # 10.99 / 3.76 N, beyond the limits, while the MPC's set-points toggled between the
-    # limits (a clamped 10.30 / 3.70) and 9.84 / 4.92 from one period to the next. The loop
-    # then switched between holding and servoing the whole 1.15 N from the reading: the
-    # command swung 0 -> -12.4 -> 0 rad/s and 4.6 -> 16.7 -> 9.7 rad/s.
-    kp = TensionControlConfig().kp
-    tc = TensionController(TensionControlConfig(), TS)
+
+@pytest.mark.parametrize('delay', [2, 4])
+def test_a_set_point_toggling_on_and_off_a_limit_does_not_swing_a_late_command(delay):
+    # Measured on the graph (issue 18, doc/performance.md "No-RT command spikes"): at 45 deg
+    # after starved periods the readings were 10.99 / 3.76 N, beyond the limits, while the
+    # MPC's set-points toggled between the limits (10.30 / 3.70, clamped to 10 / 4) and
+    # 9.84 / 4.92 from one period to the next. The loop switched between holding and
+    # servoing the whole 1.15 N from the reading, with the integrator wound up before the
+    # hold: the command swung 0 -> -12.4 -> 0 and 4.6 -> 16.7 -> 9.7 rad/s.
+    cfg = TensionControlConfig()
+    kp = cfg.kp / delay                      # the gains of a command acting late
+    tc = TensionController(cfg, TS)
+    for _ in range(30):                      # an integrator wound up winding cable 2 in
+        tc.step([8.0, 6.0], [8.0, 5.5], delay_periods=delay)
+    assert tc.integral[1] > 1.0
     meas = np.array([10.99, 3.76])
     on, off = np.array([10.0, 4.0]), np.array([9.84, 4.92])
-    cmds = np.array([tc.step(on if k % 2 else off, meas) for k in range(12)])
+    cmds = np.array([tc.step(on if k % 2 else off, meas, delay_periods=delay)
+                     for k in range(12)])
     swing = np.abs(np.diff(cmds, axis=0)).max()
-    # what the set-point moved, times the proportional gain, plus one period of integral
-    bound = kp * np.abs(on - off).max() + TensionControlConfig().ki * TS * 1.0
-    assert swing <= bound, (swing, bound, cmds)     # 12.5 rad/s against this 7.9
+    # the set-point's move inside the limit times the proportional gain: the reading's
+    # excursion beyond the limit and the integrator are not released in one step
+    bound = kp * np.abs(on - off).max()
+    assert swing <= bound + 1e-9, (swing, bound, cmds)
+    assert np.abs(cmds).max() <= bound + 1e-9
+    # on time the loop still servoes a reading beyond a limit from the reading (issue 15)
+    on_time = TensionController(cfg, TS)
+    assert on_time.step(off, meas)[0] == pytest.approx(cfg.kp * (off[0] - meas[0]), rel=0.02)
+
+
+@pytest.mark.parametrize('seed', range(3))
+def test_a_late_command_beyond_a_limit_is_kp_lipschitz_in_the_set_point(seed):
+    # e = min(s - hi, 0) is 1-Lipschitz in s, max(kp e + c, kp e) is kp-Lipschitz in e and
+    # the velocity and acceleration limits are 1-Lipschitz: from the same state, one step
+    # moves by at most kp |ds| (kp of the late command, cfg.kp / delay).
+    rng = np.random.default_rng(seed)
+    cfg = TensionControlConfig()
+    for _ in range(50):
+        meas = np.array([rng.uniform(10.01, 11.5), rng.uniform(2.5, 3.99)])
+        # set-points near the limits, a third of them on one (where the hold starts)
+        sa, sb = (np.array([10.0 if rng.random() < 0.3 else rng.uniform(9.0, 10.0),
+                            4.0 if rng.random() < 0.3 else rng.uniform(4.0, 5.0)])
+                  for _ in range(2))
+        warm = [rng.uniform(4.5, 9.5, 2) for _ in range(5)]
+        a, b = TensionController(cfg, TS), TensionController(cfg, TS)
+        for w in warm:                                   # the same integrator in both
+            a.step(w, w - 0.3, delay_periods=2)
+            b.step(w, w - 0.3, delay_periods=2)
+        d = np.abs(a.step(sa, meas, delay_periods=2) - b.step(sb, meas, delay_periods=2))
+        assert np.all(d <= cfg.kp / 2 * np.abs(sa - sb) + 1e-9), (d, sa, sb, meas)
