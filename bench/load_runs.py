@@ -75,6 +75,7 @@ def run_one(exp: str, cond: str, out: Path, domain: int, hogs: int) -> dict[str,
     loop = m.get('loop') or {}
     row.update(rmse_deg=m.get('rmse_deg'), cmd_max=m.get('motor_cmd_max_abs'),
                degraded=bool(m.get('degraded')), reasons=m.get('degraded_reasons') or [],
+               verdict=m.get('loop_verdict'), notes=m.get('loop_notes') or [],
                rtf=loop.get('real_time_factor'), watchdog_trips=loop.get('watchdog_trips'),
                late_command_fraction=loop.get('late_command_fraction'),
                latency_p99_ms=loop.get('command_latency_p99_ms'),

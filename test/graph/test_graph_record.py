@@ -163,7 +163,7 @@ def test_metrics_from_the_bag_equal_the_live_metrics(run):
             assert abs(live_m[key] - bag_m[key]) < 0.05, (key, live_m[key], bag_m[key])
     allowed |= PHASE_KEYS
     # how the loop ran comes from the live diagnostics; the bag analysis has no such view
-    allowed |= {'loop', 'degraded', 'degraded_reasons'}
+    allowed |= {'loop', 'degraded', 'degraded_reasons', 'loop_verdict', 'loop_notes'}
     # What the runner computed live: equal, unless plant_sim skipped samples; then the live
     # log has one row per period (held over the skipped ones) and the bag one per sample.
     diff = metrics_differences(live_m, bag_m)
