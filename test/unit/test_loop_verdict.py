@@ -214,3 +214,18 @@ def test_the_run_queue_wait_is_a_counter_of_the_loop_summary():
     loop = lq.loop_summary(snap(10.25), snap(52.75), TS)
     assert loop['plant_runqueue_wait_ms'] == pytest.approx(42.5)
     assert loop['plant_involuntary_switches'] == 0
+
+
+def test_the_printed_table_says_noted_and_keeps_degraded_loud():
+    from tensegrity_mpc.experiments.runner import table
+    err, cmd = _run()
+    noted = metrics.compute(_log(err, cmd, _loop()))
+    err2 = err.copy()
+    err2[STALL[1] + 10] = math.radians(0.5)
+    bad = metrics.compute(_log(err2, cmd, _loop()))
+    text = table({'source': 'simulation', 'formulation': 'torque',
+                  'experiments': {'track_30s': noted, 'track_5s': bad}})
+    rows = {line.split()[0]: line for line in text.splitlines()[2:4]}
+    assert rows['track_30s'].endswith('noted') and rows['track_5s'].endswith('DEGRADED')
+    assert 'noted track_30s (not degraded): one stall of 42 ms' in text
+    assert 'DEGRADED track_5s:' in text and 'error reached 0.50 deg' in text
