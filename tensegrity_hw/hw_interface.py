@@ -41,6 +41,7 @@ from tensegrity_mpc.ros import (
 from tensegrity_mpc.ros import process as proc
 from tensegrity_mpc.ros._threads import limit_blas_threads
 from tensegrity_mpc.ros.names import (
+    TOPIC_APPLIED_COMMAND,
     TOPIC_DIAGNOSTICS,
     TOPIC_EXTERNAL_TORQUE,
     TOPIC_GROUND_TRUTH,
@@ -129,8 +130,14 @@ class HwInterface(LifecycleNode):
         self._rig: Optional[Rig] = None
         self._stamp_offset = 0.0
         self._drops = 0
+        self._unpublished = 0      # samples not every device answered in time (stale data)
         self._lock = threading.Lock()
         self._pub_js = self.create_publisher(JointState, TOPIC_JOINT_STATES, qos.SENSOR_QOS)
+        # What each SYNC's RPDOs carried, for the record: the controller's command reaches
+        # the drives at the first SYNC after it arrives, one or two samples after the one it
+        # answered, and only this cycle knows which (doc/identification.md).
+        self._pub_applied = self.create_publisher(JointState, TOPIC_APPLIED_COMMAND,
+                                                  qos.profile('info'))
         self._pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS,
                                                qos.DIAGNOSTICS_QOS)
         self.create_subscription(Float64MultiArray, TOPIC_MOTOR_VELOCITY, self._on_command,
@@ -303,6 +310,15 @@ class HwInterface(LifecycleNode):
         try:
             msg = msgs.joint_state_msg(s.t + self._stamp_offset, s.theta, s.rho, s.theta_dot,
                                      s.rho_dot, s.tau)
+            self._pub_applied.publish(self._applied_msg(rig, s, msg))
+            if not s.fresh:
+                # A device's answer to this SYNC came after the receive window: what the
+                # rig holds is (partly) the previous SYNC's sample, and stamped with this
+                # one it would be a sample taken 7 ms earlier than it says. Lost, as
+                # plant_sim loses a sample it could not publish in time; the safety
+                # monitor's stale trip still counts it.
+                self._unpublished += 1
+                return
             self._pub_js.publish(msg)
             truth = self._emu.truth_at(s.t) if self._pub_gt is not None else None
             if truth is not None:
@@ -311,6 +327,20 @@ class HwInterface(LifecycleNode):
                 self._pub_gt.publish(gt)
         except RCLError:
             pass        # context shut down under the cycle thread (Ctrl-C): destroy follows
+
+    @staticmethod
+    def _applied_msg(rig: Rig, s: RigSample, js: JointState) -> JointState:
+        """Return the velocities sent with the SYNC of ``s``, applied by the drives from it on.
+
+        Rounded to each drive's velocity unit, as the RPDO carried them; stamped as that
+        SYNC's ``joint_states`` (the sample taken before they act).
+        """
+        msg = JointState()
+        msg.header.stamp = js.header.stamp
+        msg.name = ['motor_1', 'motor_2']
+        msg.velocity = [d.cfg.units.velocity_from_drive(d.cfg.units.velocity_to_drive(v))
+                        for d, v in zip(rig.drives, s.command, strict=True)]
+        return msg
 
     def _on_torque(self, msg: Float64) -> None:
         # As plant_sim: clamped to emulation.external_torque_max, released after
@@ -404,6 +434,7 @@ class HwInterface(LifecycleNode):
                 values = dict(d['values'])
                 if d['name'] == 'rig':
                     values['dropped_commands'] = str(self._drops)
+                    values['stale_samples_not_published'] = str(self._unpublished)
                     if self._torque_in is not None:
                         values.update({k: str(v) for k, v in self._torque_in.counters().items()})
                 statuses.append(diag.diagnostic_status(f'{NODE_NAME}: {d["name"]}', NODE_NAME,

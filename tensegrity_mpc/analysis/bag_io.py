@@ -77,6 +77,8 @@ TOPICS: tuple[TopicSpec, ...] = (
     TopicSpec(f'{NAMESPACE}/tension_setpoint', 'std_msgs/msg/Float64MultiArray', 'command'),
     TopicSpec(f'{NAMESPACE}/motor_velocity_command', 'std_msgs/msg/Float64MultiArray',
               'command'),
+    TopicSpec(f'{NAMESPACE}/hw_interface/motor_velocity_applied', 'sensor_msgs/msg/JointState',
+              'info'),
     TopicSpec(f'{NAMESPACE}/stiffness', 'std_msgs/msg/Float64', 'command'),
     TopicSpec(f'{NAMESPACE}/external_torque', 'std_msgs/msg/Float64', 'command'),
     TopicSpec(f'{NAMESPACE}/mpc_controller/mode', 'std_msgs/msg/String', 'latched'),
@@ -574,6 +576,8 @@ class _Series:
     js_pos: list[list[float]] = field(default_factory=list)
     js_tau: list[list[float]] = field(default_factory=list)
     gt: dict[int, tuple[float, float, float]] = field(default_factory=dict)  # theta, tau1, tau2
+    # hw_interface's commands as sent with each SYNC: stamp (ns) -> pulley velocities (rad/s)
+    applied: dict[int, tuple[float, float]] = field(default_factory=dict)
     refs: list[_Reference] = field(default_factory=list)
     held: dict[str, tuple[list[int], list[Any]]] = field(
         default_factory=lambda: defaultdict(lambda: ([], [])))
@@ -652,6 +656,10 @@ def _decode(path: Path) -> _Series:
                 continue
             s.refs.append(_Reference(m.log_ns, _stamp_ns(msg.header.stamp),
                                      tuple(msg.joint_names), times, pos))
+        elif k == '/hw_interface/motor_velocity_applied':
+            if len(msg.velocity) == 2 and np.all(np.isfinite(msg.velocity)):
+                s.applied[_stamp_ns(msg.header.stamp)] = (float(msg.velocity[0]),
+                                                          float(msg.velocity[1]))
         elif k in ('/tension_setpoint', '/motor_velocity_command'):
             if len(msg.data) == 2:
                 s.held[k][0].append(m.log_ns)

@@ -20,6 +20,9 @@ TOPIC_GROUND_TRUTH = 'plant_sim/ground_truth'
 TOPIC_REFERENCE = 'reference'
 TOPIC_TENSION_SETPOINT = 'tension_setpoint'
 TOPIC_MOTOR_VELOCITY = 'motor_velocity_command'
+# hw_interface: the pulley velocities sent with each SYNC (what the drives apply until the
+# next one, in their velocity unit), stamped as that SYNC's joint_states
+TOPIC_APPLIED_COMMAND = 'hw_interface/motor_velocity_applied'
 TOPIC_STIFFNESS = 'stiffness'
 TOPIC_EXTERNAL_TORQUE = 'external_torque'
 TOPIC_MODE = 'mpc_controller/mode'

@@ -6,6 +6,7 @@ import threading
 import time
 import uuid
 
+import numpy as np
 import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
@@ -131,3 +132,46 @@ def test_autostart_does_not_enable_the_drives_after_a_stop_request_during_config
         node.destroy_node()
         rclpy.try_shutdown(context=ctx)
     assert not proc.stop_requested()
+
+
+def test_each_sync_records_the_command_it_sent_and_a_stale_sample_is_not_published(graph):
+    """``hw_interface/motor_velocity_applied``: the velocities each SYNC's RPDOs carried.
+
+    Stamped as that SYNC's joint_states, rounded to the drive's velocity unit (1 motor rpm),
+    what the emulated drive applies from that SYNC on. A sample some device did not answer
+    in time (the sensor board's counter frozen for 2 SYNCs, below the stale trip) is not
+    published as joint_states: it holds the previous SYNC's readings under this one's stamp.
+    """
+    from tensegrity_mpc.ros.names import TOPIC_APPLIED_COMMAND
+    node, probe = graph
+    applied = []
+    probe.create_subscription(JointState, TOPIC_APPLIED_COMMAND, applied.append,
+                              qos.profile('info'))
+    assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
+    assert node.trigger_activate() == TransitionCallbackReturn.SUCCESS
+    emu = node._emu
+    end = time.monotonic() + 0.3
+    while time.monotonic() < end:
+        probe.pub.publish(ros_msgs.array_msg([1.0, -0.3]))
+        time.sleep(0.005)
+    unit = node._rig.drives[0].cfg.units.rad_s_per_unit
+    got = [tuple(m.velocity) for m in applied[-5:]]
+    assert got[-1] == pytest.approx((round(1.0 / unit) * unit, round(-0.3 / unit) * unit),
+                                    abs=1e-12)
+    assert emu.demands() == pytest.approx(got[-1], abs=1e-12)
+    before = node._unpublished
+    emu.sensors.freeze_counter = True
+    emu.wait_syncs(2)
+    emu.sensors.freeze_counter = False
+    emu.wait_syncs(10)
+    time.sleep(0.05)
+    stale = node._unpublished - before
+    assert 1 <= stale <= 4
+    assert node._rig.safety.trip is None
+    js = {ros_msgs.stamp_to_sec(m.header.stamp) for m in probe.msgs}
+    ap = [ros_msgs.stamp_to_sec(m.header.stamp) for m in applied]
+    # every SYNC is recorded; the stale ones have no joint_states of that stamp
+    assert np.all(np.diff(ap) > 0.0)
+    assert js <= set(ap)
+    recent = [t for t in ap if max(js) - 0.2 < t <= max(js)]
+    assert sum(t not in js for t in recent) >= stale
