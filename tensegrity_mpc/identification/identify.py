@@ -79,9 +79,11 @@ def record_from_bag(path: Path) -> F.Record:
     The recorder subscribes best effort and loses samples on a loaded machine (8 % in one
     real-time run); the plant stepped through them all the same. Rows are placed by their
     stamps on a uniform grid; a lost row is marked invalid (left out of every residual) with
-    its cables and tensions interpolated, and every row gets the last command received
-    before the next sample arrived, on the receive times interpolated over the grid (the
-    commands are recorded reliably, so a lost sample does not lose its command).
+    its cables and tensions interpolated. A bag of hw_interface (the CAN rig) holds the
+    command sent with each SYNC, stamped as that SYNC's sample: row k gets it exactly
+    (:func:`_applied_commands`). Otherwise (plant_sim) every row gets the last command
+    received before the next sample arrived, on the receive times interpolated over the grid
+    (the commands are recorded reliably, so a lost sample does not lose its command).
     """
     from tensegrity_mpc.analysis import bag_io
     s = bag_io._decode(Path(path))   # noqa: SLF001 - the package's own decoder, no RunLog
@@ -95,7 +97,12 @@ def record_from_bag(path: Path) -> F.Record:
     pos = np.asarray(s.js_pos, dtype=float)[idx]
     tau = np.asarray(s.js_tau, dtype=float)[idx]
     ts = float(np.median(np.diff(stamp))) * 1e-9 if stamp.size > 1 else 0.007
-    slot = np.round((stamp - stamp[0]) * 1e-9 / ts).astype(int)
+    # the applied commands' stamps are those of the SYNCs, also where no sample was published
+    ap_stamp = np.fromiter(s.applied, dtype=np.int64, count=len(s.applied))
+    every = np.union1d(stamp, ap_stamp)
+    slot_of = _grid_slots(every, ts)
+    slot_of -= slot_of[np.searchsorted(every, stamp[0])]
+    slot = slot_of[np.searchsorted(every, stamp)]
     n = int(slot[-1]) + 1
     grid = np.arange(n)
     valid = np.zeros(n, dtype=bool)
@@ -108,20 +115,23 @@ def record_from_bag(path: Path) -> F.Record:
     rho = np.column_stack([fill(pos[:, 1]), fill(pos[:, 2])])
     tau_g = np.column_stack([fill(tau[:, 0]), fill(tau[:, 1])])
     cmd = np.zeros((n, 2))
-    key = next((k for k in s.held if k.endswith('/motor_velocity_command')), None)
-    if key is None:
-        raise F.IdentificationError(f'{path}: no motor_velocity_command in the bag')
-    ev, vals = s.held[key]
-    ev = np.asarray(ev, dtype=float)
-    vals = np.asarray(vals, dtype=float)
-    nxt = np.append(log_grid[1:], np.inf)
-    j = np.searchsorted(ev, nxt, side='left') - 1
-    ok = j >= 0
-    cmd[ok] = vals[j[ok]]
+    if s.applied:
+        cmd, fresh = _applied_commands(s.applied, every, slot_of, n)
+    else:
+        key = next((k for k in s.held if k.endswith('/motor_velocity_command')), None)
+        if key is None:
+            raise F.IdentificationError(f'{path}: no motor_velocity_command in the bag')
+        ev, vals = s.held[key]
+        ev = np.asarray(ev, dtype=float)
+        vals = np.asarray(vals, dtype=float)
+        nxt = np.append(log_grid[1:], np.inf)
+        j = np.searchsorted(ev, nxt, side='left') - 1
+        ok = j >= 0
+        cmd[ok] = vals[j[ok]]
+        fresh = np.concatenate([[True], np.diff(j) > 0])
     # A stall: rows without a fresh command (the controller missed them; the drive held the
     # last one or its watchdog stopped the motor, which the bag does not say). Leave them and
     # the settling after out, and let the motor block restart its window constant there.
-    fresh = np.concatenate([[True], np.diff(j) > 0])
     breaks = np.zeros(n, dtype=bool)
     stalled = np.zeros(n, dtype=bool)
     k = 1
@@ -159,6 +169,46 @@ def record_from_bag(path: Path) -> F.Record:
             f'{100 * MIN_USABLE_SHARE:g} % is needed (and at most {100 * MAX_LOST_SAMPLES:g} '
             '% missing). Record again on a less loaded machine (or use --lockstep)')
     return F.Record(f'{Path(path).name}', ts, grid * ts, theta, rho, tau_g, cmd, valid, breaks)
+
+
+def _grid_slots(stamp_ns: np.ndarray, ts: float) -> np.ndarray:
+    """Sample slots of sorted, unique stamps: rounded to the period, strictly increasing.
+
+    A SYNC cycle runs on absolute deadlines and is never early: a SYNC sent more than half a
+    period late rounds to the slot of the next one, which comes on time. Where two stamps
+    share a slot the earlier one is the late SYNC of the slot before (the emulated rig steps
+    its plant once per SYNC, so its sample is that slot's; on a real rig it lies between).
+    """
+    slot = np.round((stamp_ns - stamp_ns[0]) * 1e-9 / ts).astype(int)
+    for i in range(slot.size - 2, -1, -1):
+        if slot[i] >= slot[i + 1]:
+            slot[i] = slot[i + 1] - 1
+    return slot
+
+
+def _applied_commands(applied: dict[int, tuple[float, float]], every: np.ndarray,
+                      slot_of: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Commands of a bag from hw_interface's ``motor_velocity_applied`` onto the sample grid.
+
+    Each is stamped with the SYNC it was sent with and acts from that sample to the next (the
+    drives apply synchronous RPDOs at the SYNC): row k gets the one stamped k, exactly, where
+    the controller's own ``motor_velocity_command`` can only be placed by its arrival at the
+    recorder, which does not say whether it reached the drives one or two SYNCs after the
+    sample it answered. ``every`` / ``slot_of``: the sorted stamps and their slots
+    (:func:`_grid_slots`). A slot without one (not recorded) holds the last, as the drive
+    does, and is not fresh (left out with its settling, as a stall).
+    """
+    cmd = np.zeros((n, 2))
+    fresh = np.zeros(n, dtype=bool)
+    st = np.fromiter(applied, dtype=np.int64, count=len(applied))
+    vals = np.array([applied[k] for k in st.tolist()], dtype=float)
+    slot = slot_of[np.searchsorted(every, st)]
+    keep = (slot >= 0) & (slot < n)
+    cmd[slot[keep]] = vals[keep]
+    fresh[slot[keep]] = True
+    fresh[0] = True
+    last = np.maximum.accumulate(np.where(fresh, np.arange(n), 0))
+    return cmd[last], fresh
 
 
 def known_from_params(params_files: list[str] | None, anchor: str,

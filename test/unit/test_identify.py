@@ -393,6 +393,54 @@ def test_a_stall_without_commands_is_left_out_and_restarts_the_motor_window(tmp_
     assert nwin == 2
 
 
+def test_a_can_rig_bag_gets_the_commands_as_sent_with_each_sync(tmp_path):
+    """On the CAN rig a command reaches the drives at the first SYNC after it arrives.
+
+    The controller answers sample k 4-9 ms after its SYNC (a 7 ms period): the drives apply
+    it from SYNC k+1, or from k+2 when it came late, and the recorder cannot tell which
+    from its arrival. hw_interface records what it sent with each SYNC
+    (``hw_interface/motor_velocity_applied``, stamped as that SYNC's sample), and the
+    fit's command for row k is exactly that, lost joint_states rows included. With only the
+    controller's topic, 1 in 6 rows here got a command that acted one sample later.
+    """
+    import bagtools as B
+
+    from tensegrity_mpc.analysis.bag_io import BagWriter, NAMESPACE
+    rec = _synthetic(TRUE, seconds=4.0)
+    n = len(rec)
+    rng = np.random.default_rng(3)
+    answer = rec.cmd + 0.01 * np.arange(n)[:, None]     # every answer differs
+    late = rng.random(n) < 1 / 6                          # arrives after the next SYNC
+    lat_ns = np.where(late, rng.uniform(7.2e6, 9e6, n), rng.uniform(4e6, 6.8e6, n))
+    applied = np.zeros((n, 2))
+    for j in range(1, n):                                 # what the drives got at SYNC j
+        arrived = [k for k in range(max(0, j - 3), j) if k * TS * 1e9 + lat_ns[k]
+                   < j * TS * 1e9]
+        applied[j] = answer[max(arrived)] if arrived else applied[j - 1]
+    w = BagWriter(tmp_path / 'b')
+    for k in range(n):
+        s_ns = B.T0_NS + int(round(k * TS * 1e9))
+        log_ns = 5_000_000_000 + int(round(k * TS * 1e9))
+        if k != 100:    # the recorder lost one sample; the applied command is reliable
+            js = B.T['sensor_msgs/msg/JointState'](
+                header=B.header(s_ns), name=['theta', 'cable_1', 'cable_2'],
+                position=np.array([rec.theta[k], rec.rho[k, 0], rec.rho[k, 1]]),
+                velocity=np.zeros(3), effort=np.array([0.0, rec.tau[k, 0], rec.tau[k, 1]]))
+            w.write(f'{NAMESPACE}/joint_states', log_ns + 2_000_000, B.ser(js))
+        ap = B.T['sensor_msgs/msg/JointState'](
+            header=B.header(s_ns), name=['motor_1', 'motor_2'], position=np.zeros(0),
+            velocity=applied[k].copy(), effort=np.zeros(0))
+        w.write(f'{NAMESPACE}/hw_interface/motor_velocity_applied', log_ns + 2_000_000,
+                B.ser(ap))
+        w.write(f'{NAMESPACE}/motor_velocity_command', log_ns + int(lat_ns[k]),
+                B.ser(B.array(answer[k])))
+    w.close()
+    got = ID.record_from_bag(tmp_path / 'b')
+    assert len(got) == n
+    assert np.array_equal(got.cmd, applied)
+    assert not got.breaks.any() and got.valid[99] and not got.valid[100]
+
+
 def test_a_bag_that_lost_many_samples_is_refused_with_the_reason(tmp_path):
     rec = _synthetic(TRUE, seconds=4.0)
     _write_bag(tmp_path / 'b', rec, set(range(10, len(rec), 20)))
