@@ -47,18 +47,20 @@ PAPER_ANGLES_DEG = (45.0, 70.0, 90.0)
 
 # --- inputs ----------------------------------------------------------------------------------
 
-def load_records(paths: list[Path], experiment: str | None = 'identify') -> list[F.Record]:
+def load_records(paths: list[Path], experiment: str | None = 'identify',
+                 sample_time: float | None = None) -> list[F.Record]:
     """Read the measured series of every run in the given bags / RunLog .npz files.
 
     From a bag only the topics a rig records are used (joint_states, motor commands); a
     RunLog contributes its measured columns only. ``experiment`` picks runs by name when a
-    file holds several (None: all).
+    file holds several (None: all). ``sample_time``: the configured period, which a bag's
+    SYNC cycle keeps on average (:func:`record_from_bag`).
     """
     from tensegrity_mpc.analysis.runlog import RunLog
     recs: list[F.Record] = []
     for path in paths:
         if path.suffix != '.npz':
-            recs.append(record_from_bag(path))
+            recs.append(record_from_bag(path, sample_time))
             continue
         logs = {path.stem: RunLog.load_npz(str(path))}
         picked = {n: lg for n, lg in logs.items()
@@ -73,7 +75,7 @@ def load_records(paths: list[Path], experiment: str | None = 'identify') -> list
     return recs
 
 
-def record_from_bag(path: Path) -> F.Record:
+def record_from_bag(path: Path, sample_time: float | None = None) -> F.Record:
     """Read joint_states and motor_velocity_command of a bag onto the rig's sample grid.
 
     The recorder subscribes best effort and loses samples on a loaded machine (8 % in one
@@ -84,6 +86,13 @@ def record_from_bag(path: Path) -> F.Record:
     (:func:`_applied_commands`). Otherwise (plant_sim) every row gets the last command
     received before the next sample arrived, on the receive times interpolated over the grid
     (the commands are recorded reliably, so a lost sample does not lose its command).
+
+    The period: ``sample_time`` (the configured one) where the stamps' median interval is
+    within 0.5 % of it. A SYNC cycle on absolute deadlines keeps it on average, but the
+    median of its jittered intervals is off by tens of ppm (6.99955 ms in an emulated-CAN
+    run), and the motor block integrates the commands: an error of 64 ppm in the period
+    moves the integrated command by 64 ppm of the pulley angle, which follows the cable
+    and so the tension, and read as 2.6 % on the load cells' gains and k.
     """
     from tensegrity_mpc.analysis import bag_io
     s = bag_io._decode(Path(path))   # noqa: SLF001 - the package's own decoder, no RunLog
@@ -97,6 +106,8 @@ def record_from_bag(path: Path) -> F.Record:
     pos = np.asarray(s.js_pos, dtype=float)[idx]
     tau = np.asarray(s.js_tau, dtype=float)[idx]
     ts = float(np.median(np.diff(stamp))) * 1e-9 if stamp.size > 1 else 0.007
+    if sample_time is not None and abs(ts - sample_time) < 5e-3 * sample_time:
+        ts = float(sample_time)
     # the applied commands' stamps are those of the SYNCs, also where no sample was published
     ap_stamp = np.fromiter(s.applied, dtype=np.int64, count=len(s.applied))
     every = np.union1d(stamp, ap_stamp)
@@ -525,7 +536,9 @@ def run(paths: list[Path], out: Path, *, anchor: str = 'drive',
     """Fit, validate, write; return the exit status (0 written, 3 refused)."""
     known, nominal, limits = known_from_params(params_files, anchor, drive_gains, mass,
                                                velocity_unit_rpm)
-    records = load_records(paths, experiment)
+    from tensegrity_mpc.config import load_params, mechanism_from_params
+    _, _, sample_time = mechanism_from_params(load_params('mpc_controller', params_files))
+    records = load_records(paths, experiment, sample_time)
     train, held = [], []
     for r in records:
         cut = int(round((1.0 - holdout) * len(r)))
