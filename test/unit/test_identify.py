@@ -441,6 +441,31 @@ def test_a_can_rig_bag_gets_the_commands_as_sent_with_each_sync(tmp_path):
     assert not got.breaks.any() and got.valid[99] and not got.valid[100]
 
 
+def test_a_bag_gets_the_configured_period_when_its_stamps_are_within_half_a_percent(tmp_path):
+    """The SYNC cycle keeps the configured period on average; its stamps' median need not.
+
+    An emulated-CAN run's median interval was 6.99955 ms; the motor block integrates the
+    commands over the period, and the 64 ppm read as 2.6 % on k and the gains.
+    """
+    import bagtools as B
+
+    from tensegrity_mpc.analysis.bag_io import BagWriter, NAMESPACE
+    w = BagWriter(tmp_path / 'b')
+    for k in range(300):
+        s_ns = B.T0_NS + int(round(k * 6.99955e6))
+        js = B.T['sensor_msgs/msg/JointState'](
+            header=B.header(s_ns), name=['theta', 'cable_1', 'cable_2'],
+            position=np.array([1.5, 0.0, 0.0]), velocity=np.zeros(3),
+            effort=np.array([0.0, 6.0, 6.0]))
+        w.write(f'{NAMESPACE}/joint_states', s_ns, B.ser(js))
+        w.write(f'{NAMESPACE}/motor_velocity_command', s_ns + 2_000_000,
+                B.ser(B.array(np.zeros(2))))
+    w.close()
+    assert ID.record_from_bag(tmp_path / 'b').ts == pytest.approx(6.99955e-3, rel=1e-6)
+    assert ID.record_from_bag(tmp_path / 'b', 0.007).ts == 0.007
+    assert ID.record_from_bag(tmp_path / 'b', 0.0071).ts == pytest.approx(6.99955e-3, rel=1e-6)
+
+
 def test_a_bag_that_lost_many_samples_is_refused_with_the_reason(tmp_path):
     rec = _synthetic(TRUE, seconds=4.0)
     _write_bag(tmp_path / 'b', rec, set(range(10, len(rec), 20)))
