@@ -387,6 +387,7 @@ def get_experiment(name: str, p: M.MechanismParams, limits: M.TensionLimits,
 # Experiments whose protocol can be shortened with keyword arguments (``experiment_args``).
 _EXPERIMENT_FACTORIES = {
     'stiffness_probe': 'stiffness_probe_experiment',
+    'identify': 'identify_experiment',
 }
 
 
@@ -395,7 +396,8 @@ def build_experiment(name: str, p, limits, pretension: float = 8.6,
     """Return the named Experiment; ``args`` are keyword arguments of its factory.
 
     Without ``args`` this is :func:`get_experiment`. With them
-    (only ``stiffness_probe``: ``levels``, ``torque``, ``settle``, ``step_time``, ...) the
+    (``stiffness_probe``: ``levels``, ``torque``, ``settle``, ``step_time``, ...;
+    ``identify``: ``points``, a list of [angle deg, pretension share], ...) the
     protocol is built by its factory, e.g. a short probe for a test. The experiment node and
     the runner call this with the same values, so both see the same protocol.
     """

@@ -1,0 +1,46 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Identification through the emulated CAN rig meets the issue's tolerances (issue 16).
+
+A shortened ``identify`` (the first 4 of its 10 equilibria, 39 s of rig time) on the graph
+with hw_interface and the emulated CANopen drives and sensor board, recorded, then
+``tensegrity-identify`` on the bag with the drive anchor: k within 1 %, m and I_m within
+5 %, C_v within 20 %, load-cell offsets within 0.03 N and gains within 0.5 % of the emulated
+plant's true values (seed 0), and no ``motor model misfit``.
+
+Before hw_interface recorded the command it sent with each SYNC
+(``hw_interface/motor_velocity_applied``), the fit could only place the controller's
+``motor_velocity_command`` by its arrival at the recorder: the drives applied it one or two
+SYNCs after the sample it answered, varying from sample to sample, and the fit said
+``motor model misfit`` and withdrew k, m, I_m, C_v and the gains (doc/identification.md,
+"Graph and emulated-CAN runs").
+"""
+
+import json
+
+from graph_probe import fresh_domain_id
+import pytest
+
+pytestmark = [pytest.mark.graph, pytest.mark.slow]
+
+POINTS = [[90.0, 0.5], [70.0, 0.2], [70.0, 0.8], [57.0, 0.5]]
+
+
+def test_identification_through_the_emulated_can_rig_meets_the_tolerances(tmp_path):
+    from tensegrity_mpc.experiments.graph_runner import run_graph_experiment
+    from tensegrity_mpc.identification import identify as ID
+    from tensegrity_mpc.identification.check import judge, truth
+    log = run_graph_experiment('identify', tmp_path / 'run', seed=0, formulation='velocity',
+                               record=True, domain_id=fresh_domain_id(), plant='hw-emulated',
+                               experiment_args={'points': POINTS})
+    assert log.meta['plant'] == 'hw-emulated'
+    bag = tmp_path / 'run' / 'bags' / 'identify'
+    status = ID.main([str(bag), '--sim-drive-gains', '0', '--out', str(tmp_path / 'fit')])
+    doc = json.loads((tmp_path / 'fit' / 'identification.json').read_text())
+    print('motor delay', doc.get('motor_delay_samples'), 'warnings', doc.get('warnings'))
+    judged = judge(doc['estimates'], truth(0))
+    for name, j in judged.items():
+        print(f'{name:20s} {j["value"]:.6g} true {j["true"]:.6g} error {j["error"]:+.4g}')
+    assert status == 0
+    assert not any('misfit' in w for w in doc.get('warnings', []))
+    bad = {n: round(j['error'], 5) for n, j in judged.items() if not j['ok']}
+    assert not bad
