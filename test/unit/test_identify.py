@@ -441,6 +441,13 @@ def test_a_can_rig_bag_gets_the_commands_as_sent_with_each_sync(tmp_path):
     assert not got.breaks.any() and got.valid[99] and not got.valid[100]
 
 
+def test_a_sync_sent_late_keeps_its_own_slot():
+    """A SYNC 4.5 ms late rounds onto the next one's slot; it is the slot before (never early)."""
+    ms = np.array([0.0, 7.0, 14.0 + 4.5, 21.0, 28.0, 42.2])
+    got = ID._grid_slots((ms * 1e6).astype(np.int64), TS)
+    assert got.tolist() == [0, 1, 2, 3, 4, 6]
+
+
 def test_a_bag_gets_the_configured_period_when_its_stamps_are_within_half_a_percent(tmp_path):
     """The SYNC cycle keeps the configured period on average; its stamps' median need not.
 
