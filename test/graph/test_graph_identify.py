@@ -7,12 +7,12 @@ with hw_interface and the emulated CANopen drives and sensor board, recorded, th
 5 %, C_v within 20 %, load-cell offsets within 0.03 N and gains within 0.5 % of the emulated
 plant's true values (seed 0), and no ``motor model misfit``.
 
-Before hw_interface recorded the command it sent with each SYNC
-(``hw_interface/motor_velocity_applied``), the fit could only place the controller's
-``motor_velocity_command`` by its arrival at the recorder: the drives applied it one or two
-SYNCs after the sample it answered, varying from sample to sample, and the fit said
-``motor model misfit`` and withdrew k, m, I_m, C_v and the gains (doc/identification.md,
-"Graph and emulated-CAN runs").
+On main's code (d404254) it fails: the fit refused (C_v < 0, motor model misfit at 3.1x
+the quantisation, k -2.7 %). Three things were missing (doc/identification.md, "Graph and
+emulated-CAN runs"): the command each SYNC sent (``hw_interface/motor_velocity_applied``;
+the controller's own topic does not say whether it reached the drives one or two SYNCs
+after its sample), no joint_states for a sample a device answered late, and the configured
+period instead of the stamps' median interval.
 """
 
 import json
