@@ -128,6 +128,14 @@ class MPCConfig:
     #: the angle range the (tolerance-widened) limits can hold. Out there no tension inside
     #: the limits brings it back (the cables push it further out); with this it returns.
     recovery_margin: float = 0.0
+    #: torque formulation: N the input box keeps above tau_min where the angle the reference
+    #: asks for leaves room (``lower_margins``): a cable
+    #: servoed onto its lower limit has nothing left for a measurement gap, during which the
+    #: stopped motors let it sag (doc/mpc.md, "Measurement gaps"). 0 = off.
+    lower_margin: float = 0.0
+    #: the margin is the room above tau_min at the reference angle minus this (N), capped
+    #: at lower_margin: zero where the band is narrow (45 deg: 0.14 N of room)
+    lower_margin_room: float = 0.5
     velocity: VelocityLimits = VelocityLimits()
     solver: QPSettings = QPSettings()
     #: velocity formulation: move blocking, block lengths in steps (one increment per block,
@@ -207,6 +215,12 @@ class MPCConfig:
         rec = _number(f'{pre}.recovery_margin', p.get('recovery_margin', cls.recovery_margin))
         if rec < 0.0:
             raise ConfigError(f'{pre}.recovery_margin must be >= 0 (N), got {rec!r}')
+        lmg = _number(f'{pre}.lower_margin', p.get('lower_margin', cls.lower_margin))
+        lmr = _number(f'{pre}.lower_margin_room',
+                      p.get('lower_margin_room', cls.lower_margin_room))
+        for nm, v in (('lower_margin', lmg), ('lower_margin_room', lmr)):
+            if v < 0.0:
+                raise ConfigError(f'{pre}.{nm} must be >= 0 (N), got {v!r}')
         vl = VelocityLimits(
             _positive(f'{pre}.velocity.max_motor_velocity',
                       vel.get('max_motor_velocity', VelocityLimits.max_motor_velocity)),
@@ -255,7 +269,7 @@ class MPCConfig:
                    presets=presets, tension_conversion=conv, tension_lookahead=look,
                    tension_constraints=tc, tension_margin=margin, offset_free=of,
                    offset_filter_time=oft, sensor_tolerance=tol, recovery_margin=rec,
-                   velocity=vl, solver=solver,
+                   lower_margin=lmg, lower_margin_room=lmr, velocity=vl, solver=solver,
                    move_blocks=blocks)
 
 
@@ -701,6 +715,13 @@ class MPC:
         f = self.form
         if self._absolute and self.cfg.recovery_margin > 0.0:
             self._recovery_bounds(float(x[2]))
+        u_floor = self._u_lo
+        if self._absolute and self.cfg.lower_margin > 0.0:
+            lm = lower_margins(np.append(x_ref[:self.hu, 2], x[2]), self.limits.tau_min,
+                               self.limits.tau_max, self.cfg.lower_margin,
+                               self.cfg.lower_margin_room)
+            u_floor = self._u_lo + self.p.R * np.maximum(lm[:-1], lm[-1])
+            self._l[:self._n_u] = u_floor.reshape(-1)
         if self._u_prev is None:
             self._u_prev = f.initial_input(x, tau_measured)
         u_prev = self._u_prev
@@ -805,7 +826,7 @@ class MPC:
         # Solver tolerance may leave inputs a hair outside; clipping keeps the plan feasible.
         # (two ufuncs: np.clip's Python wrapper costs more than the clipping)
         u_abs = np.minimum(np.maximum(v if self._absolute else u_prev + np.cumsum(v, axis=0),
-                                      self._u_lo), self._u_hi)
+                                      u_floor), self._u_hi)
         du = np.empty_like(u_abs)
         du[0] = u_abs[0] - u_prev
         np.subtract(u_abs[1:], u_abs[:-1], out=du[1:])
@@ -936,6 +957,23 @@ class MPC:
         timings['total'] = time.perf_counter() - t0
         return MPCResult(u, tau_sp, self._motor_velocity(u), plan, status, kind, iterations,
                          timings)
+
+
+def lower_margins(theta: np.ndarray, tau_min: float, tau_max: float, margin: float,
+                  room_reserve: float) -> np.ndarray:
+    """N to keep each cable above ``tau_min`` at the angles ``theta`` (rad), (n, 2).
+
+    At rest at theta the tensions satisfy ``tau2 / tau1 = tan(theta / 2)`` (eq. 4), so with both
+    inside [tau_min, tau_max] cable 1 can rise to ``min(tau_max, tau_max / r)`` and cable 2 to
+    ``min(tau_max, r tau_max)``, ``r = tan(theta / 2)``. The room above ``tau_min`` less
+    ``room_reserve``, clipped to [0, margin]: the full margin where the band is wide, none
+    where it is narrow (at 45 deg cable 2 has 0.14 N of room) or outside the range.
+    """
+    r = np.tan(0.5 * np.asarray(theta, dtype=float))
+    r = np.maximum(r, 1e-9)
+    room = np.stack([np.minimum(tau_max, tau_max / r), np.minimum(tau_max, r * tau_max)],
+                    axis=-1) - tau_min
+    return np.clip(room - room_reserve, 0.0, margin)
 
 
 def with_mode(cfg: MPCConfig, mode: str) -> MPCConfig:

@@ -55,27 +55,17 @@ def test_proportional_drive_starts_without_integrator_torque():
     assert np.all(_plant(100.0).drive_integrators > 0.0)
 
 
-# A gap of 140 ms at 0.6 s (just past the trajectory's peak speed, 1.7 rad/s) leaves the end
-# effector 7 deg behind a reference still moving fast; catching up after it dipped cable 2
-# to 3.39-3.40 N (band 3.5 N) while the tension loop yielded at the 4 N set-point.
-# tension_loop.yield_band_low (0.2 N) winds such a cable in (3.53 N on an integral drive) but
-# can trap the rig under combined faults, so it ships off and that case stays open.
-#
-# Left open, 70 and 140 ms at 0.6 s on a proportional-only drive: cable 2 reads 3.48 N at
-# 0.672 s (70 ms: the first sample after the gap; 140 ms: still inside it, logged only). The
-# dip happens inside the gap,
-# after the watchdog zeroed the command (0.644 s): the end effector keeps moving at
-# ~60 deg/s and a drive without integral action does not hold its cable at zero velocity.
-# No sample reaches the controller in that time, so no controller change after the gap can
-# lift it; only more distance from the 4 N limit before the gap (cable 2 runs at 4.1-4.2 N
-# there) could.
-_IN_GAP = pytest.mark.xfail(strict=True, reason='cable 2 dips to 3.48 N inside the gap, where '
-                            'no sample reaches the controller (proportional-only drive)')
-_DIP = pytest.mark.xfail(strict=True, reason='cable 2 dips to 3.40 N catching up after the gap '
-                         '(yield_band_low, which lifts it, ships off: doc/mpc.md)')
-GAP_CASES = [pytest.param(at, ms, ic, marks=_IN_GAP if (at, ic) == (0.6, 0.0) and ms >= 70.0
-                          else _DIP if (at, ms, ic) == (0.6, 140.0, 100.0) else ())
-             for at in (0.6, 1.65) for ms in (35.0, 70.0, 140.0) for ic in (0.0, 100.0)]
+# A gap at 0.6 s (just past the trajectory's peak speed, 1.7 rad/s) is the worst moment: the
+# MPC drives cable 2 onto its lower limit to keep up, its motor winding in at ~5 rad/s to hold
+# it while the end effector swings on. When the watchdog stops the motors (35 ms into the
+# gap) cable 2 sags by ~0.6 N within the gap, where no sample reaches the controller; after
+# a 140 ms gap the end effector is 7 deg behind and catching up dipped cable 2 again while
+# the tension loop yielded at the 4 N set-point. Before mpc_controller.lower_margin: 3.48 N
+# inside the gap (70 and 140 ms, proportional-only drive), 3.40 N after it (140 ms,
+# integral drive). Now the input box keeps cable 2 up to 0.3 N above 4 N where the angle
+# leaves room, so it starts the gap higher and its set-point is off the limit (no yield).
+GAP_CASES = [(at, ms, ic) for at in (0.6, 1.65) for ms in (35.0, 70.0, 140.0)
+             for ic in (0.0, 100.0)]
 
 
 def _gap_run(gap_at, gap_ms, integral_corner):

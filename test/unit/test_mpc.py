@@ -9,7 +9,7 @@ import pytest
 
 from tensegrity_mpc import model as M
 from tensegrity_mpc.config import load_params
-from tensegrity_mpc.control.mpc import MPC, MPCConfig, MPCStatus, tension_map
+from tensegrity_mpc.control.mpc import lower_margins, MPC, MPCConfig, MPCStatus, tension_map
 from tensegrity_mpc.control.prediction import AbsoluteInputPredictor, matrix_powers, Predictor
 from tensegrity_mpc.control.qp import QPSolution, QPStatus
 from tensegrity_mpc.control.reference import ReferenceTrajectory, StateReferenceBuilder
@@ -256,6 +256,47 @@ def test_tension_setpoints_stay_within_the_limits_in_closed_loop():
     assert np.all(np.isfinite(tau))
 
 
+
+@pytest.mark.parametrize('theta_deg', [44.0, 45.0, 48.0, 52.0, 60.0, 90.0, 120.0, 135.0])
+def test_lower_margins_are_the_room_the_equilibrium_leaves_above_tau_min(theta_deg):
+    """Brute force over the equilibrium pairs of eq. (4).
+
+    The highest tension each cable can carry at rest at theta with both cables inside the
+    limits, minus tau_min.
+    """
+    th = theta_deg * DEG
+    t0, t1 = (np.asarray(M.tensions_for_lambda(P, th, v)) for v in (0.0, 1.0))
+    np.testing.assert_allclose(M.tensions_for_lambda(P, th, 2.5), t0 + 2.5 * (t1 - t0))
+    lam = np.linspace(0.0, 3.0 * LIM.tau_max / np.min(np.abs(t1 - t0)), 2000001)
+    taus = t0 + lam[:, None] * (t1 - t0)         # linear in lambda (checked above)
+    ok = np.all((taus >= LIM.tau_min) & (taus <= LIM.tau_max), axis=1)
+    room = taus[ok].max(axis=0) - LIM.tau_min
+    got = lower_margins(np.array([th]), LIM.tau_min, LIM.tau_max, 1e9, 0.0)[0]
+    np.testing.assert_allclose(got, room, atol=2e-3)
+    capped = lower_margins(np.array([th]), LIM.tau_min, LIM.tau_max, 0.3, 0.5)[0]
+    np.testing.assert_allclose(capped, np.clip(room - 0.5, 0.0, 0.3), atol=2e-3)
+
+
+def test_lower_margin_keeps_set_points_off_the_lower_limit_where_the_angle_leaves_room():
+    """A fast move from 90 deg drives cable 2 onto 4 N at 53 deg without the margin.
+
+    With it the set-points stay lower_margin above wherever the angle leaves that much room.
+    """
+    runs = {}
+    for lm in (0.0, 0.3):
+        cfg = config(mode='tracking_fast', lower_margin=lm, lower_margin_room=0.5)
+        states, results = simulate(MPC(P, LIM, cfg), equilibrium(90 * DEG), 45.0, 80)
+        runs[lm] = (np.array(states), np.array([r.tension_setpoint for r in results]))
+    # at 52 deg cable 2 has 10 tan(26 deg) - 4 = 0.88 N of room: margin min(0.88 - 0.5, 0.3)
+    th, tau = runs[0.0]
+    wide = th[:, 2] >= 52 * DEG
+    assert np.any(np.isclose(tau[wide, 1], LIM.tau_min))
+    th, tau = runs[0.3]
+    wide = th[:, 2] >= 52 * DEG
+    assert np.count_nonzero(wide) > 40
+    assert np.all(tau[wide] >= LIM.tau_min + 0.3 - 1e-6)
+    assert np.min(tau[~wide, 1]) < LIM.tau_min + 0.3       # narrower band: margin shrinks
+
 # --- modes -----------------------------------------------------------------------------------
 
 def test_a_mode_switch_changes_the_weights_and_nothing_else():
@@ -403,6 +444,8 @@ def _bad(**over):
     (_bad(formulation='thrust'), 'formulation'),
     (_bad(tension_conversion='magic'), 'tension_conversion'),
     (_bad(tension_lookahead=0), 'tension_lookahead'),
+    (_bad(lower_margin=-0.1), 'lower_margin'),
+    (_bad(lower_margin_room=math.nan), 'lower_margin_room'),
     (_bad(**{'solver.max_iter': 0}), 'solver.max_iter'),
     (_bad(**{'solver.eps_abs': -1.0}), 'solver.eps_abs'),
     (_bad(**{'velocity.max_motor_velocity': -1.0}), 'velocity.max_motor_velocity'),
