@@ -113,6 +113,9 @@
     recovery_gap_cycles: 4     # a measurement more than this many periods after the last one
                                # stepped on is a gap (the drives' watchdog: 5 periods)
     sensor_tolerance: 0.0      # N: yield only at the limits widened by this (as the MPC's)
+    # N more set-points may pass the limits by (clamp): keep equal to
+    # mpc_controller.recovery_margin
+    recovery_margin: 0.3
     # yield_band_low (N, default off): wind in a cable reading this far below a lower-limit
     # set-point instead of yielding. 0.2 held the 140 ms gap at 3.53 N but trapped the rig
     # outside the feasible range in 3 of 8 combined-fault runs (doc/mpc.md): off.

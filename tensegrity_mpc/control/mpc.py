@@ -717,10 +717,13 @@ class MPC:
             self._recovery_bounds(float(x[2]))
         u_floor = self._u_lo
         if self._absolute and self.cfg.lower_margin > 0.0:
-            lm = lower_margins(np.append(x_ref[:self.hu, 2], x[2]), self.limits.tau_min,
-                               self.limits.tau_max, self.cfg.lower_margin,
-                               self.cfg.lower_margin_room)
-            u_floor = self._u_lo + self.p.R * np.maximum(lm[:-1], lm[-1])
+            # From the current angle only: there the margin leaves at least
+            # lower_margin_room of restoring tension either way. Taken from the reference's
+            # angles it removed it where the rig was far from them (near 136 deg under the
+            # combined faults, a cable held 0.3 N up, trapped: 133.4 deg was then the end).
+            lm = lower_margins(x[2:3], self.limits.tau_min, self.limits.tau_max,
+                               self.cfg.lower_margin, self.cfg.lower_margin_room)
+            u_floor = np.tile(self._u_lo + self.p.R * lm[0], (self.hu, 1))
             self._l[:self._n_u] = u_floor.reshape(-1)
         if self._u_prev is None:
             self._u_prev = f.initial_input(x, tau_measured)

@@ -72,6 +72,9 @@ class TensionControlConfig:
     # one stepped on starts a recovery; 4: the drives' watchdog (5 periods) has stopped them
     recovery_gap_cycles: float = 4.0
     sensor_tolerance: float = 0.0         # N the set-points may pass the limits (mpc.py)
+    # N more they may pass them while the end effector is outside the range the limits hold
+    # (mpc_controller.recovery_margin): the node's clamp lets that through
+    recovery_margin: float = 0.0
     yield_band: float = 1e9               # N beyond a limit set-point the loop still yields
     # N below a lower-limit set-point the loop still yields; a reading further below is a
     # cable sagging towards slack, wound back in (issue 15: catching up after a gap)
@@ -87,7 +90,8 @@ class TensionControlConfig:
                                  ('tau_min', 0.0, True), ('tau_max', 0.0, True),
                                  ('recovery_time', 0.0, False),
                                  ('recovery_gap_cycles', 1.0, False),
-                                 ('sensor_tolerance', 0.0, False), ('yield_band', 0.0, False),
+                                 ('sensor_tolerance', 0.0, False),
+                                 ('recovery_margin', 0.0, False), ('yield_band', 0.0, False),
                                  ('yield_band_low', 0.0, False)):
             object.__setattr__(self, name, _num(name, getattr(self, name), lo, strict))
         if self.tau_min >= self.tau_max:
@@ -104,7 +108,7 @@ class TensionControlConfig:
         """Build from ``load_params('tension_loop')``; k and R come from ``mechanism``."""
         known = ('kp', 'ki', 'feedforward', 'max_motor_velocity', 'max_motor_acceleration',
                  'antiwindup_gain', 'yield_at_limits', 'recovery_time', 'recovery_gap_cycles',
-                 'sensor_tolerance', 'yield_band', 'yield_band_low')
+                 'sensor_tolerance', 'recovery_margin', 'yield_band', 'yield_band_low')
         kw = {k: params[k] for k in known if k in params}
         mech = MechanismParams.from_dict(params.get('mechanism') or {})
         lim = params.get('limits') or {}

@@ -65,7 +65,12 @@ class TensionLoop(ros_params.CountsRefusedSets, Node):
         self._tc = TensionController(TensionControlConfig.from_params(params), self._ts)
         from tensegrity_mpc.config import mechanism_from_params
         _, limits, _ = mechanism_from_params(params)
-        self._tau_lo, self._tau_hi = limits.tau_min, limits.tau_max
+        # Set-points are clamped to what the MPC may send: the limits widened by the load
+        # cells' tolerance and the recovery margin (used while the end effector is outside
+        # the range the limits hold). Clamped to the bare limits, the recovery never reached
+        # the drives on the graph: under the combined faults the rig hovered at 42-44 deg.
+        widen = self._tc.cfg.sensor_tolerance + self._tc.cfg.recovery_margin
+        self._tau_lo, self._tau_hi = limits.tau_min - widen, limits.tau_max + widen
         self._tau_bound = 3.0 * limits.tau_max     # the MPC's plausibility bound, mpc.py
         self._clamped = 0
 

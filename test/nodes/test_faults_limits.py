@@ -121,15 +121,11 @@ def test_the_velocity_formulation_commands_stay_within_the_clamp_under_combined_
 VELOCITY_SEEDS = [8, 2, 4, 7]
 
 
-# Seed 4, torque: in 2 or 3 of 8 runs of the in-process loop (it is not bitwise repeatable)
-# the rig follows the reference's dip to 20 deg down to 42 deg, below the feasible range, and
-# stays there until ~0.8 s after the reference is back at 90 deg; it ends at 72-74 deg (once
-# 43.6) instead of within 5 deg of 90. Seen on main before the layout change too: a slow
-# recovery from below the feasible range (issue 15), not a slack or overloaded cable.
-# The other assertions hold in every run; this one is reported as an xfail for that seed.
-SLOW_BACK = {('torque', 4)}
-
-
+# Seed 4, torque, used to end 16-48 deg from 90 in 2-3 of 8 runs (an xfail): after the
+# reference's dip to 20 deg the rig hovered at the feasible range's edge (42-44 deg), where
+# the limits leave no restoring torque. The MPC widened its set-points by recovery_margin
+# there, but the tension loop node clamped them back to [4, 10] N; it now lets the margin
+# through (tension_loop.recovery_margin, doc/mpc.md). 0 of 16 runs of each seed end off.
 @pytest.mark.parametrize('formulation, seed', [('torque', s) for s in (8, 2, 4, 7)]
                          + [('velocity', s) for s in VELOCITY_SEEDS])
 def test_the_cables_never_go_slack_under_combined_faults(ctx, formulation, seed):
@@ -152,9 +148,6 @@ def test_the_cables_never_go_slack_under_combined_faults(ctx, formulation, seed)
     assert lp.plant._swing_limited > 0
     # Not trapped outside the feasible range: the reference ends at 90 deg.
     off = abs(math.degrees(lp.final_theta) - 90.0)
-    if off >= 5.0 and (formulation, seed) in SLOW_BACK:
-        pytest.xfail(f'ended {off:.1f} deg from 90: slow recovery from below the feasible '
-                     'range (issue 15)')
     assert off < 5.0
 
 
@@ -249,5 +242,28 @@ def test_hw_interface_drops_non_finite_commands(ctx):
         for data in ([math.inf, 0.0], [math.nan, 1.0], [1.0], []):
             node._on_command(msgs.array_msg(data))
         assert node._drops == 4
+    finally:
+        node.destroy_node()
+
+
+def test_the_tension_loop_lets_the_recovery_margin_through_and_clamps_beyond_it(ctx):
+    """Set-points may pass the limits by the MPC's recovery_margin.
+
+    The MPC uses it while the end effector is outside the range the limits hold; clamped to
+    the bare limits those set-points never reached the drives on the graph.
+    """
+    from tensegrity_mpc.config import load_params
+    from tensegrity_mpc.nodes.tension_loop import TensionLoop
+    m = float(load_params('mpc_controller')['recovery_margin'])
+    assert m > 0.0
+    node = TensionLoop(context=ctx)
+    try:
+        assert node._tc.cfg.recovery_margin == m
+        node._on_setpoint(msgs.array_msg([4.0 - m, 10.0 + m]))
+        np.testing.assert_allclose(node._setpoint, [4.0 - m, 10.0 + m])
+        assert node._clamped == 0
+        node._on_setpoint(msgs.array_msg([4.0 - m - 0.5, 10.0 + m + 0.5]))
+        np.testing.assert_allclose(node._setpoint, [4.0 - m, 10.0 + m])
+        assert node._clamped == 1
     finally:
         node.destroy_node()
