@@ -28,11 +28,12 @@
     # out there every tension inside them pushes it further out, so only a wider band
     # brings it back (a start outside, a push, a long gap).
     recovery_margin: 0.3
-    # N the input box keeps above tau_min where the reference angle leaves room: the room
-    # above tau_min at rest there (both tensions in the limits) less lower_margin_room,
-    # capped at lower_margin; none at 45 deg. A cable parked on 4 N has nothing left for a
-    # measurement gap, in which the stopped motors let it sag (doc/mpc.md).
-    lower_margin: 0.3
+    # Torque: N the input box keeps above tau_min where the current angle leaves room: the
+    # room above tau_min at rest there (both tensions in the limits) less lower_margin_room,
+    # capped at lower_margin; none below 48.5 deg or above 131.5 deg. A cable parked on 4 N
+    # has nothing left for a measurement gap, in which the stopped motors let it sag
+    # (doc/mpc.md; 0.3 held the gaps too, but put the 20-seed track_1s max at 0.97 deg).
+    lower_margin: 0.2
     lower_margin_room: 0.5
     reference:                 # cable references of angle-only trajectories (reference.py)
       pretension: 8.6          # nominal |tau| (N): K_theta = 0.985 N m/rad at 70 deg

@@ -62,7 +62,7 @@ def test_proportional_drive_starts_without_integrator_torque():
 # a 140 ms gap the end effector is 7 deg behind and catching up dipped cable 2 again while
 # the tension loop yielded at the 4 N set-point. Before mpc_controller.lower_margin: 3.48 N
 # inside the gap (70 and 140 ms, proportional-only drive), 3.40 N after it (140 ms,
-# integral drive). Now the input box keeps cable 2 up to 0.3 N above 4 N where the angle
+# integral drive). Now the input box keeps cable 2 up to 0.2 N above 4 N where the angle
 # leaves room, so it starts the gap higher and its set-point is off the limit (no yield).
 GAP_CASES = [(at, ms, ic) for at in (0.6, 1.65) for ms in (35.0, 70.0, 140.0)
              for ic in (0.0, 100.0)]
