@@ -35,6 +35,10 @@
     # (doc/mpc.md; 0.3 held the gaps too, but put the 20-seed track_1s max at 0.97 deg).
     lower_margin: 0.2
     lower_margin_room: 0.5
+    # Torque: samples of transport delay the measurements are known to have; the state is
+    # predicted over them with the inputs sent meanwhile (0 = off; keep equal to
+    # tension_loop.measurement_delay). Two samples: track_5s 14 deg -> 0.13 deg (doc/mpc.md).
+    delay_compensation: 0
     reference:                 # cable references of angle-only trajectories (reference.py)
       pretension: 8.6          # nominal |tau| (N): K_theta = 0.985 N m/rad at 70 deg
       margin_fraction: 0.25    # keep this share of the tension band free on each side ...
@@ -117,6 +121,9 @@
     # N more set-points may pass the limits by (clamp): keep equal to
     # mpc_controller.recovery_margin
     recovery_margin: 0.3
+    # samples of known measurement delay: gains divided as for commands that much later
+    # (keep equal to mpc_controller.delay_compensation; 0 = as designed)
+    measurement_delay: 0
     # yield_band_low (N, default off): wind in a cable reading this far below a lower-limit
     # set-point instead of yielding. 0.2 held the 140 ms gap at 3.53 N but trapped the rig
     # outside the feasible range in 3 of 8 combined-fault runs (doc/mpc.md): off.

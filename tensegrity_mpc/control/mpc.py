@@ -136,6 +136,10 @@ class MPCConfig:
     #: the margin is the room above tau_min at the reference angle minus this (N), capped
     #: at lower_margin: zero where the band is narrow (45 deg: 0.14 N of room)
     lower_margin_room: float = 0.5
+    #: torque formulation: samples of transport delay the measurements are known to have.
+    #: The state is predicted over them with the inputs sent meanwhile before the solve
+    #: (doc/mpc.md, "Delay compensation"); 0 = off. Pair with tension_loop.measurement_delay.
+    delay_compensation: int = 0
     velocity: VelocityLimits = VelocityLimits()
     solver: QPSettings = QPSettings()
     #: velocity formulation: move blocking, block lengths in steps (one increment per block,
@@ -221,6 +225,8 @@ class MPCConfig:
         for nm, v in (('lower_margin', lmg), ('lower_margin_room', lmr)):
             if v < 0.0:
                 raise ConfigError(f'{pre}.{nm} must be >= 0 (N), got {v!r}')
+        dcomp = _integer(f'{pre}.delay_compensation',
+                         p.get('delay_compensation', cls.delay_compensation), 0)
         vl = VelocityLimits(
             _positive(f'{pre}.velocity.max_motor_velocity',
                       vel.get('max_motor_velocity', VelocityLimits.max_motor_velocity)),
@@ -269,7 +275,8 @@ class MPCConfig:
                    presets=presets, tension_conversion=conv, tension_lookahead=look,
                    tension_constraints=tc, tension_margin=margin, offset_free=of,
                    offset_filter_time=oft, sensor_tolerance=tol, recovery_margin=rec,
-                   lower_margin=lmg, lower_margin_room=lmr, velocity=vl, solver=solver,
+                   lower_margin=lmg, lower_margin_room=lmr, delay_compensation=dcomp,
+                   velocity=vl, solver=solver,
                    move_blocks=blocks)
 
 
@@ -575,6 +582,7 @@ class MPC:
         self._pending: tuple[str, Weights] | None = None
         self._apply_weights(self._weights)
         self._u_prev: np.ndarray | None = None
+        self._u_sent: list[np.ndarray] = []   # inputs of the last delay_compensation steps
         self._last_plan: Plan | None = None
         self._plan_age = 0
         self._last_du: np.ndarray | None = None
@@ -655,6 +663,7 @@ class MPC:
         ``u_prev`` sets u_{k-1} for the first step (clipped to the input limits); without it
         the formulation's bumpless start from the first state is used.
         """
+        self._u_sent = []
         self._u_prev = (None if u_prev is None else
                         np.clip(np.asarray(u_prev, dtype=float).reshape(self.nu),
                                 self._u_lo, self._u_hi))
@@ -734,6 +743,12 @@ class MPC:
         A, B, d = f.model(x, tau_measured, disturbance)
         t1 = time.perf_counter()
         if self._absolute:
+            if self._u_sent:
+                # The measurement is delay_compensation samples old: the inputs sent since
+                # act on the rig already. Start the prediction where they have taken it.
+                xs = xs.copy()
+                for u_d in self._u_sent:
+                    xs = A @ xs + B @ u_d + d
             pr = self._pred.build(A, B, d, xs)
         else:
             pr = self._pred.build(A, B, d)
@@ -844,6 +859,8 @@ class MPC:
         self._last_du, self._last_z = sol.x, sol.z
         self._last_plan, self._plan_age = plan, 0
         self._u_prev = u_abs[0].copy()
+        if self.cfg.delay_compensation > 0:
+            self._u_sent = (self._u_sent + [self._u_prev])[-self.cfg.delay_compensation:]
         self.steps += 1
         tau_sp = self._tension_setpoint(plan, 0)
         timings['total'] = time.perf_counter() - t0
@@ -957,6 +974,8 @@ class MPC:
                 # Holding a velocity is not holding still.
                 u = np.zeros(self.nu)
                 self._u_prev = u.copy()
+        if self.cfg.delay_compensation > 0:
+            self._u_sent = (self._u_sent + [u.copy()])[-self.cfg.delay_compensation:]
         timings['total'] = time.perf_counter() - t0
         return MPCResult(u, tau_sp, self._motor_velocity(u), plan, status, kind, iterations,
                          timings)

@@ -75,6 +75,9 @@ class TensionControlConfig:
     # N more they may pass them while the end effector is outside the range the limits hold
     # (mpc_controller.recovery_margin): the node's clamp lets that through
     recovery_margin: float = 0.0
+    # samples of transport delay the measurements are known to have (mpc_controller.
+    # delay_compensation): the gains are divided as for a command that many periods late
+    measurement_delay: float = 0.0
     yield_band: float = 1e9               # N beyond a limit set-point the loop still yields
     # N below a lower-limit set-point the loop still yields; a reading further below is a
     # cable sagging towards slack, wound back in (issue 15: catching up after a gap)
@@ -91,9 +94,13 @@ class TensionControlConfig:
                                  ('recovery_time', 0.0, False),
                                  ('recovery_gap_cycles', 1.0, False),
                                  ('sensor_tolerance', 0.0, False),
-                                 ('recovery_margin', 0.0, False), ('yield_band', 0.0, False),
+                                 ('recovery_margin', 0.0, False),
+                                 ('measurement_delay', 0.0, False), ('yield_band', 0.0, False),
                                  ('yield_band_low', 0.0, False)):
             object.__setattr__(self, name, _num(name, getattr(self, name), lo, strict))
+        if self.measurement_delay != int(self.measurement_delay):
+            raise ConfigError('tension_loop.measurement_delay is a number of samples, got '
+                              f'{self.measurement_delay!r}')
         if self.tau_min >= self.tau_max:
             raise ConfigError(f'tension_loop: tau_min ({self.tau_min}) must be < tau_max '
                               f'({self.tau_max})')
@@ -108,7 +115,8 @@ class TensionControlConfig:
         """Build from ``load_params('tension_loop')``; k and R come from ``mechanism``."""
         known = ('kp', 'ki', 'feedforward', 'max_motor_velocity', 'max_motor_acceleration',
                  'antiwindup_gain', 'yield_at_limits', 'recovery_time', 'recovery_gap_cycles',
-                 'sensor_tolerance', 'recovery_margin', 'yield_band', 'yield_band_low')
+                 'sensor_tolerance', 'recovery_margin', 'measurement_delay', 'yield_band',
+                 'yield_band_low')
         kw = {k: params[k] for k in known if k in params}
         mech = MechanismParams.from_dict(params.get('mechanism') or {})
         lim = params.get('limits') or {}
@@ -200,7 +208,8 @@ class TensionController:
         self._prev_sp = sp
         i0, i1 = float(self._integral[0]), float(self._integral[1])
         e0, e1 = s0 - m0, s1 - m1
-        slow = 1.0 / max(1, int(delay_periods))
+        # a known transport delay of the measurements makes every command that much later
+        slow = 1.0 / max(1, int(delay_periods), 1 + int(cfg.measurement_delay))
         kp, ki = cfg.kp * slow, cfg.ki * slow
         r0, r1 = kp * e0 + i0 + f0, kp * e1 + i1 + f1
         if cfg.yield_at_limits:
