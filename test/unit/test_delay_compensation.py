@@ -34,23 +34,22 @@ def _files(tmp_path, samples):
     return [str(p) for p in shipped] + [str(over)]
 
 
+def _bare_and_compensated(tmp_path, samples):
+    """track_5s with ``samples`` of delay: without and with both compensations."""
+    return [metrics.compute(run_lockstep('track_5s', seed=0, formulation='torque',
+                                         params_files=files, variation={'delay': samples}))
+            for files in (None, _files(tmp_path, samples))]
+
+
 def test_two_samples_of_delay_are_unstable_without_and_track_with_compensation(tmp_path):
-    bare = metrics.compute(run_lockstep('track_5s', seed=0, formulation='torque',
-                                        variation={'delay': 2}))
-    comp = metrics.compute(run_lockstep('track_5s', seed=0, formulation='torque',
-                                        params_files=_files(tmp_path, 2),
-                                        variation={'delay': 2}))
+    bare, comp = _bare_and_compensated(tmp_path, 2)
     assert bare['rmse_deg'] > 2.0                    # measured: 14 deg, a cable slack
     assert comp['rmse_deg'] <= 0.4 and comp['static_err_deg'] <= 0.225
     assert 3.5 <= comp['tension_min_n'] and comp['tension_max_n'] <= 10.5
 
 
 def test_one_sample_of_delay_tracks_better_compensated(tmp_path):
-    bare = metrics.compute(run_lockstep('track_5s', seed=0, formulation='torque',
-                                        variation={'delay': 1}))
-    comp = metrics.compute(run_lockstep('track_5s', seed=0, formulation='torque',
-                                        params_files=_files(tmp_path, 1),
-                                        variation={'delay': 1}))
+    bare, comp = _bare_and_compensated(tmp_path, 1)
     assert comp['rmse_deg'] < bare['rmse_deg']
 
 
