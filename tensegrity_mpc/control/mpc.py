@@ -128,6 +128,18 @@ class MPCConfig:
     #: the angle range the (tolerance-widened) limits can hold. Out there no tension inside
     #: the limits brings it back (the cables push it further out); with this it returns.
     recovery_margin: float = 0.0
+    #: torque formulation: N the input box keeps above tau_min where the angle the reference
+    #: asks for leaves room (``lower_margins``): a cable
+    #: servoed onto its lower limit has nothing left for a measurement gap, during which the
+    #: stopped motors let it sag (doc/mpc.md, "Measurement gaps"). 0 = off.
+    lower_margin: float = 0.0
+    #: the margin is the room above tau_min at the reference angle minus this (N), capped
+    #: at lower_margin: zero where the band is narrow (45 deg: 0.14 N of room)
+    lower_margin_room: float = 0.5
+    #: torque formulation: samples of transport delay the measurements are known to have.
+    #: The state is predicted over them with the inputs sent meanwhile before the solve
+    #: (doc/mpc.md, "Delay compensation"); 0 = off. Pair with tension_loop.measurement_delay.
+    delay_compensation: int = 0
     velocity: VelocityLimits = VelocityLimits()
     solver: QPSettings = QPSettings()
     #: velocity formulation: move blocking, block lengths in steps (one increment per block,
@@ -207,6 +219,14 @@ class MPCConfig:
         rec = _number(f'{pre}.recovery_margin', p.get('recovery_margin', cls.recovery_margin))
         if rec < 0.0:
             raise ConfigError(f'{pre}.recovery_margin must be >= 0 (N), got {rec!r}')
+        lmg = _number(f'{pre}.lower_margin', p.get('lower_margin', cls.lower_margin))
+        lmr = _number(f'{pre}.lower_margin_room',
+                      p.get('lower_margin_room', cls.lower_margin_room))
+        for nm, v in (('lower_margin', lmg), ('lower_margin_room', lmr)):
+            if v < 0.0:
+                raise ConfigError(f'{pre}.{nm} must be >= 0 (N), got {v!r}')
+        dcomp = _integer(f'{pre}.delay_compensation',
+                         p.get('delay_compensation', cls.delay_compensation), 0)
         vl = VelocityLimits(
             _positive(f'{pre}.velocity.max_motor_velocity',
                       vel.get('max_motor_velocity', VelocityLimits.max_motor_velocity)),
@@ -255,6 +275,7 @@ class MPCConfig:
                    presets=presets, tension_conversion=conv, tension_lookahead=look,
                    tension_constraints=tc, tension_margin=margin, offset_free=of,
                    offset_filter_time=oft, sensor_tolerance=tol, recovery_margin=rec,
+                   lower_margin=lmg, lower_margin_room=lmr, delay_compensation=dcomp,
                    velocity=vl, solver=solver,
                    move_blocks=blocks)
 
@@ -561,6 +582,7 @@ class MPC:
         self._pending: tuple[str, Weights] | None = None
         self._apply_weights(self._weights)
         self._u_prev: np.ndarray | None = None
+        self._u_sent: list[np.ndarray] = []   # inputs of the last delay_compensation steps
         self._last_plan: Plan | None = None
         self._plan_age = 0
         self._last_du: np.ndarray | None = None
@@ -641,6 +663,7 @@ class MPC:
         ``u_prev`` sets u_{k-1} for the first step (clipped to the input limits); without it
         the formulation's bumpless start from the first state is used.
         """
+        self._u_sent = []
         self._u_prev = (None if u_prev is None else
                         np.clip(np.asarray(u_prev, dtype=float).reshape(self.nu),
                                 self._u_lo, self._u_hi))
@@ -701,6 +724,16 @@ class MPC:
         f = self.form
         if self._absolute and self.cfg.recovery_margin > 0.0:
             self._recovery_bounds(float(x[2]))
+        u_floor = self._u_lo
+        if self._absolute and self.cfg.lower_margin > 0.0:
+            # From the current angle only: there the margin leaves at least
+            # lower_margin_room of restoring tension either way. Taken from the reference's
+            # angles it removed it where the rig was far from them (near 136 deg under the
+            # combined faults, a cable held 0.3 N up, trapped: 133.4 deg was then the end).
+            lm = lower_margins(x[2:3], self.limits.tau_min, self.limits.tau_max,
+                               self.cfg.lower_margin, self.cfg.lower_margin_room)
+            u_floor = np.tile(self._u_lo + self.p.R * lm[0], (self.hu, 1))
+            self._l[:self._n_u] = u_floor.reshape(-1)
         if self._u_prev is None:
             self._u_prev = f.initial_input(x, tau_measured)
         u_prev = self._u_prev
@@ -710,6 +743,12 @@ class MPC:
         A, B, d = f.model(x, tau_measured, disturbance)
         t1 = time.perf_counter()
         if self._absolute:
+            if self._u_sent:
+                # The measurement is delay_compensation samples old: the inputs sent since
+                # act on the rig already. Start the prediction where they have taken it.
+                xs = xs.copy()
+                for u_d in self._u_sent:
+                    xs = A @ xs + B @ u_d + d
             pr = self._pred.build(A, B, d, xs)
         else:
             pr = self._pred.build(A, B, d)
@@ -805,7 +844,7 @@ class MPC:
         # Solver tolerance may leave inputs a hair outside; clipping keeps the plan feasible.
         # (two ufuncs: np.clip's Python wrapper costs more than the clipping)
         u_abs = np.minimum(np.maximum(v if self._absolute else u_prev + np.cumsum(v, axis=0),
-                                      self._u_lo), self._u_hi)
+                                      u_floor), self._u_hi)
         du = np.empty_like(u_abs)
         du[0] = u_abs[0] - u_prev
         np.subtract(u_abs[1:], u_abs[:-1], out=du[1:])
@@ -820,6 +859,8 @@ class MPC:
         self._last_du, self._last_z = sol.x, sol.z
         self._last_plan, self._plan_age = plan, 0
         self._u_prev = u_abs[0].copy()
+        if self.cfg.delay_compensation > 0:
+            self._u_sent = (self._u_sent + [self._u_prev])[-self.cfg.delay_compensation:]
         self.steps += 1
         tau_sp = self._tension_setpoint(plan, 0)
         timings['total'] = time.perf_counter() - t0
@@ -933,9 +974,28 @@ class MPC:
                 # Holding a velocity is not holding still.
                 u = np.zeros(self.nu)
                 self._u_prev = u.copy()
+        if self.cfg.delay_compensation > 0:
+            self._u_sent = (self._u_sent + [u.copy()])[-self.cfg.delay_compensation:]
         timings['total'] = time.perf_counter() - t0
         return MPCResult(u, tau_sp, self._motor_velocity(u), plan, status, kind, iterations,
                          timings)
+
+
+def lower_margins(theta: np.ndarray, tau_min: float, tau_max: float, margin: float,
+                  room_reserve: float) -> np.ndarray:
+    """N to keep each cable above ``tau_min`` at the angles ``theta`` (rad), (n, 2).
+
+    At rest at theta the tensions satisfy ``tau2 / tau1 = tan(theta / 2)`` (eq. 4), so with both
+    inside [tau_min, tau_max] cable 1 can rise to ``min(tau_max, tau_max / r)`` and cable 2 to
+    ``min(tau_max, r tau_max)``, ``r = tan(theta / 2)``. The room above ``tau_min`` less
+    ``room_reserve``, clipped to [0, margin]: the full margin where the band is wide, none
+    where it is narrow (at 45 deg cable 2 has 0.14 N of room) or outside the range.
+    """
+    r = np.tan(0.5 * np.asarray(theta, dtype=float))
+    r = np.maximum(r, 1e-9)
+    room = np.stack([np.minimum(tau_max, tau_max / r), np.minimum(tau_max, r * tau_max)],
+                    axis=-1) - tau_min
+    return np.clip(room - room_reserve, 0.0, margin)
 
 
 def with_mode(cfg: MPCConfig, mode: str) -> MPCConfig:
