@@ -33,6 +33,11 @@ def test_identification_through_the_emulated_can_rig_meets_the_tolerances(tmp_pa
                                record=True, domain_id=fresh_domain_id(), plant='hw-emulated',
                                experiment_args={'points': POINTS})
     assert log.meta['plant'] == 'hw-emulated'
+    # how the loop ran, for a failure's report (once in a full-suite run the fit came out
+    # 15-18 % off with a motor model misfit; 5 runs alone were within tolerance)
+    from tensegrity_mpc.analysis.metrics import compute
+    m = compute(log)
+    print('loop', m.get('loop_verdict'), m.get('degraded_reasons'), m.get('loop_notes'))
     bag = tmp_path / 'run' / 'bags' / 'identify'
     status = ID.main([str(bag), '--sim-drive-gains', '0', '--out', str(tmp_path / 'fit')])
     doc = json.loads((tmp_path / 'fit' / 'identification.json').read_text())
