@@ -13,7 +13,7 @@ import re
 import signal
 import time
 
-from graph_probe import fresh_domain_id, Probe, start_bringup
+from graph_probe import fresh_domain_id, Probe, start_bringup, xfail_if_the_host_took_the_cpu
 import numpy as np
 import pytest
 
@@ -116,6 +116,7 @@ def test_track_5s_through_hw_interface_is_within_twice_the_plant_sim_rmse(tmp_pa
     assert re.fullmatch(r'hw_[0-9a-f]{12}', hw.meta['can_channel'])
     assert hw.meta['exit_codes'] == {'experiment': 0, 'tension_loop': 0, 'mpc_controller': 0,
                                      'hw_interface': 0}
+    xfail_if_the_host_took_the_cpu(hw)
     assert hw.meta['lost_samples'] < 0.05 * len(hw)
     assert np.all(np.isfinite(hw['theta_meas'])) and np.all(np.isfinite(hw['tau_cmd']))
     assert np.all((hw['tau_cmd'] >= 4.0 - 1e-9) & (hw['tau_cmd'] <= 10.0 + 1e-9))

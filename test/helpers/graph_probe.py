@@ -19,6 +19,7 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 from domain_ids import domain_range, fresh_domain_id  # noqa: F401  re-exported
 import numpy as np
+import pytest
 import rclpy
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
@@ -41,6 +42,29 @@ from tensegrity_mpc.ros.names import (
     TOPIC_STIFFNESS,
     TOPIC_TENSION_SETPOINT,
 )
+
+# The VM host took this much CPU time during a run (tensegrity_mpc.analysis.loop_quality
+# samples /proc/stat's steal): beyond it a real-time figure measures the host, not the code.
+HOST_STEAL_FRACTION = 0.03     # of the run's duration, summed over the CPUs
+HOST_STEAL_PEAK_MS = 50.0      # in any 100 ms
+
+
+def xfail_if_the_host_took_the_cpu(log) -> None:
+    """Make the rest of a test an xfail when the VM host stole the CPU during ``log``'s run.
+
+    For the assertions on loop timing (lost samples, RMSE against lockstep): a fresh-clone
+    run once lost 17 % of track_5s's samples with 470 ms of host steal in 8 s (up to 70 ms in
+    100 ms), every node at SCHED_FIFO. Idle runs see 20-70 ms in 45 s.
+    """
+    from tensegrity_mpc.analysis.metrics import compute
+    loop = compute(log).get('loop') or {}
+    steal, peak = loop.get('host_steal_ms'), loop.get('host_steal_max_100ms_ms') or 0.0
+    if steal is None:
+        return
+    duration_ms = 1000.0 * len(log) * log.sample_time
+    if steal >= HOST_STEAL_FRACTION * duration_ms or peak >= HOST_STEAL_PEAK_MS:
+        pytest.xfail(f'the VM host stole {steal:.0f} ms of CPU in {duration_ms:.0f} ms (up to '
+                     f'{peak:.0f} ms in 100 ms): the loop timing measures the host')
 
 
 def start_bringup(log_dir: Path, *flags: str) -> tuple[subprocess.Popen, int]:
