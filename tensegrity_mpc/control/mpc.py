@@ -128,13 +128,13 @@ class MPCConfig:
     #: the angle range the (tolerance-widened) limits can hold. Out there no tension inside
     #: the limits brings it back (the cables push it further out); with this it returns.
     recovery_margin: float = 0.0
-    #: torque formulation: N the input box keeps above tau_min where the angle the reference
-    #: asks for leaves room (``lower_margins``): a cable
-    #: servoed onto its lower limit has nothing left for a measurement gap, during which the
-    #: stopped motors let it sag (doc/mpc.md, "Measurement gaps"). 0 = off.
+    #: torque formulation: N the input box keeps above tau_min where the current angle
+    #: leaves room (``lower_margins``): a cable servoed onto its lower limit has nothing left
+    #: for a measurement gap, during which the stopped motors let it sag (doc/mpc.md,
+    #: "Measurement gaps"). 0 = off.
     lower_margin: float = 0.0
-    #: the margin is the room above tau_min at the reference angle minus this (N), capped
-    #: at lower_margin: zero where the band is narrow (45 deg: 0.14 N of room)
+    #: the margin is the room above tau_min at the current angle minus this (N), capped at
+    #: lower_margin: zero where the band is narrow (45 deg: 0.14 N of room)
     lower_margin_room: float = 0.5
     #: torque formulation: samples of transport delay the measurements are known to have.
     #: The state is predicted over them with the inputs sent meanwhile before the solve
