@@ -169,10 +169,9 @@ class ExperimentNode(Node):
                                           'extra': self._exp.extra, 'runner': 'graph'})
         self._refs = [self._reference_of(seg) for seg in self._exp.segments]
         # Built now: a 3300-point segment took 16 ms to build (and 6 ms to publish) when it
-        # was due, which made it arrive after its start.
-        self._ref_msgs = [msgs.trajectory_msg(seg.times, seg.joint_names, seg.positions,
-                                            seg.velocities, start=0.0)
-                          for seg in self._exp.segments]
+        # was due, which made it arrive after its start. Thinned where the controller's
+        # linear interpolation loses nothing: taking a long message stalls its thread.
+        self._ref_msgs = [self._segment_msg(seg) for seg in self._exp.segments]
         self._torque_schedule = bool(self._exp.extra.get('torque_schedule'))
         self._torque_sent: float | None = None
         self._torque_sent_at = 0.0            # steady time of the last send
@@ -369,6 +368,13 @@ class ExperimentNode(Node):
         self._k_last = -1
         self._loop_first = {r: dict(v) for r, v in self._loop_last.items()}
         self.get_logger().info(f'graph up: experiment starts at rig time {self._t_start:.3f} s')
+
+    @staticmethod
+    def _segment_msg(seg) -> JointTrajectory:
+        idx = msgs.thin_trajectory(seg.times, seg.joint_names, seg.positions, seg.velocities)
+        vel = None if seg.velocities is None else np.asarray(seg.velocities)[idx]
+        return msgs.trajectory_msg(np.asarray(seg.times)[idx], seg.joint_names,
+                                   np.asarray(seg.positions)[idx], vel, start=0.0)
 
     def _publish_segment(self, i: int) -> None:
         seg = self._exp.segments[i]

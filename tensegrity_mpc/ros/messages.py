@@ -285,6 +285,50 @@ def trajectory_msg(times: Sequence[float], names: Sequence[str], positions: np.n
     return msg
 
 
+#: linear-interpolation error (rad, m; rad/s, m/s) :func:`thin_trajectory` may leave at a
+#: dropped point: far below the encoders' resolution (0.2 deg, 1.6 um) and the tracking error
+THIN_TOLERANCE = {'theta': 1e-5, 'cable_1': 1e-6, 'cable_2': 1e-6}
+THIN_VELOCITY_TOLERANCE = {'theta': 1e-4, 'cable_1': 1e-5, 'cable_2': 1e-5}
+THIN_STRIDES = (64, 32, 16, 8, 4, 2)
+
+
+def thin_trajectory(times: np.ndarray, names: Sequence[str], positions: np.ndarray,
+                    velocities: np.ndarray | None = None, max_step: float = 0.25) -> np.ndarray:
+    """Return the indices of the points worth sending: every s-th point and the last.
+
+    s is the largest stride whose linear interpolation (what the controller does between
+    points) reproduces every dropped point within :data:`THIN_TOLERANCE` (and the velocities
+    within :data:`THIN_VELOCITY_TOLERANCE`), with points at most ``max_step`` s apart; 1
+    where nothing coarser does (a fast move, a step). Why: rclpy turns a JointTrajectory
+    into Python objects in the receiving node's executor thread, about 10 us per point; the
+    30 s reference at 7 ms (4714 points) held the controller's thread for 45-55 ms, so the
+    tension loop got no set-point for 6 periods and stopped the motors just before
+    track_30s began (issue 18, an idle run flagged).
+    """
+    t = np.asarray(times, dtype=float)
+    pos = np.asarray(positions, dtype=float).reshape(len(t), len(names))
+    vel = None if velocities is None else np.asarray(velocities, dtype=float).reshape(pos.shape)
+    n = len(t)
+    tol = np.array([THIN_TOLERANCE.get(nm, 0.0) for nm in names])
+    vtol = np.array([THIN_VELOCITY_TOLERANCE.get(nm, 0.0) for nm in names])
+    for s in THIN_STRIDES:
+        if n < 2 * s:
+            continue
+        idx = np.arange(0, n, s)
+        if idx[-1] != n - 1:
+            idx = np.append(idx, n - 1)
+        if np.max(np.diff(t[idx])) > max_step:
+            continue
+        ok = all(np.max(np.abs(np.interp(t, t[idx], pos[idx, j]) - pos[:, j])) <= tol[j]
+                 for j in range(len(names)))
+        if ok and vel is not None:
+            ok = all(np.max(np.abs(np.interp(t, t[idx], vel[idx, j]) - vel[:, j])) <= vtol[j]
+                     for j in range(len(names)))
+        if ok:
+            return idx
+    return np.arange(n)
+
+
 def trajectory_from_msg(msg: JointTrajectory) -> TrajectoryData:
     """Parse a reference JointTrajectory; raise MessageError with the reason if unusable."""
     names = tuple(msg.joint_names)

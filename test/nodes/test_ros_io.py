@@ -480,3 +480,47 @@ def test_sigint_is_idempotent():
         stop.restore()
         signal.signal(signal.SIGINT, before)
     assert signal.getsignal(signal.SIGINT) is before
+
+
+# --- thinning long references ---------------------------------------------------------------
+
+def _quintic(t, t_end, a, b):
+    s = np.clip(t / t_end, 0.0, 1.0)
+    return a + (b - a) * (10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5)
+
+
+def test_a_slow_reference_is_thinned_to_what_linear_interpolation_reproduces():
+    """track_30s's shape: 90 -> 45 deg in 30 s and a 3 s hold, sampled every 10 ms."""
+    from rclpy.serialization import deserialize_message, serialize_message
+    from trajectory_msgs.msg import JointTrajectory
+
+    from tensegrity_mpc.control.reference import ReferenceTrajectory
+    t = np.arange(3301) * 0.01
+    th = _quintic(t, 30.0, math.radians(90), math.radians(45))
+    vel = np.gradient(th, t)
+    idx = msgs.thin_trajectory(t, ['theta'], th[:, None], vel[:, None])
+    assert len(idx) < len(t) / 4
+    assert idx[0] == 0 and idx[-1] == len(t) - 1
+    # what the controller gets, through the wire, sampled where the experiment defined it
+    msg = msgs.trajectory_msg(t[idx], ['theta'], th[idx, None], vel[idx, None])
+    tr = msgs.trajectory_from_msg(deserialize_message(serialize_message(msg), JointTrajectory))
+    ref = ReferenceTrajectory(tr.times, tr.names, tr.positions, tr.velocities)
+    got = ref.sample(t)[:, 0]
+    assert np.max(np.abs(got - th)) <= msgs.THIN_TOLERANCE['theta']
+    # the bound is the interpolation error h^2 / 8 max|theta''| of the stride it chose
+    h = t[idx[1]] - t[idx[0]]
+    acc = np.max(np.abs(np.gradient(vel, t)))
+    assert np.max(np.abs(got - th)) <= h ** 2 / 8 * acc * 1.05 + 1e-12
+
+
+def test_a_fast_reference_or_a_step_is_sent_point_by_point():
+    t = np.arange(401) * 0.0025
+    th = _quintic(t, 1.0, math.radians(90), math.radians(45))
+    assert len(msgs.thin_trajectory(t, ['theta'], th[:, None])) == len(t)
+    rho = np.where(t < 0.5, 0.0, 1e-3)          # a 1 mm step in a cable
+    pos = np.column_stack([np.full_like(t, 1.0), rho, rho])
+    assert len(msgs.thin_trajectory(t, ['theta', 'cable_1', 'cable_2'], pos)) == len(t)
+    # and nothing is ever more than max_step apart
+    flat = np.zeros((len(t), 1))
+    idx = msgs.thin_trajectory(t, ['theta'], flat, max_step=0.05)
+    assert np.max(np.diff(t[idx])) <= 0.05 and len(idx) < len(t)
