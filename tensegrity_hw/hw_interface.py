@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import math
+import sys
 import threading
 import time
 from typing import Any, Optional
@@ -51,6 +52,7 @@ from tensegrity_mpc.ros.names import (
 from tensegrity_sim.disturbance import ExternalTorqueInput
 
 NODE_NAME = 'hw_interface'
+EMULATION_SWITCH_INTERVAL = 0.0005   # s, the GIL hand-off while devices are emulated here
 # Python loggers of the driver and emulation classes (no rclpy there): routed to the node's
 # ROS logger, so that 'safety trip: ...' has the ROS format, severity and destinations.
 PY_LOGGERS = ('tensegrity_hw', 'tensegrity_sim')
@@ -186,6 +188,12 @@ class HwInterface(LifecycleNode):
         tau = float(em['initial_tension'])
         plant.reset_equilibrium(th, np.array([tau * math.cos(th / 2), tau * math.sin(th / 2)]))
         c = self._cfg
+        # The emulated devices answer a SYNC from this process's threads, which share the GIL
+        # with the rig cycle and the executor: at Python's default 5 ms switch interval a
+        # busy executor keeps them from answering within the 2 ms receive window (without
+        # real-time scheduling, 13 % of an identify run's samples came late, not published).
+        # Real devices answer in well under a millisecond.
+        sys.setswitchinterval(min(sys.getswitchinterval(), EMULATION_SWITCH_INTERVAL))
         self._emu = EmulatedRig(EmulationConfig(
             channel=self._params['channel'], drive_ids=tuple(d.node_id for d in c.drives),
             sensor_id=c.sensor_node_id, eds_path=c.eds_path, dbc_path=c.dbc_path,
@@ -437,6 +445,12 @@ class HwInterface(LifecycleNode):
                     values['stale_samples_not_published'] = str(self._unpublished)
                     if self._torque_in is not None:
                         values.update({k: str(v) for k, v in self._torque_in.counters().items()})
+                    emu = self._emu
+                    if emu is not None:
+                        values.update({'emulation_free_steps': str(emu.free_steps),
+                                       'emulation_late_syncs': str(emu.late_syncs),
+                                       'emulation_sync_delay_max_ms':
+                                           f'{1e3 * emu.sync_delay_max:.1f}'})
                 statuses.append(diag.diagnostic_status(f'{NODE_NAME}: {d["name"]}', NODE_NAME,
                                                      d['level'], d['message'], values))
         self._pub_diag.publish(diag.diagnostic_array(self, statuses))

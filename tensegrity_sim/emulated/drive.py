@@ -17,7 +17,8 @@ What it does, as a drive of this class does (and what the PC side must cope with
   all transmission (a dead node).
 
 The physics is not here: :class:`tensegrity_sim.emulated.rig.EmulatedRig` calls
-:meth:`sync_sample` / :meth:`sync_apply` around one ``Plant.step`` per SYNC.
+:meth:`sync_sample` / :meth:`sync_apply` around each SYNC and :meth:`advance` for the
+periods no SYNC came.
 """
 
 from __future__ import annotations
@@ -231,6 +232,16 @@ class EmulatedDrive:
                 for cob, data in list(self._pending.items()):
                     self._write_mapped(self._rpdo[cob][1], data)
                 self._pending.clear()
+            self._advance(period)
+            return self.demand
+
+    def advance(self, period: float) -> float:
+        """Advance the drive by one period without a SYNC; return the demand.
+
+        The latched synchronous RPDOs wait for the next SYNC (CiA 301): a drive whose PC is
+        silent, or whose SYNC is late, keeps the demand the last SYNC applied.
+        """
+        with self._lock:
             self._advance(period)
             return self.demand
 

@@ -8,6 +8,16 @@ demands. A housekeeping thread watches the drives' heartbeat consumers and keeps
 time running when no SYNC comes (a drive keeps its last demand until its own watchdog trips),
 so the emulation shows what a silent PC does to a real rig.
 
+Physical time is the wall clock, as on a rig: the plant's state stands for a time
+(``physical_time``, monotonic s), and each SYNC samples it at the time the PC *sent* it
+(the virtual bus stamps every frame), not when this emulator's notifier thread got round to
+it. A SYNC sent late (the PC overran) finds the plant stepped on meanwhile with the demands
+in force; a SYNC handled late (this process was busy) finds it where it was when the SYNC
+went out, and housekeeping does not take a SYNC waiting in the bus queue for a silent PC.
+Before, the plant stepped once per SYNC *handled*, and housekeeping stepped it (and applied
+the next latched command, early) whenever a handling came more than two periods after the
+previous one: a busy process gave its plant extra periods that no stamp showed.
+
 ``brake = True`` (default) models a holding brake / non-back-drivable gear: a drive that is
 not energised holds its position. With ``False`` the plant's motors go free when no drive is
 energised (the plant has one enable for both drives).
@@ -77,11 +87,16 @@ class EmulatedRig:
         self._rho_boot = plant.true_state[:2].copy()
         self.network.subscribe(0x80, self._on_sync)
         self.syncs = 0
-        self.sync_times: list[float] = []
-        self._last_step = time.monotonic()
+        self.sync_times: list[float] = []       # when the PC sent each SYNC (monotonic s)
+        # the wall time (monotonic s) the plant's state stands for
+        self.physical_time = time.monotonic()
         self._stop = threading.Event()
         self._thread: Optional[threading.Thread] = None
-        self.free_steps = 0
+        self.free_steps = 0         # periods stepped without a SYNC (silent or late PC)
+        # SYNCs this emulator handled more than a period after the PC sent them (its notifier
+        # thread ran late), and the largest such delay (s)
+        self.late_syncs = 0
+        self.sync_delay_max = 0.0
         self.history: list[tuple[float, np.ndarray, tuple[float, float]]] = []
         # what the devices sampled at each SYNC: (monotonic time, true state, true tensions,
         # external torque), for the ground truth of the emulated rig
@@ -118,26 +133,43 @@ class EmulatedRig:
     # --- physics --------------------------------------------------------------------------
 
     def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
-        now = time.monotonic()
+        # the virtual bus stamps a frame (time.time()) when it is sent
+        delay = max(0.0, time.time() - timestamp)
+        sent = time.monotonic() - delay
+        period = self.cfg.period
+        if delay > period:
+            self.late_syncs += 1
+        self.sync_delay_max = max(self.sync_delay_max, delay)
         with self._lock:
+            # the physics between the last period stepped and this SYNC (a late SYNC): the
+            # drives hold the demands in force, their latched RPDOs wait for this SYNC
+            while self.physical_time < sent - 0.5 * period:
+                self._free_step()
             self.syncs += 1
-            self.sync_times.append(now)
+            self.sync_times.append(sent)
             x = self.plant.true_state
             m = self.plant.measure()
-            self.truths.append((now, x.copy(), self.plant.true_tensions.copy(),
+            self.truths.append((sent, x.copy(), self.plant.true_tensions.copy(),
                                 self.plant.external_torque))
             r = self.plant.true_params.R
             for i, d in enumerate(self.drives):
                 d.sync_sample((x[i] - self._rho_boot[i]) / r, x[3 + i] / r)
             self.sensors.sync(float(x[2]), (float(m.tau[0]), float(m.tau[1])))
-            demands = [d.sync_apply(self.cfg.period) for d in self.drives]
-            self._step(demands)
-            self._last_step = now
+            demands = [d.sync_apply(period) for d in self.drives]
+            # one period, unless the plant is already a period ahead of this SYNC (it was
+            # stepped for a silent PC whose SYNC was on its way): then it waits for the next
+            if self.physical_time < sent + 0.5 * period:
+                self._step(demands)
+
+    def _free_step(self) -> None:
+        self._step([d.advance(self.cfg.period) for d in self.drives])
+        self.free_steps += 1
 
     def _step(self, demands: list[float]) -> None:
         if not self.cfg.brake:
             self.plant.set_drive_enabled(any(d.state in ENERGISED for d in self.drives))
         self.plant.step(np.array(demands))
+        self.physical_time += self.cfg.period
         self.history.append((self.plant.t, self.plant.true_state, (demands[0], demands[1])))
         del self.history[:-5000]
 
@@ -147,13 +179,13 @@ class EmulatedRig:
             now = time.monotonic()
             for d in self.drives:
                 d.check_heartbeat_consumer(now)
+            queue = getattr(self.bus, 'queue', None)     # python-can's virtual bus
+            if queue is not None and not queue.empty():
+                continue          # frames waiting for the notifier: the PC is not silent
             with self._lock:
-                if now - self._last_step > 2.0 * period:
-                    # no SYNC: physical time goes on with the drives' current demands
-                    demands = [d.sync_apply(period) for d in self.drives]
-                    self._step(demands)
-                    self.free_steps += 1
-                    self._last_step = now - period
+                # no SYNC for two periods: physical time goes on with the demands in force
+                while self.physical_time < now - 2.0 * period:
+                    self._free_step()
 
     # --- injection helpers ----------------------------------------------------------------
 

@@ -25,9 +25,22 @@ pytestmark = [pytest.mark.graph, pytest.mark.slow]
 POINTS = [[90.0, 0.5], [70.0, 0.2], [70.0, 0.8], [57.0, 0.5]]
 
 
-@pytest.mark.xfail(strict=False, reason='not reliable yet: 7 of 7 runs alone pass, both '
-                   'full-suite runs failed (the motor block scale 7-18 % off, loop ok), and '
-                   'with TENSEGRITY_RT_PRIORITY=off (doc/identification.md)')
+def _emulation_counters(bag):
+    """Return the emulated rig's counters from hw_interface's last rig diagnostics."""
+    from tensegrity_mpc.analysis.bag_io import _typestore, iter_messages
+    ts, last = _typestore(), {}
+    for m in iter_messages(bag, ['/diagnostics']):
+        for st in ts.deserialize_cdr(m.data, m.msgtype).status:
+            if st.name == 'hw_interface: rig':
+                last = {kv.key: kv.value for kv in st.values if kv.key.startswith('emulation')
+                        or kv.key == 'stale_samples_not_published'}
+    return last
+
+
+@pytest.mark.xfail(strict=False, reason='not shown reliable yet: before the emulated plant '
+                   'kept wall-clock time, both full-suite runs failed (the motor block scale '
+                   '7-18 % off, loop ok); with TENSEGRITY_RT_PRIORITY=off too many samples '
+                   'come late (doc/identification.md)')
 def test_identification_through_the_emulated_can_rig_meets_the_tolerances(tmp_path):
     from tensegrity_mpc.experiments.graph_runner import run_graph_experiment
     from tensegrity_mpc.identification import identify as ID
@@ -37,11 +50,13 @@ def test_identification_through_the_emulated_can_rig_meets_the_tolerances(tmp_pa
                                experiment_args={'points': POINTS})
     assert log.meta['plant'] == 'hw-emulated'
     # how the loop ran, for a failure's report (once in a full-suite run the fit came out
-    # 15-18 % off with a motor model misfit; 5 runs alone were within tolerance)
+    # 15-18 % off with a motor model misfit; 5 runs alone were within tolerance), and what
+    # the emulator saw: periods stepped without a SYNC, SYNCs it handled late
     from tensegrity_mpc.analysis.metrics import compute
     m = compute(log)
     print('loop', m.get('loop_verdict'), m.get('degraded_reasons'), m.get('loop_notes'))
     bag = tmp_path / 'run' / 'bags' / 'identify'
+    print('emulation', _emulation_counters(bag))
     status = ID.main([str(bag), '--sim-drive-gains', '0', '--out', str(tmp_path / 'fit')])
     doc = json.loads((tmp_path / 'fit' / 'identification.json').read_text())
     print('motor delay', doc.get('motor_delay_samples'), 'warnings', doc.get('warnings'))

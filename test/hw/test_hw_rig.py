@@ -334,6 +334,42 @@ def test_overload_trips_by_physics(channel):
         b.close()
 
 
+def test_a_sync_handled_late_gives_the_plant_no_extra_period(active):
+    """Physical time follows the SYNCs the PC sent, not when the emulator got to them.
+
+    The emulator's notifier thread shares a process (and the GIL) with hw_interface; a busy
+    process handles a SYNC late. Before, housekeeping took the gap for a silent PC and
+    stepped the plant once more (applying the next latched command early), so the plant ran
+    a period ahead of every stamp after it: what made the emulated-CAN identification's motor
+    block come out 7-18 % off in busy full-suite runs (issue 16).
+    """
+    emu = active.emu
+    period = emu.cfg.period
+    active.drive((1.0, -1.0), 0.1)
+    real_sync = emu.sensors.sync
+    stalled = []
+
+    def slow_sync(theta, tau):
+        if not stalled:
+            stalled.append(time.monotonic())
+            time.sleep(0.04)           # about 6 SYNCs queue up meanwhile
+        real_sync(theta, tau)
+
+    free0, syncs0 = emu.free_steps, emu.syncs
+    emu.sensors.sync = slow_sync
+    try:
+        active.drive((1.0, -1.0), 0.3)
+    finally:
+        emu.sensors.sync = real_sync
+    assert stalled and emu.late_syncs >= 1 and emu.sync_delay_max > 0.03
+    assert emu.syncs - syncs0 > 30
+    assert emu.free_steps == free0
+    with emu._lock:
+        lead = emu.physical_time - emu.sync_times[-1]
+    # after a SYNC the plant stands for the end of its period
+    assert lead == pytest.approx(period, abs=0.5 * period)
+
+
 def test_silent_pc_makes_the_drives_fault_by_their_heartbeat_consumer(active):
     active.drive((1.0, -1.0), 0.08)
     t0 = time.monotonic()
