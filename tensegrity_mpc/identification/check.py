@@ -76,6 +76,9 @@ def paper_metrics(seed: int, params_files: list[str] | None, formulation: str = 
         m = metrics.compute(log)
         out[name] = {'rmse_deg': m.get('rmse_deg'), 'static_deg': m.get('static_err_deg'),
                      'tau_min': m.get('tension_min_n'), 'tau_max': m.get('tension_max_n'),
+                     # what the rig's cables really carried: the limits are for these
+                     'tau_true_min': m.get('tension_true_min_n'),
+                     'tau_true_max': m.get('tension_true_max_n'),
                      'k_theta_end': m.get('k_theta_end')}
     return out
 
@@ -132,7 +135,8 @@ def print_tables(rows: list[dict[str, Any]]) -> None:
     print(f'cov  {cov}')
     if any('paper_nominal' in r for r in rows):
         print('\npaper --lockstep (torque): nominal -> identified parameter file')
-        print('seed experiment        RMSE deg          static deg        tau min .. max N')
+        print('seed experiment        RMSE deg          static deg        tau min .. max N '
+              '(measured)          true')
         for r in rows:
             if 'paper_nominal' not in r:
                 continue
@@ -145,7 +149,9 @@ def print_tables(rows: list[dict[str, Any]]) -> None:
                 print(f'{r["seed"]:>4} {name:<16} {f(a["rmse_deg"]):>6} -> '
                       f'{f(b["rmse_deg"]):<6}  {f(a["static_deg"]):>6} -> '
                       f'{f(b["static_deg"]):<6}  {f(a["tau_min"], 2)}..{f(a["tau_max"], 2)} -> '
-                      f'{f(b["tau_min"], 2)}..{f(b["tau_max"], 2)}')
+                      f'{f(b["tau_min"], 2)}..{f(b["tau_max"], 2)}  '
+                      f'{f(a.get("tau_true_min"), 2)}..{f(a.get("tau_true_max"), 2)} -> '
+                      f'{f(b.get("tau_true_min"), 2)}..{f(b.get("tau_true_max"), 2)}')
 
 
 def main(argv: list[str] | None = None) -> int:

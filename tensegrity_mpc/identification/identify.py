@@ -36,6 +36,13 @@ MAX_LOST_SAMPLES = 0.10   # share of a bag's samples that may be missing
 MIN_USABLE_SHARE = 0.5    # share of a bag's rows left once the windows after gaps are skipped
 GAP_SETTLE_S = 0.5        # s after a lost sample left out of the residuals
 PARAMS_FILE = 'identified.yaml'
+#: mechanism values the parameter file carries. Not C_v: the only node that reads it is the
+#: torque MPC, whose motor block (eq. 9, set-point C / R) stands for the drive *inside* its
+#: velocity loop and the tension loop, which take the motor's viscous torque out; there it
+#: acts as a tuning constant (track_1s tracks best near 5e-4 N m s/rad on seeds 0, 2 and 10,
+#: whatever their motors have), and the motor's own value made track_1s 9-10 % worse on
+#: seeds 0 and 2 (doc/identification.md, "With the identified file").
+MECHANISM_WRITTEN = ('k', 'm', 'I_m')
 # Plausibility: identified / nominal must lie in these bands (a rig built to the drawing is
 # not off by a factor of two; a fit that says so has failed, whatever its interval).
 PLAUSIBLE_RATIO = {'k': (0.5, 2.0), 'm': (0.5, 2.0), 'I_m': (0.5, 2.0), 'C_v': (0.05, 20.0)}
@@ -365,10 +372,13 @@ def param_document(res: F.FitResult, sources: list[str],
     not excite are left out (the nominal ones stay).
     """
     e = res.estimates
-    mech = {n: e[n].value for n in ('k', 'm', 'I_m', 'C_v') if e[n].excited}
+    mech = {n: e[n].value for n in MECHANISM_WRITTEN if e[n].excited}
     lines = [f'# Identified by tensegrity-identify from {", ".join(sources)} ({source}).',
              '# Only identified values: give this file after the shipped ones (--params-file).',
-             '# 95 % intervals and what was not excited: identification.json / report.md.']
+             '# 95 % intervals and what was not excited: identification.json / report.md.',
+             f'# The motor\'s C_v ({e["C_v"].value:.4g} N m s/rad) is reported, not written: the '
+             "torque MPC's C_v",
+             '# is a tuning constant of its motor block (doc/identification.md).']
     if mech:
         body = ', '.join(f'{n}: {mech[n]:.9g}' for n in mech)
         for node in ('mpc_controller', 'experiment'):

@@ -268,7 +268,11 @@ def test_parameter_file_round_trips_through_load_params(tmp_path):
     shipped = [str(p) for p in sorted(cfgmod.config_dir().glob('*.yaml'))]
     ctrl = cfgmod.load_params('mpc_controller', shipped + [str(f)])
     p, _, _ = cfgmod.mechanism_from_params(ctrl)
-    assert (p.k, p.m, p.I_m, p.C_v) == (471.5, 0.0953, 3.48e-4, 1.05e-3)
+    assert (p.k, p.m, p.I_m) == (471.5, 0.0953, 3.48e-4)
+    # the motor's C_v is reported, not given to the torque MPC, whose C_v is a tuning constant
+    # of its motor block (doc/identification.md): the controller keeps the shipped value
+    assert p.C_v == P.C_v != 1.05e-3
+    assert 'C_v (0.00105 N m s/rad) is reported, not written' in text
     assert p.L == P.L and p.R == P.R
     assert cfgmod.load_params('experiment', shipped + [str(f)])['mechanism']['k'] == 471.5
     # the simulated plant keeps the nominal mechanism it draws its rig around
