@@ -338,10 +338,12 @@ def test_a_sync_handled_late_gives_the_plant_no_extra_period(active):
     """Physical time follows the SYNCs the PC sent, not when the emulator got to them.
 
     The emulator's notifier thread shares a process (and the GIL) with hw_interface; a busy
-    process handles a SYNC late. Before, housekeeping took the gap for a silent PC and
+    process handles a SYNC late. Before, housekeeping took each such gap for a silent PC and
     stepped the plant once more (applying the next latched command early), so the plant ran
-    a period ahead of every stamp after it: what made the emulated-CAN identification's motor
-    block come out 7-18 % off in busy full-suite runs (issue 16).
+    a period ahead of every stamp after it: a suspect for the emulated-CAN identification's
+    7-18 % scale errors in busy full-suite runs (issue 16). Three 40 ms stalls: the plant's
+    time must still advance with the SYNCs' send times (within the half period a fixed-step
+    plant rounds to), where the old code gained a period at each.
     """
     emu = active.emu
     period = emu.cfg.period
@@ -350,23 +352,27 @@ def test_a_sync_handled_late_gives_the_plant_no_extra_period(active):
     stalled = []
 
     def slow_sync(theta, tau):
-        if not stalled:
-            stalled.append(time.monotonic())
+        now = time.monotonic()
+        if len(stalled) < 3 and (not stalled or now - stalled[-1] > 0.15):
+            stalled.append(now)
             time.sleep(0.04)           # about 6 SYNCs queue up meanwhile
         real_sync(theta, tau)
 
-    free0, syncs0 = emu.free_steps, emu.syncs
+    with emu._lock:
+        plant0, sync0, syncs0 = emu.plant.t, emu.sync_times[-1], emu.syncs
     emu.sensors.sync = slow_sync
     try:
-        active.drive((1.0, -1.0), 0.3)
+        active.drive((1.0, -1.0), 0.6)
     finally:
         emu.sensors.sync = real_sync
-    assert stalled and emu.late_syncs >= 1 and emu.sync_delay_max > 0.03
-    assert emu.syncs - syncs0 > 30
-    assert emu.free_steps == free0
     with emu._lock:
-        lead = emu.physical_time - emu.sync_times[-1]
-    # after a SYNC the plant stands for the end of its period
+        plant1, sync1, syncs1 = emu.plant.t, emu.sync_times[-1], emu.syncs
+        lead = emu.physical_time - sync1
+    assert len(stalled) == 3 and emu.late_syncs >= 3 and emu.sync_delay_max > 0.02
+    assert syncs1 - syncs0 > 60
+    # the plant stood for the end of the period of each of the two SYNCs (within T / 2 of
+    # it): its time advanced with theirs to within a period
+    assert abs((plant1 - plant0) - (sync1 - sync0)) < period
     assert lead == pytest.approx(period, abs=0.5 * period)
 
 
