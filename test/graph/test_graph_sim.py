@@ -208,6 +208,16 @@ def test_killing_the_controller_stops_the_motors_and_diagnostics_say_so(graph):
     import signal
     probe.clear()
     time.sleep(0.3)
+    # Kill only while the probe is current: it runs at normal priority beside SCHED_FIFO
+    # nodes, and once it was 0.2 s behind at the kill (a fresh clone's full run): 28 commands
+    # published before the kill arrived in a 1 ms-spaced burst after it and were counted.
+    deadline = time.monotonic() + 3.0
+    while time.monotonic() < deadline:
+        now = time.monotonic()
+        ts = [t for t, _ in probe.get(TOPIC_MOTOR_VELOCITY) if t > now - 0.1]
+        if len(ts) >= 10 and now - ts[-1] < 0.015 and float(np.min(np.diff(ts))) > 0.002:
+            break
+        time.sleep(0.01)
     g.procs['mpc_controller'].signal(signal.SIGKILL)
     t_kill = time.monotonic()
     g.procs['mpc_controller'].wait(5.0)
