@@ -13,7 +13,13 @@ import re
 import signal
 import time
 
-from graph_probe import fresh_domain_id, Probe, start_bringup, xfail_if_the_host_took_the_cpu
+from graph_probe import (
+    fresh_domain_id,
+    loop_story,
+    Probe,
+    start_bringup,
+    xfail_if_the_host_took_the_cpu,
+)
 import numpy as np
 import pytest
 
@@ -117,7 +123,7 @@ def test_track_5s_through_hw_interface_is_within_twice_the_plant_sim_rmse(tmp_pa
     assert hw.meta['exit_codes'] == {'experiment': 0, 'tension_loop': 0, 'mpc_controller': 0,
                                      'hw_interface': 0}
     xfail_if_the_host_took_the_cpu(hw)
-    assert hw.meta['lost_samples'] < 0.05 * len(hw)
+    assert hw.meta['lost_samples'] < 0.05 * len(hw), loop_story(hw)
     assert np.all(np.isfinite(hw['theta_meas'])) and np.all(np.isfinite(hw['tau_cmd']))
     assert np.all((hw['tau_cmd'] >= 4.0 - 1e-9) & (hw['tau_cmd'] <= 10.0 + 1e-9))
     # in emulation hw_interface publishes the emulated plant's truth at each SYNC; the

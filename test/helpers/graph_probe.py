@@ -67,6 +67,29 @@ def xfail_if_the_host_took_the_cpu(log) -> None:
                      f'{peak:.0f} ms in 100 ms): the loop timing measures the host')
 
 
+def loop_story(log) -> str:
+    """Say how a graph run's loop ran, for an assertion message on its timing.
+
+    The figures a reader needs to tell the code from the machine: the loop's counters, host
+    steal, and each stall with the cause the experiment gave it (steal, run-queue wait).
+    """
+    loop = log.meta.get('loop') or {}
+    keys = ('late_ticks', 'dropped_periods', 'held_period_fraction', 'late_command_fraction',
+            'real_time_factor', 'watchdog_trips', 'controller_holds', 'estimator_resets',
+            'tension_loop_stops', 'command_latency_p99_ms', 'host_steal_ms',
+            'host_steal_max_100ms_ms')
+    figures = ', '.join(f'{k}={loop[k]}' for k in keys if loop.get(k) is not None)
+    stalls = loop.get('stalls') or []
+    lines = [f'loop: {figures}', f'{len(stalls)} stalls:']
+    lines += [f'  samples {s["first"]}-{s["end"]} ({s["duration_ms"]} ms at {s["start_s"]} s):'
+              f' steal {s["steal_ms"]} ms, run-queue wait {s["runqueue_wait_ms"]} ms; '
+              f'{s["cause"]}' for s in stalls[:12]]
+    lost = log.meta.get('lost_indices') or []
+    if lost:
+        lines.append(f'lost samples {len(lost)} listed, first {lost[:8]}, last {lost[-4:]}')
+    return '\n'.join(lines)
+
+
 def start_bringup(log_dir: Path, *flags: str) -> tuple[subprocess.Popen, int]:
     """Start ``tensegrity-bringup FLAGS --log-dir LOG_DIR`` in a fresh loopback-only domain.
 
