@@ -27,6 +27,14 @@ limit_blas_threads(1)
 
 HERE = Path(__file__).resolve().parent
 LAYERS = ('unit', 'nodes', 'graph', 'hw', 'install')
+# Opt-in acceptance runs (marker ``acceptance``): shown to pass on this VM, not yet in CI;
+# skipped, with this reason in the summary, unless asked for.
+ACCEPTANCE_ENV = 'TENSEGRITY_ACCEPTANCE'
+
+
+def pytest_addoption(parser):
+    parser.addoption('--acceptance', action='store_true',
+                     help=f'run the opt-in acceptance tests (or {ACCEPTANCE_ENV}=1)')
 
 
 @pytest.hookimpl(tryfirst=True)
@@ -42,3 +50,9 @@ def pytest_collection_modifyitems(config, items):
                 f'{path.relative_to(HERE.parent)}: a test belongs in one of the layer folders '
                 f'test/{{{",".join(LAYERS)}}}/ (test/README.md)')
         item.add_marker(layer)
+    wanted = config.getoption('--acceptance') or os.environ.get(ACCEPTANCE_ENV) == '1'
+    skip = pytest.mark.skip(reason=f'opt-in acceptance run: --acceptance or {ACCEPTANCE_ENV}=1 '
+                                   '(test/README.md)')
+    for item in items:
+        if not wanted and item.get_closest_marker('acceptance'):
+            item.add_marker(skip)

@@ -37,10 +37,10 @@ def _emulation_counters(bag):
     return last
 
 
-@pytest.mark.xfail(strict=False, reason='not shown reliable yet: before the emulated plant '
-                   'kept wall-clock time, both full-suite runs failed (the motor block scale '
-                   '7-18 % off, loop ok); with TENSEGRITY_RT_PRIORITY=off too many samples '
-                   'come late (doc/identification.md)')
+# Opt-in (--acceptance): passed in every fresh-clone suite run on the development VM since
+# the emulated plant keeps wall-clock time (4 of 4), failed in CI (stop 20, as an xfail:
+# how, CI did not print). As a non-strict xfail it could not fail; opted in, it must pass.
+@pytest.mark.acceptance
 def test_identification_through_the_emulated_can_rig_meets_the_tolerances(tmp_path):
     from tensegrity_mpc.experiments.graph_runner import run_graph_experiment
     from tensegrity_mpc.identification import identify as ID
