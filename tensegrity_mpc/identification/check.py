@@ -8,7 +8,10 @@ For each seed: the ``identify`` experiment in lockstep, ``tensegrity-identify`` 
 (:meth:`tensegrity_sim.plant.Plant.truth`, which only this check reads) with the issue's
 tolerances, and whether each 95 % interval covers the truth. ``--paper`` also runs the
 paper's experiments with the nominal and with the identified parameter file and compares
-RMSE, static error and tension extremes. Prints tables; writes ``check.json``.
+RMSE, static error and tension extremes, and a third time with a file of the plant's true
+values in the identified file's place (what a perfect identification would give: the
+reference for "as good as it gets" with the shipped tuning). Prints tables; writes
+``check.json``.
 """
 
 from __future__ import annotations
@@ -51,6 +54,20 @@ def truth(seed: int, profile: str = 'realistic') -> dict[str, float]:
     pr = load_params('plant_sim')
     return Plant(MechanismParams.from_dict(pr['mechanism']),
                  PlantConfig.from_params(pr, profile=profile), seed=seed).truth()
+
+
+def truth_document(true: dict[str, float]) -> str:
+    """Return the parameter file a perfect identification would write (YAML text).
+
+    The same values as ``identified.yaml`` (identify.MECHANISM_WRITTEN and the load cells'
+    calibration as hw_interface applies it), taken from the plant's truth: the plant reads
+    ``tau_m = g tau + o``, so the calibration is ``tau = (1 / g)(reading - o)``.
+    """
+    from tensegrity_mpc.identification import identify
+    mech = {n: true[n] for n in identify.MECHANISM_WRITTEN}
+    cells = [(true[f'load_cell_offset_{i}'], 1.0 / true[f'load_cell_gain_{i}']) for i in (1, 2)]
+    return identify.param_text(["# The simulated plant's true values (identification check)."],
+                               mech, cells)
 
 
 def judge(est: dict[str, Any], true: dict[str, float]) -> dict[str, Any]:
@@ -105,6 +122,9 @@ def check_seed(seed: int, out: Path, formulation: str, paper: bool) -> dict[str,
         row['paper_nominal'] = paper_metrics(seed, None)
         row['paper_identified'] = paper_metrics(seed, shipped_files()
                                                 + [str(d / identify.PARAMS_FILE)])
+        true_file = d / 'truth.yaml'
+        true_file.write_text(truth_document(truth(seed)))
+        row['paper_truth'] = paper_metrics(seed, shipped_files() + [str(true_file)])
     return row
 
 
@@ -134,24 +154,26 @@ def print_tables(rows: list[dict[str, Any]]) -> None:
     print(f'ok   {ok}')
     print(f'cov  {cov}')
     if any('paper_nominal' in r for r in rows):
-        print('\npaper --lockstep (torque): nominal -> identified parameter file')
-        print('seed experiment        RMSE deg          static deg        tau min .. max N '
-              '(measured)          true')
+        print('\npaper --lockstep (torque): nominal -> identified parameter file (the '
+              "plant's true values in its place)")
+        print('seed experiment        RMSE deg                 static deg               '
+              'true tau min .. max N')
         for r in rows:
             if 'paper_nominal' not in r:
                 continue
             for name, a in r['paper_nominal'].items():
-                b = r['paper_identified'][name]
+                b, c = r['paper_identified'][name], r.get('paper_truth', {}).get(name, {})
 
                 def f(x, d=3):
                     return '-' if x is None or (isinstance(x, float) and math.isnan(x)) \
                         else f'{x:.{d}f}'
+
+                def span(m):
+                    return f'{f(m.get("tau_true_min"), 2)}..{f(m.get("tau_true_max"), 2)}'
                 print(f'{r["seed"]:>4} {name:<16} {f(a["rmse_deg"]):>6} -> '
-                      f'{f(b["rmse_deg"]):<6}  {f(a["static_deg"]):>6} -> '
-                      f'{f(b["static_deg"]):<6}  {f(a["tau_min"], 2)}..{f(a["tau_max"], 2)} -> '
-                      f'{f(b["tau_min"], 2)}..{f(b["tau_max"], 2)}  '
-                      f'{f(a.get("tau_true_min"), 2)}..{f(a.get("tau_true_max"), 2)} -> '
-                      f'{f(b.get("tau_true_min"), 2)}..{f(b.get("tau_true_max"), 2)}')
+                      f'{f(b["rmse_deg"]):<6} ({f(c.get("rmse_deg"))})  '
+                      f'{f(a["static_deg"]):>6} -> {f(b["static_deg"]):<6} '
+                      f'({f(c.get("static_deg"))})  {span(a)} -> {span(b)} ({span(c)})')
 
 
 def main(argv: list[str] | None = None) -> int:

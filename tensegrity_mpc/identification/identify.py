@@ -373,29 +373,45 @@ def param_document(res: F.FitResult, sources: list[str],
     """
     e = res.estimates
     mech = {n: e[n].value for n in MECHANISM_WRITTEN if e[n].excited}
-    lines = [f'# Identified by tensegrity-identify from {", ".join(sources)} ({source}).',
-             '# Only identified values: give this file after the shipped ones (--params-file).',
-             '# 95 % intervals and what was not excited: identification.json / report.md.',
-             f'# The motor\'s C_v ({e["C_v"].value:.4g} N m s/rad) is reported, not written: the '
-             "torque MPC's C_v",
-             '# is a tuning constant of its motor block (doc/identification.md).']
+    header = [f'# Identified by tensegrity-identify from {", ".join(sources)} ({source}).',
+              '# Only identified values: give this file after the shipped ones (--params-file).',
+              '# 95 % intervals and what was not excited: identification.json / report.md.',
+              f'# The motor\'s C_v ({e["C_v"].value:.4g} N m s/rad) is reported, not written: '
+              "the torque MPC's C_v",
+              '# is a tuning constant of its motor block (doc/identification.md).']
+    cells = None
+    if all(e[f'load_cell_{w}_{i}'].excited for w in ('gain', 'offset') for i in (1, 2)):
+        cells = []
+        for i, (o0, g0) in enumerate(hw_cells, start=1):
+            g, o = e[f'load_cell_gain_{i}'].value, e[f'load_cell_offset_{i}'].value
+            # tau_m = g0 (r - o0) = g tau + o  ->  tau = (g0 / g) (r - (o0 + o / g0))
+            cells.append((o0 + o / g0, g0 / g))
+    counts = e['encoder_offset'].value / encoder_step
+    zero = int(round(counts)) if e['encoder_offset'].excited and abs(counts) >= 0.5 else None
+    return param_text(header, mech, cells, zero)
+
+
+def param_text(header: list[str], mech: dict[str, float],
+               cells: list[tuple[float, float]] | None = None,
+               zero_counts: int | None = None) -> str:
+    """Return a parameter file of mechanism values and a load-cell calibration (YAML text).
+
+    ``cells``: (offset, gain) per load cell as hw_interface applies them, ``tau = gain
+    (reading - offset)``; ``zero_counts``: the end-effector encoder's zero. Also for files
+    of known values (the identification check's file of the plant's true values).
+    """
+    lines = list(header)
     if mech:
         body = ', '.join(f'{n}: {mech[n]:.9g}' for n in mech)
         for node in ('mpc_controller', 'experiment'):
             lines += [f'/**/{node}:', '  ros__parameters:', f'    mechanism: {{{body}}}']
     hw: list[str] = []
-    if all(e[f'load_cell_{w}_{i}'].excited for w in ('gain', 'offset') for i in (1, 2)):
-        off, gain = [], []
-        for i, (o0, g0) in enumerate(hw_cells, start=1):
-            g, o = e[f'load_cell_gain_{i}'].value, e[f'load_cell_offset_{i}'].value
-            # tau_m = g0 (r - o0) = g tau + o  ->  tau = (g0 / g) (r - (o0 + o / g0))
-            off.append(o0 + o / g0)
-            gain.append(g0 / g)
-        hw += ['    load_cells:', f'      offset: [{off[0]:.9g}, {off[1]:.9g}]',
-               f'      gain: [{gain[0]:.9g}, {gain[1]:.9g}]']
-    counts = e['encoder_offset'].value / encoder_step
-    if e['encoder_offset'].excited and abs(counts) >= 0.5:
-        hw += ['    encoder:', f'      zero_counts: {int(round(counts))}']
+    if cells is not None:
+        (o1, g1), (o2, g2) = cells
+        hw += ['    load_cells:', f'      offset: [{o1:.9g}, {o2:.9g}]',
+               f'      gain: [{g1:.9g}, {g2:.9g}]']
+    if zero_counts is not None:
+        hw += ['    encoder:', f'      zero_counts: {zero_counts}']
     if hw:
         lines += ['/**/hw_interface:', '  ros__parameters:'] + hw
     return '\n'.join(lines) + '\n'

@@ -609,3 +609,32 @@ def test_a_motor_model_that_misses_the_data_withdraws_what_rests_on_it():
     assert out == {'I_m', 'C_v', 'load_cell_gain_1', 'load_cell_gain_2', 'coulomb_1',
                    'coulomb_2', 'k', 'J', 'm'}
     assert 'motor model misfit' in res.warnings[0] and '2.0 x the encoder' in res.warnings[0]
+
+
+def test_the_checks_file_of_true_values_calibrates_the_plants_load_cells(tmp_path):
+    # The check's "perfect identification" column is only a reference if its file turns the
+    # simulated load cells' readings into the tensions the cables carry.
+    from tensegrity_mpc.identification import check
+    from tensegrity_sim.plant import Plant, PlantConfig
+    pr = cfgmod.load_params('plant_sim')
+    plant = Plant(P, PlantConfig.from_params(pr, profile='realistic'), seed=4)
+    true = plant.truth()
+    f = tmp_path / 'truth.yaml'
+    f.write_text(check.truth_document(true))
+    shipped = [str(p) for p in sorted(cfgmod.config_dir().glob('*.yaml'))]
+    p, _, _ = cfgmod.mechanism_from_params(cfgmod.load_params('mpc_controller',
+                                                              shipped + [str(f)]))
+    assert (p.k, p.m, p.I_m) == pytest.approx((true['k'], true['m'], true['I_m']), rel=1e-8)
+    cal = cfgmod.load_params('hw_interface', shipped + [str(f)])['load_cells']
+    assert true['load_cell_offset_1'] != 0.0 and true['load_cell_gain_2'] != 1.0
+    for _ in range(20):
+        plant.step(np.zeros(2))
+    readings, carried = [], []
+    for _ in range(200):
+        plant.step(np.zeros(2))
+        readings.append(plant.measure().tau)
+        carried.append(plant.true_tensions)
+    corrected = np.asarray(cal['gain']) * (np.asarray(readings) - np.asarray(cal['offset']))
+    # the sensor noise averages out; the uncorrected readings are off by the offsets
+    assert np.abs(np.mean(corrected - np.asarray(carried), axis=0)).max() < 0.005
+    assert np.abs(np.mean(np.asarray(readings) - np.asarray(carried), axis=0)).max() > 0.02
