@@ -188,11 +188,15 @@ class PlantSim(ros_params.CountsRefusedSets, Node):
         self._diag_counts = (0, 0, 0, 0)    # (late ticks, drops, guard, swing) at the last report
 
         steady = Clock(clock_type=ClockType.STEADY_TIME)
-        # Anchor: sample k is stamped t0 + k Ts (ROS time), due at s0 + k Ts (steady). The
-        # timer first: anchored before it, every tick started ~0.25 ms after its own stamp.
+        # Anchor: sample k is stamped t0 + k Ts (ROS time), due at s0 + k Ts (steady), on the
+        # timer's own schedule (its first call is due at s0 + Ts). Anchored at "now" after
+        # the timer, a process held up for more than the tick's 0.01-period tolerance
+        # between the two (70 us) saw every tick a hair before its due time for the whole
+        # run: each sample went out stamped one period old, and nearly every command counted
+        # late (one make demo track_5s in 13, 2026-12-24). Anchored before the timer, every
+        # tick started ~0.25 ms after its own stamp.
         self._timer = self.create_timer(self._ts, self._tick, clock=steady)
-        self._t0_ns = self.get_clock().now().nanoseconds
-        self._s0 = time.monotonic()
+        self._t0_ns, self._s0 = self._timer_anchor()
         self._steady_start = self._s0   # not re-anchored: the real-time factor's base
         self._publish_sample()
         self.create_timer(1.0, self._publish_diagnostics, clock=steady)
@@ -377,6 +381,22 @@ class PlantSim(ros_params.CountsRefusedSets, Node):
             if swung:
                 self._swing_limited += 1
         return np.asarray(cmd)
+
+    def _timer_anchor(self) -> tuple[int, float]:
+        """Return (ROS time ns, monotonic s) of the tick timer's last due time.
+
+        The timer's schedule is its own (rcl keeps the phase of its first call, creation +
+        Ts, through late calls); the stamps and due times must follow it, whatever happened
+        since the timer was created.
+        """
+        until_ns = self._timer.time_until_next_call()
+        mono = time.monotonic()
+        ros_ns = self.get_clock().now().nanoseconds
+        if until_ns is None:            # cancelled meanwhile (never at start-up)
+            return ros_ns, mono
+        # time_until_next_call counts from just before `mono`: the error is that call's cost
+        offset = until_ns * 1e-9 - self._ts
+        return ros_ns + int(round(offset * 1e9)), mono + offset
 
     def _tick(self) -> None:
         start = time.monotonic()
