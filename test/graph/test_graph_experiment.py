@@ -31,8 +31,10 @@ def test_track_5s_on_the_graph_is_within_twice_its_lockstep_rmse(tmp_path):
     rmse_lock = _rmse_deg(lock)
     # One more run when the first lost samples or accuracy: a CI run once lost 20 % of them
     # (228, RMSE 0.36 deg) with no host steal on record, and the other 30-odd graph runs of
-    # that suite lost none. A second such run fails the test; its story says where the
-    # periods went.
+    # that suite lost none. plant_sim's stamp anchor, fixed since, loses 13-14 % that way
+    # when the process is held up ~0.1 ms at start-up (doc/performance.md); whatever else
+    # does it once, a second such run fails the test, and its story says where the periods
+    # went.
     for attempt in range(2):
         graph = run_graph_experiment('track_5s', tmp_path / f'run{attempt}', seed=0,
                                      domain_id=fresh_domain_id())
