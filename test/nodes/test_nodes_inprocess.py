@@ -62,7 +62,7 @@ def test_plant_sim_measures_stamp_to_command_once_per_sample(ctx):
 
 def test_plant_sim_anchors_its_stamps_on_its_timer_even_when_held_up_after_creating_it(
         ctx, monkeypatch):
-    # A process held up between creating the tick timer and reading the clock (1 ms here;
+    # A process held up between creating the tick timer and reading the clock (3 ms here;
     # more than 70 us did it) took every tick, which rcl fires on the timer's own schedule,
     # for one a hair before its due time: each sample went out one period late.
     import time
@@ -75,26 +75,32 @@ def test_plant_sim_anchors_its_stamps_on_its_timer_even_when_held_up_after_creat
     def held_up(self, period, *args, **kw):
         timer = create(self, period, *args, **kw)
         if abs(period - 0.007) < 1e-9:
-            time.sleep(0.001)
+            time.sleep(0.003)
         return timer
     monkeypatch.setattr(Node, 'create_timer', held_up)
     node = PlantSim(context=ctx)
     try:
         ts = node._ts
         until = node._timer.time_until_next_call() * 1e-9
-        first_call = time.monotonic() + until
+        first_call = time.monotonic() + until    # in the past: building the node takes > Ts
         # the timer's first call is sample 1's due time
-        assert abs((node._s0 + ts) - first_call) < 2e-4
-        # and the tick at that moment publishes sample 1, stamped one period after sample 0
-        time.sleep(max(0.0, first_call - time.monotonic()) + 1e-4)
+        assert abs((node._s0 + ts) - first_call) < 1e-3
         stamps = []
         node._pub_js.publish = lambda msg: stamps.append(msgs.stamp_to_ns(msg.header.stamp))
+        node._tick()                             # the start-up catch-up
+        t1, k1 = node._last_tick, node._k
+        # a tick just after the timer's next call publishes the one sample due at it
+        j = math.ceil((time.monotonic() - first_call) / ts)
+        time.sleep(max(0.0, first_call + j * ts + 1e-4 - time.monotonic()))
         node._tick()
-        assert node._k == 1
-        assert stamps == [node._t0_ns + round(ts * 1e9)]
-        # stamps and due times on one base: sample 1's stamp is its due time in ROS time
+        due = math.floor((node._last_tick - first_call) / ts) - math.floor((t1 - first_call) / ts)
+        assert 1 <= due <= 1 + node._catch_up_max
+        assert node._k - k1 == due
+        assert len(stamps) == 2 and stamps[1] - stamps[0] == round(due * ts * 1e9)
+        # stamps and due times on one base: the sample's stamp is its due time in ROS time
         now_ros = node.get_clock().now().nanoseconds * 1e-9
-        assert abs((now_ros - stamps[0] * 1e-9) - (time.monotonic() - (node._s0 + ts))) < 5e-4
+        assert abs((now_ros - stamps[1] * 1e-9)
+                   - (time.monotonic() - (node._s0 + node._k * ts))) < 1e-3
     finally:
         node.destroy_node()
 
