@@ -383,11 +383,11 @@ class PlantSim(ros_params.CountsRefusedSets, Node):
         return np.asarray(cmd)
 
     def _timer_anchor(self) -> tuple[int, float]:
-        """Return (ROS time ns, monotonic s) of the tick timer's last due time.
+        """Return (ROS time ns, monotonic s) one period before the tick timer's next call.
 
-        The timer's schedule is its own (rcl keeps the phase of its first call, creation +
-        Ts, through late calls); the stamps and due times must follow it, whatever happened
-        since the timer was created.
+        At start-up that is the timer's creation: its calls are due at creation + k Ts (rcl
+        keeps that phase through late calls), and the stamps and due times must follow
+        them, whatever held the process up since the timer was created.
         """
         until_ns = self._timer.time_until_next_call()
         mono = time.monotonic()
