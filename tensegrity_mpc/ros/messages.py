@@ -289,44 +289,63 @@ def trajectory_msg(times: Sequence[float], names: Sequence[str], positions: np.n
 #: dropped point: far below the encoders' resolution (0.2 deg, 1.6 um) and the tracking error
 THIN_TOLERANCE = {'theta': 1e-5, 'cable_1': 1e-6, 'cable_2': 1e-6}
 THIN_VELOCITY_TOLERANCE = {'theta': 1e-4, 'cable_1': 1e-5, 'cable_2': 1e-5}
-THIN_STRIDES = (64, 32, 16, 8, 4, 2)
 
 
 def thin_trajectory(times: np.ndarray, names: Sequence[str], positions: np.ndarray,
                     velocities: np.ndarray | None = None, max_step: float = 0.25) -> np.ndarray:
-    """Return the indices of the points worth sending: every s-th point and the last.
+    """Return the indices of the points worth sending (the first and the last among them).
 
-    s is the largest stride whose linear interpolation (what the controller does between
-    points) reproduces every dropped point within :data:`THIN_TOLERANCE` (and the velocities
-    within :data:`THIN_VELOCITY_TOLERANCE`), with points at most ``max_step`` s apart; 1
-    where nothing coarser does (a fast move, a step). Why: rclpy turns a JointTrajectory
-    into Python objects in the receiving node's executor thread, about 10 us per point; the
-    30 s reference at 7 ms (4714 points) held the controller's thread for 45-55 ms, so the
-    tension loop got no set-point for 6 periods and stopped the motors just before
-    track_30s began (issue 18, an idle run flagged).
+    From each kept point, the farthest next one (at most ``max_step`` s on) whose straight
+    line to it reproduces every point in between within :data:`THIN_TOLERANCE` (and the
+    velocities within :data:`THIN_VELOCITY_TOLERANCE`): the controller interpolates
+    linearly between points, so what it gets differs from the full reference by at most
+    those tolerances at any time. A fast move keeps most points; a hold, a ramp or a step
+    keeps its ends and corners. Why: rclpy turns a JointTrajectory into Python objects in
+    the receiving node's executor thread, about 15 us per point; the 30 s reference at 7 ms
+    (4714 points) held the controller's thread for 45-55 ms, so the tension loop got no
+    set-point for 6 periods and stopped the motors just before track_30s began, and the
+    1201-point cable segment of stiffness_70deg (a hold, then a ramp: a corner no uniform
+    stride reproduces) held it for ~25 ms (issue 18, idle runs flagged).
     """
     t = np.asarray(times, dtype=float)
-    pos = np.asarray(positions, dtype=float).reshape(len(t), len(names))
-    vel = None if velocities is None else np.asarray(velocities, dtype=float).reshape(pos.shape)
     n = len(t)
-    tol = np.array([THIN_TOLERANCE.get(nm, 0.0) for nm in names])
-    vtol = np.array([THIN_VELOCITY_TOLERANCE.get(nm, 0.0) for nm in names])
-    for s in THIN_STRIDES:
-        if n < 2 * s:
-            continue
-        idx = np.arange(0, n, s)
-        if idx[-1] != n - 1:
-            idx = np.append(idx, n - 1)
-        if np.max(np.diff(t[idx])) > max_step:
-            continue
-        ok = all(np.max(np.abs(np.interp(t, t[idx], pos[idx, j]) - pos[:, j])) <= tol[j]
-                 for j in range(len(names)))
-        if ok and vel is not None:
-            ok = all(np.max(np.abs(np.interp(t, t[idx], vel[idx, j]) - vel[:, j])) <= vtol[j]
-                     for j in range(len(names)))
-        if ok:
-            return idx
-    return np.arange(n)
+    cols = np.asarray(positions, dtype=float).reshape(n, len(names))
+    tols = np.array([THIN_TOLERANCE.get(nm, 0.0) for nm in names])
+    if velocities is not None:
+        cols = np.hstack([cols, np.asarray(velocities, dtype=float).reshape(n, len(names))])
+        tols = np.concatenate([tols, [THIN_VELOCITY_TOLERANCE.get(nm, 0.0) for nm in names]])
+    if n <= 2:
+        return np.arange(n)
+
+    def fits(i: int, j: int) -> bool:
+        w = ((t[i + 1:j] - t[i]) / (t[j] - t[i]))[:, None]
+        line = cols[i] + w * (cols[j] - cols[i])
+        return bool(np.all(np.abs(line - cols[i + 1:j]) <= tols))
+
+    keep, i = [0], 0
+    while i < n - 1:
+        far = min(n - 1, max(i + 1, int(np.searchsorted(t, t[i] + max_step * (1 + 1e-9),
+                                                         side='right')) - 1))
+        # gallop out from i, then bisect between the last span that fits and the first that
+        # does not (whichever j is taken, it fits: the guarantee never rests on monotonicity)
+        good, bad, j = i + 1, None, i + 2
+        while j < far:
+            if not fits(i, j):
+                bad = j
+                break
+            good, j = j, i + 2 * (j - i)
+        if bad is None and far > good:
+            if fits(i, far):
+                good = far
+            else:
+                bad = far
+        if bad is not None:
+            while bad - good > 1:
+                mid = (good + bad) // 2
+                good, bad = (mid, bad) if fits(i, mid) else (good, mid)
+        keep.append(good)
+        i = good
+    return np.asarray(keep)
 
 
 def trajectory_from_msg(msg: JointTrajectory) -> TrajectoryData:

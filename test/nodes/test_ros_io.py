@@ -507,20 +507,49 @@ def test_a_slow_reference_is_thinned_to_what_linear_interpolation_reproduces():
     ref = ReferenceTrajectory(tr.times, tr.names, tr.positions, tr.velocities)
     got = ref.sample(t)[:, 0]
     assert np.max(np.abs(got - th)) <= msgs.THIN_TOLERANCE['theta']
-    # the bound is the interpolation error h^2 / 8 max|theta''| of the stride it chose
-    h = t[idx[1]] - t[idx[0]]
+    # the bound is the interpolation error h^2 / 8 max|theta''| of the longest span it kept
+    h = np.max(np.diff(t[idx]))
     acc = np.max(np.abs(np.gradient(vel, t)))
     assert np.max(np.abs(got - th)) <= h ** 2 / 8 * acc * 1.05 + 1e-12
 
 
-def test_a_fast_reference_or_a_step_is_sent_point_by_point():
+def _reproduced(t, names, pos, vel=None):
+    """Return (kept indices, the largest error of what the controller interpolates)."""
+    from tensegrity_mpc.control.reference import ReferenceTrajectory
+    idx = msgs.thin_trajectory(t, names, pos, vel)
+    ref = ReferenceTrajectory(t[idx], names, pos[idx], None if vel is None else vel[idx])
+    return idx, np.max(np.abs(ref.sample(t) - pos), axis=0)
+
+
+def test_a_fast_reference_keeps_what_interpolation_needs_and_a_step_its_corners():
     t = np.arange(401) * 0.0025
     th = _quintic(t, 1.0, math.radians(90), math.radians(45))
-    assert len(msgs.thin_trajectory(t, ['theta'], th[:, None])) == len(t)
+    idx, err = _reproduced(t, ['theta'], th[:, None])
+    assert len(idx) > len(t) / 4 and err[0] <= msgs.THIN_TOLERANCE['theta']
     rho = np.where(t < 0.5, 0.0, 1e-3)          # a 1 mm step in a cable
     pos = np.column_stack([np.full_like(t, 1.0), rho, rho])
-    assert len(msgs.thin_trajectory(t, ['theta', 'cable_1', 'cable_2'], pos)) == len(t)
+    names = ['theta', 'cable_1', 'cable_2']
+    idx, err = _reproduced(t, names, pos)
+    assert np.all(err == 0.0)                   # both sides of the step are kept
+    assert {199, 200} <= set(idx.tolist()) and len(idx) < 12
     # and nothing is ever more than max_step apart
     flat = np.zeros((len(t), 1))
     idx = msgs.thin_trajectory(t, ['theta'], flat, max_step=0.05)
-    assert np.max(np.diff(t[idx])) <= 0.05 and len(idx) < len(t)
+    assert np.max(np.diff(t[idx])) <= 0.05 + 1e-12 and len(idx) < len(t)
+
+
+def test_stiffness_70deg_cable_segment_is_thinned_within_the_tolerances():
+    # a 2 s hold, then a 10 s ramp of the cables: the corner at 2 s defeated a uniform
+    # stride, and all 1201 points (106 kB) held the controller's thread for ~25 ms
+    from tensegrity_mpc.config import load_params, mechanism_from_params
+    from tensegrity_mpc.experiments.definitions import get_experiment
+    p, lim, _ = mechanism_from_params(load_params('mpc_controller'))
+    seg = get_experiment('stiffness_70deg', p, lim).segments[1]
+    t, pos = np.asarray(seg.times), np.asarray(seg.positions)
+    vel = np.asarray(seg.velocities)
+    assert len(t) == 1201 and list(seg.joint_names) == ['theta', 'cable_1', 'cable_2']
+    idx, err = _reproduced(t, list(seg.joint_names), pos, vel)
+    assert len(idx) < 0.1 * len(t)
+    tol = np.array([msgs.THIN_TOLERANCE[n] for n in seg.joint_names])
+    assert np.all(err <= tol)
+    assert np.max(np.diff(t[idx])) <= 0.25 + 1e-9
