@@ -149,6 +149,9 @@ class Probe:
         self.params = AsyncParameterClient(self.node, 'mpc_controller')
         self.executor = SingleThreadedExecutor(context=self.ctx)
         self.executor.add_node(self.node)
+        #: what stopped the executor thread while the context was up: the probe is deaf then,
+        #: and a wait for messages says so instead of timing out on a graph that runs
+        self.died: Exception | None = None
         self._thread = threading.Thread(target=self._spin, daemon=True)
         self._thread.start()
 
@@ -162,8 +165,9 @@ class Probe:
     def _spin(self) -> None:
         try:
             self.executor.spin()
-        except Exception:  # noqa: BLE001 - context shut down while spinning
-            pass
+        except Exception as e:  # noqa: BLE001 - reported by wait_for unless shutting down
+            if self.ctx.ok():
+                self.died = e
 
     def get(self, topic: str) -> list:
         """Return a copy of the (t_rx, msg) list of a topic."""
@@ -188,7 +192,12 @@ class Probe:
             if v:
                 return v
             time.sleep(0.01)
-        raise AssertionError(f'timed out after {timeout} s waiting for {what}')
+        deaf = '' if self.died is None else f' (the probe stopped receiving: {self.died!r})'
+        with self.lock:
+            last = max((m[-1][0] for m in self.msgs.values() if m), default=None)
+        heard = ('nothing kept' if last is None else
+                 f'last message {time.monotonic() - last:.1f} s ago')
+        raise AssertionError(f'timed out after {timeout} s waiting for {what}{deaf}; {heard}')
 
     def wait_count(self, topic: str, n: int, timeout: float) -> list:
         """Wait until ``n`` messages of a topic arrived."""

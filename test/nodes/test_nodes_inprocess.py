@@ -82,18 +82,27 @@ def test_plant_sim_anchors_its_stamps_on_its_timer_even_when_held_up_after_creat
     try:
         ts = node._ts
         until = node._timer.time_until_next_call() * 1e-9
-        first_call = time.monotonic() + until    # in the past: building the node takes > Ts
+        first_call = time.monotonic() + until    # in the past if building took > Ts
         # the timer's first call is sample 1's due time
         assert abs((node._s0 + ts) - first_call) < 1e-3
         stamps = []
         node._pub_js.publish = lambda msg: stamps.append(msgs.stamp_to_ns(msg.header.stamp))
-        node._tick()                             # the start-up catch-up
+        # Which call of the timer a tick at t stands for. The node takes a tick up to 1 % of
+        # a period early for the call it is due for (a timer fires a hair before its time),
+        # and so must the test.
+        def call(t):
+            return math.floor((t - first_call) / ts + 0.01)
+        # The first tick: the start-up catch-up, or the first call if the node was built in
+        # less than a period after its timer (a warm process: ticking before the first call
+        # published nothing, 1 sample of 2; failed a full suite on a slow machine).
+        time.sleep(max(0.0, first_call + 1e-4 - time.monotonic()))
+        node._tick()
         t1, k1 = node._last_tick, node._k
         # a tick just after the timer's next call publishes the one sample due at it
-        j = math.ceil((time.monotonic() - first_call) / ts)
+        j = call(time.monotonic()) + 1
         time.sleep(max(0.0, first_call + j * ts + 1e-4 - time.monotonic()))
         node._tick()
-        due = math.floor((node._last_tick - first_call) / ts) - math.floor((t1 - first_call) / ts)
+        due = call(node._last_tick) - call(t1)
         assert 1 <= due <= 1 + node._catch_up_max
         assert node._k - k1 == due
         assert len(stamps) == 2 and stamps[1] - stamps[0] == round(due * ts * 1e9)
