@@ -52,6 +52,16 @@ def graph():
     rclpy.try_shutdown(context=ctx)
 
 
+def _tripped(node) -> str:
+    # The emulated devices answer SYNCs from this process's threads: on a machine too slow
+    # for the rig cycle, the emulation and the executor in one GIL they answer late, the
+    # stale trip stops the drives (as it must), and the commands never reach them.
+    trip = node._rig.safety.trip
+    return 'no safety trip' if trip is None else (
+        f'the rig tripped: {trip.reason.value}: {trip.detail}; stale cycles '
+        f'{node._rig.stale_counts}')
+
+
 def _call(probe, name):
     cli = probe.clients_[name]
     assert cli.wait_for_service(timeout_sec=2.0)
@@ -83,7 +93,7 @@ def test_lifecycle_configure_activate_publish_command_deactivate(graph):
     while time.monotonic() < end:
         pub.publish(ros_msgs.array_msg([1.0, -1.0]))
         time.sleep(0.005)
-    assert node._emu.demands() == pytest.approx((1.0, -1.0), abs=0.01)
+    assert node._emu.demands() == pytest.approx((1.0, -1.0), abs=0.01), _tripped(node)
     # a fault, then recover through the service
     node._emu.drives[0].inject_fault(0x2310)
     end = time.monotonic() + 1.0
@@ -157,8 +167,8 @@ def test_each_sync_records_the_command_it_sent_and_a_stale_sample_is_not_publish
     unit = node._rig.drives[0].cfg.units.rad_s_per_unit
     got = [tuple(m.velocity) for m in applied[-5:]]
     assert got[-1] == pytest.approx((round(1.0 / unit) * unit, round(-0.3 / unit) * unit),
-                                    abs=1e-12)
-    assert emu.demands() == pytest.approx(got[-1], abs=1e-12)
+                                    abs=1e-12), _tripped(node)
+    assert emu.demands() == pytest.approx(got[-1], abs=1e-12), _tripped(node)
     before = node._unpublished
     emu.sensors.freeze_counter = True
     emu.wait_syncs(2)
