@@ -17,6 +17,7 @@ import time
 from graph_probe import fresh_domain_id, Probe
 import numpy as np
 import pytest
+from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
@@ -222,13 +223,23 @@ def test_a_cpu_hog_and_a_message_flood_degrade_visibly_never_silently(graph):
     a rate that fell by more than the tolerance shows in late ticks or dropped periods.
     """
     g, probe, _ = graph
-    pub_js = probe.node.create_publisher(JointState, TOPIC_JOINT_STATES, qos.SENSOR_QOS)
-    pub_cmd = probe.node.create_publisher(Float64MultiArray, TOPIC_MOTOR_VELOCITY,
-                                          qos.COMMAND_QOS)
-    pub_sp = probe.node.create_publisher(Float64MultiArray, TOPIC_TENSION_SETPOINT,
-                                         qos.COMMAND_QOS)
-    pub_ref = probe.node.create_publisher(JointTrajectory, TOPIC_REFERENCE,
-                                          qos.LATCHED_QOS)
+    # The flood's publishers live on a node of their own that no executor spins: destroying
+    # an entity of the probe's node while its executor thread waits on that node raised
+    # InvalidHandle in that thread, and the probe heard nothing more (4 later tests failed).
+    flooder = Node('flooder', namespace=probe.node.get_namespace(), context=probe.ctx)
+    pub_js = flooder.create_publisher(JointState, TOPIC_JOINT_STATES, qos.SENSOR_QOS)
+    pub_cmd = flooder.create_publisher(Float64MultiArray, TOPIC_MOTOR_VELOCITY,
+                                       qos.COMMAND_QOS)
+    pub_sp = flooder.create_publisher(Float64MultiArray, TOPIC_TENSION_SETPOINT,
+                                      qos.COMMAND_QOS)
+    pub_ref = flooder.create_publisher(JointTrajectory, TOPIC_REFERENCE, qos.LATCHED_QOS)
+    try:
+        _hog_and_flood(g, probe, pub_js, pub_cmd, pub_sp, pub_ref)
+    finally:
+        flooder.destroy_node()
+
+
+def _hog_and_flood(g, probe, pub_js, pub_cmd, pub_sp, pub_ref) -> None:
     # Discovery of the new publishers, then every node's counters before the load.
     before = _diag_after(probe, time.monotonic() + 0.5)
     hog = subprocess.Popen([sys.executable, '-c',
@@ -308,8 +319,6 @@ def test_a_cpu_hog_and_a_message_flood_degrade_visibly_never_silently(graph):
           f'dropped {dropped} of {expected:.0f} periods; tension loop stepped {loop_steps}, '
           f'drops +{delta("tension_loop", "dropped_inputs")}, plant drops '
           f'+{delta("plant_sim", "dropped_inputs")}')
-    for pub in (pub_js, pub_cmd, pub_sp, pub_ref):
-        probe.node.destroy_publisher(pub)
 
 
 def _kill(g, name):
