@@ -56,12 +56,15 @@ def test_a_command_gives_the_drive_target_and_cable_speed_of_the_pulley_shaft(rp
         assert node.trigger_configure().name == 'SUCCESS'
         assert node.trigger_activate().name == 'SUCCESS'
         end = time.monotonic() + 0.25
-        targets, rho_dot = [], []
+        targets, rho_dot, reported = [], [], []
         while time.monotonic() < end:
             pub.publish(msgs.array_msg(list(COMMAND)))
             time.sleep(0.005)
             targets.append([d.read(0x60FF) for d in node._emu.drives])
             rho_dot.append(node._emu.plant.true_state[3:5])
+            # read while commanding: once the commands stop, the command watchdog ramps
+            # the drives down within 35 ms, and on a slow VM the lines below take longer
+            reported.append(node._rig._last.rho_dot)
         params = default_params()
         R = params['mechanism']['R']
         gear = params['units']['gear_ratio']
@@ -73,8 +76,8 @@ def test_a_command_gives_the_drive_target_and_cable_speed_of_the_pulley_shaft(rp
         speed = np.mean(rho_dot[-8:], axis=0)
         assert speed == pytest.approx([R * w for w in COMMAND], rel=0.05)
         # what the rig reports back on joint_states (drive velocity actual -> m/s)
-        reported = node._rig._last.rho_dot
-        assert reported == pytest.approx([R * w for w in COMMAND], rel=0.05)
+        assert np.mean(reported[-8:], axis=0) == pytest.approx([R * w for w in COMMAND],
+                                                              rel=0.05)
     finally:
         ex.shutdown()
         thread.join(2.0)
