@@ -12,12 +12,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 import logging
+import struct
 import threading
 import time
 from typing import NamedTuple, Optional
 
 import canopen
 from canopen.emcy import EmcyError
+from canopen.objectdictionary.datatypes import INTEGER8, INTEGER32, UNSIGNED16
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from tensegrity_hw import cia402
@@ -26,6 +28,10 @@ from tensegrity_hw.errors import DriveConfigError
 from tensegrity_hw.units import DriveUnits, saturate_int32
 
 logger = logging.getLogger(__name__)
+
+_RPDO1 = struct.Struct('<Hi')     # controlword (0x6040), target velocity (0x60FF)
+_TPDO1 = struct.Struct('<Hb')     # statusword (0x6041), modes of operation display (0x6061)
+_TPDO2 = struct.Struct('<ii')     # position actual (0x6064), velocity actual (0x606C)
 
 OBJECT_NAMES = {
     0x1006: 'communication cycle period', 0x1016: 'consumer heartbeat time',
@@ -126,8 +132,12 @@ class Cia402Drive:
                                          time.monotonic()))
             del self._emcy[:-20]
 
+    # The TPDO callbacks unpack the frames of the mapping map_pdos made (checked there):
+    # canopen's PdoVariable getters took two thirds of the notifier's time per frame.
     def _on_tpdo1(self, pdo: canopen.pdo.PdoMap) -> None:
-        sw, mode = int(pdo[0].raw), int(pdo[1].raw)
+        if len(pdo.data) != _TPDO1.size:
+            return          # not the mapping this PC configured: dropped
+        sw, mode = _TPDO1.unpack(pdo.data)
         try:
             state: Optional[State] = cia402.decode_statusword(sw)
         except ValueError:
@@ -137,7 +147,9 @@ class Cia402Drive:
                                                  status_time=time.monotonic())
 
     def _on_tpdo2(self, pdo: canopen.pdo.PdoMap) -> None:
-        pos, vel = int(pdo[0].raw), int(pdo[1].raw)
+        if len(pdo.data) != _TPDO2.size:
+            return
+        pos, vel = _TPDO2.unpack(pdo.data)
         with self._lock:
             self._sample = self._sample._replace(position=pos, velocity=vel,
                                                  position_time=time.monotonic())
@@ -258,6 +270,14 @@ class Cia402Drive:
         self.node.tpdo[1].add_callback(self._on_tpdo1)
         self.node.tpdo[2].add_callback(self._on_tpdo2)
         self._rpdo = self.node.rpdo[1]
+        for name, pdo, want in (('RPDO1', self._rpdo, [UNSIGNED16, INTEGER32]),
+                                ('TPDO1', self.node.tpdo[1], [UNSIGNED16, INTEGER8]),
+                                ('TPDO2', self.node.tpdo[2], [INTEGER32, INTEGER32])):
+            types = [v.od.data_type for v in pdo]
+            if types != want:
+                msg = (f'drive node {self.cfg.node_id}: the EDS gives the objects of {name} '
+                       f'data types {types}, not {want}')
+                raise DriveConfigError(msg)
 
     # --- cyclic path (no SDO) -------------------------------------------------------------
 
@@ -270,7 +290,7 @@ class Cia402Drive:
         pdo = self._rpdo
         if pdo is None:
             raise RuntimeError(f'drive node {self.cfg.node_id}: PDOs are not mapped')
-        pdo[0].raw = controlword & 0xFFFF
-        pdo[1].raw = raw
-        pdo.transmit()
+        # The frame of the mapping map_pdos made, packed here: through canopen's PdoVariable
+        # setters it cost 130 us per drive and cycle on a slow PC, 10x the packing.
+        self.node.network.send_message(pdo.cob_id, _RPDO1.pack(controlword & 0xFFFF, raw))
         return raw

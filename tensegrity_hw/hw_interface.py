@@ -31,6 +31,7 @@ from std_srvs.srv import Trigger
 
 from tensegrity_hw.errors import HwConfigError, HwError
 from tensegrity_hw.rig import Phase, Rig, RigConfig, RigSample
+from tensegrity_hw.virtual_bus import open_bus
 from tensegrity_mpc.config import config_file, load_params
 from tensegrity_mpc.model import ConfigError
 from tensegrity_mpc.ros import diagnostics as diag
@@ -223,7 +224,7 @@ class HwInterface(LifecycleNode):
         if p['interface'] not in ('virtual', 'socketcan'):
             kwargs['bitrate'] = int(p['bitrate'])
         try:
-            self._bus = can.Bus(**kwargs)
+            self._bus = open_bus(**kwargs)
         except (can.CanError, OSError, ValueError) as exc:
             self.get_logger().error(f'configure: cannot open CAN {kwargs}: {exc}')
             return TransitionCallbackReturn.FAILURE
