@@ -63,6 +63,7 @@ class EmulatedDrive:
                  supports_csv: bool = True) -> None:
         od = canopen.import_od(str(eds_path), node_id)
         self.node = canopen.LocalNode(node_id, od)
+        self._objs: dict[tuple[int, int], canopen.objectdictionary.ODVariable] = {}
         self.id = node_id
         self.units = units
         self.network = network
@@ -73,7 +74,8 @@ class EmulatedDrive:
         self._prev_cw = 0
         self._rpdo: dict[int, tuple[int, list[tuple[int, int, int]]]] = {}
         self._tpdo: list[tuple[int, int, list[tuple[int, int, int]]]] = []
-        self._pending: dict[int, bytes] = {}
+        self._pending: dict[int, bytes] = {}     # synchronous RPDOs since the last SYNC
+        self._latched: dict[int, bytes] = {}     # those the last SYNC took, not yet applied
         self._sync_count = 0
         self._pc_hb: Optional[tuple[int, float]] = None   # (node id, timeout s)
         self._pc_hb_last: Optional[float] = None
@@ -89,14 +91,29 @@ class EmulatedDrive:
 
     # --- object dictionary helpers --------------------------------------------------------
 
+    def _obj(self, index: int, subindex: int):
+        # The dictionary never changes: each SYNC touches a handful of objects, and
+        # canopen's lookup (with its checks) was a fifth of what answering one cost.
+        key = (index, subindex)
+        obj = self._objs.get(key)
+        if obj is None:
+            obj = self._objs[key] = self.node._find_object(index, subindex)  # noqa: SLF001
+        return obj
+
     def _store(self, index: int, subindex: int, value: int) -> None:
-        obj = self.node._find_object(index, subindex)   # noqa: SLF001 - canopen has no public one
-        self.node.data_store.setdefault(index, {})[subindex] = obj.encode_raw(value)
+        self.node.data_store.setdefault(index, {})[subindex] = \
+            self._obj(index, subindex).encode_raw(value)
+
+    def _data(self, index: int, subindex: int) -> bytes:
+        # as LocalNode.get_data (no read callbacks are registered): stored, else the default
+        try:
+            return self.node.data_store[index][subindex]
+        except KeyError:
+            return self.node.get_data(index, subindex)
 
     def read(self, index: int, subindex: int = 0) -> int:
         """Return the current raw value of an object (the emulator's own view)."""
-        obj = self.node._find_object(index, subindex)   # noqa: SLF001
-        return obj.decode_raw(self.node.get_data(index, subindex))
+        return self._obj(index, subindex).decode_raw(self._data(index, subindex))
 
     def _set_state(self, state: State) -> None:
         extra = SW_REMOTE | (SW_VOLTAGE_ENABLED if state in ENERGISED or
@@ -117,6 +134,7 @@ class EmulatedDrive:
 
     def _reset_application(self) -> None:
         self._pending.clear()
+        self._latched.clear()
         self._rpdo.clear()
         self._tpdo.clear()
         self.demand = self._target = 0.0
@@ -207,7 +225,7 @@ class EmulatedDrive:
         frames = []
         for cob, trans, mapping in self._tpdo:
             if 1 <= trans <= 240 and self._sync_count % trans == 0:
-                data = b''.join(self.node.get_data(i, s)[:bits // 8] for i, s, bits in mapping)
+                data = b''.join(self._data(i, s)[:bits // 8] for i, s, bits in mapping)
                 frames.append((cob, data))
         return frames
 
@@ -220,18 +238,22 @@ class EmulatedDrive:
             self._store(0x606C, 0, self.units.velocity_to_drive(pulley_velocity))
             if self.silent or self.nmt_state != 'OPERATIONAL':
                 return
+            # the RPDOs received before this SYNC are the ones it applies, even when the
+            # emulator applies them a little later (sync_apply)
+            self._latched, self._pending = self._pending, {}
             self._sync_count += 1
             frames = self._tpdo_frames()
         for cob, data in frames:
             self.network.send_message(cob, data)
 
     def sync_apply(self, period: float) -> float:
-        """Apply the latched RPDOs and advance the drive by one period; return the demand."""
+        """Apply the RPDOs latched at the last SYNC, advance one period; return the demand."""
         with self._lock:
+            latched, self._latched = self._latched, {}
             if not self.silent and self.nmt_state == 'OPERATIONAL':
-                for cob, data in list(self._pending.items()):
-                    self._write_mapped(self._rpdo[cob][1], data)
-                self._pending.clear()
+                for cob, data in latched.items():
+                    if cob in self._rpdo:
+                        self._write_mapped(self._rpdo[cob][1], data)
             self._advance(period)
             return self.demand
 

@@ -1,8 +1,8 @@
 # SPDX-License-Identifier: Apache-2.0
 """The emulated rig: two emulated drives + the sensor board on their own bus, one plant.
 
-On each SYNC (the notifier thread of the emulator's bus): the drives send their TPDOs with
-the values sampled now, the board sends Forces and Encoder, the drives apply the RPDOs
+On each SYNC (handled in the thread that sent it: ``bus.py``): the drives send their TPDOs
+with the values sampled now, the board sends Forces and Encoder, the drives apply the RPDOs
 latched before the SYNC, and the plant advances one period with the drives' velocity
 demands. A housekeeping thread watches the drives' heartbeat consumers and keeps physical
 time running when no SYNC comes (a drive keeps its last demand until its own watchdog trips),
@@ -10,10 +10,8 @@ so the emulation shows what a silent PC does to a real rig.
 
 Physical time is the wall clock, as on a rig: the plant's state stands for a time
 (``physical_time``, monotonic s), and each SYNC samples it at the time the PC *sent* it
-(the virtual bus stamps every frame), not when this emulator's notifier thread got round to
-it. A SYNC sent late (the PC overran) finds the plant stepped on meanwhile with the demands
-in force; a SYNC handled late (this process was busy) finds it where it was when the SYNC
-went out, and housekeeping does not take a SYNC waiting in the bus queue for a silent PC.
+(the virtual bus stamps every frame), not when the emulator got round to it. A SYNC sent
+late (the PC overran) finds the plant stepped on meanwhile with the demands in force.
 Before, the plant stepped once per SYNC *handled*, and housekeeping stepped it (and applied
 the next latched command, early) whenever a handling came more than two periods after the
 previous one: a busy process gave its plant extra periods that no stamp showed.
@@ -33,12 +31,12 @@ import time
 from typing import Optional
 
 import can
-import canopen
 import numpy as np
 
 from tensegrity_hw.units import DriveUnits, EncoderUnits
 from tensegrity_mpc.config import config_file
 from tensegrity_mpc.model import MechanismParams
+from tensegrity_sim.emulated.bus import connect_devices
 from tensegrity_sim.emulated.drive import EmulatedDrive, ENERGISED
 from tensegrity_sim.emulated.sensors import EmulatedSensorBoard
 from tensegrity_sim.plant import Plant, PlantConfig
@@ -74,27 +72,29 @@ class EmulatedRig:
             raise ValueError(f'plant sample_time {plant.cfg.sample_time} != SYNC period '
                              f'{cfg.period}')
         self.plant = plant
-        self.bus = can.Bus(interface=cfg.interface, channel=cfg.channel,
-                           receive_own_messages=False)
-        self.network = canopen.Network(bus=self.bus)
-        self.network.NOTIFIER_CYCLE = 0.05      # quick shutdown; recv wakes on frames anyway
-        self.network.connect()
+        if cfg.interface != 'virtual':
+            raise ValueError(f"the emulated devices need interface 'virtual', got "
+                             f'{cfg.interface!r}')
+        # the devices handle each frame in the thread that sent it (bus.py says why)
+        self.network = connect_devices(cfg.channel)
+        self.bus = self.network.bus
         self._lock = threading.Lock()
         self.drives = [EmulatedDrive(self.network, nid, cfg.eds_path, u, cfg.supports_csv)
                        for nid, u in zip(cfg.drive_ids, cfg.units, strict=True)]
         self.sensors = EmulatedSensorBoard(self.network, cfg.sensor_id, cfg.dbc_path,
                                            cfg.encoder)
-        self._rho_boot = plant.true_state[:2].copy()
+        self._rho_boot = plant.true_state[:2].tolist()
         self.network.subscribe(0x80, self._on_sync)
         self.syncs = 0
         self.sync_times: list[float] = []       # when the PC sent each SYNC (monotonic s)
         # the wall time (monotonic s) the plant's state stands for
         self.physical_time = time.monotonic()
         self._stop = threading.Event()
+        self._due: Optional[float] = None       # send time of that SYNC (monotonic s)
         self._thread: Optional[threading.Thread] = None
         self.free_steps = 0         # periods stepped without a SYNC (silent or late PC)
-        # SYNCs this emulator handled more than a period after the PC sent them (its notifier
-        # thread ran late), and the largest such delay (s)
+        # SYNCs this emulator handled more than a period after the PC sent them (it waited
+        # for its lock that long), and the largest such delay (s)
         self.late_syncs = 0
         self.sync_delay_max = 0.0
         self.history: list[tuple[float, np.ndarray, tuple[float, float]]] = []
@@ -141,6 +141,7 @@ class EmulatedRig:
             self.late_syncs += 1
         self.sync_delay_max = max(self.sync_delay_max, delay)
         with self._lock:
+            self._finish_sync()
             # the physics between the last period stepped and this SYNC (a late SYNC): the
             # drives hold the demands in force, their latched RPDOs wait for this SYNC
             while self.physical_time < sent - 0.5 * period:
@@ -149,17 +150,32 @@ class EmulatedRig:
             self.sync_times.append(sent)
             x = self.plant.true_state
             m = self.plant.measure()
-            self.truths.append((sent, x.copy(), self.plant.true_tensions.copy(),
-                                self.plant.external_torque))
+            # the answers first (Python floats: numpy scalars made the unit conversions
+            # several times slower), the bookkeeping after
+            xs, tau = x.tolist(), m.tau.tolist()
             r = self.plant.true_params.R
             for i, d in enumerate(self.drives):
-                d.sync_sample((x[i] - self._rho_boot[i]) / r, x[3 + i] / r)
-            self.sensors.sync(float(x[2]), (float(m.tau[0]), float(m.tau[1])))
-            demands = [d.sync_apply(period) for d in self.drives]
-            # one period, unless the plant is already a period ahead of this SYNC (it was
-            # stepped for a silent PC whose SYNC was on its way): then it waits for the next
-            if self.physical_time < sent + 0.5 * period:
-                self._step(demands)
+                d.sync_sample((xs[i] - self._rho_boot[i]) / r, xs[3 + i] / r)
+            self.sensors.sync(xs[2], (tau[0], tau[1]))
+            self.truths.append((sent, x.copy(), self.plant.true_tensions.copy(),
+                                self.plant.external_torque))
+            # Applying the latched RPDOs and the plant's period are left to housekeeping,
+            # half a period on: this runs in the PC's cycle thread (bus.py), and the PC's
+            # notifier needs the GIL for the answers just sent. The next SYNC finishes it if
+            # housekeeping has not.
+            self._due = sent
+
+    def _finish_sync(self) -> None:
+        # under self._lock: what the last SYNC left to do
+        sent, self._due = self._due, None
+        if sent is None:
+            return
+        period = self.cfg.period
+        demands = [d.sync_apply(period) for d in self.drives]
+        # one period, unless the plant is already a period ahead of this SYNC (it was
+        # stepped for a silent PC whose SYNC was on its way): then it waits for the next
+        if self.physical_time < sent + 0.5 * period:
+            self._step(demands)
 
     def _free_step(self) -> None:
         self._step([d.advance(self.cfg.period) for d in self.drives])
@@ -175,16 +191,22 @@ class EmulatedRig:
 
     def _housekeeping(self) -> None:
         period = self.cfg.period
-        while not self._stop.wait(period / 2):
+        while True:
+            due = self._due
+            # a SYNC's deferred work at mid-period, when the PC has had the answers
+            wait = period / 2 if due is None else due + period / 2 - time.monotonic()
+            if self._stop.wait(max(0.0, min(period / 2, wait))):
+                return
             now = time.monotonic()
             for d in self.drives:
                 d.check_heartbeat_consumer(now)
-            queue = getattr(self.bus, 'queue', None)     # python-can's virtual bus
-            if queue is not None and not queue.empty():
-                continue          # frames waiting for the notifier: the PC is not silent
             with self._lock:
+                now = time.monotonic()        # the lock may have been held by a SYNC
+                if self._due is not None and now >= self._due + period / 2 - 1e-4:
+                    self._finish_sync()
                 # no SYNC for two periods: physical time goes on with the demands in force
-                while self.physical_time < now - 2.0 * period:
+                # (after the period a SYNC left, never before it)
+                while self._due is None and self.physical_time < now - 2.0 * period:
                     self._free_step()
 
     # --- injection helpers ----------------------------------------------------------------

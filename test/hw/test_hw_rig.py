@@ -10,7 +10,6 @@ import math
 import time
 import uuid
 
-import can
 import numpy as np
 import pytest
 
@@ -20,6 +19,7 @@ from tensegrity_hw.errors import DeviceMissingError, HwError
 from tensegrity_hw.rig import Phase, Rig, RigConfig
 from tensegrity_hw.safety import SafetyLimits, TripReason
 from tensegrity_hw.units import DriveUnits
+from tensegrity_hw.virtual_bus import open_bus
 from tensegrity_sim.emulated.rig import EmulatedRig, EmulationConfig, time_to_standstill
 
 UNITS = DriveUnits(2048, 19.0, 0.01, 1.0)
@@ -42,7 +42,7 @@ class Bench:
 
     def __init__(self, channel, emu_kw=None, **rig_kw):
         self.emu = EmulatedRig(EmulationConfig(channel, **(emu_kw or {}))).start()
-        self.bus = can.Bus(interface='virtual', channel=channel)
+        self.bus = open_bus(interface='virtual', channel=channel)
         self.rig = Rig(self.bus, rig_config(**rig_kw))
 
     def close(self):
@@ -334,16 +334,16 @@ def test_overload_trips_by_physics(channel):
         b.close()
 
 
-def test_a_sync_handled_late_gives_the_plant_no_extra_period(active):
-    """Physical time follows the SYNCs the PC sent, not when the emulator got to them.
+def test_a_stalled_sync_gives_the_plant_no_extra_period_and_loses_none(active):
+    """Physical time follows the SYNCs the PC sent, however long one took to handle.
 
-    The emulator's notifier thread shares a process (and the GIL) with hw_interface; a busy
-    process handles a SYNC late. Before, housekeeping took each such gap for a silent PC and
-    stepped the plant once more (applying the next latched command early), so the plant ran
-    a period ahead of every stamp after it: a suspect for the emulated-CAN identification's
-    7-18 % scale errors in busy full-suite runs (issue 16). Three 40 ms stalls: the plant's
-    time must still advance with the SYNCs' send times (within the half period a fixed-step
-    plant rounds to), where the old code gained a period at each.
+    The emulated devices handle a SYNC in the PC's cycle thread (emulated/bus.py), so an
+    emulator held up for 40 ms holds the PC up too: its next SYNC goes out late, and the
+    plant must be stepped on to that SYNC's send time with the demands in force (free steps),
+    neither gaining a period (the old emulator did, once per SYNC handled late: a suspect for
+    the emulated-CAN identification's 7-18 % scale errors, issue 16) nor losing one. Three
+    40 ms stalls: the plant's time must still advance with the SYNCs' send times (within the
+    half period a fixed-step plant rounds to).
     """
     emu = active.emu
     period = emu.cfg.period
@@ -355,20 +355,24 @@ def test_a_sync_handled_late_gives_the_plant_no_extra_period(active):
         now = time.monotonic()
         if len(stalled) < 3 and (not stalled or now - stalled[-1] > 0.15):
             stalled.append(now)
-            time.sleep(0.04)           # about 6 SYNCs queue up meanwhile
+            time.sleep(0.04)           # the PC's cycle thread waits meanwhile
         real_sync(theta, tau)
 
     with emu._lock:
+        emu._finish_sync()       # the period of the last SYNC (housekeeping runs it later)
         plant0, sync0, syncs0 = emu.plant.t, emu.sync_times[-1], emu.syncs
+        free0 = emu.free_steps
     emu.sensors.sync = slow_sync
     try:
         active.drive((1.0, -1.0), 0.6)
     finally:
         emu.sensors.sync = real_sync
     with emu._lock:
+        emu._finish_sync()
         plant1, sync1, syncs1 = emu.plant.t, emu.sync_times[-1], emu.syncs
         lead = emu.physical_time - sync1
-    assert len(stalled) == 3 and emu.late_syncs >= 3 and emu.sync_delay_max > 0.02
+    # each stall left about five periods without a SYNC, stepped with the demands in force
+    assert len(stalled) == 3 and emu.free_steps - free0 >= 3 * 4
     assert syncs1 - syncs0 > 60
     # the plant stood for the end of the period of each of the two SYNCs (within T / 2 of
     # it): its time advanced with theirs to within a period
