@@ -132,6 +132,11 @@ def test_stale_samples_measured_on_the_steady_clock_hold_then_the_plant_stops(ct
                                                np.radians([[90.0], [120.0]])))
         spin(0.8)
         assert len(setpoint_t) > 50 and not lp.mpc._stale
+        # A slow machine can starve the executor past stale_cycles during the start (CI once
+        # did, and the time of that hold, 0.34 s before the cut, was taken for the cut's):
+        # time and count only the hold after the cut.
+        early_holds = int(lp.diagnostics(lp.mpc)[2]['stale_events'])
+        t_stale = None
         lp.drop_measurements = True
         t_drop = time.monotonic()
         spin(0.3)
@@ -147,7 +152,8 @@ def test_stale_samples_measured_on_the_steady_clock_hold_then_the_plant_stops(ct
         margin = 0.020          # the executor's own latency on a loaded machine
         assert stale_cycles * ts < stale_after <= bound + margin, (stale_after, bound)
         level, message, values = lp.diagnostics(lp.mpc)
-        assert level == diag.ERROR and 'stale' in message and values['stale_events'] == '1'
+        assert level == diag.ERROR and 'stale' in message
+        assert int(values['stale_events']) == early_holds + 1
         # The plant: the last command held for watchdog_cycles periods, then zero.
         last_cmd = max(command_t)
         assert last_cmd - last_rx < 0.020
@@ -170,7 +176,8 @@ def test_stale_samples_measured_on_the_steady_clock_hold_then_the_plant_stops(ct
         spin(0.3)
         assert not lp.mpc._stale and len(setpoint_t) > n + 25
         assert not lp.plant._watchdog_tripped
-        print(f'stale samples (steady clock): controller stale {stale_after * 1e3:.1f} ms after '
+        print(f'stale samples (steady clock): {early_holds} hold(s) before the cut; '
+              f'controller stale {stale_after * 1e3:.1f} ms after '
               f'the last sample (bound {stale_cycles} x {ts * 1e3:.0f} + {check * 1e3:.0f} ms '
               f'timer = {bound * 1e3:.0f} ms); plant zero command {zero_after * 1e3:.1f} ms '
               f'after the last command (watchdog {wd} periods), cables at rest (< 1 mm/s, '
