@@ -53,6 +53,7 @@ from tensegrity_mpc.ros.names import (
 from tensegrity_sim.disturbance import ExternalTorqueInput
 
 NODE_NAME = 'hw_interface'
+LATENCY_WINDOW = 20000                # command latencies kept for the p99
 EMULATION_SWITCH_INTERVAL = 0.0005   # s, the GIL hand-off while devices are emulated here
 # Python loggers of the driver and emulation classes (no rclpy there): routed to the node's
 # ROS logger, so that 'safety trip: ...' has the ROS format, severity and destinations.
@@ -134,6 +135,13 @@ class HwInterface(LifecycleNode):
         self._stamp_offset = 0.0
         self._drops = 0
         self._unpublished = 0      # samples not every device answered in time (stale data)
+        # How the loop ran, as plant_sim counts it (analysis/loop_quality.py reads both): the
+        # samples published, and for each one the first command after it: its latency from
+        # the sample's SYNC, late when it came after the next SYNC (it acts a period later).
+        self._samples = 0
+        self._late_commands = 0
+        self._due: Optional[float] = None        # SYNC time of the sample not yet answered
+        self._stamp_latency = diag.LatencyWindow(LATENCY_WINDOW)
         self._lock = threading.Lock()
         self._pub_js = self.create_publisher(JointState, TOPIC_JOINT_STATES, qos.SENSOR_QOS)
         # What each SYNC's RPDOs carried, for the record: the controller's command reaches
@@ -329,6 +337,8 @@ class HwInterface(LifecycleNode):
                 self._unpublished += 1
                 return
             self._pub_js.publish(msg)
+            self._samples += 1
+            self._due = s.t
             truth = self._emu.truth_at(s.t) if self._pub_gt is not None else None
             if truth is not None:
                 gt = msgs.state_to_joint_state(0.0, truth[0], truth[1], truth[2])
@@ -392,6 +402,12 @@ class HwInterface(LifecycleNode):
             return
         if self._rig is not None and self._rig.phase is Phase.ACTIVE:
             self._rig.set_command((v[0], v[1]))
+            due, self._due = self._due, None
+            if due is not None:
+                latency = time.monotonic() - due
+                self._stamp_latency.append(latency)
+                if latency > self._cfg.sync_period:
+                    self._late_commands += 1
 
     # --- services -------------------------------------------------------------------------
 
@@ -432,6 +448,20 @@ class HwInterface(LifecycleNode):
             return f'offsets {off[0]:.3f} N, {off[1]:.3f} N'
         return self._call('tare', 'tare', tare, response)
 
+    def _loop_values(self, rig: Rig) -> dict[str, Any]:
+        """Return the loop counters under plant_sim's names (analysis/loop_quality.py)."""
+        out: dict[str, Any] = {
+            'samples': self._samples, 'late_commands': self._late_commands,
+            'held_periods': rig.stats.held_commands, 'watchdog_trips': rig.stats.watchdog_trips,
+            'safety_trips': rig.safety.trip_count,
+            'sample_time_ms': 1e3 * self._cfg.sync_period}
+        out.update(self._stamp_latency.summary('stamp_latency'))
+        out.update(proc.scheduling_status())
+        cycle = rig.cycle_thread_id()
+        if cycle is not None:       # the control thread here is the rig's cycle, not this one
+            out.update(proc.cpu_wait_status(f'/proc/self/task/{cycle}'))
+        return out
+
     def _publish_diagnostics(self) -> None:
         rig = self._rig
         statuses = []
@@ -444,6 +474,7 @@ class HwInterface(LifecycleNode):
                 if d['name'] == 'rig':
                     values['dropped_commands'] = str(self._drops)
                     values['stale_samples_not_published'] = str(self._unpublished)
+                    values.update({k: str(v) for k, v in self._loop_values(rig).items()})
                     if self._torque_in is not None:
                         values.update({k: str(v) for k, v in self._torque_in.counters().items()})
                     emu = self._emu

@@ -269,6 +269,10 @@ class CycleStats:
 
     cycles: int = 0
     overruns: int = 0                    # deadline missed by more than one period
+    # SYNCs sent with a command older than a period (none came since the last SYNC), and
+    # the times the command watchdog started zeroing them, once a command had come
+    held_commands: int = 0
+    watchdog_trips: int = 0
     late: deque = field(default_factory=lambda: deque(maxlen=20000))  # SYNC - deadline (s)
     periods: deque = field(default_factory=lambda: deque(maxlen=20000))  # SYNC intervals (s)
 
@@ -621,6 +625,11 @@ class Rig:
         """Set the per-cycle callback (runs on the cycle thread)."""
         self._on_sample = on_sample
 
+    def cycle_thread_id(self) -> Optional[int]:
+        """Return the cycle thread's native id (None when it is not running)."""
+        t = self._thread
+        return t.native_id if t is not None else None
+
     def stop_cycle(self) -> None:
         """Stop the cycle thread (no more SYNC)."""
         if self._thread is not None:
@@ -678,6 +687,10 @@ class Rig:
                                (last.rho_dot[0] / r, last.rho_dot[1] / r),
                                max(0.0, time_ - last.t), self._sent)
         v = self.safety.command(cmd, age, state) if moving else (0.0, 0.0)
+        if moving and 2 <= age < (1 << 29):     # (1 << 30: no command since activation)
+            self.stats.held_commands += 1
+            if age == self.cfg.limits.watchdog_cycles + 1:
+                self.stats.watchdog_trips += 1
         states = last.states if last is not None else (None, None)
         sent = [0.0, 0.0]
         try:

@@ -4,15 +4,16 @@
 A starved graph (a busy rig PC) tracks worse: samples come late or not at all, commands miss
 their period, the controller holds, the drives' watchdog stops the motors. The RMSE alone
 does not say whether it measured the controller or the machine. The experiment node takes
-the counters the loop's nodes publish in ``/diagnostics`` (plant_sim, mpc_controller,
-tension_loop) at the start and at the end of the run; :func:`loop_summary` turns the two
-snapshots into the run's figures, :func:`degraded_reasons` says whether they mean that the
-loop did not run as designed. Plain functions, no rclpy.
+the counters the loop's nodes publish in ``/diagnostics`` (plant_sim or hw_interface,
+mpc_controller, tension_loop) at the start and at the end of the run; :func:`loop_summary`
+turns the two snapshots into the run's figures, :func:`degraded_reasons` says whether they
+mean that the loop did not run as designed. Plain functions, no rclpy.
 
 The thresholds (:data:`THRESHOLDS`) separate "the loop ran as designed" from "it did not":
 
 * events the loop never has when it keeps its period, each one a step out of the design:
   a watchdog trip (no motor command for ``watchdog_cycles`` periods: the motors stopped), a
+  safety trip of the rig (hw_interface: slack, overload, stale devices, ...), a
   controller hold (no measurement for ``stale_cycles`` periods) and the estimator restart
   after it, a tension-loop stop or gap recovery, a period the plant dropped (behind by more
   than ``catch_up_max``): any one flags the run;
@@ -33,14 +34,16 @@ from typing import Any
 import numpy as np
 
 # The status each loop node publishes, by the end of its name ('<node name>: ...').
-ROLE_SUFFIXES = {'plant': ': simulated rig', 'controller': ': MPC',
+# The plant role is plant_sim's status or hw_interface's rig status (the same counters).
+ROLE_SUFFIXES = {'plant': (': simulated rig', ': rig'), 'controller': ': MPC',
                  'tension_loop': ': tension loop'}
 
 # counter in the node's diagnostics -> name in the summary (deltas over the run)
 COUNTERS = {
     'plant': {'samples': 'plant_samples', 'late_ticks': 'late_ticks',
               'dropped_periods': 'dropped_periods', 'held_periods': 'held_periods',
-              'late_commands': 'late_commands', 'watchdog_trips': 'watchdog_trips'},
+              'late_commands': 'late_commands', 'watchdog_trips': 'watchdog_trips',
+              'safety_trips': 'safety_trips'},
     'controller': {'stale_events': 'controller_holds', 'estimator_resets': 'estimator_resets',
                    'deadline_misses': 'mpc_deadline_misses', 'steps': 'mpc_steps'},
     'tension_loop': {'stops': 'tension_loop_stops', 'recoveries': 'tension_loop_recoveries',
@@ -52,7 +55,7 @@ for _role in ('plant', 'controller', 'tension_loop'):
                             'involuntary_switches': f'{_role}_involuntary_switches'})
 
 THRESHOLDS = {
-    'watchdog_trips': 0, 'controller_holds': 0, 'estimator_resets': 0,
+    'watchdog_trips': 0, 'safety_trips': 0, 'controller_holds': 0, 'estimator_resets': 0,
     'tension_loop_stops': 0, 'tension_loop_recoveries': 0, 'dropped_periods': 0,
     'late_command_fraction': 0.01, 'held_period_fraction': 0.02,
     'real_time_factor_min': 0.99,
@@ -123,6 +126,7 @@ def degraded_reasons(loop: Mapping[str, Any],
     th = dict(THRESHOLDS, **(thresholds or {}))
     why = []
     events = {'watchdog_trips': 'watchdog stopped the motors',
+              'safety_trips': "the rig's safety monitor tripped (drives stopped)",
               'controller_holds': 'controller held (no measurement for stale_cycles)',
               'estimator_resets': 'estimator restarted on an implausible estimate',
               'tension_loop_stops': 'tension loop stopped (no set-point)',
@@ -386,6 +390,8 @@ def classify(loop: Mapping[str, Any], reasons: list[str], err, cmd,
         v = loop.get(key)
         if v is not None and v > ISOLATED['max_events_each'] and key != 'dropped_periods':
             why_not.append(f'{key} {v}x')
+    if loop.get('safety_trips'):
+        why_not.append('the rig tripped: its drives stayed stopped')   # never a passing stall
     notes: list[str] = []
     if len(st) == 1:
         s = st[0]

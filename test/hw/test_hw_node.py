@@ -109,6 +109,50 @@ def test_lifecycle_configure_activate_publish_command_deactivate(graph):
     assert all(d.nmt_state == 'STOPPED' for d in node._emu.drives)
 
 
+def test_the_rig_status_counts_the_loop_as_plant_sim_does(graph):
+    """The loop counters the experiment's verdict reads (issue 18), under plant_sim's names.
+
+    Samples, each sample's first command (latency; late after the next SYNC), held periods,
+    watchdog and safety trips.
+    """
+    node, probe = graph
+    assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
+    assert node.trigger_activate() == TransitionCallbackReturn.SUCCESS
+    rig = node._rig
+
+    def values():
+        return {k: float(v) for k, v in node._loop_values(rig).items()
+                if k in ('samples', 'late_commands', 'held_periods', 'watchdog_trips',
+                         'safety_trips', 'stamp_latency_n', 'stamp_latency_max_ms')}
+    end = time.monotonic() + 0.3
+    while time.monotonic() < end:        # a controller at work
+        probe.pub.publish(ros_msgs.array_msg([0.2, -0.2]))
+        time.sleep(0.005)
+    v0 = values()
+    assert v0['samples'] > 5 and v0['stamp_latency_n'] > 0, (v0, _tripped(node))
+    # The first command after a sample counts, from that sample's SYNC: after the next SYNC
+    # it is late. (Set here: which sample a command on the graph answers is the machine's.)
+    cmd = ros_msgs.array_msg([0.2, -0.2])
+    node._due = time.monotonic() - 0.009
+    node._on_command(cmd)
+    node._on_command(cmd)                # a second one for the same sample: not counted
+    node._due = time.monotonic() - 0.002
+    node._on_command(cmd)
+    v1 = values()
+    assert v1['stamp_latency_n'] - v0['stamp_latency_n'] >= 2 and v1['late_commands'] - v0[
+        'late_commands'] >= 1, (v0, v1)
+    assert v1['stamp_latency_max_ms'] >= 9.0
+    time.sleep(0.15)                     # no more commands: held, then the watchdog
+    v2 = values()
+    assert v2['held_periods'] - v1['held_periods'] >= 10 and v2['watchdog_trips'] == 1, v2
+    assert v2['safety_trips'] == 0, _tripped(node)
+    node._emu.drives[0].inject_fault(0x2310)
+    end = time.monotonic() + 1.0
+    while rig.safety.trip is None and time.monotonic() < end:
+        time.sleep(0.005)
+    assert values()['safety_trips'] == 1
+
+
 def test_configure_failure_names_the_missing_node(graph):
     node, _probe = graph
     node._emu.drives[1].go_silent()

@@ -15,7 +15,8 @@ TS = 0.007
 
 def _snap(samples, elapsed, **kw):
     plant = {'samples': samples, 'late_ticks': 0, 'dropped_periods': 0, 'held_periods': 0,
-             'late_commands': 0, 'watchdog_trips': 0, 'simulated_s': samples * TS,
+             'late_commands': 0, 'watchdog_trips': 0, 'safety_trips': 0,
+             'simulated_s': samples * TS,
              'elapsed_s': elapsed, 'stamp_latency_p99_ms': 3.0, 'scheduling': 'SCHED_FIFO',
              'rt_priority': 50, 'memory_locked': True}
     ctrl = {'stale_events': 0, 'estimator_resets': 0, 'deadline_misses': 0, 'steps': samples}
@@ -34,6 +35,7 @@ def test_roles_come_from_the_status_names_the_nodes_publish():
     assert role_of('tension_loop: tension loop') == 'tension_loop'
     assert role_of('experiment: loop quality') is None
     assert role_of('hw_interface: drive 1') is None
+    assert role_of('hw_interface: rig') == 'plant'         # the same counters as plant_sim's
 
 
 def test_an_idle_run_gives_its_counters_as_differences_and_is_not_degraded():
@@ -52,6 +54,7 @@ def test_an_idle_run_gives_its_counters_as_differences_and_is_not_degraded():
 
 @pytest.mark.parametrize('key, value, words', [
     ('plant__watchdog_trips', 1, 'watchdog'),
+    ('plant__safety_trips', 1, 'safety monitor tripped'),
     ('controller__stale_events', 2, 'controller held'),
     ('controller__estimator_resets', 1, 'estimator'),
     ('tension_loop__stops', 1, 'tension loop stopped'),
@@ -64,6 +67,16 @@ def test_each_sign_of_a_starved_loop_flags_the_run(key, value, words):
     loop = loop_summary(_snap(100, 0.7), _snap(1243, 8.7, **{key: value}), TS)
     why = degraded_reasons(loop)
     assert len(why) == 1 and words in why[0], why
+
+
+def test_the_rig_reports_no_real_time_factor_and_its_trips_flag_the_run():
+    # hw_interface: the same counters, no simulated time (the rig runs on the wall clock)
+    first, last = _snap(100, 0.7), _snap(1243, 8.7, plant__safety_trips=1)
+    for snap in (first, last):
+        del snap['plant']['simulated_s'], snap['plant']['elapsed_s']
+    loop = loop_summary(first, last, TS)
+    assert loop['real_time_factor'] is None and loop['safety_trips'] == 1
+    assert degraded_reasons(loop) == ["the rig's safety monitor tripped (drives stopped): 1x"]
 
 
 def test_a_plant_behind_real_time_flags_the_run_and_thresholds_can_be_changed():

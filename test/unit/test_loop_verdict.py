@@ -117,6 +117,7 @@ def test_an_error_spread_over_the_window_that_raises_the_rmse_flags_the_run():
     ({'watchdog_trips': 2}, 'watchdog_trips 2x'),
     ({'late_command_fraction': 0.03}, 'late_command_fraction'),
     ({'real_time_factor': 0.95}, 'real_time_factor'),
+    ({'safety_trips': 1}, 'the rig tripped'),        # even with one short, harmless stall
 ])
 def test_more_than_one_short_stall_or_a_starved_rate_stays_degraded(change, words):
     err, cmd = _run()
