@@ -2,9 +2,10 @@
 """``python -m bench`` (``make bench``): run every benchmark, each in a fresh process.
 
 Order: mpc_step (records the state sequence the next one reuses), qp_solvers, sim_speed,
-loop_latency. Each writes ``bench/results/<name>.json`` and prints its table; at the end a
-summary of the headline figures against the targets of issue 7. Exit code 1 if a benchmark
-failed (the others still run). ``--quick`` runs the tiny configurations of the smoke test.
+emulated_rig, loop_latency. Each writes ``bench/results/<name>.json`` and prints its table;
+at the end a summary of the headline figures against the targets of issue 7. Exit code 1 if
+a benchmark failed (the others still run). ``--quick`` runs the tiny configurations of the
+smoke test.
 """
 
 from __future__ import annotations
@@ -23,9 +24,10 @@ limit_blas_threads()
 
 from bench import common  # noqa: E402
 
-BENCHMARKS = ('mpc_step', 'qp_solvers', 'sim_speed', 'loop_latency')
+BENCHMARKS = ('mpc_step', 'qp_solvers', 'sim_speed', 'emulated_rig', 'loop_latency')
 # Per-benchmark wall-time limits (s), full run; make bench must stay under 10 minutes.
-TIMEOUTS = {'mpc_step': 200, 'qp_solvers': 120, 'sim_speed': 150, 'loop_latency': 560}
+TIMEOUTS = {'mpc_step': 200, 'qp_solvers': 120, 'sim_speed': 150, 'emulated_rig': 90,
+            'loop_latency': 560}
 
 
 def _get(d: Any, *keys: str) -> Any:
@@ -73,6 +75,13 @@ def summary_rows(out_dir: Path) -> list[list[Any]]:
                      _get(s, 'results', 'lockstep', 'load', 'contaminated')])
         rows.append(['Plant alone, x real time', _get(s, 'results', 'plant', 'real_time_factor'),
                      '', '', _get(s, 'results', 'plant', 'load', 'contaminated')])
+    e = load('emulated_rig')
+    if e:
+        r = _get(e, 'results', 'shipped')
+        if r:
+            rows.append(['Emulated CAN rig: SYNC -> answers p99, ms / after 2 ms',
+                         f'{r["answer_ms"]["p99"]} / {100 * r["after_2ms_share"]:.1f} %',
+                         'report', '', _get(e, 'results', 'load', 'contaminated')])
     lat = load('loop_latency')
     if lat:
         for label, c in _get(lat, 'results', 'configs').items():

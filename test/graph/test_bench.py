@@ -86,6 +86,18 @@ def test_sim_speed_schema(out):
 
 
 @pytest.mark.graph
+def test_emulated_rig_schema(out):
+    r = _run('emulated_rig', out)
+    for config in ('shipped', 'upstream_pc_bus'):
+        c = r[config]
+        assert c['cycles'] > 50, c            # 1 s of 7 ms SYNCs
+        assert _is_stats(c['answer_ms']) and _is_stats(c['first_answer_ms'])
+        assert 0.0 <= c['after_3ms_share'] <= c['after_2ms_share'] <= 1.0
+        assert c['cpu_per_cycle_ms'] > 0.0
+    assert set(r['ratio_upstream_over_shipped']) == {'answer_p50', 'answer_p99'}
+    assert _is_stats(r['python_loop_ms'])
+
+
 def test_loop_latency_schema(out):
     r = _run('loop_latency', out, '--duration', '2', '--executors', 'single', '--hog', 'both')
     for label in ('single', 'single_hog'):
