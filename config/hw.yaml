@@ -19,7 +19,7 @@
     sensor_heartbeat_ms: 50   # 0x1017 of the sensor board
     boot_timeout: 2.0         # s to wait for the boot-up of every node at configure
     state_timeout: 1.0        # s for a CiA 402 transition (enable, quick stop, fault reset)
-    rx_window: 0.002          # s after SYNC to collect TPDOs and sensor frames
+    rx_window: 0.002          # s after SYNC at most to collect TPDOs and sensor frames
     cycle_priority: 0         # SCHED_FIFO priority of the cycle thread (0 = normal)
     cable_zero: tension       # tension: rho offsets from tau and theta via eq. (2) at the
                               # first activate; fixed: use cable_offset

@@ -317,6 +317,11 @@ class Rig:
         self._stop = threading.Event()
         self._last: Optional[RigSample] = None
         self._prev_sync = 0.0
+        # The cycle reads as soon as every device has answered the SYNC sent at
+        # _awaited (monotonic s), and at rx_window at the latest: on a real bus the answers
+        # are in after about 1 ms, and each millisecond waited is loop latency.
+        self._awaited: Optional[float] = None
+        self._answered = threading.Event()
         self._prev_theta: Optional[float] = None
         self._theta_dot = 0.0
         self._emcy_seen = [0, 0]
@@ -363,6 +368,8 @@ class Rig:
                 self.safety.swing = replace(sw, deceleration=min(sw.deceleration, decel))
             for d in self.drives:
                 d.map_pdos()
+                for n in (1, 2):        # after the drive's own callback: its sample is set
+                    d.node.tpdo[n].add_callback(self._on_drive_answer)
             self._sensor_node.sdo[0x1017].raw = cfg.sensor_heartbeat_ms
         except (SdoAbortedError, SdoCommunicationError) as exc:
             self._close_network()
@@ -657,8 +664,11 @@ class Rig:
             t = time.monotonic()
             self.stats.late.append(t - deadline)
             try:
+                self._answered.clear()
+                self._awaited = t
                 self.write(t, t - self._prev_sync if self._prev_sync else period)
-                time.sleep(max(0.0, t + self.cfg.rx_window - time.monotonic()))
+                self._answered.wait(max(0.0, t + self.cfg.rx_window - time.monotonic()))
+                self._awaited = None
                 sample = self.read(t, period)
                 cb = self._on_sample
                 if cb is not None:
@@ -793,6 +803,22 @@ class Rig:
 
     def _on_sensor_frame(self, can_id: int, data: bytearray, timestamp: float) -> None:
         self.sensors.on_frame(can_id, bytes(data), time.monotonic())
+        self._check_answered()
+
+    def _on_drive_answer(self, pdo: canopen.pdo.PdoMap) -> None:
+        self._check_answered()
+
+    def _check_answered(self) -> None:
+        since = self._awaited
+        if since is None:
+            return
+        for d in self.drives:
+            s = d.sample()
+            if s.status_time < since or s.position_time < since:
+                return
+        forces, encoder = self.sensors.arrival_times()
+        if forces >= since and encoder >= since:
+            self._answered.set()
 
     def _on_sensor_heartbeat(self, state: int) -> None:
         self._sensor_hb = time.monotonic()

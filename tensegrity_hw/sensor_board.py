@@ -155,6 +155,11 @@ class SensorBoard:
                 self._etime = arrival
                 self.stats.encoder_frames += 1
 
+    def arrival_times(self) -> tuple[float, float]:
+        """Return when the last Forces and Encoder frames arrived (monotonic s, 0 if never)."""
+        with self._lock:
+            return self._ftime, self._etime
+
     def poll(self) -> SensorReading:
         """Return the latest reading and whether each frame is new since the last poll."""
         with self._lock:

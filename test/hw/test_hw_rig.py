@@ -239,6 +239,34 @@ def test_cycle_jitter_is_measured(active):
     assert np.median(periods) == pytest.approx(0.007, abs=0.001)
 
 
+def test_the_cycle_reads_once_every_device_answered_and_at_the_window_when_one_is_silent(
+        channel):
+    """Each millisecond waited for answers already in is loop latency: read at once."""
+    b = Bench(channel, rx_window=0.006)
+    waited = []
+    read = b.rig.read
+
+    def timed(t, period):
+        waited.append(time.monotonic() - t)
+        return read(t, period)
+    b.rig.read = timed
+    try:
+        b.rig.configure()
+        b.rig.activate()
+        waited.clear()
+        b.drive((0.5, -0.5), 0.3)
+        answered = list(waited)
+        b.emu.sensors.go_silent()           # one device does not answer: the whole window
+        time.sleep(0.03)                    # (the stale trip comes after 5 such cycles)
+        silent = list(waited[len(answered) + 1:])
+    finally:
+        b.close()
+    print(f'\nread after the SYNC: all answered median {1e3 * np.median(answered):.2f} ms; '
+          f'sensor board silent min {1e3 * min(silent):.2f} ms (rx_window 6 ms)')
+    assert len(answered) > 20 and np.median(answered) < 0.004
+    assert silent and min(silent) >= 0.006
+
+
 # --- faults ---------------------------------------------------------------------------------
 
 def _inject_and_measure(bench, name, inject, reasons, moving=(1.0, -1.0)):
