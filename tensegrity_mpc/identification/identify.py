@@ -554,6 +554,16 @@ def report_text(res: F.FitResult, nominal: M.MechanismParams, known: F.Known,
     return '\n'.join(lines)
 
 
+def data_line(r: F.Record) -> str:
+    """Say what a record holds: what a fit that went wrong is read against first."""
+    cmd_steps = int(np.count_nonzero(np.any(np.diff(r.cmd, axis=0) != 0.0, axis=1)))
+    return (f'data {r.name}: {len(r)} rows at {1e3 * r.ts:.4f} ms ({len(r) * r.ts:.1f} s), '
+            f'{100 * float(np.mean(r.valid)):.1f} % usable, {int(np.sum(r.breaks))} command '
+            f'stalls, {cmd_steps} command changes; theta '
+            f'{np.degrees(np.min(r.theta)):.1f}..{np.degrees(np.max(r.theta)):.1f} deg, '
+            f'tensions {np.min(r.tau):.2f}..{np.max(r.tau):.2f} N')
+
+
 def run(paths: list[Path], out: Path, *, anchor: str = 'drive',
         drive_gains: tuple[float, float] | None = None, mass: float | None = None,
         params_files: list[str] | None = None, holdout: float = 0.25,
@@ -596,6 +606,8 @@ def run(paths: list[Path], out: Path, *, anchor: str = 'drive',
     (out / 'report.md').write_text(report_text(res, nominal, known, val, sources, refused,
                                                params_name))
     if not quiet:
+        for r in records:
+            print(data_line(r))
         for name, e in res.estimates.items():
             print(f'{name:<20} {e.value:12.6g}  [{e.lo:.6g} .. {e.hi:.6g}] {e.unit}'
                   f'{"" if e.excited else "  (not excited)"}')
