@@ -6,6 +6,7 @@ layer folder it sits in (unit, nodes, graph, hw, install), so ``-m unit`` or
 ``-m "not graph"`` select by layer; a test file outside those folders is a collection error.
 """
 
+import gc
 import os
 from pathlib import Path
 import random
@@ -56,3 +57,23 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if not wanted and item.get_closest_marker('acceptance'):
             item.add_marker(skip)
+
+
+_REAL_TIME_LAYERS = ('hw', 'nodes', 'graph')
+
+
+@pytest.fixture(autouse=True)
+def _no_full_collection_of_the_suites_heap(request):
+    """Freeze what earlier tests left alive before a test that runs a loop in real time.
+
+    This process's heap grows with the suite (thousands of tests' objects), and a full
+    collection walks all of it in one go, holding the GIL: the in-process rig's cycle and
+    emulated devices, and the probes, stop meanwhile. The nodes' own processes freeze their
+    start-up objects the same way (``process.freeze_startup_objects``). The collection here
+    runs before the test, outside what it times.
+    """
+    if request.node.path.parent.name in _REAL_TIME_LAYERS:
+        gc.unfreeze()
+        gc.collect()
+        gc.freeze()
+    yield

@@ -142,9 +142,12 @@ def test_the_rig_status_counts_the_loop_as_plant_sim_does(graph):
     assert v1['stamp_latency_n'] - v0['stamp_latency_n'] >= 2 and v1['late_commands'] - v0[
         'late_commands'] >= 1, (v0, v1)
     assert v1['stamp_latency_max_ms'] >= 9.0
-    time.sleep(0.15)                     # no more commands: held, then the watchdog
+    end = time.monotonic() + 2.0             # no more commands: held, then the watchdog
+    while values()['watchdog_trips'] < 1 and time.monotonic() < end:
+        time.sleep(0.01)
     v2 = values()
-    assert v2['held_periods'] - v1['held_periods'] >= 10 and v2['watchdog_trips'] == 1, v2
+    wd = rig.cfg.limits.watchdog_cycles
+    assert v2['held_periods'] - v1['held_periods'] >= wd and v2['watchdog_trips'] == 1, v2
     assert v2['safety_trips'] == 0, _tripped(node)
     node._emu.drives[0].inject_fault(0x2310)
     end = time.monotonic() + 1.0
