@@ -263,6 +263,10 @@ class _BusMonitor(can.Listener):
             self.bus_off = self.error_passive = False
 
 
+# _cmd_cycle before any command: every age is then beyond any watchdog
+_NO_COMMAND = -(1 << 30)
+
+
 @dataclass
 class CycleStats:
     """Timing of the cycle thread."""
@@ -307,7 +311,7 @@ class Rig:
         self._target = State.SWITCH_ON_DISABLED
         self._reset_pending = [0, 0]
         self._cmd = (0.0, 0.0)
-        self._cmd_cycle = -(1 << 30)
+        self._cmd_cycle = _NO_COMMAND
         self._cycle = 0
         self._sensor_node: Optional[canopen.RemoteNode] = None
         self._sensor_booted = threading.Event()
@@ -411,7 +415,7 @@ class Rig:
         self.safety.rearm()
         self._recover_faults()
         with self._lock:
-            self._cmd, self._cmd_cycle = (0.0, 0.0), -(1 << 30)
+            self._cmd, self._cmd_cycle = (0.0, 0.0), _NO_COMMAND
             self._target = State.OPERATION_ENABLED
             self.halted = False
         self._wait_states(State.OPERATION_ENABLED)
@@ -467,7 +471,7 @@ class Rig:
         try:
             with self._lock:
                 self._target = State.QUICK_STOP_ACTIVE
-                self._cmd, self._cmd_cycle = (0.0, 0.0), -(1 << 30)
+                self._cmd, self._cmd_cycle = (0.0, 0.0), _NO_COMMAND
             if self._thread is not None and self._thread.is_alive():
                 try:
                     self._wait_states(State.QUICK_STOP_ACTIVE, State.SWITCH_ON_DISABLED,
@@ -506,7 +510,7 @@ class Rig:
             raise HwError(f'enable: tripped ({self.safety.trip.reason.value}: '
                           f'{self.safety.trip.detail}); use recover')
         with self._lock:
-            self._cmd, self._cmd_cycle = (0.0, 0.0), -(1 << 30)
+            self._cmd, self._cmd_cycle = (0.0, 0.0), _NO_COMMAND
             self._target = State.OPERATION_ENABLED
             self.halted = False
         self._wait_states(State.OPERATION_ENABLED)
@@ -531,7 +535,7 @@ class Rig:
         self._send_failed = None
         self._recover_faults()
         with self._lock:
-            self._cmd, self._cmd_cycle = (0.0, 0.0), -(1 << 30)
+            self._cmd, self._cmd_cycle = (0.0, 0.0), _NO_COMMAND
             self._target = State.OPERATION_ENABLED
             self.halted = False
         self.safety.rearm()
@@ -697,7 +701,7 @@ class Rig:
                                (last.rho_dot[0] / r, last.rho_dot[1] / r),
                                max(0.0, time_ - last.t), self._sent)
         v = self.safety.command(cmd, age, state) if moving else (0.0, 0.0)
-        if moving and 2 <= age < (1 << 29):     # (1 << 30: no command since activation)
+        if moving and 2 <= age < -_NO_COMMAND // 2:     # (else no command since activation)
             self.stats.held_commands += 1
             if age == self.cfg.limits.watchdog_cycles + 1:
                 self.stats.watchdog_trips += 1
