@@ -80,8 +80,15 @@ def test_graph_comes_up_and_samples_flow_every_7_ms(graph):
     n_sent = round((stamps[-1] - stamps[0]) / TS) + 1
     assert len(js) >= 0.95 * n_sent
     # The sample clock keeps real time within a few percent: 1 / 7 ms as seen by a receiver.
-    rate = (n_sent - 1) / (rx[-1] - rx[0])
-    assert rate == pytest.approx(1.0 / TS, rel=0.03)
+    # A delivery can only be late, so the least delay of each third of the window is the
+    # transport's; a clock that ran slow or fast shows as a trend in it. (The first and last
+    # arrival alone are not: one sample delivered 130 ms late by a starved receiver read as a
+    # 4 % fast clock on CI's machine.)
+    delay = rx - stamps
+    thirds = np.array_split(np.arange(len(js)), 3)
+    early, late = thirds[0][np.argmin(delay[thirds[0]])], thirds[2][np.argmin(delay[thirds[2]])]
+    drift = (delay[late] - delay[early]) / (stamps[late] - stamps[early])
+    assert abs(drift) < 0.03, drift
 
 
 def test_controller_answers_each_sample_with_tensions_inside_the_limits(graph):
