@@ -7,10 +7,10 @@ from pathlib import Path
 import signal
 import subprocess
 import sys
-import threading
 import time
 
 from bagtools import installed_type_hash, mcap_records
+from graph_probe import SpinThread
 import numpy as np
 import pytest
 import yaml
@@ -94,8 +94,7 @@ def test_round_trip_in_process_counts_match_and_stamps_are_monotonic(context, tm
     ex = SingleThreadedExecutor(context=context)
     for n in (rec, ctrl, pub.node):
         ex.add_node(n)
-    spinner = threading.Thread(target=ex.spin, daemon=True)
-    spinner.start()
+    spinner = SpinThread(ex)
     try:
         assert wait_for(pub.matched), 'recorder did not subscribe'
         pub.mode.publish(String(data='tracking'))
@@ -106,8 +105,7 @@ def test_round_trip_in_process_counts_match_and_stamps_are_monotonic(context, tm
         assert wait_for(lambda: f'{NS}/mpc_controller' in rec._snapped)
         assert wait_for(lambda: rec.received[f'{NS}/joint_states'] == 100, timeout=3.0)
     finally:
-        ex.shutdown()
-        spinner.join(timeout=5)
+        spinner.stop()
         rec.destroy_node()
         ctrl.destroy_node()
         pub.node.destroy_node()
@@ -285,8 +283,7 @@ def test_a_recorded_experiment_waits_until_the_recorder_receives_what_it_receive
     ex = SingleThreadedExecutor(context=context)
     for n in (rec, exp, pub.node):
         ex.add_node(n)
-    spinner = threading.Thread(target=ex.spin, daemon=True)
-    spinner.start()
+    spinner = SpinThread(ex)
     try:
         assert wait_for(lambda: exp.get_subscriptions_info_by_topic(f'{NS}/joint_states')
                         and pub.matched())
@@ -314,7 +311,6 @@ def test_a_recorded_experiment_waits_until_the_recorder_receives_what_it_receive
         exp._on_diag(other)
         assert exp._missing_nodes() == ['recorder']
     finally:
-        ex.shutdown()
-        spinner.join(timeout=5)
+        spinner.stop()
         for n in (rec, exp, pub.node):
             n.destroy_node()

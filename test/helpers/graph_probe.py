@@ -124,6 +124,38 @@ _DEEP_INFO_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=500,
                             durability=DurabilityPolicy.VOLATILE)
 
 
+class SpinThread:
+    """Spin an executor in a daemon thread until :meth:`stop`, which joins it first.
+
+    Jazzy's ``Executor.shutdown`` does not wait for a ``spin_once`` in progress (the wait is
+    behind ``if not self._is_shutdown`` right after setting it): it destroys the guard
+    condition under a thread in ``spin()``, which then dies with ``AttributeError`` or
+    ``InvalidHandle`` (CI: an unhandled-thread-exception warning, or a deaf probe).
+    """
+
+    def __init__(self, executor: SingleThreadedExecutor) -> None:
+        self.executor = executor
+        #: what stopped the thread while its context was up and no stop was asked for
+        self.died: Exception | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set() and self.executor.context.ok():
+                self.executor.spin_once(timeout_sec=0.05)
+        except Exception as e:  # noqa: BLE001 - reported through died, unless shutting down
+            if not self._stop.is_set() and self.executor.context.ok():
+                self.died = e
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Let the spinning thread finish its callback, then shut the executor down."""
+        self._stop.set()
+        self._thread.join(timeout)
+        self.executor.shutdown()
+
+
 class Probe:
     """Subscribe to the graph's topics in namespace /tensegrity; records (t_rx, msg)."""
 
@@ -149,11 +181,7 @@ class Probe:
         self.params = AsyncParameterClient(self.node, 'mpc_controller')
         self.executor = SingleThreadedExecutor(context=self.ctx)
         self.executor.add_node(self.node)
-        #: what stopped the executor thread while the context was up: the probe is deaf then,
-        #: and a wait for messages says so instead of timing out on a graph that runs
-        self.died: Exception | None = None
-        self._thread = threading.Thread(target=self._spin, daemon=True)
-        self._thread.start()
+        self._spinner = SpinThread(self.executor)
 
     def _cb(self, topic: str):
         def cb(msg) -> None:
@@ -162,12 +190,14 @@ class Probe:
                 self.msgs[topic].append((t, msg))
         return cb
 
-    def _spin(self) -> None:
-        try:
-            self.executor.spin()
-        except Exception as e:  # noqa: BLE001 - reported by wait_for unless shutting down
-            if self.ctx.ok():
-                self.died = e
+    @property
+    def died(self) -> Exception | None:
+        """Return what stopped the executor thread (None while it spins).
+
+        The probe is deaf then, and a wait for messages says so instead of timing out on a
+        graph that runs.
+        """
+        return self._spinner.died
 
     def get(self, topic: str) -> list:
         """Return a copy of the (t_rx, msg) list of a topic."""
@@ -229,10 +259,9 @@ class Probe:
 
     def close(self) -> None:
         """Stop spinning and shut the context down."""
-        self.executor.shutdown()
+        self._spinner.stop()
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.ctx)
-        self._thread.join(timeout=2.0)
 
 
 def _as_param_msg(name, value):

@@ -2,10 +2,10 @@
 """The hw_interface lifecycle node in-process (own rclpy Context) against the emulation."""
 
 import math
-import threading
 import time
 import uuid
 
+from graph_probe import SpinThread
 import numpy as np
 import pytest
 import rclpy
@@ -25,12 +25,12 @@ from tensegrity_mpc.ros import qos
 from tensegrity_mpc.ros.names import TOPIC_JOINT_STATES, TOPIC_MOTOR_VELOCITY
 
 
-@pytest.fixture
-def graph():
+def _graph(overrides=()):
     ctx = rclpy.context.Context()
     rclpy.init(context=ctx)
     channel = f'node-{uuid.uuid4().hex[:8]}'
-    node = HwInterface(context=ctx, parameter_overrides=[Parameter('channel', value=channel)])
+    node = HwInterface(context=ctx, parameter_overrides=[Parameter('channel', value=channel),
+                                                         *overrides])
     probe = rclpy.create_node('probe', context=ctx)
     probe.msgs = []
     probe.create_subscription(JointState, TOPIC_JOINT_STATES, probe.msgs.append,
@@ -42,14 +42,28 @@ def graph():
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
     ex.add_node(probe)
-    thread = threading.Thread(target=ex.spin, daemon=True)
-    thread.start()
+    spinner = SpinThread(ex)
     yield node, probe
-    ex.shutdown()
-    thread.join(2.0)
+    spinner.stop()
     node.destroy_node()
     probe.destroy_node()
     rclpy.try_shutdown(context=ctx)
+
+
+@pytest.fixture
+def graph():
+    yield from _graph()
+
+
+@pytest.fixture
+def patient_graph():
+    """Yield the node with a stale trip only after 1000 cycles, for tests of other things.
+
+    The emulated devices answer from this process's threads: a machine that starves the
+    process for 5 cycles trips the rig (stale data, as it must), and what such a test checks
+    after it (the command watchdog, the samples published after a short freeze) never comes.
+    """
+    yield from _graph([Parameter('safety.stale_cycles', value=1000)])
 
 
 def _tripped(node) -> str:
@@ -109,13 +123,13 @@ def test_lifecycle_configure_activate_publish_command_deactivate(graph):
     assert all(d.nmt_state == 'STOPPED' for d in node._emu.drives)
 
 
-def test_the_rig_status_counts_the_loop_as_plant_sim_does(graph):
+def test_the_rig_status_counts_the_loop_as_plant_sim_does(patient_graph):
     """The loop counters the experiment's verdict reads (issue 18), under plant_sim's names.
 
     Samples, each sample's first command (latency; late after the next SYNC), held periods,
     watchdog and safety trips.
     """
-    node, probe = graph
+    node, probe = patient_graph
     assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
     assert node.trigger_activate() == TransitionCallbackReturn.SUCCESS
     rig = node._rig
@@ -191,7 +205,8 @@ def test_autostart_does_not_enable_the_drives_after_a_stop_request_during_config
     assert not proc.stop_requested()
 
 
-def test_each_sync_records_the_command_it_sent_and_a_stale_sample_is_not_published(graph):
+def test_each_sync_records_the_command_it_sent_and_a_stale_sample_is_not_published(
+        patient_graph):
     """``hw_interface/motor_velocity_applied``: the velocities each SYNC's RPDOs carried.
 
     Stamped as that SYNC's joint_states, rounded to the drive's velocity unit (1 motor rpm),
@@ -200,7 +215,7 @@ def test_each_sync_records_the_command_it_sent_and_a_stale_sample_is_not_publish
     published as joint_states: it holds the previous SYNC's readings under this one's stamp.
     """
     from tensegrity_mpc.ros.names import TOPIC_APPLIED_COMMAND
-    node, probe = graph
+    node, probe = patient_graph
     applied = []
     probe.create_subscription(JointState, TOPIC_APPLIED_COMMAND, applied.append,
                               qos.profile('info'))
@@ -216,14 +231,21 @@ def test_each_sync_records_the_command_it_sent_and_a_stale_sample_is_not_publish
     assert got[-1] == pytest.approx((round(1.0 / unit) * unit, round(-0.3 / unit) * unit),
                                     abs=1e-12), _tripped(node)
     assert emu.demands() == pytest.approx(got[-1], abs=1e-12), _tripped(node)
-    before = node._unpublished
+    counts = node._rig.stale_counts
+    before, counts_before = node._unpublished, dict(counts)
     emu.sensors.freeze_counter = True
     emu.wait_syncs(2)
     emu.sensors.freeze_counter = False
     emu.wait_syncs(10)
     time.sleep(0.05)
+    sensor = counts['sensor board'] - counts_before['sensor board']
     stale = node._unpublished - before
-    assert 1 <= stale <= 4
+    either = sum(counts.values()) - sum(counts_before.values())
+    # The frozen SYNCs are stale, and so is any SYNC a device answered after the receive
+    # window on a starved machine: every sample the sensor board left stale is unpublished
+    # (less the one the cycle may have counted and not yet handed over), and no other.
+    assert sensor >= 1
+    assert sensor - 1 <= stale <= either, (sensor, stale, counts, counts_before)
     assert node._rig.safety.trip is None
     js = {ros_msgs.stamp_to_sec(m.header.stamp) for m in probe.msgs}
     ap = [ros_msgs.stamp_to_sec(m.header.stamp) for m in applied]

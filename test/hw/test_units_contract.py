@@ -11,10 +11,10 @@ the conversion written out by hand, and the same command through plant_sim's Pla
 """
 
 import math
-import threading
 import time
 import uuid
 
+from graph_probe import SpinThread
 import numpy as np
 import pytest
 import rclpy
@@ -50,8 +50,7 @@ def test_a_command_gives_the_drive_target_and_cable_speed_of_the_pulley_shaft(rp
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
     ex.add_node(probe)
-    thread = threading.Thread(target=ex.spin, daemon=True)
-    thread.start()
+    spinner = SpinThread(ex)
     try:
         assert node.trigger_configure().name == 'SUCCESS'
         assert node.trigger_activate().name == 'SUCCESS'
@@ -79,8 +78,7 @@ def test_a_command_gives_the_drive_target_and_cable_speed_of_the_pulley_shaft(rp
         assert np.mean(reported[-8:], axis=0) == pytest.approx([R * w for w in COMMAND],
                                                               rel=0.05)
     finally:
-        ex.shutdown()
-        thread.join(2.0)
+        spinner.stop()
         node.destroy_node()
         probe.destroy_node()
         rclpy.try_shutdown(context=ctx)

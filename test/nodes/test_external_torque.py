@@ -7,10 +7,10 @@ re-sending it, an absurd value is clamped, and no malformed message ends a run.
 """
 
 import math
-import threading
 import time
 import uuid
 
+from graph_probe import SpinThread
 import numpy as np
 import pytest
 import rclpy
@@ -315,8 +315,7 @@ def test_the_experiment_releases_its_torque_to_a_listener_when_destroyed(tmp_pat
                               qos.COMMAND_QOS)
     ex = SingleThreadedExecutor(context=listen)
     ex.add_node(lnode)
-    thread = threading.Thread(target=ex.spin, daemon=True)
-    thread.start()
+    spinner = SpinThread(ex)
     c = Context()
     rclpy.init(context=c, args=['--ros-args', '-r', f'__ns:={ns}'])
     node = _experiment(c, tmp_path)
@@ -336,8 +335,7 @@ def test_the_experiment_releases_its_torque_to_a_listener_when_destroyed(tmp_pat
         print(f'release on destroy: {dt * 1e3:.0f} ms')
     finally:
         rclpy.try_shutdown(context=c)
-        ex.shutdown()
-        thread.join(2.0)
+        spinner.stop()
         lnode.destroy_node()
         rclpy.try_shutdown(context=listen)
 
