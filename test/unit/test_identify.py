@@ -517,6 +517,29 @@ def test_lockstep_applies_the_hw_interface_load_cell_calibration_of_a_parameter_
     assert off.tolist() == [0.1, -0.2] and gain.tolist() == [0.99, 1.01]
 
 
+def test_lockstep_tries_a_controller_file_on_the_same_rig_and_a_shared_one_on_another(tmp_path):
+    """An identified.yaml is for the controller: the seed's rig stays the seed's rig.
+
+    A ``/**`` mechanism section is the rig's description for every node, plant_sim's too,
+    as on the graph (plant_sim reads its own section).
+    """
+    from tensegrity_mpc.experiments.lockstep import build_stack
+    ctrl = tmp_path / 'ctrl.yaml'
+    ctrl.write_text('/**/mpc_controller:\n  ros__parameters:\n    mechanism: {k: 450.0, '
+                    'm: 0.12}\n')
+    shared = tmp_path / 'shared.yaml'
+    shared.write_text('/**:\n  ros__parameters:\n    mechanism: {k: 450.0}\n')
+    shipped = [str(p) for p in sorted(cfgmod.config_dir().glob('*.yaml'))]
+    base, tried, other = (build_stack(7, params_files=f) for f in (
+        shipped, shipped + [str(ctrl)], shipped + [str(shared)]))
+    assert (tried.p.k, tried.p.m) == (450.0, 0.12) and base.p.k == P.k
+    assert tried.plant.true_params == base.plant.true_params
+    # the seed's relative error, drawn around the shared file's k instead of the shipped one
+    assert other.plant.true_params.k == pytest.approx(
+        base.plant.true_params.k * 450.0 / P.k, rel=1e-12)
+    assert other.p.k == 450.0
+
+
 def _motor_only(seconds=30.0, seed=3, vs=0.05, cmd_step=0.0):
     """Pulley angles of two PI-driven motors with Coulomb friction, exact (no quantisation).
 
