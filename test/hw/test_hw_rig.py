@@ -59,6 +59,15 @@ class Bench:
             self.rig.set_command(v)
             time.sleep(0.005)
 
+    def reach(self, v, timeout=2.0):
+        """Command ``v`` until the drives apply it (a starved machine takes longer than 7 ms)."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            self.rig.set_command(v)
+            if self.emu.demands() == pytest.approx(v, abs=UNITS.rad_s_per_unit):
+                return
+            time.sleep(0.005)
+
     def wait_trip(self, timeout=2.0, keep_commanding=None):
         end = time.monotonic() + timeout
         while time.monotonic() < end:
@@ -270,8 +279,8 @@ def test_the_cycle_reads_once_every_device_answered_and_at_the_window_when_one_i
 # --- faults ---------------------------------------------------------------------------------
 
 def _inject_and_measure(bench, name, inject, reasons, moving=(1.0, -1.0)):
-    bench.drive(moving, 0.08)
-    assert max(abs(v) for v in bench.emu.demands()) > 0.5
+    bench.reach(moving)
+    assert max(abs(v) for v in bench.emu.demands()) > 0.5, bench.rig.safety.trip
     t0 = time.monotonic()
     inject(bench.emu)
     trip = bench.wait_trip(keep_commanding=moving)
@@ -435,7 +444,7 @@ def test_trip_is_latched_until_recover(active):
     active.rig.recover()
     assert active.rig.safety.trip is None
     assert active.emu.demands() == (0.0, 0.0)          # recover starts at zero
-    active.drive((1.0, 1.0), 0.05)
+    active.reach((1.0, 1.0))
     assert active.emu.demands() == pytest.approx((1.0, 1.0), abs=UNITS.rad_s_per_unit)
 
 
