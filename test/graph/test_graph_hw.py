@@ -44,6 +44,14 @@ def _rmse_deg(log):
     return float(np.sqrt(np.mean(err ** 2)))
 
 
+def _not_published(probe):
+    """(t_rx, stale_samples_not_published) of hw_interface's latest rig status, or None."""
+    rows = [(t, int(v['stale_samples_not_published']))
+            for t, _, _, v in probe.diagnostics('hw_interface: rig')
+            if 'stale_samples_not_published' in v]
+    return rows[-1] if rows else None
+
+
 @pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
 def test_bringup_hw_emulated_runs_at_7ms_and_stops_cleanly(tmp_path, sig):
     proc, domain = start_bringup(tmp_path, '--hw-emulated')
@@ -51,12 +59,16 @@ def test_bringup_hw_emulated_runs_at_7ms_and_stops_cleanly(tmp_path, sig):
     try:
         probe.wait_count(TOPIC_MOTOR_VELOCITY, 20, timeout=60.0)
         probe.wait_count(TOPIC_JOINT_STATES, 20, timeout=30.0)
+        before = probe.wait_for(lambda: _not_published(probe), 5.0, 'a rig status')
         probe.clear()
         t0 = time.monotonic()
         time.sleep(3.0)
         js = probe.get(TOPIC_JOINT_STATES)
         cmds = probe.get(TOPIC_MOTOR_VELOCITY)
-        wall = time.monotonic() - t0
+        end = time.monotonic()
+        wall = end - t0
+        after = probe.wait_for(lambda: (r := _not_published(probe)) and r[0] > end and r, 5.0,
+                               'a rig status after the window')
     finally:
         probe.close()
         proc.send_signal(sig)
@@ -67,7 +79,11 @@ def test_bringup_hw_emulated_runs_at_7ms_and_stops_cleanly(tmp_path, sig):
     assert np.median(gaps) == pytest.approx(0.007, rel=0.03)
     assert np.all(gaps > 0.0)
     span = stamps[-1] - stamps[0]
-    assert len(js) >= 0.95 * span / 0.007, f'{len(js)} samples over {span:.2f} s'
+    # A SYNC some device answered late is not published, by design (hw_interface counts it;
+    # the count here covers the window and a little more); the rest arrive, few lost.
+    unpublished = after[1] - before[1]
+    assert len(js) + unpublished >= 0.95 * span / 0.007, (
+        f'{len(js)} samples over {span:.2f} s, {unpublished} not published')
     assert len(js) / wall == pytest.approx(1 / 0.007, rel=0.1)
     assert len(cmds) >= 0.8 * len(js)               # the controller answers the samples
     print(f'hw-emulated: {len(js)} joint_states in {wall:.2f} s, stamp gap median '

@@ -145,7 +145,9 @@ class SpinThread:
     def _run(self) -> None:
         try:
             while not self._stop.is_set() and self.executor.context.ok():
-                self.executor.spin_once(timeout_sec=0.05)
+                # no timeout, as spin(): polling with a 50 ms one, the probe lost a quarter of
+                # hw_interface's samples here (measured; why, not traced)
+                self.executor.spin_once()
         except Exception as e:  # noqa: BLE001 - reported through died, unless shutting down
             if not self._stop.is_set() and self.executor.context.ok():
                 self.died = e
@@ -153,6 +155,7 @@ class SpinThread:
     def stop(self, timeout: float = 5.0) -> None:
         """Let the spinning thread finish its callback, then shut the executor down."""
         self._stop.set()
+        self.executor.wake()              # out of its wait
         self._thread.join(timeout)
         self.executor.shutdown()
 
