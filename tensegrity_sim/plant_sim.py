@@ -35,7 +35,6 @@ from tensegrity_mpc.ros.names import (
     TOPIC_GROUND_TRUTH,
     TOPIC_JOINT_STATES,
     TOPIC_MOTOR_VELOCITY,
-    TOPIC_PLANT_APPLIED_COMMAND,
 )
 from tensegrity_mpc.ros.params import ParamSpec
 from tensegrity_sim.disturbance import ExternalTorqueInput
@@ -147,8 +146,6 @@ class PlantSim(ros_params.CountsRefusedSets, Node):
         self._plant = self._make_plant(params)
 
         self._pub_js = self.create_publisher(JointState, TOPIC_JOINT_STATES, qos.SENSOR_QOS)
-        self._pub_applied = self.create_publisher(JointState, TOPIC_PLANT_APPLIED_COMMAND,
-                                                  qos.profile('info'))
         self._pub_gt = (self.create_publisher(JointState, TOPIC_GROUND_TRUTH, qos.SENSOR_QOS)
                         if params['publish_ground_truth'] else None)
         self._pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS,
@@ -422,10 +419,8 @@ class PlantSim(ros_params.CountsRefusedSets, Node):
             # Not after a stall: the torque messages that came meanwhile are still queued
             # behind this tick, and a live push would be released.
             self._expire_torque()
-        applied = []
         for _ in range(n_steps):
             cmd = self._applied_command()
-            applied.append((self._k, cmd))
             self._plant.step(cmd)
             self._k += 1
         if behind > n_steps:
@@ -433,23 +428,7 @@ class PlantSim(ros_params.CountsRefusedSets, Node):
             self._s0 += (behind - n_steps) * self._ts
             self._t0_ns += int(round((behind - n_steps) * self._ts * 1e9))
         self._publish_sample()
-        # After the sample, which the loop waits for. (Published before it, the recorder lost
-        # 60 of track_1s's 571 samples in 2 of 3 runs on a slow VM, none in 3 after.)
-        for k, cmd in applied:
-            self._publish_applied(k, cmd)
         self._tick_stats.add(time.monotonic() - start)
-
-    def _publish_applied(self, k: int, cmd: np.ndarray) -> None:
-        # For the record (tensegrity-identify), as hw_interface does for each SYNC: the
-        # command this period runs on, stamped as the sample it starts from (published or
-        # not: a catch-up steps periods whose samples are never published). Without it the
-        # fit placed commands by their arrival at the recorder, which a loaded machine
-        # shuffles: 130 command stalls in an idle run, a fit that found nothing in CI.
-        msg = JointState()
-        msg.header.stamp = msgs.ns_to_stamp(self._t0_ns + int(round(k * self._ts * 1e9)))
-        msg.name = ['motor_1', 'motor_2']
-        msg.velocity = [float(cmd[0]), float(cmd[1])]
-        self._pub_applied.publish(msg)
 
     def _publish_sample(self) -> None:
         stamp_ns = self._t0_ns + int(round(self._k * self._ts * 1e9))

@@ -281,9 +281,8 @@ class Recorder(Node):
 def main(args: list[str] | None = None) -> None:
     """Run the recorder until Ctrl-C / SIGTERM, then close the bag."""
     limit_blas_threads()
-    from tensegrity_mpc.ros.process import pin_cpus, raise_priority
-    pin_cpus(['recorder'])      # before rclpy.init: the DDS threads inherit both
-    raise_priority(nodes=['recorder'])
+    from tensegrity_mpc.ros.process import pin_cpus
+    pin_cpus(['recorder'])      # before rclpy.init: the DDS threads inherit it
     from tensegrity_mpc.ros import dds_profile
     dds_profile.apply()         # the shipped Fast DDS profile unless the user set one
     from tensegrity_mpc.ros.params import set_process_args, warn_unknown_overrides

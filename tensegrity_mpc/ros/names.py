@@ -23,9 +23,6 @@ TOPIC_MOTOR_VELOCITY = 'motor_velocity_command'
 # hw_interface: the pulley velocities sent with each SYNC (what the drives apply until the
 # next one, in their velocity unit), stamped as that SYNC's joint_states
 TOPIC_APPLIED_COMMAND = 'hw_interface/motor_velocity_applied'
-# plant_sim: the same for the simulated rig, the command each period ran on (exact), stamped
-# as the sample the period starts from
-TOPIC_PLANT_APPLIED_COMMAND = 'plant_sim/motor_velocity_applied'
 TOPIC_STIFFNESS = 'stiffness'
 TOPIC_EXTERNAL_TORQUE = 'external_torque'
 TOPIC_MODE = 'mpc_controller/mode'

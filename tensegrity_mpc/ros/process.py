@@ -52,15 +52,13 @@ DEFAULT_EXECUTOR = 'events'   # measured in doc/ros.md
 
 
 # Control-path nodes: real-time scheduling and locked memory by default (as ros2_control's
-# controller manager); the observers below them; every other process stays SCHED_OTHER.
+# controller manager); every other process (experiment, recorder) stays SCHED_OTHER.
 RT_NODES = frozenset({'plant_sim', 'hw_interface', 'mpc_controller', 'tension_loop'})
 DEFAULT_RT_PRIORITY = 50    # ros2_control's default; below the kernel's IRQ threads (50 on RT)
-# The experiment logs every sample and sends the simulated external torque per sample, the
-# recorder writes every sample to the bag: they run real-time too, 10 below the loop, so that
-# the loop always comes first but a busy machine does not starve the run's record (at normal
-# priority the experiment lost 10 % of the samples, the recorder up to half of them on CI's
-# machine, behind the loop nodes at SCHED_FIFO and the test processes).
-OBSERVER_NODES = frozenset({'experiment', 'recorder'})
+# The experiment logs every sample and sends the simulated external torque per sample: it
+# runs real-time too, 10 below the loop, so that the loop always comes first but a busy
+# machine does not starve the run's record (it lost 10 % of the samples otherwise).
+OBSERVER_NODES = frozenset({'experiment'})
 OBSERVER_BELOW = 10
 _OFF = ('', '0', 'off', 'false', 'no')
 

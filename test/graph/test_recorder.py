@@ -209,18 +209,12 @@ def test_sigterm_closes_the_bag_with_every_message(context, tmp_path):
     proc = _start_recorder(bag)
     try:
         sent = _publish_for(context, proc, 150)
-        policy = os.sched_getscheduler(proc.pid), os.sched_getparam(proc.pid).sched_priority
         proc.send_signal(signal.SIGTERM)
         out, _ = proc.communicate(timeout=20)
     finally:
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 0, out
-    # an observer: real-time below the loop (unless the system refused it, and said so)
-    if 'real-time scheduling refused' not in out and 'TENSEGRITY_RT_PRIORITY' not in os.environ:
-        from tensegrity_mpc.ros import process as ros_process
-        assert policy == (os.SCHED_FIFO,
-                          ros_process.DEFAULT_RT_PRIORITY - ros_process.OBSERVER_BELOW), out
     assert (bag / 'metadata.yaml').exists()
     counts = bag_io.topic_counts(bag)
     assert counts[f'{NS}/mpc_controller/step_info'] == sent

@@ -38,7 +38,6 @@ from tensegrity_mpc.ros.names import (
     TOPIC_JOINT_STATES,
     TOPIC_MODE,
     TOPIC_MOTOR_VELOCITY,
-    TOPIC_PLANT_APPLIED_COMMAND,
     TOPIC_STEP_INFO,
     TOPIC_STIFFNESS,
     TOPIC_TENSION_SETPOINT,
@@ -318,7 +317,6 @@ class InProcessLoop:
              self.loop._on_measurement))
         if self.plant._pub_gt is not None:
             self.plant._pub_gt.publish = hop(TOPIC_GROUND_TRUTH)
-        self.plant._pub_applied.publish = hop(TOPIC_PLANT_APPLIED_COMMAND)
         self.mpc._pub_cmd.publish = hop(TOPIC_TENSION_SETPOINT,
                                         (lambda: self.loop_enabled, self.loop._on_setpoint))
         self.loop._pub.publish = hop(TOPIC_MOTOR_VELOCITY,

@@ -18,12 +18,7 @@ from rclpy.context import Context
 
 from tensegrity_mpc.ros import diagnostics as diag
 from tensegrity_mpc.ros import messages as msgs
-from tensegrity_mpc.ros.names import (
-    TOPIC_JOINT_STATES,
-    TOPIC_MOTOR_VELOCITY,
-    TOPIC_PLANT_APPLIED_COMMAND,
-    TOPIC_TENSION_SETPOINT,
-)
+from tensegrity_mpc.ros.names import TOPIC_MOTOR_VELOCITY, TOPIC_TENSION_SETPOINT
 
 TS = 0.007
 
@@ -57,23 +52,6 @@ def test_the_loop_runs_in_process_and_commands_the_plant(loop):
     assert len(loop.sent[TOPIC_MOTOR_VELOCITY]) >= 99   # the first sample predates wiring
     level, _, values = loop.diagnostics(loop.mpc)
     assert level == diag.OK and values['fallbacks'] == '0'
-
-
-def test_the_plant_records_the_command_each_period_ran_on_stamped_as_its_first_sample(loop):
-    """plant_sim/motor_velocity_applied: what tensegrity-identify takes a row's command from."""
-    loop.run(60)
-    applied = loop.sent[TOPIC_PLANT_APPLIED_COMMAND]
-    samples = loop.sent[TOPIC_JOINT_STATES]
-    assert len(applied) == len(loop.applied) == 60 and len(samples) == 60
-    for msg, cmd, sample in zip(applied, loop.applied, samples, strict=True):
-        assert list(msg.name) == ['motor_1', 'motor_2']
-        assert np.array_equal(np.asarray(msg.velocity), cmd)     # exactly what was stepped
-        # the period starts from the sample before the one it produces
-        def ns(stamp):
-            return stamp.sec * 1_000_000_000 + stamp.nanosec
-        assert abs(ns(sample.header.stamp) - ns(msg.header.stamp)
-                   - round(loop.plant._ts * 1e9)) <= 1
-    assert any(np.any(c) for c in loop.applied[5:])             # the loop commanded motion
 
 
 def test_stale_measurements_hold_the_motors_then_resume_with_consistent_data(loop):

@@ -44,20 +44,19 @@ def test_the_priority_is_configurable_and_can_be_turned_off(sched, env, want):
     assert sched == want
 
 
-@pytest.mark.parametrize('observer', ['experiment', 'recorder'])
-def test_the_observers_run_real_time_below_the_loop(sched, observer):
-    proc.raise_priority({}, [observer])
-    proc.raise_priority({'TENSEGRITY_RT_PRIORITY': '30'}, [observer])
-    proc.raise_priority({'TENSEGRITY_RT_PRIORITY': 'off'}, [observer])
+def test_the_experiment_runs_real_time_below_the_loop(sched):
+    proc.raise_priority({}, ['experiment'])
+    proc.raise_priority({'TENSEGRITY_RT_PRIORITY': '30'}, ['experiment'])
+    proc.raise_priority({'TENSEGRITY_RT_PRIORITY': 'off'}, ['experiment'])
     below = proc.DEFAULT_RT_PRIORITY - proc.OBSERVER_BELOW
     assert [c for c in sched if c[0] == 'fifo'] == [('fifo', below), ('fifo', 20)]
 
 
 def test_other_processes_keep_normal_scheduling_unless_asked(sched):
-    assert proc.raise_priority({}, ['lockstep']) == ''
+    assert proc.raise_priority({}, ['recorder']) == ''
     assert proc.raise_priority({}, []) == ''
     assert sched == []
-    proc.raise_priority({'TENSEGRITY_RT_PRIORITY': '10'}, [])
+    proc.raise_priority({'TENSEGRITY_RT_PRIORITY': '10'}, ['recorder'])
     assert sched[0] == ('fifo', 10)
 
 

@@ -397,11 +397,8 @@ def test_a_stall_without_commands_is_left_out_and_restarts_the_motor_window(tmp_
     assert nwin == 2
 
 
-@pytest.mark.parametrize('node', ['hw_interface', 'plant_sim'])
-def test_a_can_rig_bag_gets_the_commands_as_sent_with_each_sync(tmp_path, node):
+def test_a_can_rig_bag_gets_the_commands_as_sent_with_each_sync(tmp_path):
     """On the CAN rig a command reaches the drives at the first SYNC after it arrives.
-
-    (plant_sim records the same topic for its periods: the same rows, the same answer.)
 
     The controller answers sample k 4-9 ms after its SYNC (a 7 ms period): the drives apply
     it from SYNC k+1, or from k+2 when it came late, and the recorder cannot tell which
@@ -437,7 +434,8 @@ def test_a_can_rig_bag_gets_the_commands_as_sent_with_each_sync(tmp_path, node):
         ap = B.T['sensor_msgs/msg/JointState'](
             header=B.header(s_ns), name=['motor_1', 'motor_2'], position=np.zeros(0),
             velocity=applied[k].copy(), effort=np.zeros(0))
-        w.write(f'{NAMESPACE}/{node}/motor_velocity_applied', log_ns + 2_000_000, B.ser(ap))
+        w.write(f'{NAMESPACE}/hw_interface/motor_velocity_applied', log_ns + 2_000_000,
+                B.ser(ap))
         w.write(f'{NAMESPACE}/motor_velocity_command', log_ns + int(lat_ns[k]),
                 B.ser(B.array(answer[k])))
     w.close()
