@@ -29,9 +29,10 @@ from tensegrity_mpc.ros import params as ros_params
 
 
 @pytest.fixture
-def ctx():
+def ctx(tmp_path):
     c = Context()
     rclpy.init(context=c, args=['--ros-args', '-r', '__ns:=/faults_params'])
+    c.scratch = tmp_path            # where a recorder or experiment node writes (pytest's)
     yield c
     rclpy.try_shutdown(context=c)
 
@@ -54,12 +55,12 @@ def _make(name, ctx, overrides=()):
         return HwInterface(**kw)
     if name == 'recorder':
         from tensegrity_mpc.nodes.recorder import Recorder
-        bag = Path(tempfile.mkdtemp(prefix='faults_params_')) / 'bag'
+        bag = Path(tempfile.mkdtemp(dir=ctx.scratch)) / 'bag'
         kw['parameter_overrides'] = [Parameter('output', value=str(bag))] + list(overrides)
         return Recorder(**kw)
     if name == 'experiment':
         from tensegrity_mpc.nodes.experiment import ExperimentNode
-        out = Path(tempfile.mkdtemp(prefix='faults_params_')) / 'run.npz'
+        out = Path(tempfile.mkdtemp(dir=ctx.scratch)) / 'run.npz'
         kw['parameter_overrides'] = [Parameter('output', value=str(out))] + list(overrides)
         return ExperimentNode(**kw)
     raise KeyError(name)
