@@ -86,8 +86,8 @@ def _call(probe, name):
     return fut.result()
 
 
-def test_lifecycle_configure_activate_publish_command_deactivate(graph):
-    node, probe = graph
+def test_lifecycle_configure_activate_publish_command_deactivate(patient_graph):
+    node, probe = patient_graph
     msgs, pub = probe.msgs, probe.pub
     assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
     assert node.trigger_activate() == TransitionCallbackReturn.SUCCESS
