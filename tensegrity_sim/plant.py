@@ -262,6 +262,18 @@ class Plant:
     position stiffness ``ki`` on the motor, see :meth:`locked_angular_stiffness`).
     """
 
+    @classmethod
+    def from_params(cls, params: Mapping[str, Any], profile: str | None = None, seed: int = 0,
+                    variation: Mapping[str, float] | None = None) -> Plant:
+        """Build plant_sim's rig from its parameters (``load_params('plant_sim', files)``).
+
+        The rig is drawn around plant_sim's own mechanism, never a controller's: a file for
+        the controller alone (an identified.yaml) must not move the rig it is tried on.
+        """
+        return cls(MechanismParams.from_dict(params['mechanism']),
+                   PlantConfig.from_params(params, profile=profile), seed=seed,
+                   variation=variation)
+
     def __init__(self, params_nominal: MechanismParams, cfg: PlantConfig, seed: int = 0,
                  variation: Mapping[str, float] | None = None):
         """``variation`` (tensegrity_sim.variation) replaces some of the seed's draws."""

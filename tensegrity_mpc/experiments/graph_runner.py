@@ -620,11 +620,7 @@ def run_graph_experiment(name: str, out_dir: str | os.PathLike, seed: int = 0,
         log.meta['can_channel'] = graph.procs['hw_interface'].channel
     if plant != 'hw':
         with contextlib.suppress(Exception):
-            from tensegrity_mpc.model import MechanismParams
-            from tensegrity_sim.plant import Plant, PlantConfig
-            # plant_sim's own mechanism: a controller's file (identified.yaml) is not the rig's
-            pp = load_params('plant_sim', files)
-            cfg = PlantConfig.from_params(pp, profile=plant_profile)
-            log.meta['plant_true_params'] = Plant(MechanismParams.from_dict(pp['mechanism']),
-                                                  cfg, seed=seed).true_params.to_dict()
+            from tensegrity_sim.plant import Plant
+            log.meta['plant_true_params'] = Plant.from_params(
+                load_params('plant_sim', files), plant_profile, seed).true_params.to_dict()
     return log

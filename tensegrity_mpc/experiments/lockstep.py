@@ -63,7 +63,7 @@ def build_stack(seed: int = 0, plant_profile: str = 'realistic',
     from tensegrity_mpc.control.estimator import StateEstimator
     from tensegrity_mpc.control.mpc import MPC, MPCConfig
     from tensegrity_mpc.control.tension_control import TensionControlConfig, TensionController
-    from tensegrity_sim.plant import Plant, PlantConfig
+    from tensegrity_sim.plant import Plant
 
     ctrl_params = _load_params('mpc_controller', params_files)
     if formulation is not None:
@@ -71,17 +71,13 @@ def build_stack(seed: int = 0, plant_profile: str = 'realistic',
     p, limits, ts = cfgmod.mechanism_from_params(ctrl_params)
     mpc_cfg = MPCConfig.from_params(ctrl_params)
     tc_cfg = TensionControlConfig.from_params(_load_params('tension_loop', params_files))
-    plant_params = _load_params('plant_sim', params_files)
-    plant_cfg = PlantConfig.from_params(plant_params, profile=plant_profile)
     mpc = MPC(p, limits, mpc_cfg)
     variation = dict(variation or {})
     plant_var = {k: v for k, v in variation.items() if k not in ('gap_ms', 'gap_at')}
-    # The rig is plant_sim's, from plant_sim's parameters as on the graph: a file for the
-    # controller alone (an identified.yaml, a retune) must not move the rig it is tried on.
-    # (Built from the controller's, a seed's rig had k 461.6 N/m with an identified file and
-    # 470.5 N/m without: every identified-vs-nominal comparison compared two rigs.)
-    plant = Plant(M.MechanismParams.from_dict(plant_params['mechanism']), plant_cfg, seed=seed,
-                  variation=plant_var)
+    # plant_sim's rig, as on the graph (built from the controller's mechanism, a seed's rig
+    # had k 461.6 N/m with an identified file and 470.5 N/m without)
+    plant = Plant.from_params(_load_params('plant_sim', params_files), plant_profile, seed,
+                              plant_var)
     builder = StateReferenceBuilder(p, limits, ts, mpc_cfg.horizon_p,
                                     **_pretension_kwargs(ctrl_params))
     meta = {

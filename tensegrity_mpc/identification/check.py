@@ -49,11 +49,8 @@ def shipped_files() -> list[str]:
 def truth(seed: int, profile: str = 'realistic') -> dict[str, float]:
     """Return the plant's true values for a seed (never given to the fit)."""
     from tensegrity_mpc.config import load_params
-    from tensegrity_mpc.model import MechanismParams
-    from tensegrity_sim.plant import Plant, PlantConfig
-    pr = load_params('plant_sim')
-    return Plant(MechanismParams.from_dict(pr['mechanism']),
-                 PlantConfig.from_params(pr, profile=profile), seed=seed).truth()
+    from tensegrity_sim.plant import Plant
+    return Plant.from_params(load_params('plant_sim'), profile, seed).truth()
 
 
 def truth_document(true: dict[str, float]) -> str:

@@ -259,11 +259,8 @@ def known_from_params(params_files: list[str] | None, anchor: str,
 def sim_drive_gains(seed: int, params_files: list[str] | None = None) -> tuple[float, float]:
     """Return the simulated drives' gains for a seed, as a drive reports its tuning."""
     from tensegrity_mpc.config import load_params
-    from tensegrity_sim.plant import Plant, PlantConfig
-    pr = load_params('plant_sim', params_files)
-    plant = Plant(M.MechanismParams.from_dict(pr['mechanism']), PlantConfig.from_params(pr),
-                  seed=seed)
-    return plant.drive_gains
+    from tensegrity_sim.plant import Plant
+    return Plant.from_params(load_params('plant_sim', params_files), seed=seed).drive_gains
 
 
 # --- checks ----------------------------------------------------------------------------------
