@@ -286,8 +286,14 @@ def main(args: list[str] | None = None) -> None:
     from tensegrity_mpc.ros import dds_profile
     dds_profile.apply()         # the shipped Fast DDS profile unless the user set one
     from tensegrity_mpc.ros.params import set_process_args, warn_unknown_overrides
-    from tensegrity_mpc.ros.process import stop_on_signals, teardown_guard
+    from tensegrity_mpc.ros.process import (
+        end_process,
+        report_crashes,
+        stop_on_signals,
+        teardown_guard,
+    )
     stop = stop_on_signals()        # the bag is closed with the context still up
+    report_crashes()
     set_process_args(args if args is not None else sys.argv)
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
@@ -313,6 +319,7 @@ def main(args: list[str] | None = None) -> None:
                 node.destroy_node()
             rclpy.try_shutdown()
         stop.restore()
+    end_process(0)
 
 
 if __name__ == '__main__':

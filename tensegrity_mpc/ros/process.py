@@ -417,6 +417,36 @@ class teardown_guard:  # noqa: N801 - used as a context manager, named like one
                 faulthandler.cancel_dump_traceback_later()
 
 
+def report_crashes() -> None:
+    """Have a fatal signal (SIGSEGV, SIGABRT, ...) print every thread's Python traceback.
+
+    A node process that crashes in C (rclpy, the DDS, a driver) otherwise leaves only
+    "process has died [exit code -11]" in the launch log: not which thread was where. The
+    signal is then raised again, so the exit status still says what killed it.
+    """
+    if not faulthandler.is_enabled():
+        faulthandler.enable(all_threads=True)
+
+
+def end_process(code: int) -> None:
+    """End a node process whose teardown finished: flush the output, ``os._exit(code)``.
+
+    Everything the process owns is closed by then (nodes destroyed, the bag closed, the
+    context shut down, ROS logging finalised). What an ordinary exit would still run is the
+    interpreter's finalisation and the native libraries' static destructors (rcl, Fast DDS):
+    hw_interface once died there with SIGSEGV on a Ctrl-C (exit -11 in a fresh-clone suite,
+    1 of ~100 stops, no Python traceback although faulthandler was on, so after its
+    finalisation), and launch reported a clean stop as "process has died". Nothing of ours
+    runs there, and a thread left behind cannot hold the exit either.
+    """
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError, AttributeError):
+            pass
+    os._exit(code)
+
+
 def stop_on_signals() -> _SignalStop:
     """Take SIGINT and SIGTERM from rclpy: an Event the spin loop checks (see run_nodes).
 
@@ -472,13 +502,16 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = 
     The nodes are built in order and destroyed in reverse order. The spin ends when any
     node's ``done`` future completes; the exit code is the first non-zero ``exit_code``.
     ``names`` (the nodes' names) select the CPUs of ``TENSEGRITY_CPUS`` (:func:`pin_cpus`).
-    ``exiting``: the process ends after this (a main); the teardown's bound then also covers
-    the interpreter's exit (:class:`teardown_guard` ``through_exit``).
+    ``exiting``: the process ends after this (a main): faulthandler reports a crash
+    (:func:`report_crashes`), and after the teardown the process ends at once with the code
+    (:func:`end_process`) instead of returning it.
     """
     pin_cpus(list(names or ()))
     raise_priority(nodes=list(names or ()))
     dds_profile.apply()     # the shipped Fast DDS profile unless the user set one
     stop = stop_on_signals()
+    if exiting:
+        report_crashes()
     args = args if args is not None else sys.argv
     set_process_args(args)
     if exiting:
@@ -546,4 +579,7 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = 
                     traceback.print_exc()
         stop.restore()
     codes = [int(getattr(n, 'exit_code', 0)) for n in nodes]
-    return next((c for c in codes if c != 0), 0)
+    code = next((c for c in codes if c != 0), 0)
+    if exiting:
+        end_process(code)
+    return code

@@ -209,13 +209,10 @@ STUCK = textwrap.dedent("""
 """)
 
 
-@pytest.mark.parametrize('where', ['gil', 'exit'])
-def test_a_teardown_stuck_without_the_gil_or_at_exit_is_bounded_and_says_where(tmp_path,
-                                                                                where):
+def test_a_teardown_stuck_without_the_gil_is_bounded_and_says_where(tmp_path):
     # Before: the Python watchdog could not run without the GIL (the process hung until
-    # SIGKILL), and nothing bounded the interpreter's exit (a stand-in node of a launch test
-    # hung there once in CI: ros2 launch waited 180 s for it).
-    proc = _start([sys.executable, '-c', STUCK, where],
+    # SIGKILL).
+    proc = _start([sys.executable, '-c', STUCK, 'gil'],
                   _env(TENSEGRITY_TEARDOWN_TIMEOUT='1.0'), tmp_path)
     _wait_line(proc, 'spinning', 60.0)
     t0 = time.monotonic()
@@ -225,7 +222,52 @@ def test_a_teardown_stuck_without_the_gil_or_at_exit_is_bounded_and_says_where(t
     assert proc.returncode == 1, out
     # faulthandler's dump names the thread and the frame that hung
     assert 'Timeout (0:00:02)!' in out, out
-    assert ('in destroy_node' in out) if where == 'gil' else ('threading.py' in out), out
+    assert 'in destroy_node' in out, out
+
+
+def test_a_thread_left_behind_does_not_hold_the_exit(tmp_path):
+    # Before: the interpreter's exit joined it (a stand-in node of a launch test hung there
+    # once in CI: ros2 launch waited 180 s), until the teardown guard's dump ended it, exit 1.
+    proc = _start([sys.executable, '-c', STUCK, 'exit'],
+                  _env(TENSEGRITY_TEARDOWN_TIMEOUT='5.0'), tmp_path)
+    _wait_line(proc, 'spinning', 60.0)
+    t0 = time.monotonic()
+    os.killpg(proc.pid, signal.SIGINT)
+    out = _finish(proc, 15.0)
+    assert time.monotonic() - t0 < 4.0, out
+    assert proc.returncode == 0, out
+    assert 'Timeout (' not in out, out
+
+
+# A native library that crashes after the teardown, in the interpreter's exit (hw_interface's
+# SIGSEGV on one Ctrl-C: no traceback although faulthandler was on, so after its finalisation):
+# an atexit handler stands in for the static destructors.
+CRASH_AT_EXIT = textwrap.dedent("""
+    import atexit, ctypes, sys
+    from rclpy.node import Node
+    from tensegrity_mpc.ros import process as ros_proc
+
+    class Node_(Node):
+        def __init__(self):
+            super().__init__('crash_at_exit')
+            self.create_timer(0.05, lambda: print('spinning', flush=True))
+
+        def destroy_node(self):
+            print('teardown done', flush=True)
+            super().destroy_node()
+
+    atexit.register(ctypes.string_at, 0)
+    raise SystemExit(ros_proc.run_node(Node_, sys.argv))
+""")
+
+
+def test_a_crash_in_the_interpreters_exit_cannot_follow_a_clean_stop(tmp_path):
+    proc = _start([sys.executable, '-c', CRASH_AT_EXIT], _env(), tmp_path)
+    _wait_line(proc, 'spinning', 60.0)
+    os.killpg(proc.pid, signal.SIGINT)
+    out = _finish(proc, 15.0)
+    assert proc.returncode == 0, out
+    assert 'teardown done' in out and 'Fatal Python error' not in out, out
 
 
 SLOW_START = textwrap.dedent("""
@@ -253,3 +295,33 @@ def test_a_start_that_hangs_says_where_and_runs_on(tmp_path):
     assert 'Timeout (0:00:01)!' in out and 'in __init__' in out, out
     # nothing dumps once it runs (the spin is not a hang)
     assert out.count('Timeout (') == 1, out
+
+
+# A crash in C (rclpy, the DDS, a driver) on the cycle thread of a node, as hw_interface's
+# SIGSEGV on one Ctrl-C of a fresh-clone suite (exit -11, nothing else in the launch log).
+CRASH = textwrap.dedent("""
+    import ctypes, threading, time
+    from rclpy.node import Node
+    from tensegrity_mpc.ros import process as ros_proc
+
+    def cycle_that_crashes():
+        time.sleep(0.3)
+        ctypes.string_at(0)
+
+    class Crashes(Node):
+        def __init__(self):
+            super().__init__('crashes')
+            threading.Thread(target=cycle_that_crashes, name='rig-cycle', daemon=True).start()
+            self.create_timer(0.05, lambda: print('spinning', flush=True))
+
+    raise SystemExit(ros_proc.run_node(Crashes, []))
+""")
+
+
+def test_a_node_that_crashes_in_c_says_which_thread_was_where(tmp_path):
+    proc = _start([sys.executable, '-c', CRASH], _env(), tmp_path)
+    out = _finish(proc, 60.0)
+    assert proc.returncode == -signal.SIGSEGV, out
+    assert 'Fatal Python error: Segmentation fault' in out, out
+    assert 'in cycle_that_crashes' in out, out
+    assert 'Current thread' in out and 'Thread 0x' in out, out     # the other threads too
