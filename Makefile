@@ -30,9 +30,19 @@ $(STAMP): requirements.txt setup.py package.xml
 demo: $(STAMP)
 	ROS_DOMAIN_ID=$${ROS_DOMAIN_ID:-$$(( RANDOM % 200 + 10 ))} $(VENV)/bin/tensegrity-experiment paper $(if $(findstring --lockstep,$(DEMO_ARGS)),,--record) $(DEMO_ARGS)
 
-# Every layer of test/; one of them: make test TEST_ARGS='-m unit' (test/README.md).
+# Every layer of test/; one of them: make test TEST_ARGS='-m unit' (test/README.md). Without
+# TEST_ARGS the unit layer (no ROS, nothing timed) runs first on every core (pytest-xdist, one
+# file per worker: its module fixtures are built once), then the layers that run ROS graphs
+# in real time run alone, as they must; the exit status is the first failure's.
+UNIT_JOBS ?= auto
 test: $(STAMP)
+ifeq ($(strip $(TEST_ARGS)),)
+	$(PY) -m pytest test/unit -n $(UNIT_JOBS) --dist loadfile; unit=$$?; \
+	$(PY) -m pytest --ignore=test/unit; rest=$$?; \
+	if [ $$unit -ne 0 ]; then exit $$unit; fi; exit $$rest
+else
 	$(PY) -m pytest $(TEST_ARGS)
+endif
 
 bench: $(STAMP)
 	$(PY) -m bench $(BENCH_ARGS)
