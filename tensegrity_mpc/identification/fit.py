@@ -221,46 +221,48 @@ def simulate_bar(rec: Record, L: float, a: float, b: float, c1: float, c2: float
     enter as ``rho_m - c``. RK4 at the sample period with the cables interpolated linearly;
     starts at rest in equilibrium unless ``theta0`` is given.
     """
-    r1s = (rec.rho[:, 0] - c1).tolist()
-    r2s = (rec.rho[:, 1] - c2).tolist()
-    n = len(r1s)
+    r1 = rec.rho[:, 0] - c1
+    r2 = rec.rho[:, 1] - c2
+    n = len(r1)
     h = rec.ts
     L2, LS2 = 2.0 * L, L * SQRT2
+    # The bar's acceleration is aL (s (r1 + L2 c - LS2) - c (r2 + L2 s - LS2)) - b w with
+    # c, s = cos, sin(theta / 2): aL (s u1 - c u2) - b w with u = r - LS2, as s^2 + c^2 = 1
+    # cancels the L2 terms. The fits call this ~90 times on ~14000 samples: the loop is kept
+    # to scalar arithmetic, the inputs of each stage precomputed.
     aL = a * L
+    u1 = (r1 - LS2) * aL
+    u2 = (r2 - LS2) * aL
+    ua1, ua2 = u1[:-1].tolist(), u2[:-1].tolist()
+    um1, um2 = (0.5 * (u1[:-1] + u1[1:])).tolist(), (0.5 * (u2[:-1] + u2[1:])).tolist()
+    ub1, ub2 = u1[1:].tolist(), u2[1:].tolist()
     cos, sin = math.cos, math.sin
-    th = _equilibrium(L, r1s[0], r2s[0]) if theta0 is None else float(theta0)
+    th = _equilibrium(L, float(r1[0]), float(r2[0])) if theta0 is None else float(theta0)
     w = 0.0
     out = [0.0] * n
-    d1 = [0.0] * n
-    d2 = [0.0] * n
-
-    def acc(th, w, r1, r2):
-        hh = 0.5 * th
-        c = cos(hh)
-        s = sin(hh)
-        return aL * (s * (r1 + L2 * c - LS2) - c * (r2 + L2 * s - LS2)) - b * w
-
-    for k in range(n):
+    hh, h6 = 0.5 * h, h / 6.0
+    for k in range(n - 1):
         out[k] = th
-        hh = 0.5 * th
-        d1[k] = r1s[k] + L2 * cos(hh) - LS2
-        d2[k] = r2s[k] + L2 * sin(hh) - LS2
-        if k == n - 1:
-            break
-        ra1, ra2 = r1s[k], r2s[k]
-        rb1, rb2 = r1s[k + 1], r2s[k + 1]
-        rm1, rm2 = 0.5 * (ra1 + rb1), 0.5 * (ra2 + rb2)
-        k1w = acc(th, w, ra1, ra2)
-        k1t = w
-        k2t = w + 0.5 * h * k1w
-        k2w = acc(th + 0.5 * h * k1t, k2t, rm1, rm2)
-        k3t = w + 0.5 * h * k2w
-        k3w = acc(th + 0.5 * h * k2t, k3t, rm1, rm2)
+        x = 0.5 * th
+        k1w = sin(x) * ua1[k] - cos(x) * ua2[k] - b * w
+        k2t = w + hh * k1w
+        x = 0.5 * (th + hh * w)
+        s, c = sin(x), cos(x)
+        m1, m2 = um1[k], um2[k]
+        k2w = s * m1 - c * m2 - b * k2t
+        k3t = w + hh * k2w
+        x = 0.5 * (th + hh * k2t)
+        k3w = sin(x) * m1 - cos(x) * m2 - b * k3t
         k4t = w + h * k3w
-        k4w = acc(th + h * k3t, k4t, rb1, rb2)
-        th += h / 6.0 * (k1t + 2.0 * (k2t + k3t) + k4t)
-        w += h / 6.0 * (k1w + 2.0 * (k2w + k3w) + k4w)
-    return np.array(out), np.column_stack([d1, d2])
+        x = 0.5 * (th + h * k3t)
+        k4w = sin(x) * ub1[k] - cos(x) * ub2[k] - b * k4t
+        th += h6 * (w + 2.0 * (k2t + k3t) + k4t)
+        w += h6 * (k1w + 2.0 * (k2w + k3w) + k4w)
+    if n:
+        out[n - 1] = th
+    theta = np.array(out)
+    half = 0.5 * theta
+    return theta, np.column_stack([r1 + L2 * np.cos(half) - LS2, r2 + L2 * np.sin(half) - LS2])
 
 
 @dataclass
