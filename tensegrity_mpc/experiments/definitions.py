@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+import inspect
 import math
 from typing import Any
 
@@ -138,7 +139,10 @@ def stiffness_experiment(p: M.MechanismParams, limits: M.TensionLimits,
 
     tau^i are the reference tensions at the end of tracking, tau^f those of lambda_max
     (highest pretension the limits allow); the cables move linearly from rho^i to rho^f.
+    The times and the angle can be given (``experiment_args``), e.g. a short run for a test.
     """
+    _check_stiffness_args(track_time=track_time, hold_time=hold_time,
+                          modulation_time=modulation_time, theta_deg=theta_deg)
     th0, thf = 90.0 * DEG, theta_deg * DEG
     t_mod = track_time + hold_time
     total = t_mod + modulation_time
@@ -177,23 +181,40 @@ def stiffness_experiment(p: M.MechanismParams, limits: M.TensionLimits,
 _PROBE_LONGEST = 3600.0          # s, longest protocol accepted
 
 
-def _check_probe_args(*, theta_deg, levels, torque, tension_margin, ramp, settle,
-                      step_time) -> None:
-    def number(name, v, lo, lo_open):
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise ValueError(f'{name} must be a finite number, got {v!r}')
-        if v < lo or (lo_open and v == lo):
-            raise ValueError(f'{name} must be {">" if lo_open else ">="} {lo:g}, got {v!r}')
-    number('theta_deg', theta_deg, 0.0, True)
+def _number(name: str, v: Any, lo: float, lo_open: bool) -> None:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise ValueError(f'{name} must be a finite number, got {v!r}')
+    if v < lo or (lo_open and v == lo):
+        raise ValueError(f'{name} must be {">" if lo_open else ">="} {lo:g}, got {v!r}')
+
+
+def _angle_deg(theta_deg: Any) -> None:
+    _number('theta_deg', theta_deg, 0.0, True)
     if theta_deg >= 180.0:
         raise ValueError(f'theta_deg must be < 180, got {theta_deg!r}')
+
+
+def _check_stiffness_args(*, track_time, hold_time, modulation_time, theta_deg) -> None:
+    _number('track_time', track_time, REFERENCE_PERIOD, False)
+    _number('hold_time', hold_time, 0.0, False)
+    _number('modulation_time', modulation_time, REFERENCE_PERIOD, False)
+    _angle_deg(theta_deg)
+    total = track_time + hold_time + modulation_time
+    if total > _PROBE_LONGEST:
+        raise ValueError(f'the protocol would last {total:g} s (track_time + hold_time + '
+                         f'modulation_time); at most {_PROBE_LONGEST:g} s')
+
+
+def _check_probe_args(*, theta_deg, levels, torque, tension_margin, ramp, settle,
+                      step_time) -> None:
+    _angle_deg(theta_deg)
     if isinstance(levels, bool) or not isinstance(levels, int) or not 1 <= levels <= 100:
         raise ValueError(f'levels must be an integer in [1, 100], got {levels!r}')
-    number('torque', torque, 0.0, True)
-    number('tension_margin', tension_margin, 0.0, False)
-    number('ramp', ramp, 0.0, True)
-    number('settle', settle, 0.0, False)
-    number('step_time', step_time, REFERENCE_PERIOD, False)
+    _number('torque', torque, 0.0, True)
+    _number('tension_margin', tension_margin, 0.0, False)
+    _number('ramp', ramp, 0.0, True)
+    _number('settle', settle, 0.0, False)
+    _number('step_time', step_time, REFERENCE_PERIOD, False)
     total = levels * (settle + 5 * step_time)
     if total > _PROBE_LONGEST:
         raise ValueError(f'the protocol would last {total:g} s (levels x (settle + 5 '
@@ -386,6 +407,7 @@ def get_experiment(name: str, p: M.MechanismParams, limits: M.TensionLimits,
 
 # Experiments whose protocol can be shortened with keyword arguments (``experiment_args``).
 _EXPERIMENT_FACTORIES = {
+    'stiffness_70deg': 'stiffness_experiment',
     'stiffness_probe': 'stiffness_probe_experiment',
     'identify': 'identify_experiment',
 }
@@ -396,7 +418,8 @@ def build_experiment(name: str, p, limits, pretension: float = 8.6,
     """Return the named Experiment; ``args`` are keyword arguments of its factory.
 
     Without ``args`` this is :func:`get_experiment`. With them
-    (``stiffness_probe``: ``levels``, ``torque``, ``settle``, ``step_time``, ...;
+    (``stiffness_70deg``: ``track_time``, ``hold_time``, ``modulation_time``, ``theta_deg``;
+    ``stiffness_probe``: ``levels``, ``torque``, ``settle``, ``step_time``, ...;
     ``identify``: ``points``, a list of [angle deg, pretension share], ...) the
     protocol is built by its factory, e.g. a short probe for a test. The experiment node and
     the runner call this with the same values, so both see the same protocol.
@@ -407,4 +430,7 @@ def build_experiment(name: str, p, limits, pretension: float = 8.6,
     if name not in _EXPERIMENT_FACTORIES:
         raise ValueError(f'experiment_args are supported for {sorted(_EXPERIMENT_FACTORIES)}, '
                          f'not {name!r}')
-    return globals()[_EXPERIMENT_FACTORIES[name]](p, limits, **dict(args))
+    factory = globals()[_EXPERIMENT_FACTORIES[name]]
+    if 'pretension' in inspect.signature(factory).parameters:
+        args = {**pre, **args}
+    return factory(p, limits, **dict(args))

@@ -58,7 +58,12 @@ def test_track_5s_on_the_graph_is_within_twice_its_lockstep_rmse(tmp_path):
 def test_stiffness_experiment_switches_mode_through_the_parameter_service(tmp_path):
     from tensegrity_mpc.analysis.runlog import PHASES
     from tensegrity_mpc.experiments.graph_runner import run_graph_experiment
-    log = run_graph_experiment('stiffness_70deg', tmp_path, domain_id=fresh_domain_id())
+    # The paper's protocol compressed (10 s instead of 42 s): the switch and the modulation
+    # are the same; the full run is lockstep's (test_acceptance) and make demo's.
+    args = {'track_time': 4.0, 'hold_time': 1.0, 'modulation_time': 5.0}
+    log = run_graph_experiment('stiffness_70deg', tmp_path, domain_id=fresh_domain_id(),
+                               experiment_args=args)
+    assert log['t'][-1] - log['t'][0] == pytest.approx(10.0, abs=0.05)
     reqs = log.meta['mode_requests']
     assert [r['mode'] for r in reqs] == ['stiffness'] and reqs[0]['accepted']
     stiff = log['phase'] == PHASES.index('stiffness')

@@ -112,3 +112,36 @@ def test_stiffness_probe_refuses_bad_arguments_naming_them(kw, words):
         E.stiffness_probe_experiment(P, LIM, **kw)
     for w in words:
         assert w in str(info.value), str(info.value)
+
+
+def test_a_shorter_stiffness_experiment_keeps_its_shape():
+    # experiment_args of stiffness_70deg (a short run for a test): the same protocol,
+    # compressed; the default arguments are the paper's run
+    assert E.build_experiment('stiffness_70deg', P, LIM, args={}).duration == \
+        E.get_experiment('stiffness_70deg', P, LIM).duration == 42.0
+    short = E.build_experiment('stiffness_70deg', P, LIM,
+                               args={'track_time': 4.0, 'hold_time': 1.0,
+                                     'modulation_time': 5.0})
+    full = E.get_experiment('stiffness_70deg', P, LIM)
+    assert short.duration == pytest.approx(10.0)
+    assert [(ph.start, ph.end) for ph in short.phases] == [(0.0, 4.0), (4.0, 5.0), (5.0, 10.0)]
+    assert [ph.mode for ph in short.phases] == [ph.mode for ph in full.phases]
+    # same start and end: 90 deg at the tracking pretension -> 70 deg at lambda_max
+    np.testing.assert_allclose(short.tau0, full.tau0)
+    np.testing.assert_allclose(short.extra['tau_f'], full.extra['tau_f'])
+    np.testing.assert_allclose(short.segments[1].positions[-1], full.segments[1].positions[-1])
+
+
+@pytest.mark.parametrize('kw, words', [
+    ({'track_time': 0.0}, ['track_time']),
+    ({'modulation_time': float('nan')}, ['modulation_time', 'finite']),
+    ({'hold_time': -1.0}, ['hold_time']),
+    ({'theta_deg': 200.0}, ['theta_deg']),
+    ({'track_time': 1e9}, ['3600']),
+    ({'theta_deg': True}, ['theta_deg']),
+])
+def test_stiffness_experiment_refuses_bad_arguments_naming_them(kw, words):
+    with pytest.raises(ValueError) as info:
+        E.build_experiment('stiffness_70deg', P, LIM, args=kw)
+    for w in words:
+        assert w in str(info.value), str(info.value)
