@@ -99,8 +99,11 @@ def test_emulated_rig_schema(out):
 
 
 def test_loop_latency_schema(out):
-    r = _run('loop_latency', out, '--duration', '2', '--executors', 'single', '--hog', 'both')
-    for label in ('single', 'single_hog'):
+    # one configuration, the hog's (its start, its core and its stop are the extra code;
+    # a graph start is most of the test's time)
+    r = _run('loop_latency', out, '--duration', '2', '--executors', 'single', '--hog', 'on')
+    assert list(r['configs']) == ['single_hog']
+    for label in ('single_hog',):
         c = r['configs'][label]
         assert 'error' not in c, c.get('error')
         assert c['samples'] > 0

@@ -95,7 +95,7 @@ def link():
 
 
 _WATCHER = textwrap.dedent("""
-    import json, sys, time
+    import json, os, sys, time
     {apply}
     import rclpy
     from rclpy.node import Node
@@ -111,7 +111,8 @@ _WATCHER = textwrap.dedent("""
     names, topics, matched = set(), set(), 0
     end = time.monotonic() + float(sys.argv[2])
     next_look = 0.0
-    while time.monotonic() < end:
+    # until the run is over (the test writes the stop file) or at the latest after argv[2] s
+    while time.monotonic() < end and not os.path.exists(sys.argv[3]):
         rclpy.spin_once(node, timeout_sec=0.05)
         if sys.argv[1] == 'outsider':
             pub.publish(Float64MultiArray(data=[25.0, -25.0]))
@@ -156,6 +157,7 @@ def test_track_5s_across_two_hosts_with_the_rig_profile_and_a_third_sees_nothing
     exp = gr.build_experiment('track_5s', p, limits,
                               float(ctrl['reference'].get('pretension', 8.6)))
     npz = tmp_path / 'track_5s.npz'
+    stop = tmp_path / 'stop_watching'
     # The test process decides nothing about the profile: each node selects it for itself
     # inside its namespace (env TENSEGRITY_DDS_PROFILE=rig set by the prefix above).
     g = gr.Graph(tmp_path / 'logs', domain_id=domain,
@@ -164,7 +166,7 @@ def test_track_5s_across_two_hosts_with_the_rig_profile_and_a_third_sees_nothing
     try:
         third = subprocess.Popen(
             ['ip', 'netns', 'exec', link['x'], sys.executable,
-             str(_watcher(tmp_path, 'outsider', False)), 'outsider', '40'],
+             str(_watcher(tmp_path, 'outsider', False)), 'outsider', '60', str(stop)],
             env=dict(g.env, ROS_AUTOMATIC_DISCOVERY_RANGE='SUBNET'),
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         in_ns('rig')
@@ -189,7 +191,8 @@ def test_track_5s_across_two_hosts_with_the_rig_profile_and_a_third_sees_nothing
         rig_watch = subprocess.Popen(
             ['ip', 'netns', 'exec', link['rig'], 'env', 'TENSEGRITY_DDS_PROFILE=rig',
              f'TENSEGRITY_DDS_INTERFACE={IFACE}', f'TENSEGRITY_DDS_PEERS={HOSTS["op"]}',
-             sys.executable, str(_watcher(tmp_path, 'rig_watch', True)), 'rig_watch', '25'],
+             sys.executable, str(_watcher(tmp_path, 'rig_watch', True)), 'rig_watch', '60',
+             str(stop)],
             env=g.env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         sockets = {}
         t0 = time.monotonic()
@@ -200,6 +203,7 @@ def test_track_5s_across_two_hosts_with_the_rig_profile_and_a_third_sees_nothing
                     sockets[n] = bound_sockets(g.procs[n].pid)     # talking by then
             assert time.monotonic() - t0 < exp.duration + 120.0, 'track_5s did not finish'
             time.sleep(0.25)
+        stop.touch()        # the watchers saw the whole run: they report now
         rig_out, rig_err = rig_watch.communicate(timeout=60)
         out, err = third.communicate(timeout=60)
     finally:
