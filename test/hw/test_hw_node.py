@@ -233,6 +233,7 @@ def test_each_sync_records_the_command_it_sent_and_a_stale_sample_is_not_publish
     assert emu.demands() == pytest.approx(got[-1], abs=1e-12), _tripped(node)
     counts = node._rig.stale_counts
     before, counts_before = node._unpublished, dict(counts)
+    mark = len(applied)
     emu.sensors.freeze_counter = True
     emu.wait_syncs(2)
     emu.sensors.freeze_counter = False
@@ -252,5 +253,8 @@ def test_each_sync_records_the_command_it_sent_and_a_stale_sample_is_not_publish
     # every SYNC is recorded; the stale ones have no joint_states of that stamp
     assert np.all(np.diff(ap) > 0.0)
     assert js <= set(ap)
-    recent = [t for t in ap if max(js) - 0.2 < t <= max(js)]
-    assert sum(t not in js for t in recent) >= stale
+    # Every SYNC since the freeze that was not published has its applied record and no
+    # joint_states (counted over all of them: on a slow machine the frozen SYNCs and the late
+    # ones can lie more than 0.2 s before the last sample, or after it).
+    since = [ros_msgs.stamp_to_sec(m.header.stamp) for m in applied[mark:]]
+    assert sum(t not in js for t in since) >= stale, (since, sorted(js)[-20:], stale)
