@@ -234,6 +234,37 @@ _NODE_LAT = (('tension_loop', 'latency_median_ms'), ('tension_loop', 'latency_p9
              ('mpc_controller', 'setpoint_latency_p99_ms'))
 
 
+STAGES = ('plant: stamp -> publish', 'DDS -> mpc_controller', 'mpc_controller: rx -> set-point',
+          'DDS + tension_loop -> command', 'DDS -> plant_sim')
+
+
+def stages_ms(node: dict[str, float | None]) -> dict[str, float | None]:
+    """Split the loop's median latency into its stages, from the nodes' own medians.
+
+    Each node measures from the sample's stamp (plant_sim also from its publish): stamp ->
+    plant publish, -> the controller's receive, -> its set-point out, -> the tension loop's
+    command out, -> the command's arrival at the plant. A stage is the difference of two
+    medians (not the median of the differences: a breakdown, not a distribution); None where
+    a node did not report (the velocity formulation has no tension-loop stage).
+    """
+    def get(key):
+        v = node.get(key)
+        return None if v is None else float(v)
+
+    at_plant = get('plant_sim.stamp_latency_median_ms')
+    pub_to_plant = get('plant_sim.latency_median_ms')
+    published = (None if at_plant is None or pub_to_plant is None
+                 else at_plant - pub_to_plant)
+    points = [0.0, published, get('mpc_controller.input_latency_median_ms'),
+              get('mpc_controller.setpoint_latency_median_ms'),
+              get('tension_loop.latency_median_ms'), at_plant]
+    out: dict[str, float | None] = {}
+    for i, name in enumerate(STAGES):
+        a, b = points[i], points[i + 1]
+        out[name] = None if a is None or b is None else round(b - a, 3)
+    return out
+
+
 def _analyse(probe: Probe, ts: float) -> dict[str, Any]:
     js = np.array(probe.js, dtype=np.int64).reshape(-1, 2)
     cmd = np.array(probe.cmd, dtype=np.int64)
@@ -388,6 +419,7 @@ def run_config(executor: str, hog: bool, duration: float, domain_id: int,
         out['node_counters'] = {k: (None if after[k] is None or before[k] is None
                                     else after[k] - before[k]) for k in after}
         out['node_latency_ms'] = {f'{n}.{k}': probe.diag_value(n, k) for n, k in _NODE_LAT}
+        out['stages_ms'] = stages_ms(out['node_latency_ms'])
         nc = out['node_counters']
         out['deadline_misses'] = int(out.get('probe_missed_commands', 0))
         out['late_setpoints'] = nc.get('tension_loop.late_setpoints')
@@ -516,6 +548,10 @@ def main(argv: list[str] | None = None) -> int:
         ['config', 'samples', 'lat p50', 'lat p99', 'lat max', 'node p99', 'plant p99',
          'jitter p99',
          'jitter max', 'misses', 'late sp', 'mpc p99', 'p99/single', 'others cpu'], rows)
+    stage_rows = [[label] + [r.get('stages_ms', {}).get(st) for st in STAGES]
+                  for label, r in results['configs'].items() if 'error' not in r]
+    common.print_table("Where the median goes (ms; differences of the nodes' own medians, "
+                       'stamp -> command at the plant)', ['config', *STAGES], stage_rows)
     print('  ' + common.load_line(ld))
     if bad:
         print(f'  NOT VALID: {", ".join(bad)}: over 1 % of the samples arrived before their '

@@ -111,3 +111,21 @@ def test_loop_latency_schema(out):
             assert _is_stats(c[key]), key
         assert isinstance(c['deadline_misses'], int)
         assert set(c['exit_codes'].values()) <= {0}
+        from bench.loop_latency import STAGES
+        assert list(c['stages_ms']) == list(STAGES)
+
+
+def test_the_stages_of_the_loop_add_up_to_the_plants_stamp_to_command_median():
+    from bench.loop_latency import STAGES, stages_ms
+    node = {'plant_sim.stamp_latency_median_ms': 3.5, 'plant_sim.latency_median_ms': 2.9,
+            'mpc_controller.input_latency_median_ms': 1.2,
+            'mpc_controller.setpoint_latency_median_ms': 2.7,
+            'tension_loop.latency_median_ms': 3.2}
+    st = stages_ms(node)
+    assert sum(st.values()) == pytest.approx(3.5)
+    assert st[STAGES[0]] == pytest.approx(0.6) and st[STAGES[2]] == pytest.approx(1.5)
+    # a node that did not report leaves its two stages open, not a wrong figure
+    del node['tension_loop.latency_median_ms']
+    st = stages_ms(node)
+    assert st[STAGES[3]] is None and st[STAGES[4]] is None
+    assert st[STAGES[2]] == pytest.approx(1.5)
