@@ -86,6 +86,15 @@ def _finish(proc: subprocess.Popen, timeout: float) -> str:
     return out
 
 
+def _ctrl_c_when_spinning(proc: subprocess.Popen, timeout: float) -> tuple[str, float]:
+    """Wait for 'spinning', Ctrl-C the group; return the output and the seconds it took."""
+    _wait_line(proc, 'spinning', 60.0)
+    t0 = time.monotonic()
+    os.killpg(proc.pid, signal.SIGINT)
+    out = _finish(proc, timeout)
+    return out, time.monotonic() - t0
+
+
 def _ctrl_c_as_a_terminal_under_launch(proc: subprocess.Popen, gap: float) -> None:
     os.killpg(proc.pid, signal.SIGINT)       # the terminal: the whole group
     time.sleep(gap)
@@ -175,20 +184,20 @@ def test_sigterm_alone_is_a_clean_stop(tmp_path):
 def test_a_hung_teardown_is_bounded(tmp_path):
     proc = _start([sys.executable, '-c', HUNG, '60'],
                   _env(TENSEGRITY_TEARDOWN_TIMEOUT='1.0'), tmp_path)
-    _wait_line(proc, 'spinning', 60.0)
-    t0 = time.monotonic()
-    os.killpg(proc.pid, signal.SIGINT)
-    out = _finish(proc, 15.0)
-    assert 0.9 < time.monotonic() - t0 < 10.0
+    out, took = _ctrl_c_when_spinning(proc, 15.0)
+    assert 0.9 < took < 10.0
     assert proc.returncode == 1, out
     assert 'teardown did not finish within 1 s' in out, out
 
 
 # A teardown stuck in a C call that holds the GIL (a DDS destructor, a driver's ioctl):
 # libc sleep() through ctypes.PyDLL, which keeps the GIL. Or an interpreter exit that waits
-# for a non-daemon thread left behind.
+# for a non-daemon thread left behind. Or a native library that crashes after the teardown,
+# in the interpreter's exit (hw_interface's SIGSEGV on one Ctrl-C: no traceback although
+# faulthandler was on, so after its finalisation): an atexit handler stands in for the
+# static destructors.
 STUCK = textwrap.dedent("""
-    import ctypes, sys, threading, time
+    import atexit, ctypes, sys, threading, time
     from rclpy.node import Node
     from tensegrity_mpc.ros import process as ros_proc
 
@@ -201,9 +210,13 @@ STUCK = textwrap.dedent("""
             if sys.argv[1] == 'gil':
                 print('teardown holds the GIL', flush=True)
                 ctypes.PyDLL(None).sleep(60)
-            else:
+            elif sys.argv[1] == 'exit':
                 threading.Thread(target=time.sleep, args=(60,), name='left-behind').start()
+            print('teardown done', flush=True)
             super().destroy_node()
+
+    if sys.argv[1] == 'crash_at_exit':
+        atexit.register(ctypes.string_at, 0)
 
     raise SystemExit(ros_proc.run_node(Stuck, sys.argv))
 """)
@@ -214,11 +227,8 @@ def test_a_teardown_stuck_without_the_gil_is_bounded_and_says_where(tmp_path):
     # SIGKILL).
     proc = _start([sys.executable, '-c', STUCK, 'gil'],
                   _env(TENSEGRITY_TEARDOWN_TIMEOUT='1.0'), tmp_path)
-    _wait_line(proc, 'spinning', 60.0)
-    t0 = time.monotonic()
-    os.killpg(proc.pid, signal.SIGINT)
-    out = _finish(proc, 15.0)
-    assert time.monotonic() - t0 < 10.0, out
+    out, took = _ctrl_c_when_spinning(proc, 15.0)
+    assert took < 10.0, out
     assert proc.returncode == 1, out
     # faulthandler's dump names the thread and the frame that hung
     assert 'Timeout (0:00:02)!' in out, out
@@ -230,42 +240,15 @@ def test_a_thread_left_behind_does_not_hold_the_exit(tmp_path):
     # once in CI: ros2 launch waited 180 s), until the teardown guard's dump ended it, exit 1.
     proc = _start([sys.executable, '-c', STUCK, 'exit'],
                   _env(TENSEGRITY_TEARDOWN_TIMEOUT='5.0'), tmp_path)
-    _wait_line(proc, 'spinning', 60.0)
-    t0 = time.monotonic()
-    os.killpg(proc.pid, signal.SIGINT)
-    out = _finish(proc, 15.0)
-    assert time.monotonic() - t0 < 4.0, out
+    out, took = _ctrl_c_when_spinning(proc, 15.0)
+    assert took < 4.0, out
     assert proc.returncode == 0, out
     assert 'Timeout (' not in out, out
 
 
-# A native library that crashes after the teardown, in the interpreter's exit (hw_interface's
-# SIGSEGV on one Ctrl-C: no traceback although faulthandler was on, so after its finalisation):
-# an atexit handler stands in for the static destructors.
-CRASH_AT_EXIT = textwrap.dedent("""
-    import atexit, ctypes, sys
-    from rclpy.node import Node
-    from tensegrity_mpc.ros import process as ros_proc
-
-    class Node_(Node):
-        def __init__(self):
-            super().__init__('crash_at_exit')
-            self.create_timer(0.05, lambda: print('spinning', flush=True))
-
-        def destroy_node(self):
-            print('teardown done', flush=True)
-            super().destroy_node()
-
-    atexit.register(ctypes.string_at, 0)
-    raise SystemExit(ros_proc.run_node(Node_, sys.argv))
-""")
-
-
 def test_a_crash_in_the_interpreters_exit_cannot_follow_a_clean_stop(tmp_path):
-    proc = _start([sys.executable, '-c', CRASH_AT_EXIT], _env(), tmp_path)
-    _wait_line(proc, 'spinning', 60.0)
-    os.killpg(proc.pid, signal.SIGINT)
-    out = _finish(proc, 15.0)
+    proc = _start([sys.executable, '-c', STUCK, 'crash_at_exit'], _env(), tmp_path)
+    out, _ = _ctrl_c_when_spinning(proc, 15.0)
     assert proc.returncode == 0, out
     assert 'teardown done' in out and 'Fatal Python error' not in out, out
 
