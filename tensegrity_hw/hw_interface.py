@@ -354,12 +354,10 @@ class HwInterface(LifecycleNode):
         Rounded to each drive's velocity unit, as the RPDO carried them; stamped as that
         SYNC's ``joint_states`` (the sample taken before they act).
         """
-        msg = JointState()
-        msg.header.stamp = js.header.stamp
-        msg.name = ['motor_1', 'motor_2']
-        msg.velocity = [d.cfg.units.velocity_from_drive(d.cfg.units.velocity_to_drive(v))
-                        for d, v in zip(rig.drives, s.command, strict=True)]
-        return msg
+        return msgs.applied_command_msg(
+            msgs.stamp_to_ns(js.header.stamp),
+            [d.cfg.units.velocity_from_drive(d.cfg.units.velocity_to_drive(v))
+             for d, v in zip(rig.drives, s.command, strict=True)])
 
     def _on_torque(self, msg: Float64) -> None:
         # As plant_sim: clamped to emulation.external_torque_max, released after

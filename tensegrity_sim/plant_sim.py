@@ -35,6 +35,7 @@ from tensegrity_mpc.ros.names import (
     TOPIC_GROUND_TRUTH,
     TOPIC_JOINT_STATES,
     TOPIC_MOTOR_VELOCITY,
+    TOPIC_PLANT_APPLIED_COMMAND,
 )
 from tensegrity_mpc.ros.params import ParamSpec
 from tensegrity_sim.disturbance import ExternalTorqueInput
@@ -148,6 +149,11 @@ class PlantSim(ros_params.CountsRefusedSets, Node):
         self._pub_js = self.create_publisher(JointState, TOPIC_JOINT_STATES, qos.SENSOR_QOS)
         self._pub_gt = (self.create_publisher(JointState, TOPIC_GROUND_TRUTH, qos.SENSOR_QOS)
                         if params['publish_ground_truth'] else None)
+        # What each period ran on, for the record (as hw_interface's): the controller's
+        # topic cannot say which period a command reached, nor that the plant held the last
+        # one through a stall or its watchdog or guard changed it (doc/identification.md).
+        self._pub_applied = self.create_publisher(JointState, TOPIC_PLANT_APPLIED_COMMAND,
+                                                  qos.INFO_QOS)
         self._pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS,
                                                qos.DIAGNOSTICS_QOS)
         self.create_subscription(Float64MultiArray, TOPIC_MOTOR_VELOCITY, self._on_command,
@@ -419,19 +425,28 @@ class PlantSim(ros_params.CountsRefusedSets, Node):
             # Not after a stall: the torque messages that came meanwhile are still queued
             # behind this tick, and a live push would be released.
             self._expire_torque()
+        applied = []
         for _ in range(n_steps):
             cmd = self._applied_command()
             self._plant.step(cmd)
+            applied.append(cmd)
             self._k += 1
         if behind > n_steps:
             # Re-anchor so that stamps stay t0 + k Ts and the schedule follows real time.
             self._s0 += (behind - n_steps) * self._ts
             self._t0_ns += int(round((behind - n_steps) * self._ts * 1e9))
         self._publish_sample()
+        # after the sample: the controller waits for that one, the record can wait
+        k0 = self._k - n_steps
+        for i, cmd in enumerate(applied):
+            self._pub_applied.publish(msgs.applied_command_msg(self._stamp_ns(k0 + i), cmd))
         self._tick_stats.add(time.monotonic() - start)
 
+    def _stamp_ns(self, k: int) -> int:
+        return self._t0_ns + int(round(k * self._ts * 1e9))
+
     def _publish_sample(self) -> None:
-        stamp_ns = self._t0_ns + int(round(self._k * self._ts * 1e9))
+        stamp_ns = self._stamp_ns(self._k)
         t = stamp_ns * 1e-9
         m = self._plant.measure()
         self._tau_meas = (float(m.tau[0]), float(m.tau[1]))

@@ -79,6 +79,8 @@ TOPICS: tuple[TopicSpec, ...] = (
               'command'),
     TopicSpec(f'{NAMESPACE}/hw_interface/motor_velocity_applied', 'sensor_msgs/msg/JointState',
               'info'),
+    TopicSpec(f'{NAMESPACE}/plant_sim/motor_velocity_applied', 'sensor_msgs/msg/JointState',
+              'info'),
     TopicSpec(f'{NAMESPACE}/stiffness', 'std_msgs/msg/Float64', 'command'),
     TopicSpec(f'{NAMESPACE}/external_torque', 'std_msgs/msg/Float64', 'command'),
     TopicSpec(f'{NAMESPACE}/mpc_controller/mode', 'std_msgs/msg/String', 'latched'),
@@ -656,7 +658,7 @@ def _decode(path: Path) -> _Series:
                 continue
             s.refs.append(_Reference(m.log_ns, _stamp_ns(msg.header.stamp),
                                      tuple(msg.joint_names), times, pos))
-        elif k == '/hw_interface/motor_velocity_applied':
+        elif k in ('/hw_interface/motor_velocity_applied', '/plant_sim/motor_velocity_applied'):
             if len(msg.velocity) == 2 and np.all(np.isfinite(msg.velocity)):
                 s.applied[_stamp_ns(msg.header.stamp)] = (float(msg.velocity[0]),
                                                           float(msg.velocity[1]))

@@ -19,7 +19,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from tensegrity_mpc.ros.names import JOINT_NAMES
+from tensegrity_mpc.ros.names import JOINT_NAMES, MOTOR_NAMES
 
 
 class MessageError(ValueError):
@@ -76,6 +76,19 @@ def joint_state_msg(t: float, theta: float, rho: Sequence[float], theta_dot: flo
     msg.position = [float(theta), float(rho[0]), float(rho[1])]
     msg.velocity = [float(theta_dot), float(rho_dot[0]), float(rho_dot[1])]
     msg.effort = [float(ext_torque), float(tau[0]), float(tau[1])]
+    return msg
+
+
+def applied_command_msg(stamp_ns: int, velocity: Sequence[float]) -> JointState:
+    """Build a ``motor_velocity_applied`` message.
+
+    The pulley velocities (rad/s) that act from the sample stamped ``stamp_ns`` to the next,
+    as the drives (or plant_sim) applied them.
+    """
+    msg = JointState()
+    msg.header.stamp = ns_to_stamp(stamp_ns)
+    msg.name = list(MOTOR_NAMES)
+    msg.velocity = [float(v) for v in velocity]
     return msg
 
 

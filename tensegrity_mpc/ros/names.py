@@ -12,6 +12,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 JOINT_NAMES = ('theta', 'cable_1', 'cable_2')
+MOTOR_NAMES = ('motor_1', 'motor_2')
 NAMESPACE = '/tensegrity'
 
 # Topic names relative to the node's namespace (remappable).
@@ -23,6 +24,9 @@ TOPIC_MOTOR_VELOCITY = 'motor_velocity_command'
 # hw_interface: the pulley velocities sent with each SYNC (what the drives apply until the
 # next one, in their velocity unit), stamped as that SYNC's joint_states
 TOPIC_APPLIED_COMMAND = 'hw_interface/motor_velocity_applied'
+# plant_sim: the same for each period it stepped (after its watchdog and tension guard),
+# stamped as the sample the step started from, catch-up steps after a stall included
+TOPIC_PLANT_APPLIED_COMMAND = 'plant_sim/motor_velocity_applied'
 TOPIC_STIFFNESS = 'stiffness'
 TOPIC_EXTERNAL_TORQUE = 'external_torque'
 TOPIC_MODE = 'mpc_controller/mode'

@@ -114,6 +114,55 @@ def test_plant_sim_anchors_its_stamps_on_its_timer_even_when_held_up_after_creat
         node.destroy_node()
 
 
+def test_plant_sim_records_the_command_each_period_ran_on_catch_up_steps_included(ctx):
+    """``plant_sim/motor_velocity_applied``: one message per period stepped.
+
+    Stamped as the sample the step started from, with what the plant applied: the command
+    held through a stall, zero once the watchdog stopped the motors (the controller's topic
+    says neither).
+    """
+    import time
+
+    from tensegrity_sim.plant_sim import PlantSim
+    node = PlantSim(context=ctx)
+    samples, applied = [], []
+    node._pub_js.publish = lambda m: samples.append(msgs.stamp_to_ns(m.header.stamp))
+    node._pub_applied.publish = lambda m: applied.append(
+        (msgs.stamp_to_ns(m.header.stamp), tuple(m.name), list(m.velocity)))
+    try:
+        node._timer.cancel()
+        ts_ns = round(node._ts * 1e9)
+        node._on_command(msgs.array_msg([1.0, -1.0]))
+
+        def tick_behind(n):
+            # as if the tick came n periods after the last sample (a stall of n - 1)
+            node._s0 = time.monotonic() - (node._k + n + 0.5) * node._ts
+            node._tick()
+        tick_behind(1)
+        tick_behind(3)                   # a stall: two catch-up steps on the held command
+        wd = node._watchdog_cycles
+        tick_behind(wd)                  # the watchdog trips inside this catch-up
+        assert len(samples) == 3 and len(applied) == 1 + 3 + wd
+        stamps = [a[0] for a in applied]
+        # contiguous periods, each stamped as the sample before it; the last ends at a sample
+        assert np.all(np.diff(stamps) == ts_ns)
+        assert stamps[0] + ts_ns == samples[0] and stamps[-1] + ts_ns == samples[-1]
+        assert {a[1] for a in applied} == {('motor_1', 'motor_2')}
+        vel = [a[2] for a in applied]
+        # the period of the command and wd - 1 more on it held, then the motors stopped
+        assert vel == [[1.0, -1.0]] * wd + [[0.0, 0.0]] * 4
+        # a catch-up longer than catch_up_max drops periods: what was stepped stays contiguous
+        # and ends at the sample, which is stamped after the periods not simulated
+        applied.clear()
+        tick_behind(node._catch_up_max + 4)
+        stamps = [a[0] for a in applied]
+        assert len(stamps) == 1 + node._catch_up_max
+        assert np.all(np.diff(stamps) == ts_ns) and stamps[-1] + ts_ns == samples[-1]
+        assert samples[-1] - samples[-2] == (node._catch_up_max + 4) * ts_ns
+    finally:
+        node.destroy_node()
+
+
 def test_plant_sim_clamps_and_drops_bad_commands(ctx):
     from tensegrity_sim.plant_sim import PlantSim
     node = PlantSim(context=ctx)

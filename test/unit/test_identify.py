@@ -445,6 +445,56 @@ def test_a_can_rig_bag_gets_the_commands_as_sent_with_each_sync(tmp_path):
     assert not got.breaks.any() and got.valid[99] and not got.valid[100]
 
 
+@pytest.mark.parametrize('with_applied', [True, False])
+def test_a_plant_sim_bag_is_fitted_through_a_controller_stall_with_what_the_plant_applied(
+        tmp_path, with_applied):
+    """plant_sim records what each period ran on (``plant_sim/motor_velocity_applied``).
+
+    The controller stalls for 20 samples: the plant holds its last command for the
+    watchdog's 5 periods, then stops the motors. The controller's topic says only that no
+    command came, so without the plant's record those rows and the settling after them are
+    left out (a slow machine lost half a 98 s identify run that way); with it the fit gets
+    exactly what the plant did and keeps every row.
+    """
+    import bagtools as B
+
+    from tensegrity_mpc.analysis.bag_io import BagWriter, NAMESPACE
+    rec = _synthetic(TRUE, seconds=4.0)
+    n = len(rec)
+    answer = rec.cmd + 0.01 * np.arange(n)[:, None]
+    stall = range(200, 220)
+    applied = answer.copy()
+    applied[200:205] = answer[199]          # held
+    applied[205:220] = 0.0                  # watchdog
+    w = BagWriter(tmp_path / 'b')
+    for k in range(n):
+        s_ns = B.T0_NS + int(round(k * TS * 1e9))
+        log_ns = 5_000_000_000 + int(round(k * TS * 1e9))
+        js = B.T['sensor_msgs/msg/JointState'](
+            header=B.header(s_ns), name=['theta', 'cable_1', 'cable_2'],
+            position=np.array([rec.theta[k], rec.rho[k, 0], rec.rho[k, 1]]),
+            velocity=np.zeros(3), effort=np.array([0.0, rec.tau[k, 0], rec.tau[k, 1]]))
+        w.write(f'{NAMESPACE}/joint_states', log_ns + 1_000_000, B.ser(js))
+        if k not in stall:
+            w.write(f'{NAMESPACE}/motor_velocity_command', log_ns + 4_000_000,
+                    B.ser(B.array(answer[k])))
+        if with_applied:
+            ap = B.T['sensor_msgs/msg/JointState'](
+                header=B.header(s_ns), name=['motor_1', 'motor_2'], position=np.zeros(0),
+                velocity=applied[k].copy(), effort=np.zeros(0))
+            w.write(f'{NAMESPACE}/plant_sim/motor_velocity_applied',
+                    log_ns + TS * 1e9 + 1_500_000, B.ser(ap))
+    w.close()
+    got = ID.record_from_bag(tmp_path / 'b')
+    assert len(got) == n
+    if with_applied:
+        assert np.array_equal(got.cmd, applied)
+        assert got.valid.all() and not got.breaks.any()
+    else:
+        assert not got.valid[200:220].any() and got.breaks[220]
+        assert np.count_nonzero(~got.valid) >= 20 + round(ID.GAP_SETTLE_S / TS)
+
+
 def test_a_sync_sent_late_keeps_its_own_slot():
     """A SYNC 4.5 ms late rounds onto the next one's slot; it is the slot before (never early)."""
     ms = np.array([0.0, 7.0, 14.0 + 4.5, 21.0, 28.0, 42.2])
