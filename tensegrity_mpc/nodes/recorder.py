@@ -21,13 +21,10 @@ from typing import Any
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rcl_interfaces.srv import GetParameters, ListParameters
-import rclpy
-from rclpy.exceptions import InvalidNodeNameException, ParameterException
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.exceptions import InvalidNodeNameException
 from rclpy.node import Node
 from rclpy.parameter import parameter_value_to_python
 from rclpy.serialization import serialize_message
-from rclpy.signals import SignalHandlerOptions
 from rclpy.validate_node_name import validate_node_name
 from std_msgs.msg import String
 
@@ -279,47 +276,14 @@ class Recorder(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    """Run the recorder until Ctrl-C / SIGTERM, then close the bag."""
+    """Run the recorder until Ctrl-C / SIGTERM, then close the bag (in destroy_node)."""
     limit_blas_threads()
-    from tensegrity_mpc.ros.process import pin_cpus
-    pin_cpus(['recorder'])      # before rclpy.init: the DDS threads inherit it
-    from tensegrity_mpc.ros import dds_profile
-    dds_profile.apply()         # the shipped Fast DDS profile unless the user set one
-    from tensegrity_mpc.ros.params import set_process_args, warn_unknown_overrides
-    from tensegrity_mpc.ros.process import (
-        end_process,
-        report_crashes,
-        stop_on_signals,
-        teardown_guard,
-    )
-    stop = stop_on_signals()        # the bag is closed with the context still up
-    report_crashes()
-    set_process_args(args if args is not None else sys.argv)
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    node = None
-    executor = None
-    try:
-        node = Recorder()
-        warn_unknown_overrides(node)
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        while not stop.is_set() and rclpy.ok():
-            executor.spin_once(timeout_sec=0.1)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (ConfigError, ParameterException) as exc:
-        # as run_node: one line naming the value, no traceback
-        print(f'configuration error: {exc}', file=sys.stderr)
-        sys.exit(2)
-    finally:
-        with teardown_guard(through_exit=True):
-            if executor is not None:
-                executor.shutdown()
-            if node is not None:
-                node.destroy_node()
-            rclpy.try_shutdown()
-        stop.restore()
-    end_process(0)
+    from tensegrity_mpc.ros.process import run_nodes
+    # The nodes' own spin loop and teardown: the events executor (half the CPU of a
+    # SingleThreadedExecutor here, which lost every other sample under one busy loop), its
+    # shutdown races caught, each teardown step run. Never real-time: a recorder must not
+    # take the CPU from the loop it records, whatever TENSEGRITY_RT_PRIORITY says.
+    sys.exit(run_nodes([Recorder], args, ['recorder'], exiting=True, realtime=False))
 
 
 if __name__ == '__main__':

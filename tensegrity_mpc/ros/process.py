@@ -496,7 +496,8 @@ def _let_the_graph_hear_it() -> None:
 
 
 def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = None,
-              names: Sequence[str] | None = None, exiting: bool = False) -> int:
+              names: Sequence[str] | None = None, exiting: bool = False,
+              realtime: bool = True) -> int:
     """Run several nodes in one process on one executor (composition); see :func:`run_node`.
 
     The nodes are built in order and destroyed in reverse order. The spin ends when any
@@ -504,10 +505,12 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = 
     ``names`` (the nodes' names) select the CPUs of ``TENSEGRITY_CPUS`` (:func:`pin_cpus`).
     ``exiting``: the process ends after this (a main): faulthandler reports a crash
     (:func:`report_crashes`), and after the teardown the process ends at once with the code
-    (:func:`end_process`) instead of returning it.
+    (:func:`end_process`) instead of returning it. ``realtime=False``: no
+    :func:`raise_priority` (the recorder).
     """
     pin_cpus(list(names or ()))
-    raise_priority(nodes=list(names or ()))
+    if realtime:
+        raise_priority(nodes=list(names or ()))
     dds_profile.apply()     # the shipped Fast DDS profile unless the user set one
     stop = stop_on_signals()
     if exiting:

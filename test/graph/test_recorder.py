@@ -174,8 +174,8 @@ def test_the_recorded_type_hashes_are_those_rclpy_reports(context, tmp_path):
             for t in meta['topics_with_message_count']} == reported
 
 
-def _start_recorder(bag, flush_period=0.2):
-    env = dict(os.environ)
+def _start_recorder(bag, flush_period=0.2, **env_extra):
+    env = dict(os.environ, **env_extra)
     cmd = [sys.executable, '-m', 'tensegrity_mpc.nodes.recorder', '--ros-args',
            '-p', f'output:={bag}', '-p', f'flush_period:={flush_period}',
            '-p', 'snapshot_nodes:=[""]']
@@ -206,9 +206,11 @@ def _publish_for(context, proc, n, bag=None):
 
 def test_sigterm_closes_the_bag_with_every_message(context, tmp_path):
     bag = tmp_path / 'bag'
-    proc = _start_recorder(bag)
+    # asked for the control path's real-time priority, the recorder still stays below it
+    proc = _start_recorder(bag, TENSEGRITY_RT_PRIORITY='10')
     try:
         sent = _publish_for(context, proc, 150)
+        assert os.sched_getscheduler(proc.pid) == os.SCHED_OTHER
         proc.send_signal(signal.SIGTERM)
         out, _ = proc.communicate(timeout=20)
     finally:
