@@ -44,7 +44,10 @@ def test_a_command_gives_the_drive_target_and_cable_speed_of_the_pulley_shaft(rp
     rclpy.init(context=ctx)
     node = HwInterface(context=ctx, parameter_overrides=[
         Parameter('channel', value=f'units-{uuid.uuid4().hex[:8]}'),
-        Parameter('units.velocity_unit_rpm', value=rpm_per_unit)])
+        Parameter('units.velocity_unit_rpm', value=rpm_per_unit),
+        # units, not the stale-data trip: a fresh-clone suite on a starved VM tripped it
+        # (the emulated sensor board's thread 35 ms late) and the drives read 0 (as test_hw_node)
+        Parameter('safety.stale_cycles', value=1000)])
     probe = rclpy.create_node('units_probe', context=ctx)
     pub = probe.create_publisher(Float64MultiArray, TOPIC_MOTOR_VELOCITY, qos.COMMAND_QOS)
     ex = SingleThreadedExecutor(context=ctx)
