@@ -129,7 +129,9 @@ def test_mode_switch_through_the_parameter_service_applies_within_one_step(graph
     _, probe = graph
     assert probe.get(TOPIC_MODE)[-1][1].data == 'tracking'
     last_before = _step_stamps(probe)[-1]
+    t_request = time.monotonic()
     res = probe.set_params([Parameter('mode', Parameter.Type.STRING, 'stiffness')])
+    round_trip = time.monotonic() - t_request
     assert res[0].successful, res[0].reason
     reply_stamp = _step_stamps(probe)[-1]
     probe.wait_for(lambda: probe.get(TOPIC_MODE)[-1][1].data == 'stiffness', 2.0,
@@ -141,7 +143,10 @@ def test_mode_switch_through_the_parameter_service_applies_within_one_step(graph
     # switch lands at the very next step is asserted in-process (test_mpc.py).
     applied_stamp = _step_stamps(probe)[-1]
     assert applied_stamp - reply_stamp <= 6 * TS + 1e-6
-    assert applied_stamp - last_before <= 0.1
+    # From the last step before the request: the service's round trip (0.126 s once on a
+    # starved VM, against a fixed 0.1 s bound then) and the probe's lag on both ends.
+    assert applied_stamp - last_before <= round_trip + 12 * TS, (
+        f'{applied_stamp - last_before:.3f} s, service round trip {round_trip:.3f} s')
     # ros2 param get shows the preset's weights now in use.
     got = probe.get_params(['mode', 'q_diag', 'r_diag'])
     assert got['mode'] == 'stiffness'
