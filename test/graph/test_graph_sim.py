@@ -244,8 +244,20 @@ def test_killing_the_controller_stops_the_motors_and_diagnostics_say_so(graph):
     # already in flight.
     timeout = int(load_params('tension_loop').get(
         'setpoint_timeout_cycles', tension_loop.NODE_DEFAULTS['setpoint_timeout_cycles']))
-    after = [round(t - t_kill, 3) for t, _ in probe.get(TOPIC_MOTOR_VELOCITY) if t > t_kill]
-    assert len(after) <= timeout + 3, f'motor commands received {after} s after the kill'
+    # By when each was published, not when the probe took it: a starved probe took a 1-3 ms
+    # spaced burst of earlier commands after the kill (30 counted, twice in one day's runs).
+    # Its lag at a moment is that of the joint_states it took then (stamped when published).
+    wall_to_mono = time.time() - time.monotonic()
+    js = probe.get(TOPIC_JOINT_STATES)
+    js_rx = np.array([t for t, _ in js])
+    js_lag = js_rx - (np.array([msgs.stamp_to_ns(m.header.stamp) for _, m in js]) * 1e-9
+                      - wall_to_mono)
+    rx = np.array([t for t, _ in probe.get(TOPIC_MOTOR_VELOCITY) if t > t_kill])
+    sent = rx - np.interp(rx, js_rx, js_lag) if rx.size else rx
+    after = [round(t - t_kill, 3) for t in sent if t > t_kill]
+    assert len(after) <= timeout + 3, (
+        f'motor commands published {after} s after the kill (received '
+        f'{[round(t - t_kill, 3) for t in rx]})')
     # ... and the plant's watchdog stops the motors and says so.
     st = probe.wait_for(
         lambda: [s for s in probe.diagnostics('plant_sim') if s[0] > t_kill
