@@ -344,8 +344,10 @@ def test_fault_on_one_drive_quick_stops_the_other(active):
     assert diag['values']['last_emcy_text'] == 'continuous over-current'
 
 
+# The physics trips are tested with the stale-data trip off (stale_cycles is tested in FAULTS):
+# on a starved VM the emulated sensor board can answer 5 SYNCs late and trip first (CI, once).
 def test_slack_cable_trips_by_physics(channel):
-    b = Bench(channel, limits=SafetyLimits(tau_slack=2.0))
+    b = Bench(channel, limits=SafetyLimits(tau_slack=2.0, stale_cycles=1000))
     try:
         b.rig.configure()
         b.rig.activate()
@@ -360,7 +362,7 @@ def test_slack_cable_trips_by_physics(channel):
 
 
 def test_overload_trips_by_physics(channel):
-    b = Bench(channel, limits=SafetyLimits(tau_overload=8.0))
+    b = Bench(channel, limits=SafetyLimits(tau_overload=8.0, stale_cycles=1000))
     try:
         b.rig.configure()
         b.rig.activate()
