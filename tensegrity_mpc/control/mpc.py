@@ -28,9 +28,15 @@ import time
 from typing import Any, NamedTuple
 
 import numpy as np
+import scipy.linalg
 
 from tensegrity_mpc import model as M
-from tensegrity_mpc.control.prediction import AbsoluteInputPredictor, input_integrator, Predictor
+from tensegrity_mpc.control.prediction import (
+    AbsoluteInputPredictor,
+    input_integrator,
+    Predictor,
+    PreparedPrediction,
+)
 from tensegrity_mpc.control.qp import BACKENDS, DenseQP, QPSettings, QPStatus
 from tensegrity_mpc.model import ConfigError
 
@@ -38,6 +44,10 @@ FORMULATIONS = ('torque', 'velocity')
 _FAR = 1.0e4            # far bound of one-sided tension rows (N)
 _SLACK_SCALE = 1.0      # typical slack (N), its QP variable scale
 _SLACK_PENALTY = 1.0e3  # linear slack weight, relative to the largest scaled curvature
+# A model prepared ahead is used only at a sample this close to where it was linearised: one
+# further off (an estimator restart, a push the prediction missed) is linearised afresh.
+AHEAD_THETA_TOL = 0.02    # rad
+AHEAD_RHO_TOL = 5.0e-4    # m (0.24 N of spring force at k = 480 N/m)
 TENSION_CONVERSIONS = ('predicted', 'static')
 
 
@@ -129,7 +139,7 @@ class MPCConfig:
     #: the limits brings it back (the cables push it further out); with this it returns.
     recovery_margin: float = 0.0
     #: torque formulation: N the input box keeps above tau_min where the current angle
-    #: leaves room (``lower_margins``): a cable servoed onto its lower limit has nothing left
+    #: leaves room (``lower_margin``): a cable servoed onto its lower limit has nothing left
     #: for a measurement gap, during which the stopped motors let it sag (doc/mpc.md,
     #: "Measurement gaps"). 0 = off.
     lower_margin: float = 0.0
@@ -140,6 +150,10 @@ class MPCConfig:
     #: The state is predicted over them with the inputs sent meanwhile before the solve
     #: (doc/mpc.md, "Delay compensation"); 0 = off. Pair with tension_loop.measurement_delay.
     delay_compensation: int = 0
+    #: torque formulation: linearise, discretise and condense for the predicted next sample
+    #: in :meth:`MPC.prepare`, after the set-point is out, so that a sample costs only the
+    #: free response, the gradient and the QP (real-time iteration; doc/mpc.md).
+    prepare_ahead: bool = False
     velocity: VelocityLimits = VelocityLimits()
     solver: QPSettings = QPSettings()
     #: velocity formulation: move blocking, block lengths in steps (one increment per block,
@@ -227,6 +241,9 @@ class MPCConfig:
                 raise ConfigError(f'{pre}.{nm} must be >= 0 (N), got {v!r}')
         dcomp = _integer(f'{pre}.delay_compensation',
                          p.get('delay_compensation', cls.delay_compensation), 0)
+        ahead = p.get('prepare_ahead', cls.prepare_ahead)
+        if not isinstance(ahead, bool):
+            raise ConfigError(f'{pre}.prepare_ahead must be true or false, got {ahead!r}')
         vl = VelocityLimits(
             _positive(f'{pre}.velocity.max_motor_velocity',
                       vel.get('max_motor_velocity', VelocityLimits.max_motor_velocity)),
@@ -276,7 +293,7 @@ class MPCConfig:
                    tension_constraints=tc, tension_margin=margin, offset_free=of,
                    offset_filter_time=oft, sensor_tolerance=tol, recovery_margin=rec,
                    lower_margin=lmg, lower_margin_room=lmr, delay_compensation=dcomp,
-                   velocity=vl, solver=solver,
+                   prepare_ahead=ahead, velocity=vl, solver=solver,
                    move_blocks=blocks)
 
 
@@ -334,13 +351,24 @@ class Formulation(abc.ABC):
                    disturbance: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
         """Return (A_c, B_c, d_c, theta_ddot correction) of eq. (13)-(14) at x."""
         A_c, B_c, d_c = M.linearize(self.p, x)
+        corr = self.affine_correction(x, tau_measured, disturbance)
+        d_c[3:] += corr
+        return A_c, B_c, d_c, float(corr[2])
+
+    def affine_correction(self, x: np.ndarray, tau_measured: np.ndarray | None,
+                          disturbance: float) -> np.ndarray:
+        """Return what the offset-free model adds to rows 3..5 of d_c at the state x (3,).
+
+        Measured minus model tensions at x and the estimated torque, as accelerations.
+        """
+        corr = np.zeros(3)
         acc = disturbance / self.p.J
         if tau_measured is not None:
             dtau = np.asarray(tau_measured, dtype=float) - M.cable_tensions(self.p, x[:2], x[2])
-            d_c[3:5] -= self.p.R ** 2 / self.p.I_m * dtau
+            corr[:2] = -(self.p.R ** 2 / self.p.I_m) * dtau
             acc += M.cable_torque(self.p, dtau, x[2]) / self.p.J
-        d_c[5] += acc
-        return A_c, B_c, d_c, acc
+        corr[2] = acc
+        return corr
 
     @abc.abstractmethod
     def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -377,6 +405,23 @@ class TorqueFormulation(Formulation):
         """ZOH discretisation of eq. (13)-(14) at x (see Formulation.model)."""
         A_c, B_c, d_c, _ = self._corrected(x, tau_measured, disturbance)
         return M.discretize(A_c, B_c, d_c, self.ts)
+
+    def model_ahead(self, x_lin: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Return (A, B, d_c, Gamma) linearised at x_lin, for the affine term of a later sample.
+
+        ``d = Gamma @ (d_c + [0, 0, 0, affine_correction(x, ...)])`` is :meth:`model`'s d
+        for the model linearised at x_lin and corrected at the sample x: ZOH is linear in
+        the constant term, Gamma = int_0^Ts exp(A_c s) ds.
+        """
+        A_c, B_c, d_c = M.linearize(self.p, x_lin)
+        n, m = B_c.shape
+        Mx = np.zeros((2 * n + m, 2 * n + m))
+        Mx[:n, :n] = A_c
+        Mx[:n, n:n + m] = B_c
+        Mx[:n, n + m:] = np.eye(n)
+        E = scipy.linalg.expm(Mx * self.ts)
+        return E[:n, :n], E[:n, n:n + m], d_c, E[:n, n + m:]
 
     def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Torque limits from the tension limits: at rest R C_i = R^2 tau_i (eq. 9)."""
@@ -475,6 +520,20 @@ class Plan(NamedTuple):
     x: np.ndarray         # (Hp, nx) predicted formulation states x_{k+1..k+Hp}
     tau: np.ndarray       # (Hp, 2) predicted tensions (linearised eq. 11) (N)
     slack: float = 0.0    # tension-limit violation the plan needed (N); 0 when feasible
+
+
+class _Ahead(NamedTuple):
+    """A step's model and condensed matrices, made before its sample (:meth:`MPC.prepare`)."""
+
+    x_lin: np.ndarray           # the state they are linearised at
+    A: np.ndarray
+    B: np.ndarray
+    d_c: np.ndarray             # continuous affine term at x_lin, uncorrected
+    Gamma: np.ndarray           # ZOH of a constant term: d = Gamma d_c
+    pred: PreparedPrediction
+    H2: np.ndarray              # the QP's Hessian
+    grad: np.ndarray            # -2 Theta' Q: G = grad (T - free) before the u_prev term
+    weights: Weights            # the weights H2 and grad are made with
 
 
 class MPCResult(NamedTuple):
@@ -599,6 +658,11 @@ class MPC:
         self._recovering = False
         self.recoveries = 0      # times the end effector was found outside that range
         self.recovery_steps = 0  # velocity formulation: steps with the widened band
+        self._ahead: _Ahead | None = None
+        self._x_next: np.ndarray | None = None    # predicted state of the next sample
+        self.ahead_steps = 0     # steps that used a model prepared ahead
+        self.ahead_misses = 0    # steps whose sample was too far from it (linearised afresh)
+        self.prepare_s = 0.0     # wall time of the last prepare() (s)
 
     # --- weights and modes ---------------------------------------------------------------
 
@@ -672,7 +736,56 @@ class MPC:
         self._last_z = None
         self._last_tau_sp = None
         self._tau_err = None
+        self._ahead = None
+        self._x_next = None
         self._qp.reset()
+
+    def prepare(self, x_lin: np.ndarray | None = None) -> bool:
+        """Linearise, discretise and condense for the next sample before it arrives.
+
+        Real-time iteration (Diehl et al.): the model of the next step is linearised at
+        ``x_lin``, by default the state the last plan predicts for the next sample, so that
+        :meth:`step` is left with the free response from the measured state, the gradient
+        and the QP. The sample is then taken at a model linearised up to a prediction error
+        away from it (first-order accurate; a sample further than ``AHEAD_*_TOL`` is
+        linearised afresh). Only with ``prepare_ahead`` and the torque formulation; returns
+        whether a model was prepared. Never raises: a failure leaves the next step to do
+        everything itself.
+        """
+        t0 = time.perf_counter()
+        self._ahead = None
+        if not (self.cfg.prepare_ahead and self._absolute):
+            return False
+        x_lin = self._x_next if x_lin is None else np.asarray(x_lin, dtype=float).reshape(-1)
+        if (x_lin is None or x_lin.shape != (M.NX,) or not 0.0 < x_lin[2] < math.pi
+                or not math.isfinite(float(x_lin.sum()))):
+            return False
+        try:
+            A, B, d_c, Gamma = self.form.model_ahead(x_lin)
+            pred = self._pred.build_ahead(A, B)
+            w = self._weights
+            H2 = self._pred.weighted_gram(pred.Theta, self._sqrt_qv[:self.nx], 2.0)
+            H2 += self._RD2
+            grad = pred.Theta.T * (-2.0 * self._qv)
+            if not math.isfinite(float(H2.sum() + grad.sum() + Gamma.sum() + d_c.sum())):
+                return False
+        except (ArithmeticError, ValueError, np.linalg.LinAlgError, RuntimeError):
+            return False
+        self._ahead = _Ahead(x_lin.copy(), A, B, d_c, Gamma, pred, H2, grad, w)
+        self.prepare_s = time.perf_counter() - t0
+        return True
+
+    def _take_ahead(self, x: np.ndarray) -> _Ahead | None:
+        """Return the prepared model if it was made for this sample's neighbourhood and weights."""
+        a, self._ahead = self._ahead, None
+        if a is None or a.weights is not self._weights:
+            return None
+        if (abs(x[2] - a.x_lin[2]) > AHEAD_THETA_TOL
+                or max(abs(x[0] - a.x_lin[0]), abs(x[1] - a.x_lin[1])) > AHEAD_RHO_TOL):
+            self.ahead_misses += 1
+            return None
+        self.ahead_steps += 1
+        return a
 
     def step(self, x: np.ndarray, x_ref: np.ndarray, tau_measured: np.ndarray | None = None,
              disturbance: float = 0.0) -> MPCResult:
@@ -730,18 +843,28 @@ class MPC:
             # lower_margin_room of restoring tension either way. Taken from the reference's
             # angles it removed it where the rig was far from them (near 136 deg under the
             # combined faults, a cable held 0.3 N up, trapped: 133.4 deg was then the end).
-            lm = lower_margins(x[2:3], self.limits.tau_min, self.limits.tau_max,
-                               self.cfg.lower_margin, self.cfg.lower_margin_room)
-            u_floor = np.tile(self._u_lo + self.p.R * lm[0], (self.hu, 1))
-            self._l[:self._n_u] = u_floor.reshape(-1)
+            # (scalar: the array form cost 80 us of a 450 us step on a slow host)
+            m1, m2 = lower_margin(float(x[2]), self.limits.tau_min, self.limits.tau_max,
+                                  self.cfg.lower_margin, self.cfg.lower_margin_room)
+            u_floor = self._u_lo + self.p.R * np.array((m1, m2))
+            self._l[:self._n_u].reshape(self.hu, self.nu)[:] = u_floor
         if self._u_prev is None:
             self._u_prev = f.initial_input(x, tau_measured)
         u_prev = self._u_prev
         xs = f.state(x)
 
         tau_measured, disturbance = self._offset_correction(x, tau_measured, disturbance)
-        A, B, d = f.model(x, tau_measured, disturbance)
+        ahead = self._take_ahead(x) if self._ahead is not None else None
+        if ahead is not None:
+            # Linearised at the predicted state; the offset correction is the sample's.
+            A, B = ahead.A, ahead.B
+            d_c = ahead.d_c.copy()
+            d_c[3:] += f.affine_correction(x, tau_measured, disturbance)
+            d = ahead.Gamma @ d_c
+        else:
+            A, B, d = f.model(x, tau_measured, disturbance)
         t1 = time.perf_counter()
+        x_next = None
         if self._absolute:
             if self._u_sent:
                 # The measurement is delay_compensation samples old: the inputs sent since
@@ -749,9 +872,17 @@ class MPC:
                 xs = xs.copy()
                 for u_d in self._u_sent:
                     xs = A @ xs + B @ u_d + d
-            pr = self._pred.build(A, B, d, xs)
+                    if x_next is None:
+                        x_next = xs     # what the next (as old) sample will measure
+            if ahead is not None:
+                free = ahead.pred.Psi @ xs + ahead.pred.Sigma @ d
+                Theta = ahead.pred.Theta
+            else:
+                pr = self._pred.build(A, B, d, xs)
+                free, Theta = pr.free, pr.Theta
         else:
             pr = self._pred.build(A, B, d)
+            Theta = pr.Theta
         shift = self._tau_err is not None and tau_measured is not None
         if self._full_state:
             # The formulation state is the full state: no gather (a copy only if shifted).
@@ -768,10 +899,13 @@ class MPC:
         if self._absolute:
             # Y = free + Theta_U U; dU' R dU in U (see _apply_weights). The solvers minimise
             # 1/2 x' H x + g' x: 2H for the paper's U' H U, doubled exactly in the Gram.
-            free = pr.free
-            H2 = self._pred.weighted_gram(pr.Theta, self._sqrt_qv[:self.nx], 2.0)
-            H2 += self._RD2
-            Guu = -2.0 * (pr.Theta.T @ (self._qv * (T - free)))
+            if ahead is not None:
+                H2 = ahead.H2
+                Guu = ahead.grad @ (T - free)
+            else:
+                H2 = self._pred.weighted_gram(Theta, self._sqrt_qv[:self.nx], 2.0)
+                H2 += self._RD2
+                Guu = -2.0 * (Theta.T @ (self._qv * (T - free)))
             Guu[:nu] -= 2.0 * self._rv[:nu] * u_prev
         else:
             free = pr.Psi @ xs + pr.gamma @ u_prev + pr.D      # prediction with dU = 0
@@ -850,7 +984,7 @@ class MPC:
         np.subtract(u_abs[1:], u_abs[:-1], out=du[1:])
         # With Hu = Hp nothing is held: the plan's inputs are u_abs itself (never mutated).
         u_plan = u_abs if self._hold_identity else u_abs[self._hold]
-        y = (free + pr.Theta @ (u_abs if self._absolute else du).reshape(-1)).reshape(
+        y = (free + Theta @ (u_abs if self._absolute else du).reshape(-1)).reshape(
             self.hp, self.nx)
         K, k0 = tension_map(self.p, x)
         tau_plan = y[:, :3] @ K.T + k0
@@ -859,6 +993,8 @@ class MPC:
         self._last_du, self._last_z = sol.x, sol.z
         self._last_plan, self._plan_age = plan, 0
         self._u_prev = u_abs[0].copy()
+        if self._absolute:
+            self._x_next = y[0].copy() if x_next is None else x_next
         if self.cfg.delay_compensation > 0:
             self._u_sent = (self._u_sent + [self._u_prev])[-self.cfg.delay_compensation:]
         self.steps += 1
@@ -946,6 +1082,7 @@ class MPC:
         # Never NaN: replay the previous plan while it lasts, else hold the last input.
         self._last_du = None
         self._last_z = None
+        self._x_next = None      # no prediction to prepare the next step at
         plan = self._last_plan
         if plan is not None and self._plan_age + 1 < self.hp:
             self._plan_age += 1
@@ -981,9 +1118,9 @@ class MPC:
                          timings)
 
 
-def lower_margins(theta: np.ndarray, tau_min: float, tau_max: float, margin: float,
-                  room_reserve: float) -> np.ndarray:
-    """N to keep each cable above ``tau_min`` at the angles ``theta`` (rad), (n, 2).
+def lower_margin(theta: float, tau_min: float, tau_max: float, margin: float,
+                 room_reserve: float) -> tuple[float, float]:
+    """N to keep each cable above ``tau_min`` at the angle ``theta`` (rad), per cable.
 
     At rest at theta the tensions satisfy ``tau2 / tau1 = tan(theta / 2)`` (eq. 4), so with both
     inside [tau_min, tau_max] cable 1 can rise to ``min(tau_max, tau_max / r)`` and cable 2 to
@@ -991,11 +1128,10 @@ def lower_margins(theta: np.ndarray, tau_min: float, tau_max: float, margin: flo
     ``room_reserve``, clipped to [0, margin]: the full margin where the band is wide, none
     where it is narrow (at 45 deg cable 2 has 0.14 N of room) or outside the range.
     """
-    r = np.tan(0.5 * np.asarray(theta, dtype=float))
-    r = np.maximum(r, 1e-9)
-    room = np.stack([np.minimum(tau_max, tau_max / r), np.minimum(tau_max, r * tau_max)],
-                    axis=-1) - tau_min
-    return np.clip(room - room_reserve, 0.0, margin)
+    r = max(math.tan(0.5 * theta), 1e-9)
+    room1 = min(tau_max, tau_max / r) - tau_min - room_reserve
+    room2 = min(tau_max, r * tau_max) - tau_min - room_reserve
+    return min(max(room1, 0.0), margin), min(max(room2, 0.0), margin)
 
 
 def with_mode(cfg: MPCConfig, mode: str) -> MPCConfig:

@@ -104,6 +104,14 @@ class AbsolutePrediction(NamedTuple):
     Theta: np.ndarray    # (Hp nx, Hu nu) Theta_U
 
 
+class PreparedPrediction(NamedTuple):
+    """The part of an :class:`AbsolutePrediction` that depends on A and B only."""
+
+    Psi: np.ndarray      # (Hp nx, nx) A^1 .. A^Hp stacked
+    Sigma: np.ndarray    # (Hp nx, nx) sum_{l<=j} A^l, j = 0..Hp-1, stacked
+    Theta: np.ndarray    # (Hp nx, Hu nu) Theta_U
+
+
 class AbsoluteInputPredictor:
     """Condensed prediction in absolute inputs ``U = (u_k, ..., u_{k+Hu-1})``, held after Hu.
 
@@ -161,6 +169,36 @@ class AbsoluteInputPredictor:
             tab[hp + 1] = Z[0, :, :nu]
         free = Z[1:, :, nu + 1] + np.cumsum(Z[:hp, :, nu], axis=0)
         return AbsolutePrediction(free.reshape(hp * nx), np.take(tab, self._index))
+
+    def build_ahead(self, A: np.ndarray, B: np.ndarray) -> PreparedPrediction:
+        """Return what :meth:`build` needs of A and B alone, before x and d are known.
+
+        ``free = Psi @ x + Sigma @ d`` is then the free response of :meth:`build` for any x
+        and d (two (Hp nx, nx) products after the sample instead of the powers of A), and
+        ``Theta`` is its Theta_U; the gather table is left as :meth:`build` leaves it, so
+        :meth:`weighted_gram` may follow.
+        """
+        nx, nu, hp = self.nx, self.nu, self.hp
+        # Z[m] = A^m [B I], m = 0..Hp.
+        Z = np.empty((hp + 1, nx, nu + nx))
+        Z[0, :, :nu] = B
+        Z[0, :, nu:] = np.eye(nx)
+        have, Ak = 1, A
+        while have <= hp:
+            take = min(have, hp + 1 - have)
+            np.matmul(Ak, Z[:take], out=Z[have:have + take])
+            have += take
+            if have <= hp:
+                Ak = Ak @ Ak
+        tab = self._table
+        tab[1:hp + 1] = Z[:hp, :, :nu]
+        if self.hu < hp:
+            np.cumsum(Z[:hp, :, :nu], axis=0, out=tab[hp + 1:])
+        else:
+            tab[hp + 1] = Z[0, :, :nu]
+        Psi = np.ascontiguousarray(Z[1:, :, nu:]).reshape(hp * nx, nx)
+        Sigma = np.cumsum(Z[:hp, :, nu:], axis=0).reshape(hp * nx, nx)
+        return PreparedPrediction(Psi, Sigma, np.take(tab, self._index))
 
     def weighted_gram(self, theta: np.ndarray, sqrt_q: np.ndarray,
                       scale: float = 1.0) -> np.ndarray:

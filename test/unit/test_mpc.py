@@ -9,7 +9,7 @@ import pytest
 
 from tensegrity_mpc import model as M
 from tensegrity_mpc.config import load_params
-from tensegrity_mpc.control.mpc import lower_margins, MPC, MPCConfig, MPCStatus, tension_map
+from tensegrity_mpc.control.mpc import lower_margin, MPC, MPCConfig, MPCStatus, tension_map
 from tensegrity_mpc.control.prediction import AbsoluteInputPredictor, matrix_powers, Predictor
 from tensegrity_mpc.control.qp import QPSolution, QPStatus
 from tensegrity_mpc.control.reference import ReferenceTrajectory, StateReferenceBuilder
@@ -258,7 +258,7 @@ def test_tension_setpoints_stay_within_the_limits_in_closed_loop():
 
 
 @pytest.mark.parametrize('theta_deg', [44.0, 45.0, 48.0, 52.0, 60.0, 90.0, 120.0, 135.0])
-def test_lower_margins_are_the_room_the_equilibrium_leaves_above_tau_min(theta_deg):
+def test_lower_margin_is_the_room_the_equilibrium_leaves_above_tau_min(theta_deg):
     """Brute force over the equilibrium pairs of eq. (4).
 
     The highest tension each cable can carry at rest at theta with both cables inside the
@@ -271,9 +271,9 @@ def test_lower_margins_are_the_room_the_equilibrium_leaves_above_tau_min(theta_d
     taus = t0 + lam[:, None] * (t1 - t0)         # linear in lambda (checked above)
     ok = np.all((taus >= LIM.tau_min) & (taus <= LIM.tau_max), axis=1)
     room = taus[ok].max(axis=0) - LIM.tau_min
-    got = lower_margins(np.array([th]), LIM.tau_min, LIM.tau_max, 1e9, 0.0)[0]
+    got = lower_margin(th, LIM.tau_min, LIM.tau_max, 1e9, 0.0)
     np.testing.assert_allclose(got, room, atol=2e-3)
-    capped = lower_margins(np.array([th]), LIM.tau_min, LIM.tau_max, 0.3, 0.5)[0]
+    capped = lower_margin(th, LIM.tau_min, LIM.tau_max, 0.3, 0.5)
     np.testing.assert_allclose(capped, np.clip(room - 0.5, 0.0, 0.3), atol=2e-3)
 
 
