@@ -39,6 +39,11 @@
     # predicted over them with the inputs sent meanwhile (0 = off; keep equal to
     # tension_loop.measurement_delay). Two samples: track_5s 14 deg -> 0.13 deg (doc/mpc.md).
     delay_compensation: 0
+    # Torque: linearise and condense for the predicted next sample after the set-point is
+    # out (real-time iteration), so that a sample costs only the free response, the gradient
+    # and the QP: 0.55x the step after the sample (bench.mpc_step), the same RMSE over the
+    # paper's experiments (doc/mpc.md, "Prepared ahead"). false: all of it after the sample.
+    prepare_ahead: true
     reference:                 # cable references of angle-only trajectories (reference.py)
       pretension: 8.6          # nominal |tau| (N): K_theta = 0.985 N m/rad at 70 deg
       margin_fraction: 0.25    # keep this share of the tension band free on each side ...

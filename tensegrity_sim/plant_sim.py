@@ -9,6 +9,7 @@ doc/ros.md, "plant_sim".
 
 from __future__ import annotations
 
+from collections.abc import Callable
 import math
 import time
 
@@ -162,6 +163,9 @@ class PlantSim(ros_params.CountsRefusedSets, Node):
                                  qos.COMMAND_QOS)
 
         self._drops = diag.DropCounter(self)
+        # Run after each command taken: in a composed process the end of a sample's chain,
+        # where a node sharing the thread may do its work off the sample's path.
+        self.after_command: list[Callable[[], None]] = []
         self._cmd = np.zeros(2)
         self._cmd_fresh = False
         self._have_cmd = False
@@ -321,6 +325,8 @@ class PlantSim(ros_params.CountsRefusedSets, Node):
         self._cmd = clamped
         self._cmd_fresh = True
         self._have_cmd = True
+        for fn in self.after_command:
+            fn()
 
     def _on_torque(self, msg: Float64) -> None:
         clamped = self._torque_in.clamped

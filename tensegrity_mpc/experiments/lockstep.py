@@ -221,6 +221,8 @@ class ClosedLoop:
                 cmd = res.motor_velocity_command
             elapsed = time.perf_counter() - t0
             misses += elapsed > deadline
+            # As the node: the next step's model is made after the command is out.
+            s.mpc.prepare()
             # log the sample at time t (what the rig shows at t)
             d['t'][k] = t
             d['theta_ref'][k] = x_ref_now[2]

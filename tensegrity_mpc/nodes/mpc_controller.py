@@ -124,6 +124,9 @@ class MPCController(ros_params.CountsRefusedSets, Node):
             raise ConfigError(f'{NODE_NAME}: {why}') from None
         self._previews = PreviewCache(self._builder)
         self._est = StateEstimator(self._p, self._ts)
+        self._off_path = proc.OffThePath()
+        self._prepare_owed = False
+        self._prepare_deferred = False    # composed: run at the end of the sample's chain
 
         self.add_pre_set_parameters_callback(self._pre_set)
         self.add_on_set_parameters_callback(self._on_set)
@@ -319,6 +322,7 @@ class MPCController(ros_params.CountsRefusedSets, Node):
     def _step(self, s: msgs.JointSample) -> None:
         from tensegrity_mpc.control.reference import ReferenceTrajectory
         t0 = time.perf_counter()
+        self._prepare_owed = False     # one the chain never came back for is not run late
         if self._stale and not self._resume_ok(s):
             return      # a lone or out-of-rhythm sample does not restart the motors
         if self._stale or not self._initialised:
@@ -381,6 +385,31 @@ class MPCController(ros_params.CountsRefusedSets, Node):
         if self._mpc.mode != self._mode_published:
             self._publish_mode()
         self._previews.prefetch()
+        if self._cfg.prepare_ahead:
+            if self._prepare_deferred:
+                self._prepare_owed = True
+            else:
+                # The next step's linearisation and condensing, off the sample's path and
+                # below the priority of the nodes downstream that still have it to handle.
+                self._off_path(self._mpc.prepare)
+
+    def composed_with(self, nodes) -> None:
+        """In a process shared with the nodes downstream, prepare after they took the sample.
+
+        On one thread the tension loop and the plant would otherwise wait for the
+        preparation (0.67 -> 1.5 ms median from set-point to command, composed, in
+        ``bench.loop_latency --layouts composed --prepare-ahead off on``).
+        """
+        by_name = {n.get_name(): n for n in nodes}
+        end = by_name.get('plant_sim') or by_name.get('tension_loop')
+        if end is not None and hasattr(end, 'after_command'):
+            end.after_command.append(self._run_owed_prepare)
+            self._prepare_deferred = True
+
+    def _run_owed_prepare(self) -> None:
+        if self._prepare_owed:
+            self._prepare_owed = False
+            self._off_path(self._mpc.prepare)
 
     def _check_late(self, t: float) -> None:
         """Count and warn about a reference that started more than a period before t (s)."""
@@ -447,6 +476,10 @@ class MPCController(ros_params.CountsRefusedSets, Node):
             'last_slack': self._last_slack,
             'q_diag': list(w.q), 'r_diag': list(w.r),
             'preview_chunks': self._previews.chunks_built,
+            'prepared_ahead': self._mpc.ahead_steps,
+            'prepared_ahead_misses': self._mpc.ahead_misses,
+            'prepare_ms_last': self._mpc.prepare_s * 1e3,
+            'prepare_priority_refused': self._off_path.refused,
             **self._rx_latency.summary('input_latency'),
             **self._tx_latency.summary('setpoint_latency'),
             **proc.scheduling_status(),

@@ -8,6 +8,7 @@ and dropped inputs: doc/ros.md, "tension_loop".
 
 from __future__ import annotations
 
+from collections.abc import Callable
 import math
 import time
 
@@ -84,6 +85,8 @@ class TensionLoop(ros_params.CountsRefusedSets, Node):
         self.create_subscription(Float64MultiArray, TOPIC_TENSION_SETPOINT, self._on_setpoint,
                                  qos.COMMAND_QOS)
         self._drops = diag.DropCounter(self)
+        # Run after each command published (see PlantSim.after_command).
+        self.after_command: list[Callable[[], None]] = []
         self._setpoint: np.ndarray | None = None
         self._pending: msgs.JointSample | None = None   # measurement waiting for its set-point
         self._stamps = msgs.StampGate()
@@ -192,6 +195,8 @@ class TensionLoop(ros_params.CountsRefusedSets, Node):
         self._latency.append(self._clock.now().nanoseconds * 1e-9 - s.t)
         self._cmd = cmd
         self._steps += 1
+        for fn in self.after_command:
+            fn()
 
     def _delay_periods(self, offset: float) -> int:
         """Return the periods between a measurement and the period its command acts in.

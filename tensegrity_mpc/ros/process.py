@@ -143,6 +143,48 @@ def raise_priority(env: Mapping[str, str] | None = None,
     return ', '.join(done)
 
 
+class OffThePath:
+    """Run work that is not on a sample's path one SCHED_FIFO level below the loop.
+
+    Such work (the MPC's linearisation for the next sample, after the set-point is out)
+    would otherwise keep its core at the loop's priority, FIFO-equal to the tension loop and
+    the plant, until done: on two cores both of them waited for it (0.4 -> 1.0 ms median
+    from the command's publication to the plant, ``bench.loop_latency --prepare-ahead``).
+    One level below, any loop thread that becomes runnable takes the core from it at once,
+    while a normal process still cannot (at SCHED_OTHER a CPU hog delayed it past the next
+    sample: 22 -> 319 missed periods in 60 s). At priority 1, or in a thread that is not
+    SCHED_FIFO, the work runs as it is. If the thread cannot return to its priority, it
+    stays one level below and ``refused`` says why.
+    """
+
+    def __init__(self) -> None:
+        self._fifo: tuple[os.sched_param, os.sched_param] | None = None
+        self._checked = False
+        self.refused = ''
+
+    def __call__(self, fn: Callable[[], Any]) -> Any:
+        """Return ``fn()``, run one SCHED_FIFO level lower if this thread is SCHED_FIFO > 1."""
+        if not self._checked:
+            # The executor's thread: its scheduling is set before rclpy.init and stays.
+            self._checked = True
+            if hasattr(os, 'sched_getscheduler') and os.sched_getscheduler(0) == os.SCHED_FIFO:
+                prio = os.sched_getparam(0).sched_priority
+                if prio > os.sched_get_priority_min(os.SCHED_FIFO):
+                    self._fifo = (os.sched_param(prio), os.sched_param(prio - 1))
+        if self._fifo is None:
+            return fn()
+        own, below = self._fifo
+        os.sched_setscheduler(0, os.SCHED_FIFO, below)
+        try:
+            return fn()
+        finally:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, own)
+            except OSError as exc:
+                self._fifo = None
+                self.refused = (f'back to SCHED_FIFO {own.sched_priority} refused: {exc}')
+
+
 def scheduling_status() -> dict[str, Any]:
     """Return the scheduling of this process for diagnostics (policy, priority, mlock)."""
     out = {'scheduling': SCHEDULING['policy'], 'rt_priority': SCHEDULING['priority'],
@@ -537,6 +579,12 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = 
                 # here: a ValueError while running is a bug and keeps its traceback.
                 raise ConfigError(str(exc)) from None
             warn_unknown_overrides(nodes[-1])
+        if len(nodes) > 1:
+            # Nodes sharing the thread may arrange their work among themselves.
+            for node in nodes:
+                hook = getattr(node, 'composed_with', None)
+                if hook is not None:
+                    hook(nodes)
         executor = make_executor(executor_kind())
         for node in nodes:
             executor.add_node(node)

@@ -123,6 +123,9 @@ def test_every_node_publishes_diagnostics_at_1_hz(graph):
     assert mpc['mode'] == 'tracking'
     for key in ('solve_ms_last', 'solve_ms_max', 'iterations'):
         assert key in mpc
+    # prepare_ahead as shipped: the steps take the model made for them after the last one
+    assert int(mpc['prepared_ahead']) >= 0.5 * int(mpc['steps']) > 0, mpc
+    assert mpc['prepare_priority_refused'] == '', mpc
 
 
 def test_mode_switch_through_the_parameter_service_applies_within_one_step(graph):

@@ -389,7 +389,7 @@ def test_an_exception_in_the_mpc_step_is_a_counted_fallback_not_a_crash(ctx):
 
         def boom(*a, **kw):
             raise np.linalg.LinAlgError('singular matrix')
-        node._mpc._pred.build = boom
+        node._mpc._qp.solve = boom          # on the step's path, prepared ahead or not
         js2 = msgs.joint_state_msg(1.007, math.pi / 2, [0.0, 0.0], 0.0, [0.0, 0.0], [6.0, 6.0])
         node._on_measurement(js2)
         assert node._fallbacks == 1

@@ -259,3 +259,51 @@ def test_mpc_controller_drops_malformed_inputs_and_keeps_stepping(ctx):
         assert all(4.0 <= v <= 10.0 for v in sent[-1])
     finally:
         node.destroy_node()
+
+
+def _mpc_and_counter(ctx):
+    from tensegrity_mpc.nodes.mpc_controller import MPCController
+    node = MPCController(context=ctx)
+    node._pub_cmd.publish = lambda msg: None
+    calls = []
+    real = node._mpc.prepare
+
+    def counted():
+        calls.append(node._mpc.steps)
+        return real()
+    node._mpc.prepare = counted
+    return node, calls
+
+
+def test_mpc_controller_prepares_the_next_step_after_each_set_point(ctx):
+    node, calls = _mpc_and_counter(ctx)
+    try:
+        assert node._cfg.prepare_ahead          # as shipped
+        for k in range(4):
+            node._on_measurement(_js(1.0 + 0.007 * k))
+        assert calls == [1, 2, 3, 4]             # after each step, none before the first
+        assert node._mpc.ahead_steps == 3 and node._mpc.ahead_misses == 0
+    finally:
+        node.destroy_node()
+
+
+def test_composed_the_controller_prepares_when_the_plant_took_the_command(ctx):
+    from tensegrity_mpc.nodes.tension_loop import TensionLoop
+    from tensegrity_sim.plant_sim import PlantSim
+    node, calls = _mpc_and_counter(ctx)
+    plant, loop = PlantSim(context=ctx), TensionLoop(context=ctx)
+    try:
+        node.composed_with([plant, node, loop])     # what run_nodes does when composed
+        assert plant.after_command == [node._run_owed_prepare] and loop.after_command == []
+        node._on_measurement(_js(1.0))
+        assert calls == []                       # not before the chain downstream ran
+        plant._on_command(msgs.array_msg([0.0, 0.0]))
+        plant._on_command(msgs.array_msg([0.0, 0.0]))
+        assert calls == [1]                      # once per step
+        node._on_measurement(_js(1.007))
+        node._on_measurement(_js(1.014))         # the plant never answered the 2nd: dropped
+        plant._on_command(msgs.array_msg([0.0, 0.0]))
+        assert calls == [1, 3]
+    finally:
+        for n in (loop, plant, node):
+            n.destroy_node()

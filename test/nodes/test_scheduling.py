@@ -86,3 +86,77 @@ def test_mlockall_is_not_attempted_under_a_finite_memlock_limit(monkeypatch):
     monkeypatch.setattr(resource, 'getrlimit', lambda _: (8 << 20, 8 << 20))
     with pytest.raises(OSError, match='RLIMIT_MEMLOCK is 8192 KiB'):
         proc._mlockall()
+
+
+def _in_a_fifo_thread(body, priority=2):
+    """Run body() in a thread of its own at SCHED_FIFO; skip where that is not allowed."""
+    import threading
+    out = {}
+
+    def run():
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        except PermissionError as exc:
+            out['skip'] = str(exc)
+            return
+        try:
+            out['result'] = body()
+        except BaseException as exc:  # noqa: BLE001 - re-raised in the test's thread
+            out['error'] = exc
+        out['after'] = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+    t = threading.Thread(target=run)
+    t.start()
+    t.join(10.0)
+    if 'skip' in out:
+        pytest.skip(f'SCHED_FIFO not allowed here: {out["skip"]}')
+    if 'error' in out:
+        raise out['error']
+    return out
+
+
+def _policy():
+    return os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+
+
+def test_work_off_the_path_runs_one_fifo_level_below_and_the_thread_returns():
+    off = proc.OffThePath()
+    seen = []
+    out = _in_a_fifo_thread(lambda: [off(lambda: seen.append(_policy())) for _ in range(3)]
+                            and off(lambda: 42), priority=10)
+    assert seen == [(os.SCHED_FIFO, 9)] * 3
+    assert out['result'] == 42 and out['after'] == (os.SCHED_FIFO, 10) and off.refused == ''
+
+
+def test_at_the_lowest_fifo_level_or_normal_priority_the_work_runs_as_it_is(monkeypatch):
+    seen = []
+    out = _in_a_fifo_thread(lambda: proc.OffThePath()(lambda: seen.append(_policy())),
+                            priority=1)
+    assert seen == [(os.SCHED_FIFO, 1)] and out['after'] == (os.SCHED_FIFO, 1)
+    calls = []
+    monkeypatch.setattr(os, 'sched_getscheduler', lambda pid: os.SCHED_OTHER)
+    monkeypatch.setattr(os, 'sched_setscheduler', lambda *a: calls.append(a))
+    assert proc.OffThePath()(lambda: 'done') == 'done'
+    assert calls == []
+
+
+def test_a_refused_return_is_reported_and_the_work_still_runs(monkeypatch):
+    off = proc.OffThePath()
+    real = os.sched_setscheduler
+
+    def refuse_raising(pid, policy, param):
+        if param.sched_priority >= 10:
+            raise PermissionError(1, 'Operation not permitted')
+        return real(pid, policy, param)
+
+    def body():
+        monkeypatch.setattr(os, 'sched_setscheduler', refuse_raising)
+        try:
+            return [off(lambda: 1), off(lambda: 2), _policy()]
+        finally:
+            monkeypatch.setattr(os, 'sched_setscheduler', real)
+
+    out = _in_a_fifo_thread(body, priority=10)
+    assert out['result'] == [1, 2, (os.SCHED_FIFO, 9)]     # one level below, runs on
+    assert 'back to SCHED_FIFO 10 refused' in off.refused and 'not permitted' in off.refused
