@@ -315,13 +315,27 @@ def _own_cpu() -> float:
 
 def config_label(executor: str, hog: bool, composed: bool = False, nice: int = 0,
                  cpus: str = '', rt: int = 0, probe: str = 'single',
-                 transport: str = DEFAULT_TRANSPORT) -> str:
+                 transport: str = DEFAULT_TRANSPORT, ahead: bool | None = None) -> str:
     """Return the name of a configuration in the results (``events_composed_nice_hog``)."""
     pin = '' if cpus in ('', 'off') else '_split' if cpus == 'split' else '_pinned'
     dds = '' if transport == DEFAULT_TRANSPORT else f'_dds-{transport}'
+    pre = '' if ahead is None else f'_ahead-{"on" if ahead else "off"}'
     return (f'{executor}{"_composed" if composed else ""}{"_nice" if nice else ""}'
             f'{"_rt" if rt else ""}{pin}{"_probe-events" if probe == "events" else ""}'
-            f'{dds}{"_hog" if hog else ""}')
+            f'{dds}{pre}{"_hog" if hog else ""}')
+
+
+def _ahead_params(wdir: Path, ahead: bool | None) -> list[str] | None:
+    """Return the shipped config with mpc_controller.prepare_ahead set (None: as shipped)."""
+    if ahead is None:
+        return None
+    from tensegrity_mpc.config import config_dir
+    wdir.mkdir(parents=True, exist_ok=True)
+    over = wdir / 'prepare_ahead.yaml'
+    over.write_text('/**/mpc_controller:\n  ros__parameters:\n'
+                    f'    prepare_ahead: {"true" if ahead else "false"}\n')
+    return [str(f) for f in sorted(config_dir().glob('*.yaml')) if f.name != 'hw.yaml'] + [
+        str(over)]
 
 
 def _set_probe_rt(priority: int) -> None:
@@ -338,13 +352,14 @@ def _set_probe_rt(priority: int) -> None:
 def run_config(executor: str, hog: bool, duration: float, domain_id: int,
                work: Path, composed: bool = False, nice: int = 0, cpus: str = '',
                rt: int = 0, probe_executor: str = 'single',
-               transport: str = DEFAULT_TRANSPORT) -> dict[str, Any]:
+               transport: str = DEFAULT_TRANSPORT, ahead: bool | None = None) -> dict[str, Any]:
     """Start the graph, warm up, measure ``duration`` s, stop; return the figures."""
     from tensegrity_mpc.config import load_params, mechanism_from_params
     from tensegrity_mpc.experiments.graph_runner import Graph, start_sim_graph
 
     _, _, ts = mechanism_from_params(load_params('mpc_controller'))
-    label = config_label(executor, hog, composed, nice, cpus, rt, probe_executor, transport)
+    label = config_label(executor, hog, composed, nice, cpus, rt, probe_executor, transport,
+                         ahead)
     wdir = work / label
     hog_proc = None
     probe = None
@@ -362,12 +377,13 @@ def run_config(executor: str, hog: bool, duration: float, domain_id: int,
     out: dict[str, Any] = {'executor': executor, 'cpu_hog': hog, 'composed': composed,
                            'nice': nice, 'cpus': cpus, 'rt_priority': rt,
                            'probe_executor': probe_executor, 'dds_transport': transport,
+                           'prepare_ahead': ahead,
                            'duration_s': duration, 'ros_domain_id': domain_id}
     t_start = time.monotonic()
     try:
         os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-        start_sim_graph(graph, wdir, mode='tracking_fast', initial_theta=math.pi / 2,
-                        composed=composed)
+        start_sim_graph(graph, wdir, _ahead_params(wdir, ahead), mode='tracking_fast',
+                        initial_theta=math.pi / 2, composed=composed)
         probe = Probe(domain_id, probe_executor)
         deadline = time.monotonic() + STARTUP_TIMEOUT
         while not probe.info_seen:
@@ -464,14 +480,19 @@ def main(argv: list[str] | None = None) -> int:
                     help="the nodes' Fast DDS profile (TENSEGRITY_DDS_PROFILE; default "
                          f"{DEFAULT_TRANSPORT}; 'rmw loopback' A/Bs the rmw's own LOCALHOST "
                          'transports against the shipped profile; labels *_dds-NAME)')
+    ap.add_argument('--prepare-ahead', nargs='+', choices=('on', 'off'), default=None,
+                    help='also run with mpc_controller.prepare_ahead on and/or off (default: '
+                         'as shipped; labels *_ahead-on/off)')
     ap.add_argument('--keep-logs', type=Path, default=None,
                     help='keep the node logs in this directory (default: a temp dir)')
     args = ap.parse_args(argv)
     duration = args.duration or (5.0 if args.quick else 60.0)
     hogs = {'both': (False, True), 'off': (False,), 'on': (True,)}[args.hog]
-    configs = [(e, h, lay == 'composed', n, c, r, pe, tr) for h in hogs for n in args.nice
+    aheads = [None] if args.prepare_ahead is None else [a == 'on' for a in args.prepare_ahead]
+    configs = [(e, h, lay == 'composed', n, c, r, pe, tr, a) for h in hogs for n in args.nice
                for r in args.rt for c in args.cpus for pe in args.probe_executor
                for lay in args.layouts for e in args.executors for tr in args.transports
+               for a in aheads
                # Real-time priority is measured on the default executor only: the single
                # executor is the baseline, and every combination would double make bench.
                if not (r and e == 'single' and len(args.executors) > 1)]
@@ -487,8 +508,9 @@ def main(argv: list[str] | None = None) -> int:
         work = args.keep_logs
     overall = common.LoadMonitor()
     try:
-        for (ex, hog, comp, nice, cpus, rt, pe, tr), dom in zip(configs, domains, strict=True):
-            label = config_label(ex, hog, comp, nice, cpus, rt, pe, tr)
+        for (ex, hog, comp, nice, cpus, rt, pe, tr, ah), dom in zip(configs, domains,
+                                                                    strict=True):
+            label = config_label(ex, hog, comp, nice, cpus, rt, pe, tr, ah)
             print(f'  {label}: {duration:g} s in ROS_DOMAIN_ID {dom} ...', file=sys.stderr,
                   flush=True)
             # The probe's receive time is part of the latency: it runs at the nodes' nice
@@ -502,7 +524,7 @@ def main(argv: list[str] | None = None) -> int:
                 # Same user, same privileges: if the probe got SCHED_FIFO, so did the nodes.
                 rt_applied = bool(rt) and os.sched_getscheduler(0) == os.SCHED_FIFO
                 results['configs'][label] = run_config(ex, hog, duration, dom, work, comp,
-                                                       nice, cpus, rt, pe, tr)
+                                                       nice, cpus, rt, pe, tr, ah)
                 results['configs'][label]['rt_applied'] = rt_applied
             except Exception as exc:  # noqa: BLE001 - report and go on with the next
                 results['configs'][label] = {'executor': ex, 'cpu_hog': hog, 'composed': comp,

@@ -195,13 +195,18 @@ def velocity_available() -> tuple[bool, str]:
     return True, ''
 
 
-def make_mpc(formulation: str, hp: int, hu: int):
-    """Build an MPC from the shipped config with another formulation/horizons."""
+def make_mpc(formulation: str, hp: int, hu: int, ahead: bool = False):
+    """Build an MPC from the shipped config with another formulation/horizons.
+
+    ``ahead``: prepare_ahead on (the replay then calls prepare() after each step, as the node
+    does); off, every step does all the work after its sample, the figure of the main table.
+    """
     from tensegrity_mpc import config as cfgmod
     from tensegrity_mpc.control.mpc import MPC, MPCConfig
     params = cfgmod.load_params('mpc_controller')
     params.update(formulation=formulation, horizon_p=int(hp), horizon_u=int(hu))
     params['tension_lookahead'] = min(int(params.get('tension_lookahead', 1)), int(hp))
+    params['prepare_ahead'] = bool(ahead)
     p, limits, _ = cfgmod.mechanism_from_params(params)
     return MPC(p, limits, MPCConfig.from_params(params))
 
@@ -210,11 +215,13 @@ class Replay:
     """Replay (part of) a recorded sequence through one MPC, collecting step timings."""
 
     def __init__(self, seq: dict[str, Any], formulation: str, hp: int, hu: int | None = None,
-                 ) -> None:
+                 ahead: bool = False) -> None:
         self.seq = seq
         self.formulation = formulation
         self.hp, self.hu = int(hp), int(hu if hu is not None else hp)
-        self.mpc = make_mpc(formulation, self.hp, self.hu)
+        self.ahead = ahead
+        self.mpc = make_mpc(formulation, self.hp, self.hu, ahead)
+        self.prepare: list[float] = []       # wall time of prepare() after each step (s)
         import inspect
         accepted = set(list(inspect.signature(self.mpc.step).parameters)[2:])
         self._extra_keys = [k for k in seq if k.startswith('arg_') and k[4:] in accepted]
@@ -286,6 +293,10 @@ class Replay:
                 for key in ('linearise', 'condense', 'qp'):
                     self.cpu[key].append(math.nan)
             self.cpu['total'].append(c3 - c0)
+            if self.ahead:
+                w0 = time.perf_counter()
+                mpc.prepare()
+                self.prepare.append(time.perf_counter() - w0)
             self.iterations.append(int(res.iterations))
             self.status.append(int(res.status))
             z = getattr(mpc, '_last_z', None)
@@ -309,6 +320,10 @@ class Replay:
                                 'p99': float(np.percentile(it, 99)) if it.size else None,
                                 'max': int(it.max()) if it.size else None}
         out['steps'] = self.steps
+        if self.ahead:
+            out['prepare_ms'] = common.stats(self.prepare)
+            out['ahead_steps'] = int(self.mpc.ahead_steps)
+            out['ahead_misses'] = int(self.mpc.ahead_misses)
         out['fallback_steps'] = int(np.count_nonzero(st != 0))
         out['active_constraint_share'] = (round(float(np.mean(self.active)), 3)
                                           if self.active else None)
@@ -357,6 +372,32 @@ def blas_baseline(seq, wins, hp: int, budget_s: float) -> dict[str, Any]:
             'total_p99': common.ratio(sd['total_ms']['p99'], s1['total_ms']['p99']),
             'condense_p50': common.ratio(sd['condense_ms']['p50'], s1['condense_ms']['p50']),
             'qp_p50': common.ratio(sd['qp_ms']['p50'], s1['qp_ms']['p50']),
+        },
+    }
+
+
+def ahead_baseline(seq, wins, hp: int, budget_s: float) -> dict[str, Any]:
+    """Torque Hp step with and without prepare_ahead, interleaved by window.
+
+    What a sample costs (``total``: the step after it) and what is moved before it
+    (``prepare``), against the step that does everything after the sample.
+    """
+    plain = Replay(seq, 'torque', hp)
+    ahead = Replay(seq, 'torque', hp, ahead=True)
+    deadline = time.perf_counter() + budget_s
+    for a, b in wins:
+        plain.run_window(a, b)
+        ahead.run_window(a, b)
+        if time.perf_counter() > deadline:
+            break
+    sp, sa = plain.summary(), ahead.summary()
+    return {
+        'horizon_p': hp, 'plain': sp, 'ahead': sa,
+        'ratio_ahead_over_plain': {
+            'total_p50': common.ratio(sa['total_ms']['p50'], sp['total_ms']['p50']),
+            'total_p99': common.ratio(sa['total_ms']['p99'], sp['total_ms']['p99']),
+            'cpu_total_p99': common.ratio(sa['cpu']['total_ms']['p99'],
+                                          sp['cpu']['total_ms']['p99']),
         },
     }
 
@@ -425,6 +466,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f'  BLAS threads 1 vs default, torque Hp={base_hp} ...', file=sys.stderr, flush=True)
     base_wins = wins[::max(1, len(wins) // 4)] if not args.quick else wins
     results['blas_threads'] = blas_baseline(seq, base_wins, base_hp, budget)
+    print(f'  prepare_ahead off vs on, torque Hp={base_hp} ...', file=sys.stderr, flush=True)
+    results['prepare_ahead'] = ahead_baseline(seq, wins, base_hp, budget)
     ld = load.snapshot()
     results['load'] = ld
     targets = results.get('torque', {}).get(f'hp{base_hp}')
@@ -458,6 +501,21 @@ def main(argv: list[str] | None = None) -> int:
          ['ratio default/1', '', b['ratio_default_over_one']['condense_p50'],
           b['ratio_default_over_one']['qp_p50'], b['ratio_default_over_one']['total_p50'],
           b['ratio_default_over_one']['total_p99']]])
+    r = results['prepare_ahead']
+    pa, pl = r['ahead'], r['plain']
+    common.print_table(
+        f'prepare_ahead, torque Hp={base_hp} (same windows, interleaved): the step after the '
+        'sample, and prepare() after the command',
+        ['variant', 'steps', 'total p50', 'total p99', 'cpu total p99', 'prepare p50',
+         'prepare p99', 'prepared / misses'],
+        [['off (all after the sample)', pl['steps'], pl['total_ms']['p50'],
+          pl['total_ms']['p99'], pl['cpu']['total_ms']['p99'], '', '', ''],
+         ['on', pa['steps'], pa['total_ms']['p50'], pa['total_ms']['p99'],
+          pa['cpu']['total_ms']['p99'], pa['prepare_ms']['p50'], pa['prepare_ms']['p99'],
+          f'{pa["ahead_steps"]} / {pa["ahead_misses"]}'],
+         ['ratio on/off', '', r['ratio_ahead_over_plain']['total_p50'],
+          r['ratio_ahead_over_plain']['total_p99'],
+          r['ratio_ahead_over_plain']['cpu_total_p99'], '', '', '']])
     print('  ' + common.load_line(ld))
     print(f'  wrote {path}')
     return 0
