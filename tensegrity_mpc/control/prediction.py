@@ -153,6 +153,16 @@ class AbsoluteInputPredictor:
         Z[0, :, :nu] = B
         Z[0, :, nu] = d
         Z[0, :, nu + 1] = x
+        theta = self._propagate(A, Z)
+        free = Z[1:, :, nu + 1] + np.cumsum(Z[:hp, :, nu], axis=0)
+        return AbsolutePrediction(free.reshape(hp * nx), theta)
+
+    def _propagate(self, A: np.ndarray, Z: np.ndarray) -> np.ndarray:
+        """Fill ``Z[m] = A^m Z[0]`` (m = 0..Hp) in place and the gather table; return Theta_U.
+
+        The first nu columns of ``Z[0]`` must be B.
+        """
+        nu, hp = self.nu, self.hp
         have, Ak = 1, A
         while have <= hp:
             take = min(have, hp + 1 - have)
@@ -167,8 +177,7 @@ class AbsoluteInputPredictor:
         else:
             # Hu = Hp: the held input's column is only ever S_0 = G_0 (last block row).
             tab[hp + 1] = Z[0, :, :nu]
-        free = Z[1:, :, nu + 1] + np.cumsum(Z[:hp, :, nu], axis=0)
-        return AbsolutePrediction(free.reshape(hp * nx), np.take(tab, self._index))
+        return np.take(tab, self._index)
 
     def build_ahead(self, A: np.ndarray, B: np.ndarray) -> PreparedPrediction:
         """Return what :meth:`build` needs of A and B alone, before x and d are known.
@@ -183,22 +192,10 @@ class AbsoluteInputPredictor:
         Z = np.empty((hp + 1, nx, nu + nx))
         Z[0, :, :nu] = B
         Z[0, :, nu:] = np.eye(nx)
-        have, Ak = 1, A
-        while have <= hp:
-            take = min(have, hp + 1 - have)
-            np.matmul(Ak, Z[:take], out=Z[have:have + take])
-            have += take
-            if have <= hp:
-                Ak = Ak @ Ak
-        tab = self._table
-        tab[1:hp + 1] = Z[:hp, :, :nu]
-        if self.hu < hp:
-            np.cumsum(Z[:hp, :, :nu], axis=0, out=tab[hp + 1:])
-        else:
-            tab[hp + 1] = Z[0, :, :nu]
+        theta = self._propagate(A, Z)
         Psi = np.ascontiguousarray(Z[1:, :, nu:]).reshape(hp * nx, nx)
         Sigma = np.cumsum(Z[:hp, :, nu:], axis=0).reshape(hp * nx, nx)
-        return PreparedPrediction(Psi, Sigma, np.take(tab, self._index))
+        return PreparedPrediction(Psi, Sigma, theta)
 
     def weighted_gram(self, theta: np.ndarray, sqrt_q: np.ndarray,
                       scale: float = 1.0) -> np.ndarray:

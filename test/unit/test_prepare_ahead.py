@@ -4,37 +4,21 @@
 And its pieces against independent derivations (quadrature, rollouts, the nonlinear model).
 """
 
-import copy
 import math
 
 import numpy as np
 import pytest
 import scipy.integrate
+from test_mpc import config, equilibrium, LIM, P  # the same controller and states
 
 from tensegrity_mpc import model as M
-from tensegrity_mpc.config import load_params
-from tensegrity_mpc.control.mpc import AHEAD_THETA_TOL, MPC, MPCConfig, TorqueFormulation
+from tensegrity_mpc.control.mpc import AHEAD_THETA_TOL, MPC, TorqueFormulation
 from tensegrity_mpc.control.prediction import AbsoluteInputPredictor
 from tensegrity_mpc.control.reference import ReferenceTrajectory, StateReferenceBuilder
-from tensegrity_mpc.model import ConfigError, MechanismParams, TensionLimits
+from tensegrity_mpc.model import ConfigError
 
-P = MechanismParams()
-LIM = TensionLimits(4.0, 10.0)
 DEG = math.pi / 180.0
-PARAMS = load_params('mpc_controller')
 TS = 0.007
-
-
-def config(**over):
-    params = copy.deepcopy(PARAMS)
-    params.update(over)
-    return MPCConfig.from_params(params)
-
-
-def equilibrium(theta, tau_norm=8.6):
-    tau = M.tensions_for_lambda(P, theta, tau_norm / P.L)
-    rho = M.rho_for_tensions(P, theta, tau)
-    return np.array([rho[0], rho[1], theta, 0.0, 0.0, 0.0])
 
 
 def off_equilibrium(rng, theta_deg=70.0):
