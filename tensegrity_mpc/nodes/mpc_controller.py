@@ -385,7 +385,9 @@ class MPCController(ros_params.CountsRefusedSets, Node):
         if self._mpc.mode != self._mode_published:
             self._publish_mode()
         self._previews.prefetch()
-        if self._cfg.prepare_ahead:
+        # Only below the loop's priority: at normal priority it is more work for a contended
+        # CPU, not less on the path (20 rad/s command spikes with a CPU hog, bench.load_runs).
+        if self._cfg.prepare_ahead and self._off_path.lowers:
             if self._prepare_deferred:
                 self._prepare_owed = True
             else:

@@ -162,8 +162,9 @@ class OffThePath:
         self._checked = False
         self.refused = ''
 
-    def __call__(self, fn: Callable[[], Any]) -> Any:
-        """Return ``fn()``, run one SCHED_FIFO level lower if this thread is SCHED_FIFO > 1."""
+    @property
+    def lowers(self) -> bool:
+        """Whether work runs below the loop here (SCHED_FIFO > 1; checked once, then kept)."""
         if not self._checked:
             # The executor's thread: its scheduling is set before rclpy.init and stays.
             self._checked = True
@@ -171,7 +172,11 @@ class OffThePath:
                 prio = os.sched_getparam(0).sched_priority
                 if prio > os.sched_get_priority_min(os.SCHED_FIFO):
                     self._fifo = (os.sched_param(prio), os.sched_param(prio - 1))
-        if self._fifo is None:
+        return self._fifo is not None
+
+    def __call__(self, fn: Callable[[], Any]) -> Any:
+        """Return ``fn()``, run one SCHED_FIFO level lower if this thread is SCHED_FIFO > 1."""
+        if not self.lowers:
             return fn()
         own, below = self._fifo
         os.sched_setscheduler(0, os.SCHED_FIFO, below)

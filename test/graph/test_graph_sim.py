@@ -123,8 +123,12 @@ def test_every_node_publishes_diagnostics_at_1_hz(graph):
     assert mpc['mode'] == 'tracking'
     for key in ('solve_ms_last', 'solve_ms_max', 'iterations'):
         assert key in mpc
-    # prepare_ahead as shipped: the steps take the model made for them after the last one
-    assert int(mpc['prepared_ahead']) >= 0.5 * int(mpc['steps']) > 0, mpc
+    # prepare_ahead as shipped: at SCHED_FIFO the steps take the model made for them after
+    # the last one; at normal priority none is prepared
+    if mpc['scheduling'] == 'SCHED_FIFO':
+        assert int(mpc['prepared_ahead']) >= 0.5 * int(mpc['steps']) > 0, mpc
+    else:
+        assert int(mpc['prepared_ahead']) == 0, mpc
     assert mpc['prepare_priority_refused'] == '', mpc
 
 

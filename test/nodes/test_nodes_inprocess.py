@@ -261,10 +261,22 @@ def test_mpc_controller_drops_malformed_inputs_and_keeps_stepping(ctx):
         node.destroy_node()
 
 
-def _mpc_and_counter(ctx):
+class _BelowTheLoop:
+    """OffThePath of a SCHED_FIFO thread, without changing the test's scheduling."""
+
+    lowers = True
+    refused = ''
+
+    def __call__(self, fn):
+        return fn()
+
+
+def _mpc_and_counter(ctx, fifo=True):
     from tensegrity_mpc.nodes.mpc_controller import MPCController
     node = MPCController(context=ctx)
     node._pub_cmd.publish = lambda msg: None
+    if fifo:
+        node._off_path = _BelowTheLoop()
     calls = []
     real = node._mpc.prepare
 
@@ -283,6 +295,17 @@ def test_mpc_controller_prepares_the_next_step_after_each_set_point(ctx):
             node._on_measurement(_js(1.0 + 0.007 * k))
         assert calls == [1, 2, 3, 4]             # after each step, none before the first
         assert node._mpc.ahead_steps == 3 and node._mpc.ahead_misses == 0
+    finally:
+        node.destroy_node()
+
+
+def test_mpc_controller_at_normal_priority_does_all_the_work_after_the_sample(ctx):
+    node, calls = _mpc_and_counter(ctx, fifo=False)
+    try:
+        assert not node._off_path.lowers        # pytest runs SCHED_OTHER
+        for k in range(3):
+            node._on_measurement(_js(1.0 + 0.007 * k))
+        assert calls == [] and node._mpc.ahead_steps == 0 and node._mpc.steps == 3
     finally:
         node.destroy_node()
 
